@@ -1,0 +1,279 @@
+"""Configuration: frozen dataclasses and named presets.
+
+Every default lives here, once. `preset(name)` returns a `ModelConfig`; `dataclasses.replace`
+makes variants. `from_reference_config(d)` reads the reference's lowered yacs `model` dict.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+COARSE_STRIDE = 8  # coarse map is 1/8 of the input
+FINE_STRIDE = 2  # fine map is 1/2 of the input
+NETWORK_MULTIPLE = 16  # the FPN needs H and W divisible by 16 (1/16 stage upsampled onto 1/8)
+
+
+class ConfigError(ValueError):
+    """A configuration that cannot describe a valid TopicFM model."""
+
+
+@dataclass(frozen=True)
+class BackboneConfig:
+    initial_dim: int = 128
+    block_dims: tuple[int, int, int, int] = (128, 192, 256, 384)
+
+
+@dataclass(frozen=True)
+class CoarseConfig:
+    d_model: int = 256
+    nhead: int = 8
+    n_seed_layers: int = 5  # the reference's layer_names, all 'seed'
+    n_topics: int = 100
+    n_samples: int = 10  # K_co, covisible topics used at inference
+    n_topic_transformers: int = 1
+    attention: Literal["linear", "full"] = "linear"
+
+
+@dataclass(frozen=True)
+class MatchConfig:
+    thr: float = 0.2
+    border_rm: int = 2
+    # Size of the static match buffer per pair. None: min(L, S), which holds every mutual NN.
+    max_matches: int | None = None
+    # Training only (reference names): share of fine slots filled by predicted matches,
+    # and the minimum number of ground-truth pads.
+    train_coarse_percent: float = 0.2
+    train_pad_num_gt_min: int = 200
+
+
+@dataclass(frozen=True)
+class FineConfig:
+    window: int = 5
+    d_model: int = 128
+    nhead: int = 4
+    attention: Literal["linear", "full"] = "linear"
+
+
+@dataclass(frozen=True)
+class ResizeConfig:
+    """How `Matcher` resizes user images before matching (the reference's test-time rule)."""
+
+    mode: Literal["none", "longer", "shorter"] = "longer"
+    size: int = 640
+    only_downscale: bool = False
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    coarse_weight: float = 1.0
+    focal_alpha: float = 0.25
+    topic_weight: float = 1.0
+    n_negatives: int = 10  # sampled non-matches per positive for the topic loss
+    fine_weight: float = 1.0
+    fine_correct_thr: float = 1.0
+    elbo_samples: int = 0  # >0: the paper's ELBO variant with that many Monte-Carlo topic samples
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    backbone: BackboneConfig = field(default_factory=BackboneConfig)
+    coarse: CoarseConfig = field(default_factory=CoarseConfig)
+    match: MatchConfig = field(default_factory=MatchConfig)
+    fine: FineConfig = field(default_factory=FineConfig)
+    resize: ResizeConfig = field(default_factory=ResizeConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    # Opt-in fix of the reference quirk that zeroes the features of a selected topic present
+    # in one image only. False reproduces the reference exactly.
+    fix_zeroed_topic_features: bool = False
+    compute_dtype: Literal["float32", "bfloat16"] = "float32"
+
+    def __post_init__(self):
+        validate(self)
+
+    def replace(self, **kw) -> ModelConfig:
+        return dataclasses.replace(self, **kw)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=1)
+
+    @staticmethod
+    def from_dict(d: dict[str, Any]) -> ModelConfig:
+        sub = {
+            "backbone": BackboneConfig,
+            "coarse": CoarseConfig,
+            "match": MatchConfig,
+            "fine": FineConfig,
+            "resize": ResizeConfig,
+            "loss": LossConfig,
+        }
+        kw = {}
+        for k, v in d.items():
+            if k in sub:
+                cls = sub[k]
+                names = {f.name for f in dataclasses.fields(cls)}
+                unknown = set(v) - names
+                if unknown:
+                    raise ConfigError(f"unknown keys in config section '{k}': {sorted(unknown)}")
+                v = dict(v)
+                if "block_dims" in v:
+                    v["block_dims"] = tuple(v["block_dims"])
+                kw[k] = cls(**v)
+            else:
+                kw[k] = v
+        return ModelConfig(**kw)
+
+    @staticmethod
+    def from_json(s: str) -> ModelConfig:
+        return ModelConfig.from_dict(json.loads(s))
+
+
+def validate(cfg: ModelConfig) -> None:
+    b, c, f = cfg.backbone, cfg.coarse, cfg.fine
+    if len(b.block_dims) != 4:
+        raise ConfigError(f"backbone.block_dims must have 4 entries, got {b.block_dims}")
+    if c.d_model != b.block_dims[2]:
+        raise ConfigError(
+            f"coarse.d_model ({c.d_model}) must equal backbone.block_dims[2] ({b.block_dims[2]}), "
+            "the channel count of the 1/8 feature map"
+        )
+    if f.d_model != b.block_dims[0]:
+        raise ConfigError(
+            f"fine.d_model ({f.d_model}) must equal backbone.block_dims[0] ({b.block_dims[0]}), "
+            "the channel count of the 1/2 feature map"
+        )
+    if c.d_model % c.nhead:
+        raise ConfigError(f"coarse.d_model ({c.d_model}) must be divisible by coarse.nhead ({c.nhead})")
+    if f.d_model % f.nhead:
+        raise ConfigError(f"fine.d_model ({f.d_model}) must be divisible by fine.nhead ({f.nhead})")
+    if not 0 <= c.n_samples <= c.n_topics:
+        raise ConfigError(f"coarse.n_samples ({c.n_samples}) must lie in [0, n_topics={c.n_topics}]")
+    if f.window % 2 != 1:
+        raise ConfigError(f"fine.window must be odd, got {f.window}")
+    if c.attention not in ("linear", "full") or f.attention not in ("linear", "full"):
+        raise ConfigError("attention must be 'linear' or 'full'")
+    if cfg.resize.mode not in ("none", "longer", "shorter"):
+        raise ConfigError(f"resize.mode must be 'none', 'longer' or 'shorter', got {cfg.resize.mode!r}")
+    if cfg.compute_dtype not in ("float32", "bfloat16"):
+        raise ConfigError(f"compute_dtype must be 'float32' or 'bfloat16', got {cfg.compute_dtype!r}")
+    if cfg.match.max_matches is not None and cfg.match.max_matches < 1:
+        raise ConfigError(f"match.max_matches must be >= 1 or None, got {cfg.match.max_matches}")
+
+
+def _outdoor() -> ModelConfig:
+    return ModelConfig(
+        coarse=CoarseConfig(n_samples=10), match=MatchConfig(thr=0.2), resize=ResizeConfig("longer", 1200)
+    )
+
+
+def _indoor() -> ModelConfig:
+    return ModelConfig(
+        coarse=CoarseConfig(n_samples=5), match=MatchConfig(thr=0.3), resize=ResizeConfig("longer", 640)
+    )
+
+
+def _hpatches() -> ModelConfig:
+    return ModelConfig(
+        coarse=CoarseConfig(n_samples=7),
+        match=MatchConfig(thr=0.2),
+        resize=ResizeConfig("shorter", 480, only_downscale=True),
+    )
+
+
+def _small() -> ModelConfig:
+    """Tiny model for fast tests (the parity fixture `outdoor_small` dims)."""
+    return ModelConfig(
+        backbone=BackboneConfig(initial_dim=32, block_dims=(32, 48, 64, 96)),
+        coarse=CoarseConfig(d_model=64, nhead=4, n_topics=16, n_samples=4),
+        match=MatchConfig(thr=0.2, train_pad_num_gt_min=32),
+        fine=FineConfig(d_model=32, nhead=2),
+        resize=ResizeConfig("longer", 320),
+    )
+
+
+def _lite() -> ModelConfig:
+    """A CPU-trainable variant: same architecture, smaller dims and fewer topics."""
+    return ModelConfig(
+        backbone=BackboneConfig(initial_dim=64, block_dims=(64, 96, 128, 192)),
+        coarse=CoarseConfig(d_model=128, nhead=4, n_topics=32, n_samples=6),
+        match=MatchConfig(thr=0.2, train_pad_num_gt_min=64),
+        fine=FineConfig(d_model=64, nhead=2),
+        resize=ResizeConfig("longer", 640),
+    )
+
+
+PRESETS = {
+    "outdoor": _outdoor,
+    "indoor": _indoor,
+    "hpatches": _hpatches,
+    "small": _small,
+    "lite": _lite,
+}
+
+
+def preset(name: str) -> ModelConfig:
+    """Named preset: one of outdoor, indoor, hpatches, small, lite."""
+    try:
+        return PRESETS[name]()
+    except KeyError:
+        raise ConfigError(f"unknown preset {name!r}; choose one of {sorted(PRESETS)}") from None
+
+
+def from_reference_config(d: dict[str, Any]) -> ModelConfig:
+    """Build a ModelConfig from the reference's lowered yacs `model` dict.
+
+    Keys the reference ignores in eval (resolution, d_ffn, dsmax_temperature, fine.layer_names,
+    ...) are accepted and ignored. Unsupported values raise a ConfigError naming the key.
+    """
+    if "model_config_lowered" in d:
+        d = d["model_config_lowered"]
+    try:
+        fpn, co, mc, fi = d["fpn"], d["coarse"], d["match_coarse"], d["fine"]
+    except KeyError as e:
+        raise ConfigError(f"reference config lacks section {e}; expected fpn, coarse, match_coarse, fine") from None
+    if d.get("backbone_type", "FPN") != "FPN":
+        raise ConfigError(f"backbone_type {d['backbone_type']!r} is not supported (only 'FPN')")
+    if mc.get("match_type", "dual_softmax") != "dual_softmax":
+        raise ConfigError(f"match_coarse.match_type {mc['match_type']!r} is not supported (only 'dual_softmax')")
+    if d.get("fine_concat_coarse_feat", False):
+        raise ConfigError("fine_concat_coarse_feat=True is not supported (the reference default is False)")
+    names = list(co.get("layer_names", ["seed"] * 5))
+    if any(n != "seed" for n in names):
+        raise ConfigError(f"coarse.layer_names must all be 'seed' (got {names}); 'feat' layers are not supported")
+    loss = d.get("loss", {})
+    return ModelConfig(
+        backbone=BackboneConfig(initial_dim=int(fpn["initial_dim"]), block_dims=tuple(int(x) for x in fpn["block_dims"])),
+        coarse=CoarseConfig(
+            d_model=int(co["d_model"]),
+            nhead=int(co["nhead"]),
+            n_seed_layers=len(names),
+            n_topics=int(co["n_topics"]),
+            n_samples=int(co["n_samples"]),
+            n_topic_transformers=int(co.get("n_topic_transformers", 1)),
+            attention=co.get("attention", "linear"),
+        ),
+        match=MatchConfig(
+            thr=float(mc["thr"]),
+            border_rm=int(mc["border_rm"]),
+            train_coarse_percent=float(mc.get("train_coarse_percent", 0.2)),
+            train_pad_num_gt_min=int(mc.get("train_pad_num_gt_min", 200)),
+        ),
+        fine=FineConfig(
+            window=int(d.get("fine_window_size", 5)),
+            d_model=int(fi["d_model"]),
+            nhead=int(fi["nhead"]),
+            attention=fi.get("attention", "linear"),
+        ),
+        loss=LossConfig(
+            coarse_weight=float(loss.get("coarse_weight", 1.0)),
+            focal_alpha=float(loss.get("focal_alpha", 0.25)),
+            fine_weight=float(loss.get("fine_weight", 1.0)),
+            fine_correct_thr=float(loss.get("fine_correct_thr", 1.0)),
+        ),
+        resize=ResizeConfig("none", 0),
+    )

@@ -1,0 +1,208 @@
+"""Reference (PyTorch) state dict -> flax variables {'params', 'batch_stats'}.
+
+One translation table from reference names to flax paths; the layout changes are stated once:
+conv OIHW -> HWIO, Linear [out, in] -> [in, out], BatchNorm weight/bias/running_mean/running_var
+-> scale/bias/mean/var (the last two in `batch_stats`), LayerNorm weight/bias -> scale/bias.
+
+Reads a Lightning `.ckpt` (`state_dict`, keys prefixed `matcher.`), a plain `.pth` state dict,
+or an `.npz` with the reference names. torch is imported only for `.ckpt`/`.pth`.
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import jax
+import numpy as np
+from flax import traverse_util
+
+from topicfm_jax.config import ModelConfig
+
+
+class WeightsError(ValueError):
+    """The weights do not fit the model config (names the keys, shapes and config fields)."""
+
+
+_IGNORED = re.compile(r"(^|\.)num_batches_tracked$")
+_BN_LEAF = {"weight": ("params", "scale"), "bias": ("params", "bias"),
+            "running_mean": ("batch_stats", "mean"), "running_var": ("batch_stats", "var")}
+_LN_LEAF = {"weight": "scale", "bias": "bias"}
+
+
+def translate(name: str) -> tuple[str, tuple[str, ...], str]:
+    """Reference key -> (collection, flax path, layout), layout in {'conv', 'linear', 'same'}."""
+    parts = name.split(".")
+    leaf = parts[-1]
+    mods = parts[:-1]
+    out: list[str] = []
+    i = 0
+    while i < len(mods):
+        p = mods[i]
+        nxt = mods[i + 1] if i + 1 < len(mods) else None
+        if re.fullmatch(r"layer\d", p) and nxt is not None and nxt.isdigit():  # backbone stage block
+            out.append(f"{p}_{nxt}")
+            i += 2
+        elif re.fullmatch(r"layer\d_outconv2", p) and nxt in ("0", "1"):
+            out += [p, "block" if nxt == "0" else "conv"]
+            i += 2
+        elif p in ("layers", "topic_transformers") and nxt is not None and nxt.isdigit():
+            out.append(f"{p}_{nxt}")
+            i += 2
+        elif p == "mlp" and nxt is not None and nxt.isdigit():
+            out.append(f"mlp_{nxt}")
+            i += 2
+        else:
+            out.append(p)
+            i += 1
+    last = out[-1] if out else ""
+    if leaf == "seed_tokens":
+        return "params", (*out, "seed_tokens"), "same"
+    if last.startswith("bn"):
+        if leaf not in _BN_LEAF:
+            raise WeightsError(f"unknown BatchNorm entry {name!r}")
+        coll, new = _BN_LEAF[leaf]
+        return coll, (*out, new), "same"
+    if last.startswith("norm"):
+        if leaf not in _LN_LEAF:
+            raise WeightsError(f"unknown LayerNorm entry {name!r}")
+        return "params", (*out, _LN_LEAF[leaf]), "same"
+    if leaf == "weight":
+        return "params", (*out, "kernel"), "auto"
+    if leaf == "bias":
+        return "params", (*out, "bias"), "same"
+    raise WeightsError(f"reference key {name!r} has no flax counterpart")
+
+
+def _to_flax_layout(arr: np.ndarray, layout: str) -> np.ndarray:
+    if layout == "auto":
+        if arr.ndim == 4:
+            return np.transpose(arr, (2, 3, 1, 0))  # OIHW -> HWIO
+        if arr.ndim == 2:
+            return arr.T  # [out, in] -> [in, out]
+    return arr
+
+
+def read_state_dict(path: str | Path) -> dict[str, np.ndarray]:
+    """Read reference weights as {name: float32 numpy}, 'matcher.' prefix stripped."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"weights file not found: {path}")
+    if path.suffix == ".npz":
+        with np.load(path) as z:
+            sd = {k: z[k] for k in z.files}
+    elif path.suffix in (".ckpt", ".pth", ".pt"):
+        try:
+            import torch
+        except ImportError:
+            raise ImportError(
+                f"reading {path.name} needs torch: pip install 'topicfm-jax[torch]' (or convert it to .npz "
+                "elsewhere with the reference names)"
+            ) from None
+        obj = torch.load(str(path), map_location="cpu", weights_only=True)
+        if isinstance(obj, dict) and "state_dict" in obj:
+            obj = obj["state_dict"]
+        if not isinstance(obj, dict):
+            raise WeightsError(f"{path}: expected a state dict (or a dict with 'state_dict'), got {type(obj).__name__}")
+        sd = {k: v.detach().cpu().numpy() for k, v in obj.items() if hasattr(v, "detach")}
+    else:
+        raise WeightsError(f"{path}: unsupported weights format {path.suffix!r}; use .ckpt, .pth or .npz")
+    out = {}
+    for k, v in sd.items():
+        k = k[len("matcher."):] if k.startswith("matcher.") else k
+        if _IGNORED.search(k):
+            continue
+        out[k] = np.asarray(v)
+    return out
+
+
+def config_from_state_dict(sd: dict[str, np.ndarray]) -> dict[str, object]:
+    """The config fields that the weights determine (for mismatch messages)."""
+    got: dict[str, object] = {}
+    if "backbone.conv1.weight" in sd:
+        got["backbone.initial_dim"] = int(sd["backbone.conv1.weight"].shape[0])
+    dims = [sd.get(f"backbone.layer{i}.0.conv.weight") for i in range(1, 5)]
+    if all(d is not None for d in dims):
+        got["backbone.block_dims"] = tuple(int(d.shape[0]) for d in dims)
+    if "loftr_coarse.seed_tokens" in sd:
+        k, c = sd["loftr_coarse.seed_tokens"].shape
+        got["coarse.n_topics"], got["coarse.d_model"] = int(k), int(c)
+    seeds = {int(m.group(1)) for k in sd if (m := re.match(r"loftr_coarse\.layers\.(\d+)\.", k))}
+    if seeds:
+        got["coarse.n_seed_layers"] = max(seeds) + 1
+    tts = {int(m.group(1)) for k in sd if (m := re.match(r"loftr_coarse\.topic_transformers\.(\d+)\.", k))}
+    if tts:
+        got["coarse.n_topic_transformers"] = (max(tts) + 1) // 2
+    if "loftr_fine.layers.0.q_proj.weight" in sd:
+        got["fine.d_model"] = int(sd["loftr_fine.layers.0.q_proj.weight"].shape[0])
+    return got
+
+
+def _config_mismatches(cfg: ModelConfig, sd) -> list[str]:
+    want = {
+        "backbone.initial_dim": cfg.backbone.initial_dim,
+        "backbone.block_dims": tuple(cfg.backbone.block_dims),
+        "coarse.n_topics": cfg.coarse.n_topics,
+        "coarse.d_model": cfg.coarse.d_model,
+        "coarse.n_seed_layers": cfg.coarse.n_seed_layers,
+        "coarse.n_topic_transformers": cfg.coarse.n_topic_transformers,
+        "fine.d_model": cfg.fine.d_model,
+    }
+    got = config_from_state_dict(sd)
+    return [f"{k}: config says {want[k]}, weights have {v}" for k, v in got.items() if want[k] != v]
+
+
+def expected_shapes(cfg: ModelConfig) -> dict[tuple[str, ...], tuple[int, ...]]:
+    """Flat {(collection, *path): shape} of the flax variables for cfg (no compute)."""
+    from topicfm_jax.models.topicfm import TopicFM
+
+    x = jax.ShapeDtypeStruct((1, 64, 64, 1), np.float32)
+    shapes = jax.eval_shape(lambda a, b: TopicFM(cfg).init(jax.random.PRNGKey(0), a, b), x, x)
+    return {k: tuple(v.shape) for k, v in traverse_util.flatten_dict(shapes).items()}
+
+
+def convert_state_dict(sd: dict[str, np.ndarray], cfg: ModelConfig, source: str = "weights") -> dict:
+    """Strict conversion: every reference key used once, every flax leaf filled, shapes checked."""
+    expected = expected_shapes(cfg)
+    problems: list[str] = []
+    mism = _config_mismatches(cfg, sd)
+    filled: dict[tuple[str, ...], np.ndarray] = {}
+    unexpected, wrong = [], []
+    for name, arr in sorted(sd.items()):
+        try:
+            coll, path, layout = translate(name)
+        except WeightsError as e:
+            unexpected.append(f"{name} ({e})")
+            continue
+        key = (coll, *path)
+        if key not in expected:
+            unexpected.append(f"{name} {tuple(arr.shape)}")
+            continue
+        val = _to_flax_layout(np.asarray(arr, np.float32), layout)
+        if tuple(val.shape) != expected[key]:
+            wrong.append(f"{name}: weights {tuple(arr.shape)} -> flax {tuple(val.shape)}, model expects "
+                         f"{expected[key]} at {'/'.join(key)}")
+            continue
+        if key in filled:
+            unexpected.append(f"{name} (duplicate for {'/'.join(key)})")
+            continue
+        filled[key] = val
+    missing = sorted("/".join(k) for k in expected if k not in filled)
+    if mism:
+        problems.append("config and weights disagree:\n    " + "\n    ".join(mism))
+    if missing:
+        problems.append(f"{len(missing)} model variables not in the weights: " + ", ".join(missing[:12])
+                        + (" ..." if len(missing) > 12 else ""))
+    if unexpected:
+        problems.append(f"{len(unexpected)} unexpected keys in the weights: " + ", ".join(unexpected[:12])
+                        + (" ..." if len(unexpected) > 12 else ""))
+    if wrong:
+        problems.append(f"{len(wrong)} shape mismatches:\n    " + "\n    ".join(wrong[:12]))
+    if problems:
+        raise WeightsError(f"{source} do not fit the config:\n  " + "\n  ".join(problems))
+    return traverse_util.unflatten_dict(filled)
+
+
+def load_reference_weights(path: str | Path, cfg: ModelConfig) -> dict:
+    """`.ckpt` / `.pth` / `.npz` with the reference's parameter names -> flax variables."""
+    return convert_state_dict(read_state_dict(path), cfg, source=str(path))

@@ -1,0 +1,114 @@
+"""Linear and full attention and the LoFTR-style encoder layer used everywhere in TopicFM.
+
+Layouts: tokens [B, N, C]; per-head tensors [B, N, H, D] with D = C / H.
+
+The encoder layer's attention is factored into projections (`EncoderLayer.project_*`), the
+attention core, and the post-attention block (`EncoderLayer.finish`), so that the
+TopicFormer can run the same layer with topic-restricted (segmented) key/value sums.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from topicfm_jax.models.backbone import gelu
+
+LN_EPS = 1e-5
+LINEAR_EPS = 1e-6
+
+
+def elu_feature_map(x):
+    return jax.nn.elu(x) + 1.0
+
+
+def linear_attention(q, k, v, q_mask=None, kv_mask=None):
+    """Linear attention of the reference. q [B, L, H, D], k/v [B, S, H, D] -> [B, L, H, D].
+
+    Q = elu(q) + 1, K = elu(k) + 1; out = (Q . sum_s K_s V_s^T) / (Q . sum_s K_s + 1e-6).
+    (The reference divides V by the key count and multiplies back: an exact no-op in real
+    arithmetic, left out here.)
+    """
+    Q, K = elu_feature_map(q), elu_feature_map(k)
+    if q_mask is not None:
+        Q = Q * q_mask[:, :, None, None]
+    if kv_mask is not None:
+        K = K * kv_mask[:, :, None, None]
+        v = v * kv_mask[:, :, None, None]
+    kv = jnp.einsum("bshd,bshv->bhdv", K, v)
+    z = 1.0 / (jnp.einsum("blhd,bhd->blh", Q, K.sum(axis=1)) + LINEAR_EPS)
+    return jnp.einsum("blhd,bhdv,blh->blhv", Q, kv, z)
+
+
+def full_attention(q, k, v, q_mask=None, kv_mask=None, pair_mask=None):
+    """Softmax attention with temperature 1/sqrt(D). q [B, L, H, D], k/v [B, S, H, D].
+
+    `pair_mask` [B, L, S] restricts which keys each query sees. Queries with no visible key
+    get a zero message (the reference would produce NaN there).
+    """
+    d = q.shape[-1]
+    logits = jnp.einsum("blhd,bshd->blsh", q, k) / jnp.sqrt(jnp.asarray(d, q.dtype))
+    m = jnp.ones(logits.shape[:3], bool)
+    if kv_mask is not None:
+        m = m & kv_mask[:, None, :].astype(bool)
+    if q_mask is not None:
+        m = m & q_mask[:, :, None].astype(bool)
+    if pair_mask is not None:
+        m = m & pair_mask
+    logits = jnp.where(m[..., None], logits, -jnp.inf)
+    any_key = m.any(axis=2)[:, :, None, None]
+    a = jax.nn.softmax(jnp.where(any_key, logits, 0.0), axis=2)
+    a = jnp.where(m[..., None], a, 0.0)
+    return jnp.einsum("blsh,bshd->blhd", a, v)
+
+
+class EncoderLayer(nn.Module):
+    """LoFTR encoder layer: bias-free q/k/v/merge, LayerNorm, MLP on concat(x, msg), residual.
+
+    x [B, L, C], source [B, S, C] -> [B, L, C].
+    """
+
+    d_model: int
+    nhead: int
+    attention: str = "linear"
+    dtype: Any = None
+
+    def setup(self):
+        c, dt = self.d_model, self.dtype
+        self.q_proj = nn.Dense(c, use_bias=False, dtype=dt)
+        self.k_proj = nn.Dense(c, use_bias=False, dtype=dt)
+        self.v_proj = nn.Dense(c, use_bias=False, dtype=dt)
+        self.merge = nn.Dense(c, use_bias=False, dtype=dt)
+        self.mlp_0 = nn.Dense(2 * c, use_bias=False, dtype=dt)
+        self.mlp_2 = nn.Dense(c, use_bias=False, dtype=dt)
+        self.norm1 = nn.LayerNorm(epsilon=LN_EPS, dtype=dt)
+        self.norm2 = nn.LayerNorm(epsilon=LN_EPS, dtype=dt)
+
+    def heads(self, x):
+        return x.reshape(*x.shape[:-1], self.nhead, self.d_model // self.nhead)
+
+    def project_q(self, x):
+        return self.heads(self.q_proj(x))
+
+    def project_kv(self, source):
+        return self.heads(self.k_proj(source)), self.heads(self.v_proj(source))
+
+    def finish(self, x, message):
+        """message [B, L, H, D] (attention output) -> layer output [B, L, C]."""
+        m = self.merge(message.reshape(*message.shape[:-2], self.d_model))
+        m = self.norm1(m)
+        m = self.mlp_2(gelu(self.mlp_0(jnp.concatenate([x, m.astype(x.dtype)], axis=-1))))
+        m = self.norm2(m)
+        return x + m
+
+    def __call__(self, x, source, x_mask=None, source_mask=None):
+        q = self.project_q(x)
+        k, v = self.project_kv(source)
+        if self.attention == "linear":
+            msg = linear_attention(q, k, v, x_mask, source_mask)
+        else:
+            msg = full_attention(q, k, v, x_mask, source_mask)
+        return self.finish(x, msg)

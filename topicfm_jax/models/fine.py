@@ -1,0 +1,81 @@
+"""Fine stage: 5x5 windows at the match-buffer slots, two fine cross layers, expectation + std.
+
+Windows are gathered directly at the slots (no full unfold): coarse cell (y, x) is centred on
+fine pixel (stride*y, stride*x), stride = H_f / H_c (4), zero padding outside the map, taps in
+row-major (ky, kx) order. M slots per pair, W*W = WW taps, Cf channels.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from topicfm_jax.models.attention import EncoderLayer
+
+
+def gather_windows(feat_f, ids, w_c: int, stride: int, window: int):
+    """feat_f [B, Hf, Wf, Cf], ids [B, M] (coarse cell) -> [B, M, window*window, Cf]."""
+    r = window // 2
+    fp = jnp.pad(feat_f, ((0, 0), (r, r), (r, r), (0, 0)))
+    cy = (ids // w_c) * stride  # in padded coordinates this is the window's top-left row
+    cx = (ids % w_c) * stride
+    d = jnp.arange(window)
+    ys = cy[:, :, None, None] + d[None, None, :, None]
+    xs = cx[:, :, None, None] + d[None, None, None, :]
+    b = jnp.arange(feat_f.shape[0])[:, None, None, None]
+    win = fp[b, ys, xs]  # [B, M, W, W, Cf]
+    return win.reshape(*ids.shape, window * window, feat_f.shape[-1])
+
+
+class FineTransformer(nn.Module):
+    """Always two cross layers (the reference ignores fine.layer_names): f0 = L0(f0, f1); f1 = L1(f1, f0).
+
+    f0, f1 [N, WW, Cf] -> same.
+    """
+
+    d_model: int
+    nhead: int
+    attention: str = "linear"
+    dtype: Any = None
+
+    def setup(self):
+        self.layers = [EncoderLayer(self.d_model, self.nhead, self.attention, dtype=self.dtype) for _ in range(2)]
+
+    def __call__(self, f0, f1):
+        f0 = self.layers[0](f0, f1)
+        f1 = self.layers[1](f1, f0)
+        return f0, f1
+
+
+def _grid(window: int) -> np.ndarray:
+    """[WW, 2] (x, y) align-corners grid in [-1, 1], row-major taps."""
+    lin = np.linspace(-1.0, 1.0, window, dtype=np.float32)
+    gy, gx = np.meshgrid(lin, lin, indexing="ij")
+    return np.stack([gx.ravel(), gy.ravel()], axis=-1)
+
+
+def fine_expectation(f0, f1):
+    """f0, f1 [..., WW, Cf] (after the fine transformer) -> expec_f [..., 3] = (x, y, std).
+
+    Heatmap = softmax(f0[centre] . f1 / sqrt(Cf)) over the WW taps; (x, y) its expectation on the
+    align-corners grid; std = sum over x, y of sqrt(clamp(E[g^2] - E[g]^2, 1e-10)).
+    """
+    ww, c = f0.shape[-2], f0.shape[-1]
+    window = int(round(ww**0.5))
+    centre = f0[..., ww // 2, :]
+    sim = jnp.einsum("...c,...rc->...r", centre, f1, precision=jax.lax.Precision.HIGHEST).astype(jnp.float32)
+    heat = jax.nn.softmax(sim / jnp.sqrt(jnp.float32(c)), axis=-1)
+    g = jnp.asarray(_grid(window))
+    mean = jnp.einsum("...r,rd->...d", heat, g, precision=jax.lax.Precision.HIGHEST)
+    var = jnp.einsum("...r,rd->...d", heat, g**2, precision=jax.lax.Precision.HIGHEST) - mean**2
+    std = jnp.sqrt(jnp.maximum(var, 1e-10)).sum(-1)
+    return jnp.concatenate([mean, std[..., None]], axis=-1)
+
+
+def refine_keypoints(mkpts1_c, expec_f, window: int, scale_f: float):
+    """mkpts1_f = mkpts1_c + (x, y) * (W // 2) * scale_f, with scale_f = H_i / H_f (image0's, as the reference)."""
+    return mkpts1_c + expec_f[..., :2] * (window // 2) * scale_f

@@ -1,0 +1,165 @@
+"""TopicFormer: topic inference, covisible-topic selection and topic-restricted attention.
+
+Tokens are [B, L, C] (image0) and [B, S, C] (image1); K = n_topics, Kco = n_samples.
+
+The reference gathers, for each selected topic, the features hard-assigned to it into a
+variable-length set and runs self/cross attention on it. Here every selected topic is
+handled in ONE pass over the full token set: each token belongs to at most one selected
+topic (a one-hot "slot" matrix A [B, N, Kco]), and linear attention needs only per-topic
+sums (sum phi(K) V^T and sum phi(K)), which are segment sums `A^T (phi(K) V)`. LayerNorm and
+the MLP act per token, so this is algebraically the reference's gathered computation.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from topicfm_jax.config import CoarseConfig
+from topicfm_jax.models.attention import LINEAR_EPS, EncoderLayer, elu_feature_map, full_attention
+
+
+def l1_normalize(x, axis=-1, eps=1e-12):
+    """torch.nn.functional.normalize(p=1)."""
+    return x / jnp.maximum(jnp.sum(jnp.abs(x), axis=axis, keepdims=True), eps)
+
+
+def segmented_linear_attention(q, k, v, slots_q, slots_kv):
+    """Linear attention restricted to tokens of the same slot (topic).
+
+    q [B, L, H, D], k/v [B, S, H, D], slots_q [B, L, Kco], slots_kv [B, S, Kco] (one-hot rows,
+    or all-zero rows for tokens in no slot) -> [B, L, H, D]. A query in slot t attends to the
+    keys in slot t only; a query in no slot gets a zero message.
+    """
+    Q, K = elu_feature_map(q), elu_feature_map(k)
+    kv = jnp.einsum("bsk,bshd,bshv->bkhdv", slots_kv, K, v)  # per-topic sum phi(K) V^T
+    ksum = jnp.einsum("bsk,bshd->bkhd", slots_kv, K)  # per-topic sum phi(K)
+    qk = Q[:, :, None] * slots_q[..., None, None]  # [B, L, Kco, H, D]: Q routed to its slot
+    num = jnp.einsum("blkhd,bkhdv->blhv", qk, kv)
+    den = jnp.einsum("blkhd,bkhd->blh", qk, ksum)
+    return num / (den + LINEAR_EPS)[..., None]
+
+
+def topic_restricted_layer(layer: EncoderLayer, x, source, slots_x, slots_src, attention: str):
+    """Run `layer(x, source)` with each token of x attending only to source tokens of its topic."""
+    q = layer.project_q(x)
+    k, v = layer.project_kv(source)
+    if attention == "linear":
+        msg = segmented_linear_attention(q, k, v, slots_x, slots_src)
+    else:
+        pair = jnp.einsum("blk,bsk->bls", slots_x, slots_src) > 0
+        msg = full_attention(q, k, v, pair_mask=pair)
+    return layer.finish(x, msg)
+
+
+def gumbel_top_k(rng, theta, k):
+    """Sample k indices without replacement from categorical(theta) [K] (Gumbel-top-k)."""
+    g = jax.random.gumbel(rng, theta.shape, theta.dtype)
+    scores = jnp.where(theta > 0, jnp.log(jnp.maximum(theta, 1e-30)) + g, -jnp.inf)
+    _, ids = jax.lax.top_k(scores, k)
+    return ids
+
+
+class TopicFormer(nn.Module):
+    """feat0 [B, L, C], feat1 [B, S, C], masks [B, L] / [B, S] (True = real) -> dict of outputs.
+
+    Outputs: feat0/feat1 (topic-augmented features), seeds [B, K, C], prob_topics0/1
+    [B, L, K] / [B, S, K], topic_assign0/1 [B, L] / [B, S] int32, theta [B, K],
+    topk_ids / topk_probs [B, Kco], slots0/slots1 [B, L, Kco] / [B, S, Kco].
+    """
+
+    cfg: CoarseConfig
+    fix_zeroed_topic_features: bool = False
+    dtype: Any = None
+
+    def setup(self):
+        c = self.cfg
+        self.seed_tokens = self.param("seed_tokens", nn.initializers.normal(1.0), (c.n_topics, c.d_model))
+        self.layers = [
+            EncoderLayer(c.d_model, c.nhead, c.attention, dtype=self.dtype) for _ in range(c.n_seed_layers)
+        ]
+        self.topic_transformers = [
+            EncoderLayer(c.d_model, c.nhead, c.attention, dtype=self.dtype)
+            for _ in range(2 * c.n_topic_transformers)
+        ]
+
+    def __call__(self, feat0, feat1, mask0=None, mask1=None, rng=None):
+        c = self.cfg
+        B, L, C = feat0.shape
+        S = feat1.shape[1]
+        if mask0 is None:
+            mask0 = jnp.ones((B, L), bool)
+        if mask1 is None:
+            mask1 = jnp.ones((B, S), bool)
+        feat = jnp.concatenate([feat0, feat1], axis=1)
+        mask = jnp.concatenate([mask0, mask1], axis=1)
+
+        # Seed (topic) tokens, refined by cross-attention to all backbone features.
+        seeds = jnp.broadcast_to(self.seed_tokens.astype(feat.dtype), (B, c.n_topics, C))
+        for layer in self.layers:
+            seeds = layer(seeds, feat, None, mask)
+
+        # Topic distribution per cell, from the backbone features (no scaling).
+        logits = jnp.einsum("bnc,bkc->bnk", feat, seeds, precision=jax.lax.Precision.HIGHEST)
+        logits = logits.astype(jnp.float32)
+        prob = jax.nn.softmax(logits, axis=-1) * mask[..., None]
+        assign = jnp.argmax(logits, axis=-1).astype(jnp.int32)
+        prob0, prob1 = prob[:, :L], prob[:, L:]
+        theta0 = l1_normalize(prob0.sum(axis=1))
+        theta1 = l1_normalize(prob1.sum(axis=1))
+        theta = l1_normalize(theta0 * theta1)
+
+        out = dict(
+            seeds=seeds,
+            prob_topics0=prob0,
+            prob_topics1=prob1,
+            topic_assign0=assign[:, :L],
+            topic_assign1=assign[:, L:],
+            theta=theta,
+        )
+        if c.n_samples == 0:
+            out.update(feat0=feat0, feat1=feat1)
+            return out
+
+        # Covisible topics: top-k at inference, Gumbel-top-k sampling (per pair) in training.
+        if rng is None:
+            topk_probs, topk_ids = jax.lax.top_k(theta, c.n_samples)
+        else:
+            topk_ids = jax.vmap(gumbel_top_k, in_axes=(0, 0, None))(jax.random.split(rng, B), theta, c.n_samples)
+            topk_probs = jnp.take_along_axis(theta, topk_ids, axis=-1)
+        topk_ids = topk_ids.astype(jnp.int32)
+
+        dt = feat0.dtype
+        slots0 = ((out["topic_assign0"][..., None] == topk_ids[:, None, :]) & mask0[..., None]).astype(dt)
+        slots1 = ((out["topic_assign1"][..., None] == topk_ids[:, None, :]) & mask1[..., None]).astype(dt)
+        # A selected topic updates features only if present in both images (reference rule).
+        present = (slots0.sum(axis=1) > 0) & (slots1.sum(axis=1) > 0)  # [B, Kco]
+
+        f0, f1 = feat0, feat1
+        for t in range(c.n_topic_transformers):
+            self_layer, cross_layer = self.topic_transformers[2 * t], self.topic_transformers[2 * t + 1]
+            f0 = topic_restricted_layer(self_layer, f0, f0, slots0, slots0, c.attention)
+            f1 = topic_restricted_layer(self_layer, f1, f1, slots1, slots1, c.attention)
+            f0 = topic_restricted_layer(cross_layer, f0, f1, slots0, slots1, c.attention)
+            f1 = topic_restricted_layer(cross_layer, f1, f0, slots1, slots0, c.attention)
+
+        p = present.astype(dt)[:, None, :]
+        upd0 = (slots0 * p).sum(-1, keepdims=True)  # token's topic is selected and present in both
+        upd1 = (slots1 * p).sum(-1, keepdims=True)
+        if self.fix_zeroed_topic_features:
+            keep0, keep1 = 1.0 - upd0, 1.0 - upd1
+        else:  # reference: selected-topic cells are always removed from the pass-through term
+            keep0 = 1.0 - slots0.sum(-1, keepdims=True)
+            keep1 = 1.0 - slots1.sum(-1, keepdims=True)
+        out.update(
+            feat0=keep0 * feat0 + upd0 * f0,
+            feat1=keep1 * feat1 + upd1 * f1,
+            topk_ids=topk_ids,
+            topk_probs=topk_probs,
+            slots0=slots0,
+            slots1=slots1,
+        )
+        return out

@@ -1,0 +1,117 @@
+"""The whole TopicFM model: backbone -> TopicFormer -> coarse matching -> fine refinement.
+
+Images enter as [B, H, W, 1] (NHWC, H and W multiples of 16), padding masks at 1/8 as
+[B, H/8, W/8] bool (True = real). Submodule names follow the reference state dict
+(`backbone`, `loftr_coarse`, `loftr_fine`) so the converter is one table.
+"""
+
+from __future__ import annotations
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+from einops import rearrange
+
+from topicfm_jax.config import ModelConfig
+from topicfm_jax.models.backbone import FPN
+from topicfm_jax.models.coarse import dual_softmax, match_buffer
+from topicfm_jax.models.fine import FineTransformer, fine_expectation, gather_windows, refine_keypoints
+from topicfm_jax.models.topic import TopicFormer
+
+
+def _dtype(cfg: ModelConfig):
+    return jnp.bfloat16 if cfg.compute_dtype == "bfloat16" else jnp.float32
+
+
+class TopicFM(nn.Module):
+    cfg: ModelConfig
+
+    def setup(self):
+        cfg, dt = self.cfg, _dtype(self.cfg)
+        self.backbone = FPN(cfg.backbone.initial_dim, tuple(cfg.backbone.block_dims), dtype=dt)
+        self.loftr_coarse = TopicFormer(cfg.coarse, cfg.fix_zeroed_topic_features, dtype=dt)
+        self.loftr_fine = FineTransformer(cfg.fine.d_model, cfg.fine.nhead, cfg.fine.attention, dtype=dt)
+
+    # -- stages ---------------------------------------------------------------------------
+    def extract(self, image0, image1, train: bool = False):
+        """Backbone on both images (batched together when shapes agree, as the reference).
+
+        -> (feat_c0 [B, h0, w0, C], feat_f0 [B, 4h0, 4w0, Cf], feat_c1, feat_f1)
+        """
+        dt = _dtype(self.cfg)
+        image0, image1 = image0.astype(dt), image1.astype(dt)
+        if image0.shape == image1.shape:
+            c, f = self.backbone(jnp.concatenate([image0, image1], axis=0), train)
+            b = image0.shape[0]
+            return c[:b], f[:b], c[b:], f[b:]
+        c0, f0 = self.backbone(image0, train)
+        c1, f1 = self.backbone(image1, train)
+        return c0, f0, c1, f1
+
+    def coarse(self, feat_c0, feat_c1, mask0=None, mask1=None, rng=None, topic_mask_conf: bool = False):
+        """TopicFormer + dual softmax. Returns the TopicFormer dict plus `conf_matrix` [B, L, S].
+
+        `topic_mask_conf` (training): pairs of cells with different hard topics get -1e9 before
+        the dual softmax, as the reference's training does.
+        """
+        f0 = rearrange(feat_c0, "b h w c -> b (h w) c")
+        f1 = rearrange(feat_c1, "b h w c -> b (h w) c")
+        m0 = None if mask0 is None else rearrange(mask0, "b h w -> b (h w)")
+        m1 = None if mask1 is None else rearrange(mask1, "b h w -> b (h w)")
+        out = self.loftr_coarse(f0, f1, m0, m1, rng=rng)
+        pair = None
+        if topic_mask_conf:
+            pair = out["topic_assign0"][:, :, None] == out["topic_assign1"][:, None, :]
+        out["conf_matrix"] = dual_softmax(out["feat0"], out["feat1"], m0, m1, pair)
+        return out
+
+    def fine(self, feat_f0, feat_f1, i_ids, j_ids, hw0_c, hw1_c):
+        """Windows at the slots and the fine transformer. i_ids, j_ids [B, M].
+
+        -> (win0, win1 [B, M, WW, Cf] before, win0_out, win1_out after, expec_f [B, M, 3])
+        """
+        w = self.cfg.fine.window
+        stride = feat_f0.shape[1] // hw0_c[0]
+        win0 = gather_windows(feat_f0, i_ids, hw0_c[1], stride, w)
+        win1 = gather_windows(feat_f1, j_ids, hw1_c[1], feat_f1.shape[1] // hw1_c[0], w)
+        B, M, WW, Cf = win0.shape
+        o0, o1 = self.loftr_fine(win0.reshape(B * M, WW, Cf), win1.reshape(B * M, WW, Cf))
+        o0, o1 = o0.reshape(B, M, WW, Cf), o1.reshape(B, M, WW, Cf)
+        return win0, win1, o0, o1, fine_expectation(o0, o1)
+
+    # -- inference ------------------------------------------------------------------------
+    def __call__(self, image0, image1, mask0=None, mask1=None, max_matches=None):
+        """Inference forward. image0 [B, H0, W0, 1], image1 [B, H1, W1, 1] -> dict of arrays.
+
+        Keys: everything of `coarse` plus feat_c0/1, feat_f0/1 (NHWC), the CoarseMatches fields
+        (i_ids, j_ids, mconf, valid, mkpts0_c, mkpts1_c, [B, M]), win0/1 and win0_out/win1_out
+        [B, M, WW, Cf], expec_f [B, M, 3], mkpts0_f, mkpts1_f [B, M, 2].
+        """
+        cfg = self.cfg
+        c0, f0, c1, f1 = self.extract(image0, image1, train=False)
+        hw0_c, hw1_c = c0.shape[1:3], c1.shape[1:3]
+        out = self.coarse(c0, c1, mask0, mask1)
+        scale_c = image0.shape[1] / hw0_c[0]
+        cm = match_buffer(
+            out["conf_matrix"], hw0_c, hw1_c, scale_c, cfg.match.thr, cfg.match.border_rm,
+            max_matches if max_matches is not None else cfg.match.max_matches, mask0, mask1,
+        )
+        win0, win1, o0, o1, expec = self.fine(f0, f1, cm.i_ids, cm.j_ids, hw0_c, hw1_c)
+        scale_f = image0.shape[1] / f0.shape[1]
+        out.update(
+            feat_c0=c0, feat_c1=c1, feat_f0=f0, feat_f1=f1,
+            i_ids=cm.i_ids, j_ids=cm.j_ids, mconf=cm.confidence, valid=cm.valid,
+            mkpts0_c=cm.mkpts0_c, mkpts1_c=cm.mkpts1_c,
+            win0=win0, win1=win1, win0_out=o0, win1_out=o1, expec_f=expec,
+            mkpts0_f=cm.mkpts0_c,  # the reference does not refine image0's keypoints
+            mkpts1_f=refine_keypoints(cm.mkpts1_c, expec, cfg.fine.window, scale_f),
+        )
+        return out
+
+
+def init_variables(cfg: ModelConfig, rng=None, image_hw=(64, 64)):
+    """Random variables {'params', 'batch_stats'} for `cfg` (shapes do not depend on image_hw)."""
+    rng = jax.random.PRNGKey(0) if rng is None else rng
+    x = jnp.zeros((1, *image_hw, 1), jnp.float32)
+    model = TopicFM(cfg)
+    return jax.jit(model.init)(rng, x, x)
