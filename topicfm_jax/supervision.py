@@ -138,7 +138,10 @@ def _warp_homography(H: jax.Array, pts: jax.Array, ref: jax.Array):
     ok = z > _Z_EPS
     xy = hom[:, :2] * sign / jnp.where(ok, z, 1.0)[:, None]
     ok = ok & jnp.all(jnp.isfinite(xy), -1)
-    return jnp.where(ok[:, None], xy, 0.0), ok
+    xy = jnp.where(ok[:, None], xy, 0.0)
+    # Inside the target image on the low side too: without this, points in (-4, 0) px would round onto
+    # cell column/row 0. (On the high side the grid rounding is the stricter bound.)
+    return xy, ok & jnp.all(xy >= 0, -1)
 
 
 def homography_gt(H_0to1, hw0_c, hw1_c, mask0=None, mask1=None) -> CoarseGT:
@@ -148,8 +151,10 @@ def homography_gt(H_0to1, hw0_c, hw1_c, mask0=None, mask1=None) -> CoarseGT:
     hw0_c, hw1_c: static (h, w) of the coarse grids (image size / 8).
     mask0: [B, h0, w0] bool or None (all real); mask1: [B, h1, w1] bool or None.
 
-    Cell i is valid when H maps its point in front of the horizon, it rounds to a real cell j of image1's
-    grid, and H^-1 maps j's point back to a real cell that rounds to i.
+    Cell i is valid when H maps its point in front of the horizon to x, y >= 0, it rounds to a real
+    cell j of image1's grid, and H^-1 maps j's point back (by the same rules) to a cell that rounds to i.
+    On a plane seen by two cameras this agrees with `depth_pose_gt`, except that the depth rule
+    (LoFTR's) also drops points landing exactly on x = 0 or y = 0.
     """
     hw0, hw1 = _check_hw("hw0_c", hw0_c), _check_hw("hw1_c", hw1_c)
     H = jnp.asarray(H_0to1, jnp.float32)
