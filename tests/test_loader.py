@@ -144,6 +144,22 @@ def test_errors_name_the_problem():
         with pytest.raises(FileNotFoundError, match="image 0 missing") as info:
             next(loader)
     assert any("source[0]" in n for n in info.value.__notes__)
+
+    class Flaky(Source):  # fails once on index 5; a retry yields the same batch, position kept
+        failed = False
+
+        def __getitem__(self, i):
+            if i == 5 and not self.failed:
+                self.failed = True
+                raise OSError("transient")
+            return super().__getitem__(i)
+
+    with Loader(Flaky(8), 4, seed=0, mesh=None, shuffle=False) as loader:
+        np.testing.assert_array_equal(next(loader)["index"], [0, 1, 2, 3])
+        with pytest.raises(OSError, match="transient"):
+            next(loader)
+        assert loader.state() == {"epoch": 0, "step_in_epoch": 1}
+        np.testing.assert_array_equal(next(loader)["index"], [4, 5, 6, 7])
     with pytest.raises(ValueError, match="no batch"):
         Loader(Source(3), 4, seed=0, mesh=None)
 

@@ -190,9 +190,13 @@ class Loader:
         if self._done(self._pos):
             raise StopIteration
         self._fill()
-        pos, rows, valid, futures = self._pending.popleft()
-        assert pos == self._pos
-        batch = _stack([f.result() for f in futures], rows)
+        pos, rows, valid, futures = self._pending[0]
+        try:
+            batch = _stack([f.result() for f in futures], rows)
+        except BaseException:
+            self._cancel()  # the position stays; a retry reads this batch again
+            raise
+        self._pending.popleft()
         if not self.drop_last:
             batch["valid"] = valid
         self._pos = self._normalize(pos[0], pos[1] + 1)
@@ -201,11 +205,14 @@ class Loader:
             batch = parallel.shard_batch(batch, self.mesh)
         return batch
 
-    def close(self) -> None:
+    def _cancel(self) -> None:
         for *_, futures in self._pending:
             for f in futures:
                 f.cancel()
         self._pending.clear()
+
+    def close(self) -> None:
+        self._cancel()
         self._pool.shutdown(wait=True)
 
     def __enter__(self):
