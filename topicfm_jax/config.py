@@ -247,7 +247,9 @@ def from_reference_config(d: dict[str, Any]) -> ModelConfig:
         raise ConfigError(f"coarse.layer_names must all be 'seed' (got {names}); 'feat' layers are not supported")
     loss = d.get("loss", {})
     return ModelConfig(
-        backbone=BackboneConfig(initial_dim=int(fpn["initial_dim"]), block_dims=tuple(int(x) for x in fpn["block_dims"])),
+        backbone=BackboneConfig(
+            initial_dim=int(fpn["initial_dim"]), block_dims=tuple(int(x) for x in fpn["block_dims"])
+        ),
         coarse=CoarseConfig(
             d_model=int(co["d_model"]),
             nhead=int(co["nhead"]),

@@ -206,3 +206,41 @@ def convert_state_dict(sd: dict[str, np.ndarray], cfg: ModelConfig, source: str 
 def load_reference_weights(path: str | Path, cfg: ModelConfig) -> dict:
     """`.ckpt` / `.pth` / `.npz` with the reference's parameter names -> flax variables."""
     return convert_state_dict(read_state_dict(path), cfg, source=str(path))
+
+
+def reference_name(collection: str, path: tuple[str, ...]) -> str:
+    """Inverse of `translate`: flax (collection, path) -> reference state-dict key."""
+    *mods, leaf = path
+    out: list[str] = []
+    for i, p in enumerate(mods):
+        if m := re.fullmatch(r"(layer\d)_(\d)", p):
+            out += [m.group(1), m.group(2)]
+        elif m := re.fullmatch(r"(layers|topic_transformers|mlp)_(\d+)", p):
+            out += [m.group(1), m.group(2)]
+        elif p == "block" and i and mods[i - 1].endswith("_outconv2"):
+            out.append("0")
+        elif p == "conv" and i and mods[i - 1].endswith("_outconv2"):
+            out.append("1")
+        else:
+            out.append(p)
+    if leaf == "seed_tokens":
+        name = "seed_tokens"
+    elif collection == "batch_stats":
+        name = {"mean": "running_mean", "var": "running_var"}[leaf]
+    elif leaf in ("kernel", "scale"):
+        name = "weight"
+    else:
+        name = leaf
+    return ".".join([*out, name])
+
+
+def to_reference_state_dict(variables) -> dict[str, np.ndarray]:
+    """flax variables -> {reference name: array in the reference layout} (export, and tests)."""
+    sd = {}
+    for key, val in traverse_util.flatten_dict(variables).items():
+        coll, path = key[0], key[1:]
+        arr = np.asarray(val, np.float32)
+        if path[-1] == "kernel":
+            arr = np.transpose(arr, (3, 2, 0, 1)) if arr.ndim == 4 else arr.T
+        sd[reference_name(coll, path)] = arr
+    return sd

@@ -36,14 +36,47 @@ def _interp_matrix(n_in: int, n_out: int) -> np.ndarray:
     return m
 
 
-def upsample2x_align_corners(x: jax.Array) -> jax.Array:
-    """Bilinear x2 upsampling, align_corners=True. [B, H, W, C] -> [B, 2H, 2W, C]."""
+def _interp_matrix_dynamic(n_real, n_in: int, dtype) -> jax.Array:
+    """[B, 2*n_in, n_in] align-corners x2 weights for a real extent n_real [B] inside n_in cells.
+
+    Output rows past 2*n_real are zero, so the padded part of the map never leaks into the real part.
+    """
+    n = n_real.astype(jnp.float32)[:, None]
+    o = jnp.arange(2 * n_in, dtype=jnp.float32)[None]
+    src = o * (n - 1.0) / jnp.maximum(2.0 * n - 1.0, 1.0)
+    i0 = jnp.clip(jnp.floor(src), 0.0, jnp.maximum(n - 2.0, 0.0))
+    frac = jnp.where(n > 1, src - i0, 0.0)
+    cols = jnp.arange(n_in, dtype=jnp.float32)[None, None]
+    w = (1.0 - frac)[..., None] * (cols == i0[..., None]) + frac[..., None] * (cols == i0[..., None] + 1)
+    return (w * (o < 2 * n)[..., None]).astype(dtype)
+
+
+def upsample2x_align_corners(x: jax.Array, valid_hw=None) -> jax.Array:
+    """Bilinear x2 upsampling, align_corners=True. [B, H, W, C] -> [B, 2H, 2W, C].
+
+    With `valid_hw` [B, 2] (real rows, cols of this map), each image is upsampled as if it were
+    its real size alone (the padding to the right and bottom is ignored).
+    """
     _, h, w, _ = x.shape
-    my = jnp.asarray(_interp_matrix(h, 2 * h), x.dtype)
-    mx = jnp.asarray(_interp_matrix(w, 2 * w), x.dtype)
     hp = jax.lax.Precision.HIGHEST
-    x = jnp.einsum("oh,bhwc->bowc", my, x, precision=hp)
-    return jnp.einsum("pw,bowc->bopc", mx, x, precision=hp)
+    if valid_hw is None:
+        my = jnp.asarray(_interp_matrix(h, 2 * h), x.dtype)
+        mx = jnp.asarray(_interp_matrix(w, 2 * w), x.dtype)
+        x = jnp.einsum("oh,bhwc->bowc", my, x, precision=hp)
+        return jnp.einsum("pw,bowc->bopc", mx, x, precision=hp)
+    my = _interp_matrix_dynamic(valid_hw[:, 0], h, x.dtype)
+    mx = _interp_matrix_dynamic(valid_hw[:, 1], w, x.dtype)
+    x = jnp.einsum("boh,bhwc->bowc", my, x, precision=hp)
+    return jnp.einsum("bpw,bowc->bopc", mx, x, precision=hp)
+
+
+def _level_mask(valid_hw, shape, stride: int, dtype):
+    """[B, h, w, 1] 1.0 inside the real part of a map at `stride`, 0.0 in the padding."""
+    h, w = shape
+    rh = valid_hw[:, 0] // stride
+    rw = valid_hw[:, 1] // stride
+    m = (jnp.arange(h)[None, :, None] < rh[:, None, None]) & (jnp.arange(w)[None, None, :] < rw[:, None, None])
+    return m[..., None].astype(dtype)
 
 
 def conv(features: int, kernel: int, stride: int = 1, name: str | None = None, dtype: Any = None) -> nn.Conv:
@@ -80,41 +113,56 @@ class OutConv2(nn.Module):
     dtype: Any = None
 
     @nn.compact
-    def __call__(self, x, train: bool = False):
+    def __call__(self, x, train: bool = False, cut=None, stride: int = 1):
         x = ConvBlock(self.features, name="block", dtype=self.dtype)(x, train)
+        if cut is not None:
+            x = cut(x, stride)
         return conv(self.features, 3, name="conv", dtype=self.dtype)(x)
 
 
 class FPN(nn.Module):
-    """FPN_8_2. Input [B, H, W, 1] (H, W multiples of 16) -> (coarse [B, H/8, W/8, d2], fine [B, H/2, W/2, d0])."""
+    """FPN_8_2. Input [B, H, W, 1] (H, W multiples of 16) -> (coarse [B, H/8, W/8, d2], fine [B, H/2, W/2, d0]).
+
+    `valid_hw` [B, 2] (optional, real image rows/cols, multiples of 16, padding at the bottom and
+    right): the padded part is zeroed after every block and the upsampling uses the real extent,
+    so each image's features equal those of the image alone, whatever the padding. Without it
+    the network is the reference's, padding included.
+    """
 
     initial_dim: int
     block_dims: tuple[int, int, int, int]
     dtype: Any = None
 
     @nn.compact
-    def __call__(self, x, train: bool = False):
+    def __call__(self, x, train: bool = False, valid_hw=None):
         d0, d1, d2, d3 = self.block_dims
         dt = self.dtype
+
+        def cut(h, stride):
+            return h if valid_hw is None else h * _level_mask(valid_hw, h.shape[1:3], stride, h.dtype)
+
+        def up(h, stride):
+            return upsample2x_align_corners(h, None if valid_hw is None else valid_hw // stride)
+
         x = conv(self.initial_dim, 7, 2, name="conv1", dtype=dt)(x)
         x = nn.BatchNorm(use_running_average=not train, momentum=0.9, epsilon=BN_EPS, name="bn1", dtype=dt)(x)
-        x0 = jax.nn.relu(x)
+        x0 = cut(jax.nn.relu(x), 2)
 
-        def stage(h, dim, stride, name):
-            h = ConvBlock(dim, stride, name=f"{name}_0", dtype=dt)(h, train)
-            return ConvBlock(dim, 1, name=f"{name}_1", dtype=dt)(h, train)
+        def stage(h, dim, stride, name, out_stride):
+            h = cut(ConvBlock(dim, stride, name=f"{name}_0", dtype=dt)(h, train), out_stride)
+            return cut(ConvBlock(dim, 1, name=f"{name}_1", dtype=dt)(h, train), out_stride)
 
-        x1 = stage(x0, d0, 1, "layer1")  # 1/2
-        x2 = stage(x1, d1, 2, "layer2")  # 1/4
-        x3 = stage(x2, d2, 2, "layer3")  # 1/8
-        x4 = stage(x3, d3, 2, "layer4")  # 1/16
+        x1 = stage(x0, d0, 1, "layer1", 2)  # 1/2
+        x2 = stage(x1, d1, 2, "layer2", 4)  # 1/4
+        x3 = stage(x2, d2, 2, "layer3", 8)  # 1/8
+        x4 = stage(x3, d3, 2, "layer4", 16)  # 1/16
 
         x3_out = conv(d3, 1, name="layer3_outconv", dtype=dt)(x3)
-        x3_out = OutConv2(d2, name="layer3_outconv2", dtype=dt)(x3_out + upsample2x_align_corners(x4), train)
+        x3_out = cut(OutConv2(d2, name="layer3_outconv2", dtype=dt)(x3_out + up(x4, 16), train, cut, 8), 8)
 
         x2_out = conv(d2, 1, name="layer2_outconv", dtype=dt)(x2)
-        x2_out = OutConv2(d1, name="layer2_outconv2", dtype=dt)(x2_out + upsample2x_align_corners(x3_out), train)
+        x2_out = cut(OutConv2(d1, name="layer2_outconv2", dtype=dt)(x2_out + up(x3_out, 8), train, cut, 4), 4)
 
         x1_out = conv(d1, 1, name="layer1_outconv", dtype=dt)(x1)
-        x1_out = OutConv2(d0, name="layer1_outconv2", dtype=dt)(x1_out + upsample2x_align_corners(x2_out), train)
+        x1_out = cut(OutConv2(d0, name="layer1_outconv2", dtype=dt)(x1_out + up(x2_out, 4), train, cut, 2), 2)
         return x3_out, x1_out

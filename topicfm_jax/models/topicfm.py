@@ -33,19 +33,21 @@ class TopicFM(nn.Module):
         self.loftr_fine = FineTransformer(cfg.fine.d_model, cfg.fine.nhead, cfg.fine.attention, dtype=dt)
 
     # -- stages ---------------------------------------------------------------------------
-    def extract(self, image0, image1, train: bool = False):
+    def extract(self, image0, image1, train: bool = False, valid_hw0=None, valid_hw1=None):
         """Backbone on both images (batched together when shapes agree, as the reference).
 
+        `valid_hw0/1` [B, 2]: real (rows, cols) of padded images, see `FPN`; None = reference.
         -> (feat_c0 [B, h0, w0, C], feat_f0 [B, 4h0, 4w0, Cf], feat_c1, feat_f1)
         """
         dt = _dtype(self.cfg)
         image0, image1 = image0.astype(dt), image1.astype(dt)
-        if image0.shape == image1.shape:
-            c, f = self.backbone(jnp.concatenate([image0, image1], axis=0), train)
+        if image0.shape == image1.shape and (valid_hw0 is None) == (valid_hw1 is None):
+            vhw = None if valid_hw0 is None else jnp.concatenate([valid_hw0, valid_hw1], axis=0)
+            c, f = self.backbone(jnp.concatenate([image0, image1], axis=0), train, vhw)
             b = image0.shape[0]
             return c[:b], f[:b], c[b:], f[b:]
-        c0, f0 = self.backbone(image0, train)
-        c1, f1 = self.backbone(image1, train)
+        c0, f0 = self.backbone(image0, train, valid_hw0)
+        c1, f1 = self.backbone(image1, train, valid_hw1)
         return c0, f0, c1, f1
 
     def coarse(self, feat_c0, feat_c1, mask0=None, mask1=None, rng=None, topic_mask_conf: bool = False):
@@ -80,15 +82,18 @@ class TopicFM(nn.Module):
         return win0, win1, o0, o1, fine_expectation(o0, o1)
 
     # -- inference ------------------------------------------------------------------------
-    def __call__(self, image0, image1, mask0=None, mask1=None, max_matches=None):
+    def __call__(self, image0, image1, mask0=None, mask1=None, max_matches=None, valid_hw0=None, valid_hw1=None):
         """Inference forward. image0 [B, H0, W0, 1], image1 [B, H1, W1, 1] -> dict of arrays.
+
+        mask0/1 [B, H/8, W/8] bool: padding masks as the reference takes them (TopicFormer and
+        matching). valid_hw0/1 [B, 2]: also make the backbone ignore the padding (see `FPN`).
 
         Keys: everything of `coarse` plus feat_c0/1, feat_f0/1 (NHWC), the CoarseMatches fields
         (i_ids, j_ids, mconf, valid, mkpts0_c, mkpts1_c, [B, M]), win0/1 and win0_out/win1_out
         [B, M, WW, Cf], expec_f [B, M, 3], mkpts0_f, mkpts1_f [B, M, 2].
         """
         cfg = self.cfg
-        c0, f0, c1, f1 = self.extract(image0, image1, train=False)
+        c0, f0, c1, f1 = self.extract(image0, image1, False, valid_hw0, valid_hw1)
         hw0_c, hw1_c = c0.shape[1:3], c1.shape[1:3]
         out = self.coarse(c0, c1, mask0, mask1)
         scale_c = image0.shape[1] / hw0_c[0]

@@ -1,0 +1,32 @@
+"""Shared test fixtures. Tests that read ../shared fail (not skip) under CI=true when it is missing."""
+
+import os
+from pathlib import Path
+
+import pytest
+
+SHARED = Path(__file__).resolve().parents[1].parent / "shared"
+
+
+def require_shared(*parts: str) -> Path:
+    p = SHARED.joinpath(*parts)
+    if not p.exists():
+        msg = f"{p} is missing (the shared data folder beside the checkout)"
+        if os.environ.get("CI", "").lower() == "true":
+            pytest.fail(msg)
+        pytest.skip(msg)
+    return p
+
+
+def require_torch():
+    try:
+        import torch  # noqa: F401
+    except ImportError:
+        if os.environ.get("CI", "").lower() == "true":
+            pytest.fail("torch is not installed; .ci/run installs torch==2.13.0 for the converter tests")
+        pytest.skip("torch not installed (pip install torch==2.13.0)")
+
+
+@pytest.fixture
+def shared_parity():
+    return require_shared("parity")

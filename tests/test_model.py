@@ -1,0 +1,127 @@
+"""Model pieces: upsampling, topic-restricted attention, backbone padding, jit compile count."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import require_torch
+
+from topicfm_jax.config import preset
+from topicfm_jax.matcher import compile_count, match
+from topicfm_jax.models.attention import linear_attention
+from topicfm_jax.models.backbone import FPN, upsample2x_align_corners
+from topicfm_jax.models.topic import segmented_linear_attention
+from topicfm_jax.models.topicfm import init_variables
+
+
+def test_upsample_matches_torch_align_corners():
+    require_torch()
+    import torch
+
+    x = np.random.default_rng(0).normal(size=(2, 5, 7, 3)).astype(np.float32)
+    ours = np.asarray(upsample2x_align_corners(jnp.asarray(x)))
+    ref = torch.nn.functional.interpolate(torch.from_numpy(x).permute(0, 3, 1, 2), scale_factor=2.0,
+                                          mode="bilinear", align_corners=True).permute(0, 2, 3, 1).numpy()
+    np.testing.assert_allclose(ours, ref, atol=1e-6)
+    # and it is not what jax.image.resize does (half-pixel centres)
+    other = np.asarray(jax.image.resize(jnp.asarray(x), (2, 10, 14, 3), "bilinear"))
+    assert np.abs(other - ref).max() > 1e-2
+
+
+def test_upsample_with_real_extent_equals_upsampling_the_crop():
+    x = np.random.default_rng(1).normal(size=(1, 6, 8, 2)).astype(np.float32)
+    crop = x[:, :4, :5]
+    full = upsample2x_align_corners(jnp.asarray(x), jnp.asarray([[4, 5]]))
+    alone = upsample2x_align_corners(jnp.asarray(crop))
+    np.testing.assert_allclose(np.asarray(full)[:, :8, :10], np.asarray(alone), atol=1e-6)
+    assert np.all(np.asarray(full)[:, 8:] == 0) and np.all(np.asarray(full)[:, :, 10:] == 0)
+
+
+def test_segmented_attention_equals_gathered_per_topic():
+    """One pass with per-topic sums == the reference's loop over gathered topic sets."""
+    rng = np.random.default_rng(2)
+    L, S, H, D, K = 40, 33, 2, 4, 3
+    q = rng.normal(size=(1, L, H, D)).astype(np.float32)
+    k = rng.normal(size=(1, S, H, D)).astype(np.float32)
+    v = rng.normal(size=(1, S, H, D)).astype(np.float32)
+    tq = rng.integers(0, K + 1, size=L)  # K means "no selected topic"
+    tk = rng.integers(0, K + 1, size=S)
+    sq = np.eye(K + 1, dtype=np.float32)[tq][:, :K][None]
+    sk = np.eye(K + 1, dtype=np.float32)[tk][:, :K][None]
+    ours = np.asarray(segmented_linear_attention(q, k, v, sq, sk))[0]
+    for t in range(K):
+        qi, ki = np.nonzero(tq == t)[0], np.nonzero(tk == t)[0]
+        ref = np.asarray(linear_attention(q[:, qi], k[:, ki], v[:, ki]))[0]
+        np.testing.assert_allclose(ours[qi], ref, rtol=1e-5, atol=1e-6)
+    np.testing.assert_array_equal(ours[tq == K], 0.0)
+
+
+@pytest.fixture(scope="module")
+def small():
+    cfg = preset("small")
+    return cfg, init_variables(cfg, jax.random.PRNGKey(3))
+
+
+def test_backbone_ignores_padding_when_told(small):
+    cfg, v = small
+    img = np.random.default_rng(4).uniform(size=(1, 96, 128, 1)).astype(np.float32)
+    padded = np.zeros((1, 160, 192, 1), np.float32)
+    padded[:, :96, :128] = img
+    fpn = FPN(cfg.backbone.initial_dim, cfg.backbone.block_dims)
+    bb = {"params": v["params"]["backbone"], "batch_stats": v["batch_stats"]["backbone"]}
+    c_alone, f_alone = fpn.apply(bb, jnp.asarray(img))
+    c_pad, f_pad = fpn.apply(bb, jnp.asarray(padded), False, jnp.asarray([[96, 128]]))
+    np.testing.assert_allclose(np.asarray(c_pad)[:, :12, :16], np.asarray(c_alone), atol=2e-5)
+    np.testing.assert_allclose(np.asarray(f_pad)[:, :48, :64], np.asarray(f_alone), atol=2e-5)
+    c_ref, _ = fpn.apply(bb, jnp.asarray(padded))  # the reference lets the padding leak in
+    assert np.abs(np.asarray(c_ref)[:, :12, :16] - np.asarray(c_alone)).max() > 1e-3
+
+
+def test_match_compiles_once_per_shape(small):
+    cfg, v = small
+    rng = np.random.default_rng(5)
+    a = rng.uniform(size=(1, 96, 128)).astype(np.float32)
+    n0 = compile_count()
+    r1 = match(v, cfg, a, a[:, ::-1].copy())
+    r2 = match(v, cfg, rng.uniform(size=(1, 96, 128)).astype(np.float32), a)
+    assert compile_count() == n0 + 1
+    assert r1.keypoints0.shape == (1, 192, 2) and r1.valid.dtype == jnp.bool_
+    assert r2.confidence.shape == (1, 192)
+    match(v, cfg, a[:, :, :112].copy(), a)  # another shape: one more compilation
+    assert compile_count() == n0 + 2
+
+
+def test_input_layouts_agree(small):
+    cfg, v = small
+    a = np.random.default_rng(6).uniform(size=(64, 80)).astype(np.float32)
+    b = np.roll(a, 8, axis=1)
+    r_hw = match(v, cfg, a, b)
+    r_b1hw = match(v, cfg, a[None, None], b[None, None])
+    np.testing.assert_array_equal(np.asarray(r_hw.confidence), np.asarray(r_b1hw.confidence))
+    with pytest.raises(ValueError, match="multiples of 16"):
+        match(v, cfg, a[:60], b)
+
+
+def test_zeroed_topic_quirk_and_its_opt_in_fix(small):
+    """A selected topic present in one image only: the reference zeroes those features."""
+    cfg, v = small
+    from topicfm_jax.models.topic import TopicFormer
+
+    rng = np.random.default_rng(7)
+    c = cfg.coarse
+    seeds = v["params"]["loftr_coarse"]["seed_tokens"]
+    # Features that are exactly seed directions: image0 uses topics 0..1, image1 topics 0..2.
+    f0 = np.asarray(seeds)[rng.integers(0, 2, 30)] * 5
+    f1 = np.asarray(seeds)[rng.integers(0, 3, 30)] * 5
+    tf = TopicFormer(dataclasses.replace(c, n_samples=c.n_topics))  # select every topic
+    p = {"params": v["params"]["loftr_coarse"]}
+    out = tf.apply(p, jnp.asarray(f0[None]), jnp.asarray(f1[None]))
+    a0, a1 = np.asarray(out["topic_assign0"][0]), np.asarray(out["topic_assign1"][0])
+    only1 = ~np.isin(a1, a0)
+    assert only1.any(), "test setup: some image1 topic must be absent from image0"
+    np.testing.assert_array_equal(np.asarray(out["feat1"][0])[only1], 0.0)
+    fixed = TopicFormer(dataclasses.replace(c, n_samples=c.n_topics), fix_zeroed_topic_features=True)
+    out2 = fixed.apply(p, jnp.asarray(f0[None]), jnp.asarray(f1[None]))
+    np.testing.assert_allclose(np.asarray(out2["feat1"][0])[only1], f1[only1], rtol=1e-6)

@@ -1,0 +1,94 @@
+"""`topicfm-jax` command line: convert, parity, match."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def _fail(msg: str, code: int = 2) -> int:
+    print(f"topicfm-jax: error: {msg}", file=sys.stderr)
+    return code
+
+
+def cmd_convert(args) -> int:
+    from topicfm_jax.checkpoint import save_model
+    from topicfm_jax.config import ConfigError, from_reference_config, preset
+    from topicfm_jax.convert import WeightsError, load_reference_weights
+
+    try:
+        if args.reference_config:
+            meta = json.loads(Path(args.reference_config).read_text())
+            cfg = from_reference_config(meta)
+        else:
+            cfg = preset(args.preset)
+        variables = load_reference_weights(args.weights, cfg)
+    except (ConfigError, WeightsError, FileNotFoundError, ImportError) as e:
+        return _fail(str(e))
+    out = save_model(args.out_dir, cfg, variables, extra={"source": str(Path(args.weights).resolve())})
+    print(f"wrote {out} (config.json + variables/); load with Matcher.from_checkpoint('{out}')")
+    return 0
+
+
+def cmd_parity(args) -> int:
+    from topicfm_jax.parity import format_table, run_parity
+
+    folder = Path(args.fixture_dir)
+    for f in ("config.json", "inputs.npz", "outputs.npz"):
+        if not (folder / f).exists():
+            return _fail(f"{folder / f} not found: a fixture folder holds config.json, inputs.npz, outputs.npz "
+                         "and weights (see README, 'Parity fixtures')")
+    rows = run_parity(folder, args.weights)
+    print(format_table(rows))
+    bad = [r for r in rows if not r.ok]
+    print(f"\n{len(rows) - len(bad)}/{len(rows)} checks within tolerance")
+    return 1 if bad else 0
+
+
+def cmd_match(args) -> int:
+    from topicfm_jax.match_cli import run_match
+
+    return run_match(args)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="topicfm-jax", description="TopicFM feature matching in JAX")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    c = sub.add_parser("convert", help="official PyTorch checkpoint -> Orbax model directory")
+    c.add_argument("weights", help="model_best.ckpt (Lightning), a .pth state dict, or .npz with reference names")
+    c.add_argument("out_dir")
+    c.add_argument("--preset", default="outdoor", help="config preset (outdoor, indoor, hpatches, small, lite)")
+    c.add_argument("--reference-config", help="JSON with the reference's lowered model config (overrides --preset)")
+    c.set_defaults(func=cmd_convert)
+
+    r = sub.add_parser("parity", help="compare against a reference fixture folder, stage by stage")
+    r.add_argument("fixture_dir")
+    r.add_argument("--weights", help="weights file name inside the folder (default: first found)")
+    r.set_defaults(func=cmd_parity)
+
+    m = sub.add_parser("match", help="match two images and draw the matches")
+    m.add_argument("image0")
+    m.add_argument("image1")
+    m.add_argument("--weights", help="model directory (topicfm-jax convert / train.py); default: shipped weights")
+    m.add_argument("--preset", help="preset of the shipped weights or of --random-weights")
+    m.add_argument("--out", default="matches.png", help="match picture (PNG)")
+    m.add_argument("--json", help="write matches to .json or .npz")
+    m.add_argument("--topics", action="store_true", help="also draw the covisible topics")
+    m.add_argument("--max-matches", type=int, help="size of the match buffer")
+    m.add_argument("--threshold", type=float, help="coarse confidence threshold (default: the preset's)")
+    m.add_argument("--resize", type=int, help="resize size for the preset's rule (e.g. longer side)")
+    m.add_argument("--random-weights", action="store_true", help="random weights (plumbing only)")
+    m.set_defaults(func=cmd_match)
+    return p
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

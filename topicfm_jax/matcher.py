@@ -1,0 +1,412 @@
+"""Matching API: the jitted `match` function (static shapes) and the user-facing `Matcher`.
+
+`match` takes network-ready images ([B, H, W], [H, W] or the reference's [B, 1, H, W], float32
+in [0, 1], H and W multiples of 16) and returns a `MatchOutput` pytree with a fixed-size
+match buffer. `Matcher` takes any image (numpy/jax, uint8/float, gray/RGB, any size),
+resizes by the preset rule, pads to a size bucket with masks, and returns keypoints in the
+original image coordinates.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from pathlib import Path
+
+import cv2
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from topicfm_jax.config import COARSE_STRIDE, NETWORK_MULTIPLE, ModelConfig, ResizeConfig, preset
+from topicfm_jax.models.coarse import cell_to_pixel
+from topicfm_jax.models.fine import refine_keypoints
+from topicfm_jax.models.topicfm import TopicFM, init_variables
+
+MIN_SIZE = 64  # smallest side (after resize) that leaves cells inside the border removal
+
+
+@struct.dataclass
+class MatchOutput:
+    """Static-shape result of `match`. M = match-buffer size, slots sorted by confidence.
+
+    keypoints0/1 [B, M, 2] (x, y) in the network input's pixels; confidence, valid [B, M];
+    i_ids, j_ids [B, M] coarse cells; expec_f [B, M, 3]; topic_map0/1 [B, h, w] hard topic per
+    coarse cell; covisible_topics, covisible_probs [B, K_co].
+    """
+
+    keypoints0: jax.Array
+    keypoints1: jax.Array
+    confidence: jax.Array
+    valid: jax.Array
+    i_ids: jax.Array
+    j_ids: jax.Array
+    expec_f: jax.Array
+    topic_map0: jax.Array
+    topic_map1: jax.Array
+    covisible_topics: jax.Array
+    covisible_probs: jax.Array
+
+
+class InputError(ValueError):
+    """An input the matcher cannot use (names the argument, expected and actual shapes)."""
+
+
+def _as_nhwc(x, name: str) -> jax.Array:
+    x = jnp.asarray(x, jnp.float32)
+    if x.ndim == 2:
+        x = x[None]
+    elif x.ndim == 4:
+        if x.shape[1] != 1:
+            raise InputError(f"{name}: a 4-D image must be [B, 1, H, W] (gray), got {tuple(x.shape)}")
+        x = x[:, 0]
+    elif x.ndim != 3:
+        raise InputError(f"{name}: expected [H, W], [B, H, W] or [B, 1, H, W], got {tuple(x.shape)}")
+    h, w = x.shape[1:]
+    if h % NETWORK_MULTIPLE or w % NETWORK_MULTIPLE:
+        raise InputError(
+            f"{name}: H and W must be multiples of {NETWORK_MULTIPLE} for the FPN, got {h}x{w}; "
+            "use Matcher, which resizes and pads any image"
+        )
+    return x[..., None]
+
+
+def _as_coarse_mask(m, image, name: str):
+    if m is None:
+        return None
+    m = jnp.asarray(m).astype(bool)
+    if m.ndim == 2:
+        m = m[None]
+    if m.ndim == 4 and m.shape[1] == 1:
+        m = m[:, 0]
+    h, w = image.shape[1] // COARSE_STRIDE, image.shape[2] // COARSE_STRIDE
+    if m.shape[1:] == (image.shape[1], image.shape[2]):  # full resolution: nearest, as [::8, ::8]
+        m = m[:, ::COARSE_STRIDE, ::COARSE_STRIDE]
+    if m.shape[1:] != (h, w) or m.shape[0] != image.shape[0]:
+        raise InputError(
+            f"{name}: expected a padding mask [B, {h}, {w}] (1/8) or [B, {image.shape[1]}, {image.shape[2]}], "
+            f"got {tuple(m.shape)}"
+        )
+    return m
+
+
+def _valid_hw(mask_c):
+    """[B, 2] real (rows, cols) in pixels from a 1/8 mask (padding at the bottom and right)."""
+    rows = mask_c.sum(axis=1).max(axis=-1)
+    cols = mask_c.sum(axis=2).max(axis=-1)
+    return jnp.stack([rows, cols], axis=-1).astype(jnp.int32) * COARSE_STRIDE
+
+
+@functools.partial(jax.jit, static_argnames=("cfg", "intermediates", "mask_backbone"))
+def _match_core(variables, cfg: ModelConfig, image0, image1, mask0, mask1, intermediates: bool, mask_backbone: bool):
+    vhw0 = vhw1 = None
+    if mask_backbone and mask0 is not None:
+        vhw0, vhw1 = _valid_hw(mask0), _valid_hw(mask1)
+    out = TopicFM(cfg).apply(variables, image0, image1, mask0, mask1, None, vhw0, vhw1)
+    h0, w0 = out["feat_c0"].shape[1:3]
+    h1, w1 = out["feat_c1"].shape[1:3]
+    b = image0.shape[0]
+    k = cfg.coarse.n_samples
+    res = MatchOutput(
+        keypoints0=out["mkpts0_f"],
+        keypoints1=out["mkpts1_f"],
+        confidence=out["mconf"],
+        valid=out["valid"],
+        i_ids=out["i_ids"],
+        j_ids=out["j_ids"],
+        expec_f=out["expec_f"],
+        topic_map0=out["topic_assign0"].reshape(b, h0, w0),
+        topic_map1=out["topic_assign1"].reshape(b, h1, w1),
+        covisible_topics=out.get("topk_ids", jnp.zeros((b, k), jnp.int32)),
+        covisible_probs=out.get("topk_probs", jnp.zeros((b, k), jnp.float32)),
+    )
+    return (res, out) if intermediates else (res, None)
+
+
+def match(variables, cfg: ModelConfig, image0, image1, mask0=None, mask1=None, return_intermediates=False,
+          mask_backbone: bool = False):
+    """Match network-ready images. Jit-compiled once per (cfg, shapes).
+
+    image0 [B, H0, W0] | [H0, W0] | [B, 1, H0, W0] float32 in [0, 1] (H, W multiples of 16).
+    mask0/1: padding masks (True = real), [B, H/8, W/8] or full resolution. The reference applies
+    them in the TopicFormer and matching; `mask_backbone=True` also keeps the padding out of the
+    backbone, so a padded image gives the features of the image alone.
+    Returns MatchOutput, or (MatchOutput, intermediates) with the reference's key names and
+    layouts (see `reference_intermediates`).
+    """
+    im0, im1 = _as_nhwc(image0, "image0"), _as_nhwc(image1, "image1")
+    if im0.shape[0] != im1.shape[0]:
+        raise InputError(f"image0 and image1 batch sizes differ: {im0.shape[0]} vs {im1.shape[0]}")
+    m0, m1 = _as_coarse_mask(mask0, im0, "mask0"), _as_coarse_mask(mask1, im1, "mask1")
+    if (m0 is None) != (m1 is None):
+        raise InputError("give both mask0 and mask1, or neither")
+    res, out = _match_core(variables, cfg, im0, im1, m0, m1, bool(return_intermediates), bool(mask_backbone))
+    if not return_intermediates:
+        return res
+    return res, reference_intermediates(out)
+
+
+def reference_intermediates(out: dict) -> dict[str, np.ndarray]:
+    """Model outputs -> the reference's intermediates (names/layouts of shared/parity/README.md).
+
+    Matches are compacted to the valid slots and ordered as the reference (b, then i ascending).
+    """
+    o = {k: np.asarray(v) for k, v in out.items()}
+    r = {
+        "feat_c0": o["feat_c0"].transpose(0, 3, 1, 2),
+        "feat_c1": o["feat_c1"].transpose(0, 3, 1, 2),
+        "feat_f0": o["feat_f0"].transpose(0, 3, 1, 2),
+        "feat_f1": o["feat_f1"].transpose(0, 3, 1, 2),
+        "seeds_out": o["seeds"],
+        "prob_topics0": o["prob_topics0"],
+        "prob_topics1": o["prob_topics1"],
+        "topic_assign0": o["topic_assign0"],
+        "topic_assign1": o["topic_assign1"],
+        "theta": o["theta"],
+        "topic_feat_c0": o["feat0"],
+        "topic_feat_c1": o["feat1"],
+        "conf_matrix": o["conf_matrix"],
+    }
+    if "topk_ids" in o:
+        r["topk_ids"], r["topk_probs"] = o["topk_ids"], o["topk_probs"]
+    b_ids, slots = np.nonzero(o["valid"])
+    order = np.lexsort((o["i_ids"][b_ids, slots], b_ids))
+    b_ids, slots = b_ids[order], slots[order]
+    pick = lambda k: o[k][b_ids, slots]  # noqa: E731
+    r.update(
+        b_ids=b_ids.astype(np.int32), i_ids=pick("i_ids"), j_ids=pick("j_ids"), mconf=pick("mconf"),
+        mkpts0_c=pick("mkpts0_c"), mkpts1_c=pick("mkpts1_c"), expec_f=pick("expec_f"),
+        mkpts0_f=pick("mkpts0_f"), mkpts1_f=pick("mkpts1_f"),
+        fine_win0=pick("win0"), fine_win1=pick("win1"), fine_win0_out=pick("win0_out"),
+        fine_win1_out=pick("win1_out"),
+    )
+    return r
+
+
+@functools.partial(jax.jit, static_argnames=("cfg", "hw0_c", "hw1_c", "scale_c", "scale_f"))
+def _fine_core(variables, cfg, feat_f0, feat_f1, i_ids, j_ids, hw0_c, hw1_c, scale_c, scale_f):
+    win0, win1, o0, o1, expec = TopicFM(cfg).apply(
+        variables, feat_f0, feat_f1, i_ids, j_ids, hw0_c, hw1_c, method=TopicFM.fine
+    )
+    mk0 = cell_to_pixel(i_ids, hw0_c[1], scale_c)
+    mk1 = cell_to_pixel(j_ids, hw1_c[1], scale_c)
+    return dict(win0=win0, win1=win1, win0_out=o0, win1_out=o1, expec_f=expec, mkpts0_c=mk0, mkpts1_c=mk1,
+                mkpts0_f=mk0, mkpts1_f=refine_keypoints(mk1, expec, cfg.fine.window, scale_f))
+
+
+def fine_at(variables, cfg: ModelConfig, feat_f0, feat_f1, b_ids, i_ids, j_ids, hw0_c, hw1_c, image_h0: int):
+    """The fine stage alone at given coarse pairs (the parity fixtures' `forced_*` pairs).
+
+    feat_f0/1 [B, Hf, Wf, Cf] NHWC; b_ids, i_ids, j_ids [M] -> dict of [M, ...] arrays.
+    """
+    b_ids, i_ids, j_ids = (np.asarray(x, np.int32) for x in (b_ids, i_ids, j_ids))
+    res: dict[str, np.ndarray] = {}
+    for b in np.unique(b_ids):
+        sel = np.nonzero(b_ids == b)[0]
+        out = _fine_core(variables, cfg, jnp.asarray(feat_f0)[b:b + 1], jnp.asarray(feat_f1)[b:b + 1],
+                         jnp.asarray(i_ids[sel])[None], jnp.asarray(j_ids[sel])[None], tuple(hw0_c), tuple(hw1_c),
+                         image_h0 / hw0_c[0], image_h0 / feat_f0.shape[1])
+        for k, v in out.items():
+            v = np.asarray(v)[0]
+            if k not in res:
+                res[k] = np.zeros((len(b_ids), *v.shape[1:]), v.dtype)
+            res[k][sel] = v
+    return res
+
+
+# --------------------------------------------------------------------------------------------
+# User-facing matcher
+# --------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class MatchResult:
+    """Matches of one pair, in the ORIGINAL image coordinates. N valid matches.
+
+    keypoints0, keypoints1 [N, 2] (x, y) float32; confidence [N] descending; topic_map0/1 [h, w]
+    int (hard topic per 8x8 cell of the resized image, padding cropped); covisible_topics,
+    covisible_probs [K_co]; scale0/1 (sx, sy) from the resized image to the original.
+    """
+
+    keypoints0: np.ndarray
+    keypoints1: np.ndarray
+    confidence: np.ndarray
+    topic_map0: np.ndarray
+    topic_map1: np.ndarray
+    covisible_topics: np.ndarray
+    covisible_probs: np.ndarray
+    scale0: tuple[float, float]
+    scale1: tuple[float, float]
+
+    def __len__(self) -> int:
+        return len(self.confidence)
+
+
+def to_gray_float(image, name: str = "image") -> np.ndarray:
+    """numpy/jax image, uint8 or float, [H, W], [H, W, 1|3|4] -> float32 [H, W] in [0, 1].
+
+    RGB is converted with the BT.601 weights (what cv2's grayscale read does to a colour file).
+    """
+    a = np.asarray(image)
+    if a.ndim == 3 and a.shape[-1] in (1, 3, 4):
+        if a.shape[-1] == 1:
+            a = a[..., 0]
+        else:
+            a = a[..., :3]
+            if a.dtype != np.uint8:
+                a = a.astype(np.float32)
+            a = cv2.cvtColor(a, cv2.COLOR_RGB2GRAY)
+    if a.ndim != 2:
+        raise InputError(f"{name}: expected a gray [H, W] or colour [H, W, 3] image, got shape {a.shape}")
+    if a.dtype == np.uint8:
+        return a.astype(np.float32) / 255.0
+    if a.dtype == np.uint16:
+        return a.astype(np.float32) / 65535.0
+    a = a.astype(np.float32)
+    if a.size and a.max() > 1.0 + 1e-3:  # floats in 0..255
+        a = a / 255.0
+    return np.clip(a, 0.0, 1.0)
+
+
+def resized_shape(h: int, w: int, rule: ResizeConfig) -> tuple[int, int]:
+    """(H, W) after the resize rule, floored to the network multiple (16)."""
+    if rule.mode == "none" or rule.size <= 0:
+        s = 1.0
+    else:
+        ref = max(h, w) if rule.mode == "longer" else min(h, w)
+        s = rule.size / ref
+        if rule.only_downscale:
+            s = min(s, 1.0)
+    nh = int(round(h * s)) // NETWORK_MULTIPLE * NETWORK_MULTIPLE
+    nw = int(round(w * s)) // NETWORK_MULTIPLE * NETWORK_MULTIPLE
+    return nh, nw
+
+
+def bucket_shape(h: int, w: int, bucket: int) -> tuple[int, int]:
+    return int(math.ceil(h / bucket) * bucket), int(math.ceil(w / bucket) * bucket)
+
+
+class Matcher:
+    """TopicFM for users: any images in, keypoints in original coordinates out.
+
+    `Matcher(cfg, variables)`, `Matcher.from_checkpoint(dir)`, `Matcher.random(preset)`,
+    `Matcher.default()`. Images are resized by `cfg.resize`, floored to multiples of 16, padded
+    (bottom/right) to a `bucket`-pixel grid with masks; the backbone ignores the padding, so the
+    result does not depend on the bucket. One compilation per bucket shape and batch size.
+    """
+
+    def __init__(self, cfg: ModelConfig, variables, bucket: int = 64, threshold: float | None = None,
+                 max_matches: int | None = None):
+        if bucket % NETWORK_MULTIPLE:
+            raise InputError(f"bucket must be a multiple of {NETWORK_MULTIPLE}, got {bucket}")
+        match_cfg = cfg.match
+        if threshold is not None:
+            match_cfg = dataclasses.replace(match_cfg, thr=float(threshold))
+        if max_matches is not None:
+            match_cfg = dataclasses.replace(match_cfg, max_matches=int(max_matches))
+        self.cfg = dataclasses.replace(cfg, match=match_cfg)
+        self.variables = variables
+        self.bucket = bucket
+        self.random_weights = False
+
+    # -- constructors ---------------------------------------------------------------------
+    @classmethod
+    def from_checkpoint(cls, path: str | Path, **kw) -> Matcher:
+        from topicfm_jax.checkpoint import load_model
+
+        cfg, variables = load_model(path)
+        return cls(cfg, variables, **kw)
+
+    @classmethod
+    def random(cls, preset_name: str = "small", seed: int = 0, **kw) -> Matcher:
+        """Random weights (matches are meaningless; for tests and plumbing)."""
+        cfg = preset(preset_name)
+        m = cls(cfg, init_variables(cfg, jax.random.PRNGKey(seed)), **kw)
+        m.random_weights = True
+        return m
+
+    @classmethod
+    def default(cls, preset_name: str | None = None, **kw) -> Matcher:
+        """The weights shipped inside the package (topicfm_jax/weights/<preset>/)."""
+        from topicfm_jax.checkpoint import shipped_weights_dir
+
+        return cls.from_checkpoint(shipped_weights_dir(preset_name), **kw)
+
+    def with_resize(self, rule: ResizeConfig) -> Matcher:
+        m = Matcher(dataclasses.replace(self.cfg, resize=rule), self.variables, self.bucket)
+        m.random_weights = self.random_weights
+        return m
+
+    def with_dtype(self, dtype: str) -> Matcher:
+        m = Matcher(dataclasses.replace(self.cfg, compute_dtype=dtype), self.variables, self.bucket)
+        m.random_weights = self.random_weights
+        return m
+
+    # -- matching -------------------------------------------------------------------------
+    def _prepare(self, image, name):
+        g = to_gray_float(image, name)
+        h, w = g.shape
+        nh, nw = resized_shape(h, w, self.cfg.resize)
+        if min(nh, nw) < MIN_SIZE:
+            raise InputError(
+                f"{name} is too small: {w}x{h} becomes {nw}x{nh} after resizing; each side must be at least "
+                f"{MIN_SIZE} px (use a larger image or a larger resize size)"
+            )
+        if (nh, nw) != (h, w):
+            g = cv2.resize(g, (nw, nh), interpolation=cv2.INTER_AREA if nh < h else cv2.INTER_LINEAR)
+        return g, (w / nw, h / nh)
+
+    def match_batch(self, pairs) -> list[MatchResult]:
+        """Match B pairs [(image0, image1), ...] in one call, padded to a common bucket."""
+        prepped = [(self._prepare(a, f"pair {i} image0"), self._prepare(b, f"pair {i} image1"))
+                   for i, (a, b) in enumerate(pairs)]
+        if not prepped:
+            return []
+        def common_bucket(idx):
+            shapes = [bucket_shape(*p[idx][0].shape, self.bucket) for p in prepped]
+            return max(s[0] for s in shapes), max(s[1] for s in shapes)
+
+        hb0, hb1 = common_bucket(0), common_bucket(1)
+
+        def stack(idx, hb):
+            ims = np.zeros((len(prepped), *hb), np.float32)
+            masks = np.zeros((len(prepped), hb[0] // COARSE_STRIDE, hb[1] // COARSE_STRIDE), bool)
+            for k, p in enumerate(prepped):
+                g = p[idx][0]
+                ims[k, : g.shape[0], : g.shape[1]] = g
+                masks[k, : g.shape[0] // COARSE_STRIDE, : g.shape[1] // COARSE_STRIDE] = True
+            return ims, masks
+
+        im0, m0 = stack(0, hb0)
+        im1, m1 = stack(1, hb1)
+        out = jax.device_get(match(self.variables, self.cfg, im0, im1, m0, m1, mask_backbone=True))
+        results = []
+        for k, ((g0, s0), (g1, s1)) in enumerate(prepped):
+            v = out.valid[k]
+            kp0 = out.keypoints0[k][v] * np.asarray(s0, np.float32)
+            kp1 = out.keypoints1[k][v] * np.asarray(s1, np.float32)
+            h0, w0 = g0.shape[0] // COARSE_STRIDE, g0.shape[1] // COARSE_STRIDE
+            h1, w1 = g1.shape[0] // COARSE_STRIDE, g1.shape[1] // COARSE_STRIDE
+            results.append(MatchResult(
+                keypoints0=kp0.astype(np.float32), keypoints1=kp1.astype(np.float32),
+                confidence=out.confidence[k][v].astype(np.float32),
+                topic_map0=np.asarray(out.topic_map0[k][:h0, :w0]),
+                topic_map1=np.asarray(out.topic_map1[k][:h1, :w1]),
+                covisible_topics=np.asarray(out.covisible_topics[k]),
+                covisible_probs=np.asarray(out.covisible_probs[k]),
+                scale0=tuple(float(x) for x in s0), scale1=tuple(float(x) for x in s1),
+            ))
+        return results
+
+    def __call__(self, image0, image1) -> MatchResult:
+        return self.match_batch([(image0, image1)])[0]
+
+
+def compile_count() -> int:
+    """Number of compiled variants of the jitted matcher core (for tests and diagnostics)."""
+    return _match_core._cache_size()
+
+
+__all__ = ["MatchOutput", "MatchResult", "Matcher", "match", "fine_at", "reference_intermediates", "InputError"]

@@ -1,0 +1,166 @@
+"""Stage-by-stage parity against reference fixtures (the format of shared/parity/).
+
+A fixture folder holds:
+    config.json   {"model_config_lowered": <the reference's lowered yacs model dict>, ...}
+    inputs.npz    image0, image1: float32 [1, 1, H, W] in [0, 1]
+    outputs.npz   the reference's intermediates (keys as in `topicfm_jax.matcher.reference_intermediates`,
+                  plus optional forced_* fine-stage arrays)
+    weights       weights_fp16.npz / weights.npz (reference names) or model.ckpt / *.pth
+`run_parity(folder)` returns rows (stage, quantity, max_abs, rel, tol, ok).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+
+from topicfm_jax.config import from_reference_config
+
+
+@dataclasses.dataclass
+class Row:
+    stage: str
+    quantity: str
+    value: str
+    tol: str
+    ok: bool
+
+
+# Relative tolerances, as max|diff| / max|ref| (features) unless stated.
+TOL_FEAT = 1e-5
+TOL_PROB = 1e-4
+TOL_CONF = 1e-4
+TOL_PX = 1e-3
+
+
+def find_weights(folder: Path, prefer: str | None = None) -> Path:
+    if prefer:
+        p = folder / prefer
+        if not p.exists():
+            raise FileNotFoundError(f"{p} not found")
+        return p
+    for name in ("weights_fp16.npz", "weights.npz", "model.ckpt"):
+        if (folder / name).exists():
+            return folder / name
+    cands = sorted(folder.glob("*.pth")) + sorted(folder.glob("*.ckpt"))
+    if not cands:
+        raise FileNotFoundError(f"{folder}: no weights (weights_fp16.npz, weights.npz, model.ckpt or *.pth)")
+    return cands[0]
+
+
+def _rel(a, b) -> tuple[float, float]:
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    if a.shape != b.shape:
+        raise ValueError(f"shape mismatch: ours {a.shape} vs reference {b.shape}")
+    d = np.abs(a - b).max() if a.size else 0.0
+    m = np.abs(b).max() if b.size else 0.0
+    return float(d), float(d / m) if m > 0 else float(d)
+
+
+def run_parity(folder: str | Path, weights: str | None = None, min_assign: float | None = None) -> list[Row]:
+    """Run the model on a fixture and compare every stage. `min_assign`: required topic-assignment
+    agreement (default 1.0, or 0.995 when the fixture's config reports near-ties below 1e-3)."""
+    import jax
+    import jax.numpy as jnp
+
+    from topicfm_jax.convert import load_reference_weights
+    from topicfm_jax.matcher import fine_at, match
+
+    folder = Path(folder)
+    meta = json.loads((folder / "config.json").read_text())
+    cfg = from_reference_config(meta)
+    wpath = find_weights(folder, weights)
+    variables = load_reference_weights(wpath, cfg)
+    inp = np.load(folder / "inputs.npz")
+    ref = dict(np.load(folder / "outputs.npz"))
+    _, ours = match(variables, cfg, inp["image0"], inp["image1"], return_intermediates=True)
+    if min_assign is None:
+        gaps = meta.get("report", {}).get("topic_logit_gap_top1_top2_f64", {})
+        min_assign = 0.995 if gaps.get("n_below_1e-3", 0) else 1.0
+
+    n_leaves = len(jax.tree.leaves(variables))
+    rows: list[Row] = [Row("weights", wpath.name, f"{n_leaves} arrays converted", "strict", True)]
+
+    def close(stage, key, ours_v, tol, ref_key=None):
+        ref_v = ref[ref_key or key]
+        d, r = _rel(ours_v, ref_v)
+        rows.append(Row(stage, key, f"abs {d:.2e}  rel {r:.2e}", f"rel <= {tol:.0e}", r <= tol))
+
+    for k in ("feat_c0", "feat_c1"):
+        close("backbone", k, ours[k], TOL_FEAT)
+    for k in ("feat_f0", "feat_f1"):
+        if k in ref:
+            close("backbone", k, ours[k], TOL_FEAT)
+        elif f"{k}_idx" in ref:
+            f = ours[k][0].reshape(ours[k].shape[1], -1).T  # [Hf*Wf, Cf]
+            d, r = _rel(f[ref[f"{k}_idx"]], ref[f"{k}_val"])
+            rows.append(Row("backbone", f"{k} (sampled)", f"abs {d:.2e}  rel {r:.2e}", f"rel <= {TOL_FEAT:.0e}",
+                            r <= TOL_FEAT))
+    close("topicformer", "seeds_out", ours["seeds_out"], TOL_FEAT)
+    for k in ("prob_topics0", "prob_topics1"):
+        close("topicformer", k, ours[k], TOL_PROB)
+    for k in ("topic_assign0", "topic_assign1"):
+        agree = float((ours[k] == ref[k]).mean())
+        rows.append(Row("topicformer", k, f"{100 * agree:.2f}% equal", f">= {100 * min_assign:.1f}%",
+                        agree >= min_assign))
+    close("topicformer", "theta", ours["theta"], TOL_PROB)
+    same_topk = np.array_equal(ours["topk_ids"], ref["topk_ids"])
+    rows.append(Row("topicformer", "topk_ids", "equal" if same_topk else f"{ours['topk_ids']} vs {ref['topk_ids']}",
+                    "equal", same_topk))
+    close("topicformer", "topk_probs", ours["topk_probs"], TOL_PROB)
+    for k in ("topic_feat_c0", "topic_feat_c1"):
+        close("topicformer", k, ours[k], TOL_FEAT)
+    close("coarse", "conf_matrix", ours["conf_matrix"], TOL_CONF)
+    el = float(np.max(np.abs(ours["conf_matrix"] - ref["conf_matrix"]) / np.abs(ref["conf_matrix"])))
+    rows.append(Row("coarse", "conf_matrix (element-wise)", f"max rel {el:.2e}", "report", True))
+
+    ref_set = set(zip(ref["b_ids"].tolist(), ref["i_ids"].tolist(), ref["j_ids"].tolist(), strict=True))
+    our_set = set(zip(ours["b_ids"].tolist(), ours["i_ids"].tolist(), ours["j_ids"].tolist(), strict=True))
+    same = ref_set == our_set
+    rows.append(Row("coarse", "match set", f"{len(our_set)} vs {len(ref_set)} {'equal' if same else 'DIFFER'}",
+                    "equal", same))
+    if same and len(ref_set):
+        close("coarse", "mconf", ours["mconf"], TOL_CONF)
+        for k in ("mkpts0_c", "mkpts1_c"):
+            d, _ = _rel(ours[k], ref[k])
+            rows.append(Row("coarse", k, f"{d:.2e} px", f"<= {TOL_PX:.0e} px", d <= TOL_PX))
+        for k in ("fine_win0", "fine_win1", "fine_win0_out", "fine_win1_out"):
+            if k in ref:
+                close("fine", k, ours[k], TOL_FEAT)
+        close("fine", "expec_f", ours["expec_f"], TOL_FEAT * 10)
+        for k in ("mkpts0_f", "mkpts1_f"):
+            d, _ = _rel(ours[k], ref[k])
+            rows.append(Row("fine", k, f"{d:.2e} px", f"<= {TOL_PX:.0e} px", d <= TOL_PX))
+
+    if "forced_i_ids" in ref:
+        hw0_c = ours["feat_c0"].shape[2:]
+        hw1_c = ours["feat_c1"].shape[2:]
+        f0 = jnp.asarray(ours["feat_f0"].transpose(0, 2, 3, 1))
+        f1 = jnp.asarray(ours["feat_f1"].transpose(0, 2, 3, 1))
+        fo = fine_at(variables, cfg, f0, f1, ref["forced_b_ids"], ref["forced_i_ids"], ref["forced_j_ids"],
+                     hw0_c, hw1_c, int(inp["image0"].shape[2]))
+        pairs = {"forced_win0": fo["win0"], "forced_win1": fo["win1"], "forced_win1_out": fo["win1_out"]}
+        if "forced_win0_out" in ref:
+            pairs["forced_win0_out"] = fo["win0_out"]
+        if "forced_win0_out_center" in ref:
+            pairs["forced_win0_out_center"] = fo["win0_out"][:, fo["win0_out"].shape[1] // 2]
+        for k, v in pairs.items():
+            close("fine (forced)", k, v, TOL_FEAT)
+        close("fine (forced)", "forced_expec_f", fo["expec_f"], TOL_FEAT * 10)
+        for k in ("mkpts0_c", "mkpts1_c", "mkpts0_f", "mkpts1_f"):
+            d, _ = _rel(fo[k], ref[f"forced_{k}"])
+            rows.append(Row("fine (forced)", f"forced_{k}", f"{d:.2e} px", f"<= {TOL_PX:.0e} px", d <= TOL_PX))
+    return rows
+
+
+def format_table(rows: list[Row]) -> str:
+    w = [max(len(getattr(r, f)) for r in rows) for f in ("stage", "quantity", "value", "tol")]
+    head = f"{'stage':<{w[0]}}  {'quantity':<{w[1]}}  {'result':<{w[2]}}  {'tolerance':<{w[3]}}  ok"
+    lines = [head, "-" * len(head)]
+    for r in rows:
+        lines.append(f"{r.stage:<{w[0]}}  {r.quantity:<{w[1]}}  {r.value:<{w[2]}}  {r.tol:<{w[3]}}  "
+                     f"{'yes' if r.ok else 'NO'}")
+    return "\n".join(lines)
