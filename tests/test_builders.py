@@ -52,24 +52,27 @@ def assert_same(record: dict, sample: dict, keys) -> None:
             np.testing.assert_array_equal(record[k], sample[k], err_msg=k)
 
 
+class Prefix:
+    """The first n samples of a (possibly large) source, computed once."""
+
+    def __init__(self, source, n):
+        self.samples = [source[i] for i in range(min(len(source), n))]
+
+    def __len__(self):
+        return len(self.samples)
+
+    def __getitem__(self, i):
+        return self.samples[i]
+
+
 def test_synthetic_build_and_read_without_tensorflow(tmp_path):
-    train = SyntheticPairs(size=(32, 48), seed=0)
-    val = SyntheticPairs(size=(32, 48), seed=1)
-    n_train = min(len(train), 6)
-    train_part = [train[i] for i in range(n_train)]
-
-    class First:  # a prefix of the (possibly large) synthetic source
-        def __len__(self):
-            return n_train
-
-        def __getitem__(self, i):
-            return train_part[i]
-
-    b = builders.SyntheticHomographyPairs(data_dir=str(tmp_path), sources={"train": First(), "val": val})
+    train = Prefix(SyntheticPairs(size=(32, 48), seed=0), 6)
+    val = Prefix(SyntheticPairs(size=(32, 48), seed=1), 3)
+    n_train = len(train)
+    b = builders.SyntheticHomographyPairs(data_dir=str(tmp_path), sources={"train": train, "val": val})
     b.download_and_prepare()
-    assert sorted(
-        p.name for p in (tmp_path / "synthetic_homography_pairs" / "1.0.0").glob("*array_record*")
-    ) == [
+    built = tmp_path / "synthetic_homography_pairs" / "1.0.0"
+    assert sorted(p.name for p in built.glob("*array_record*")) == [
         "synthetic_homography_pairs-train.array_record-00000-of-00001",
         "synthetic_homography_pairs-val.array_record-00000-of-00001",
     ]
@@ -77,7 +80,7 @@ def test_synthetic_build_and_read_without_tensorflow(tmp_path):
     records = builders.SyntheticHomographyPairs(data_dir=str(tmp_path)).as_data_source("train")
     assert len(records) == n_train
     for i in range(n_train):
-        assert_same(records[i], train_part[i], builders.HOMOGRAPHY_PAIR_FEATURES)
+        assert_same(records[i], train[i], builders.HOMOGRAPHY_PAIR_FEATURES)
     assert len(b.as_data_source("val")) == len(val)
     assert tf_modules() == [], tf_modules()
 
