@@ -1,0 +1,142 @@
+"""Classical baselines as evaluation "methods", and the TopicFM wrapper with the same signature.
+
+A method is a callable `method(image0, image1) -> dict` on numpy images (uint8 or float, gray
+[H, W] or RGB [H, W, 3], any size) returning
+    keypoints0 [N, 2] float32, keypoints1 [N, 2] float32  (x, y) pixels of the images passed in,
+    confidence [N] float32, sorted descending.
+
+- SIFT: OpenCV SIFT (all keypoints), brute-force L2 2-NN, Lowe ratio test 0.8;
+  confidence = 1 - d1/d2 (the ratio margin).
+- ORB: OpenCV ORB (5000 keypoints), brute-force Hamming mutual nearest neighbours (cross-check);
+  confidence = 1 - hamming / 256 (the descriptor has 256 bits).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import cv2
+import numpy as np
+
+Method = Callable[[np.ndarray, np.ndarray], dict]
+
+SIFT_RATIO = 0.8
+ORB_FEATURES = 5000
+ORB_BITS = 256
+
+
+def to_gray_uint8(image: np.ndarray) -> np.ndarray:
+    """[H, W] or [H, W, 3|4] uint8/float (float in [0, 1] or [0, 255]) -> [H, W] uint8 gray."""
+    img = np.asarray(image)
+    if img.ndim == 3 and img.shape[2] == 1:
+        img = img[..., 0]
+    if img.ndim == 3:
+        if img.shape[2] not in (3, 4):
+            raise ValueError(f"image: expected [H, W], [H, W, 3] or [H, W, 4], got shape {img.shape}")
+        img = img[..., :3]
+    elif img.ndim != 2:
+        raise ValueError(f"image: expected [H, W], [H, W, 3] or [H, W, 4], got shape {img.shape}")
+    if img.dtype != np.uint8:
+        f = img.astype(np.float32)
+        if f.size and f.max() <= 1.0:
+            f = f * 255.0
+        img = np.clip(np.round(f), 0, 255).astype(np.uint8)
+    if img.ndim == 3:
+        img = cv2.cvtColor(np.ascontiguousarray(img), cv2.COLOR_RGB2GRAY)
+    return np.ascontiguousarray(img)
+
+
+def empty_result() -> dict:
+    return {
+        "keypoints0": np.zeros((0, 2), np.float32),
+        "keypoints1": np.zeros((0, 2), np.float32),
+        "confidence": np.zeros((0,), np.float32),
+    }
+
+
+def _result(kp0, kp1, idx0, idx1, conf) -> dict:
+    if len(idx0) == 0:
+        return empty_result()
+    pts0 = np.array([kp0[i].pt for i in idx0], dtype=np.float32)
+    pts1 = np.array([kp1[j].pt for j in idx1], dtype=np.float32)
+    conf = np.asarray(conf, dtype=np.float32)
+    order = np.argsort(-conf, kind="stable")
+    return {"keypoints0": pts0[order], "keypoints1": pts1[order], "confidence": conf[order]}
+
+
+def sift_method(ratio: float = SIFT_RATIO, n_features: int = 0) -> Method:
+    """SIFT + Lowe ratio test. n_features = 0 keeps every keypoint OpenCV detects."""
+
+    def match(image0: np.ndarray, image1: np.ndarray) -> dict:
+        sift = cv2.SIFT_create(nfeatures=n_features)
+        kp0, d0 = sift.detectAndCompute(to_gray_uint8(image0), None)
+        kp1, d1 = sift.detectAndCompute(to_gray_uint8(image1), None)
+        if d0 is None or d1 is None or len(kp0) == 0 or len(kp1) < 2:
+            return empty_result()
+        knn = cv2.BFMatcher(cv2.NORM_L2).knnMatch(d0, d1, k=2)
+        idx0, idx1, conf = [], [], []
+        for pair in knn:
+            if len(pair) < 2:
+                continue
+            m, n = pair
+            if n.distance > 0 and m.distance < ratio * n.distance:
+                idx0.append(m.queryIdx)
+                idx1.append(m.trainIdx)
+                conf.append(1.0 - m.distance / n.distance)
+        return _result(kp0, kp1, idx0, idx1, conf)
+
+    match.__name__ = "sift"
+    return match
+
+
+def orb_method(n_features: int = ORB_FEATURES) -> Method:
+    """ORB + mutual nearest neighbours in Hamming distance."""
+
+    def match(image0: np.ndarray, image1: np.ndarray) -> dict:
+        orb = cv2.ORB_create(nfeatures=n_features)
+        kp0, d0 = orb.detectAndCompute(to_gray_uint8(image0), None)
+        kp1, d1 = orb.detectAndCompute(to_gray_uint8(image1), None)
+        if d0 is None or d1 is None or len(kp0) == 0 or len(kp1) == 0:
+            return empty_result()
+        ms = cv2.BFMatcher(cv2.NORM_HAMMING, crossCheck=True).match(d0, d1)
+        idx0 = [m.queryIdx for m in ms]
+        idx1 = [m.trainIdx for m in ms]
+        conf = [1.0 - m.distance / ORB_BITS for m in ms]
+        return _result(kp0, kp1, idx0, idx1, conf)
+
+    match.__name__ = "orb"
+    return match
+
+
+def topicfm_method(matcher) -> Method:
+    """Wrap a `topicfm_jax.matcher.Matcher` as a method (the caller sets its resize rule)."""
+
+    def match(image0: np.ndarray, image1: np.ndarray) -> dict:
+        res = matcher(image0, image1)
+        conf = np.asarray(res.confidence, dtype=np.float32).reshape(-1)
+        k0 = np.asarray(res.keypoints0, dtype=np.float32).reshape(-1, 2)
+        k1 = np.asarray(res.keypoints1, dtype=np.float32).reshape(-1, 2)
+        if not (len(k0) == len(k1) == len(conf)):
+            raise ValueError(
+                f"matcher returned {len(k0)} keypoints0, {len(k1)} keypoints1 and {len(conf)} confidences"
+            )
+        order = np.argsort(-conf, kind="stable")
+        return {"keypoints0": k0[order], "keypoints1": k1[order], "confidence": conf[order]}
+
+    match.__name__ = "topicfm"
+    return match
+
+
+def load_topicfm(weights: str | None = None, random_preset: str | None = None, seed: int = 0):
+    """Build a Matcher (lazy import of topicfm_jax.matcher) with resize 'none': the evaluation applies
+    the protocol resize itself and the matcher only pads to its network multiple."""
+    from topicfm_jax.config import ResizeConfig
+    from topicfm_jax.matcher import Matcher
+
+    if random_preset is not None:
+        m = Matcher.random(random_preset, seed=seed)
+    elif weights is not None:
+        m = Matcher.from_checkpoint(weights)
+    else:
+        raise ValueError("load_topicfm: give a weights directory or a random preset")
+    return m.with_resize(ResizeConfig("none", 0))
