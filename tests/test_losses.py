@@ -1,0 +1,330 @@
+"""Coarse, topic and fine losses: values against plain numpy, empty-set safety, gradients."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from topicfm_jax.config import LossConfig, preset
+from topicfm_jax.losses import (
+    coarse_loss,
+    elbo_coarse_loss,
+    elbo_topic_loss,
+    fine_loss,
+    negative_offsets,
+    sample_topics,
+    topic_loss,
+    total_loss,
+)
+from topicfm_jax.supervision import CoarseGT, homography_gt
+
+B, L, S, K = 2, 12, 15, 5
+ALPHA = 0.25
+
+
+def _softmax(x, axis):
+    e = np.exp(x - x.max(axis, keepdims=True))
+    return e / e.sum(axis, keepdims=True)
+
+
+def _inputs(seed=0):
+    rng = np.random.default_rng(seed)
+    logits = rng.normal(size=(B, L, S)) * 2
+    conf = (_softmax(logits, 1) * _softmax(logits, 2)).astype(np.float32)
+    t0 = _softmax(rng.normal(size=(B, L, K)) * 2, -1).astype(np.float32)
+    t1 = _softmax(rng.normal(size=(B, S, K)) * 2, -1).astype(np.float32)
+    j_ids = rng.permutation(S)[:L][None].repeat(B, 0).astype(np.int32)
+    j_ids[1] = rng.permutation(S)[:L]
+    valid = rng.random((B, L)) < 0.6
+    valid[0, 0] = valid[1, 0] = True
+    return conf, t0, t1, j_ids, valid
+
+
+def _gt(j_ids, valid):
+    w = np.zeros((B, L, 2), np.float32)
+    return CoarseGT(jnp.asarray(j_ids), jnp.asarray(valid), jnp.asarray(w), jnp.zeros((B, S, 2)), jnp.asarray(valid))
+
+
+# ---------------------------------------------------------------------------------------------------
+# coarse
+
+
+def test_coarse_loss_matches_numpy_and_clamps():
+    conf, _, _, j, v = _inputs()
+    conf[0, 0, j[0, 0]] = 0.0  # clamped to 1e-6, not -log(0)
+    got = float(coarse_loss(conf, j, v, ALPHA))
+    vals = [
+        -ALPHA * np.log(np.clip(conf[b, i, j[b, i]], 1e-6, 1 - 1e-6)) for b in range(B) for i in range(L) if v[b, i]
+    ]
+    np.testing.assert_allclose(got, np.mean(vals), rtol=1e-5)
+    assert got > -ALPHA * np.log(1e-6) / len(vals)  # the clamped entry contributes ~13.8 * alpha
+
+
+def test_coarse_loss_ignores_rows_without_gt():
+    conf, _, _, j, v = _inputs()
+    conf2 = conf.copy()
+    conf2[~v] = 0.5
+    assert float(coarse_loss(conf, j, v)) == pytest.approx(float(coarse_loss(conf2, j, v)), rel=1e-6)
+    conf2[0, 0, j[0, 0]] *= 0.5  # a GT entry does count
+    assert float(coarse_loss(conf2, j, v)) > float(coarse_loss(conf, j, v))
+
+
+def test_coarse_loss_empty_is_zero_with_finite_grad():
+    conf, _, _, j, v = _inputs()
+    none = np.zeros_like(v)
+    assert float(coarse_loss(conf, j, none)) == 0.0
+    g = jax.grad(lambda c: coarse_loss(c, j, none))(jnp.asarray(conf))
+    assert np.isfinite(np.asarray(g)).all() and float(jnp.abs(g).max()) == 0.0
+    g = jax.grad(lambda c: coarse_loss(c, j, v))(jnp.asarray(conf))
+    assert np.isfinite(np.asarray(g)).all() and float(jnp.abs(g).max()) > 0
+
+
+# ---------------------------------------------------------------------------------------------------
+# topic
+
+
+@pytest.mark.parametrize("n_cells", list(range(1, 40)) + [4800])
+def test_negative_offsets_never_hit_the_match(n_cells):
+    offs = negative_offsets(n_cells, 10)
+    assert all(o % n_cells != 0 for o in offs) and len(set(offs)) == len(offs)
+    if n_cells > 31:
+        assert offs == tuple(3 * d + 1 for d in range(1, 11))
+
+
+def _topic_numpy(t0, t1, j, v, n_neg, mask1=None):
+    offs = [3 * d + 1 for d in range(1, n_neg + 1)]
+    pos, neg = [], []
+    for b in range(B):
+        for i in range(L):
+            if not v[b, i]:
+                continue
+            pos.append(-np.log(t0[b, i] @ t1[b, j[b, i]] + 1e-6))
+            used = set()
+            for o in offs:
+                n = (j[b, i] + o) % S
+                if n == j[b, i] or o % S in used or (mask1 is not None and not mask1[b, n]):
+                    continue
+                used.add(o % S)
+                neg.append(-np.log(1 - t0[b, i] @ t1[b, n] + 1e-6))
+    return ALPHA * (np.mean(pos) + np.mean(neg))
+
+
+def test_topic_loss_matches_numpy():
+    _, t0, t1, j, v = _inputs()
+    for n_neg in (10, 3):
+        got = float(topic_loss(t0, t1, j, v, ALPHA, n_neg))
+        np.testing.assert_allclose(got, _topic_numpy(t0, t1, j, v, n_neg), rtol=1e-5)
+
+
+def test_topic_loss_rewards_shared_topics_and_masks_padded_negatives():
+    _, _, _, j, v = _inputs()
+    # matched cells share a one-hot topic and every image1 cell has its own topic: near-zero loss
+    t1 = np.eye(S, dtype=np.float32)[None].repeat(B, 0)  # K = S topics
+    t0 = np.take_along_axis(t1, j[..., None], 1)
+    low = float(topic_loss(t0, t1, j, v, ALPHA, 10))
+    assert low < 1e-4
+    # all cells on one topic: negatives pay -log(1e-6)
+    same = np.zeros((B, S, S), np.float32)
+    same[..., 0] = 1
+    high = float(topic_loss(same[:, :L], same, j, v, ALPHA, 10))
+    np.testing.assert_allclose(high, ALPHA * -np.log(1e-6), rtol=1e-3)
+    # padded image1 cells are never used as negatives
+    _, t0, t1, j, v = _inputs(1)
+    mask1 = np.ones((B, S), bool)
+    mask1[:, 11:] = False
+    t1b = t1.copy()
+    t1b[:, 11:] = _softmax(np.random.default_rng(5).normal(size=(B, 4, K)) * 5, -1)
+    keep = v & mask1[np.arange(B)[:, None], j]  # GT never points into padding
+    a = float(topic_loss(t0, t1, j, keep, ALPHA, 10, mask1=mask1))
+    b = float(topic_loss(t0, t1b, j, keep, ALPHA, 10, mask1=mask1))
+    assert a == pytest.approx(b, rel=1e-6)
+    np.testing.assert_allclose(a, _topic_numpy(t0, t1, j, keep, 10, mask1), rtol=1e-5)
+    assert float(topic_loss(t0, t1b, j, keep, ALPHA, 10)) != pytest.approx(a, rel=1e-4)
+
+
+def test_topic_loss_empty_is_zero_with_finite_grad():
+    _, t0, t1, j, v = _inputs()
+    none = np.zeros_like(v)
+    assert float(topic_loss(t0, t1, j, none)) == 0.0
+    g0, g1 = jax.grad(lambda a, b: topic_loss(a, b, j, none), argnums=(0, 1))(jnp.asarray(t0), jnp.asarray(t1))
+    assert np.isfinite(np.asarray(g0)).all() and np.isfinite(np.asarray(g1)).all()
+
+
+# ---------------------------------------------------------------------------------------------------
+# fine
+
+
+def _fine_inputs(seed=0, M=9):
+    rng = np.random.default_rng(seed)
+    f = np.concatenate([rng.uniform(-1, 1, (B, M, 2)), rng.uniform(0.05, 1.0, (B, M, 1))], -1).astype(np.float32)
+    gt = rng.uniform(-1.4, 1.4, (B, M, 2)).astype(np.float32)
+    mask = rng.random((B, M)) < 0.8
+    return f, gt, mask
+
+
+def test_fine_loss_matches_numpy():
+    f, gt, mask = _fine_inputs()
+    got, n = fine_loss(f, gt, mask, 1.0)
+    inv = 1 / f[..., 2][mask]
+    w = inv / inv.mean()
+    corr = np.abs(gt[mask]).max(-1) < 1.0
+    l2 = ((gt[mask] - f[mask][:, :2]) ** 2).sum(-1)
+    assert int(n) == corr.sum() > 0
+    np.testing.assert_allclose(float(got), (w[corr] * l2[corr]).mean(), rtol=1e-5)
+
+
+def test_fine_loss_weight_has_no_gradient_and_bad_targets_are_safe():
+    f, gt, mask = _fine_inputs()
+    gt[0, 0] = [np.inf, 0.0]
+    gt[0, 1] = [np.nan, 0.2]
+    mask[0, :2] = True
+    g = jax.grad(lambda x: fine_loss(x, gt, mask)[0])(jnp.asarray(f))
+    g = np.asarray(g)
+    assert np.isfinite(g).all()
+    assert np.abs(g[..., 2]).max() == 0.0  # stop_gradient on the std weight
+    assert np.abs(g[0, :2]).max() == 0.0 and np.abs(g[..., :2]).max() > 0
+    f2 = f.copy()
+    f2[..., 2] = 1e-12  # std below the clamp
+    val, _ = fine_loss(f2, gt, mask)
+    assert np.isfinite(float(val))
+
+
+def test_fine_loss_empty_is_zero_with_finite_grad():
+    f, gt, mask = _fine_inputs()
+    for m, g_ in ((np.zeros_like(mask), gt), (mask, gt + 5.0)):  # no slot / no correct slot
+        val, n = fine_loss(f, g_, m)
+        assert float(val) == 0.0 and int(n) == 0
+        g = jax.grad(lambda x, m=m, g_=g_: fine_loss(x, g_, m)[0])(jnp.asarray(f))
+        assert np.isfinite(np.asarray(g)).all()
+
+
+# ---------------------------------------------------------------------------------------------------
+# ELBO
+
+
+def test_elbo_coarse_reduces_to_coarse_and_averages_samples():
+    conf, _, _, j, v = _inputs()
+    conf_b = _inputs(3)[0]
+    base = float(coarse_loss(conf, j, v))
+    assert float(elbo_coarse_loss(conf[None], j, v)) == pytest.approx(base, rel=1e-6)
+    assert float(elbo_coarse_loss(np.stack([conf] * 4), j, v)) == pytest.approx(base, rel=1e-6)
+    mixed = float(elbo_coarse_loss(np.stack([conf, conf_b]), j, v))
+    assert mixed == pytest.approx((base + float(coarse_loss(conf_b, j, v))) / 2, rel=1e-5)
+    assert float(elbo_coarse_loss(np.stack([conf] * 3), j, np.zeros_like(v))) == 0.0
+
+
+def test_elbo_topic_reduces_to_topic_and_samples_are_finite():
+    _, t0, t1, j, v = _inputs()
+    base = float(topic_loss(t0, t1, j, v))
+    assert float(elbo_topic_loss(t0[None], t1[None], j, v)) == pytest.approx(base, rel=1e-6)
+    k0, k1 = jax.random.split(jax.random.PRNGKey(0))
+
+    def loss(a, b, hard):
+        s0 = sample_topics(k0, a, 8, temperature=0.5, hard=hard)
+        s1 = sample_topics(k1, b, 8, temperature=0.5, hard=hard)
+        return elbo_topic_loss(s0, s1, j, v)
+
+    both = jax.jit(lambda a, b: [jax.value_and_grad(loss, argnums=(0, 1))(a, b, hard) for hard in (False, True)])
+    for val, (g0, g1) in both(jnp.asarray(t0), jnp.asarray(t1)):
+        assert np.isfinite(float(val)) and np.isfinite(np.asarray(g0)).all() and np.isfinite(np.asarray(g1)).all()
+        assert float(jnp.abs(g0).max()) > 0
+
+
+def test_sample_topics_hard_draws_follow_theta():
+    theta = jnp.asarray([[[0.7, 0.2, 0.1, 0.0]]], jnp.float32)  # [1, 1, 4]
+    z = sample_topics(jax.random.PRNGKey(1), theta, 4000, hard=True)
+    assert z.shape == (4000, 1, 1, 4)
+    z = np.asarray(z)
+    np.testing.assert_allclose(z.sum(-1), 1.0, atol=1e-6)
+    assert set(np.unique(np.round(z, 6))) <= {0.0, 1.0}
+    np.testing.assert_allclose(z.mean((0, 1, 2)), [0.7, 0.2, 0.1, 0.0], atol=0.03)
+    soft = np.asarray(sample_topics(jax.random.PRNGKey(1), theta, 16, temperature=0.5))
+    np.testing.assert_allclose(soft.sum(-1), 1.0, atol=1e-5)
+    assert (soft[..., 3] < 1e-6).all()
+
+
+# ---------------------------------------------------------------------------------------------------
+# total
+
+
+def _outputs(seed=0):
+    conf, t0, t1, j, v = _inputs(seed)
+    f, fgt, fm = _fine_inputs(seed)
+    return dict(conf_matrix=conf, prob_topics0=t0, prob_topics1=t1, expec_f=f, expec_f_gt=fgt, fine_mask=fm), (j, v)
+
+
+def test_total_loss_is_the_weighted_sum():
+    out, (j, v) = _outputs()
+    cfg = dataclasses.replace(LossConfig(), coarse_weight=0.5, topic_weight=2.0, fine_weight=3.0)
+    loss, m = jax.jit(lambda o, g: total_loss(o, g, cfg))(out, _gt(j, v))
+    lc = float(coarse_loss(out["conf_matrix"], j, v, cfg.focal_alpha))
+    lt = float(topic_loss(out["prob_topics0"], out["prob_topics1"], j, v, cfg.focal_alpha, cfg.n_negatives))
+    lf = float(fine_loss(out["expec_f"], out["expec_f_gt"], out["fine_mask"], cfg.fine_correct_thr)[0])
+    np.testing.assert_allclose(float(loss), 0.5 * lc + 2.0 * lt + 3.0 * lf, rtol=1e-5)
+    np.testing.assert_allclose([float(m["loss_c"]), float(m["loss_t"]), float(m["loss_f"])], [lc, lt, lf], rtol=1e-5)
+    assert int(m["n_gt"]) == v.sum() and float(m["loss"]) == float(loss)
+
+
+def test_total_loss_computes_fine_targets_from_slot_ids():
+    # a real GT: translation (10, 6) on a 3 x 5 grid; slots at a few GT matches and one junk slot
+    gt = homography_gt(np.array([[[1, 0, 10], [0, 1, 6], [0, 0, 1]]], np.float32), (3, 5), (3, 5))
+    Lc = 15
+    i = np.array([[1, 2, 6, 14]])
+    jj = np.asarray(gt.j_ids)[0, i]
+    jj[0, 3] = 0  # cell 14 has no trustworthy warp: masked out through gt.warp_valid
+    f = np.zeros((1, 4, 3), np.float32)
+    f[..., 2] = 0.5
+    out = dict(
+        conf_matrix=np.full((1, Lc, Lc), 0.5, np.float32),
+        expec_f=f,
+        b_ids=np.zeros((1, 4), np.int32),
+        i_ids=i,
+        j_ids=jj,
+        fine_mask=np.ones((1, 4), bool),
+    )
+    loss, m = jax.jit(lambda o, g: total_loss(o, g, preset("small")))(out, gt)
+    assert int(m["n_fine"]) == 3
+    np.testing.assert_allclose(float(m["loss_f"]), 0.5**2 + 0.5**2, rtol=1e-5)  # targets (0.5, -0.5)
+    assert float(m["loss_t"]) == 0.0  # no topic outputs given
+
+
+@pytest.mark.parametrize("elbo", [0, 3])
+def test_total_loss_without_any_gt_is_zero_with_finite_grads(elbo):
+    out, (j, v) = _outputs()
+    cfg = dataclasses.replace(LossConfig(), elbo_samples=elbo)
+    if elbo:
+        out["conf_matrix_samples"] = np.stack([out.pop("conf_matrix")] * elbo)
+    fine_mask = np.zeros_like(out.pop("fine_mask"))
+    floats = {k: jnp.asarray(x) for k, x in out.items()}
+
+    def loss_of(valid):
+        gt = _gt(j, valid)
+        return jax.jit(jax.value_and_grad(lambda o: total_loss(o | {"fine_mask": fine_mask}, gt, cfg)[0]))(floats)
+
+    val, grads = loss_of(np.zeros_like(v))
+    assert float(val) == 0.0
+    assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree_util.tree_leaves(grads))
+    # one pair without GT, the other with: finite and positive
+    some = v.copy()
+    some[0] = False
+    val, grads = loss_of(some)
+    assert float(val) > 0 and all(np.isfinite(np.asarray(x)).all() for x in jax.tree_util.tree_leaves(grads))
+    key = "conf_matrix_samples" if elbo else "conf_matrix"
+    g = grads[key] if elbo else grads[key][None]
+    assert float(jnp.abs(g[:, 0]).max()) == 0.0 < float(jnp.abs(g).max())  # the pair without GT
+
+
+def test_total_loss_elbo_needs_samples():
+    out, (j, v) = _outputs()
+    cfg = dataclasses.replace(LossConfig(), elbo_samples=2)
+    with pytest.raises(KeyError, match="conf_matrix_samples"):
+        total_loss(out, _gt(j, v), cfg)
+    out["conf_matrix_samples"] = np.stack([out["conf_matrix"]] * 3)
+    with pytest.raises(ValueError, match="elbo_samples=2"):
+        total_loss(out, _gt(j, v), cfg)
+    out["conf_matrix_samples"] = np.stack([out["conf_matrix"]] * 2)
+    a, _ = total_loss(out, _gt(j, v), cfg)
+    b, _ = total_loss(out, _gt(j, v), LossConfig())
+    assert float(a) == pytest.approx(float(b), rel=1e-6)  # identical samples: the non-ELBO value
