@@ -414,6 +414,9 @@ def write_examples(examples: list[dict], out: Path, method_names: list[str]) -> 
             pic = viz.draw_matches(*ex["images"], m["keypoints0"], m["keypoints1"], m["confidence"],
                                    max_lines=EXAMPLE_LINES)
             viz.save_png(viz.annotate(pic.copy(), text), out / "matches" / f"{safe}.png")
+            if "topic_map0" in m:  # TopicFM: the covisible topics of the pair
+                viz.draw_topics(*ex["images"], m["topic_map0"], m["topic_map1"], m["covisible_topics"],
+                                path=out / "topics" / f"{safe}.png", title=f"{name}: covisible topics")
             row.append(pic)
             cap.append(text)
         rows.append(row)

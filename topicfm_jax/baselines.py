@@ -109,7 +109,10 @@ def orb_method(n_features: int = ORB_FEATURES) -> Method:
 
 
 def topicfm_method(matcher) -> Method:
-    """Wrap a `topicfm_jax.matcher.Matcher` as a method (the caller sets its resize rule)."""
+    """Wrap a `topicfm_jax.matcher.Matcher` as a method (the caller sets its resize rule).
+
+    Besides the three arrays the dict carries topic_map0/1 [h, w] and covisible_topics [K_co] when
+    the matcher returns them (for `viz.draw_topics`)."""
 
     def match(image0: np.ndarray, image1: np.ndarray) -> dict:
         res = matcher(image0, image1)
@@ -121,7 +124,11 @@ def topicfm_method(matcher) -> Method:
                 f"matcher returned {len(k0)} keypoints0, {len(k1)} keypoints1 and {len(conf)} confidences"
             )
         order = np.argsort(-conf, kind="stable")
-        return {"keypoints0": k0[order], "keypoints1": k1[order], "confidence": conf[order]}
+        out = {"keypoints0": k0[order], "keypoints1": k1[order], "confidence": conf[order]}
+        for key in ("topic_map0", "topic_map1", "covisible_topics"):  # for the topic pictures
+            if getattr(res, key, None) is not None:
+                out[key] = np.asarray(getattr(res, key))
+        return out
 
     match.__name__ = "topicfm"
     return match

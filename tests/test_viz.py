@@ -1,0 +1,70 @@
+"""Pictures: shapes, colours where they should be, PNGs written."""
+
+import cv2
+import matplotlib
+import numpy as np
+import pytest
+
+from topicfm_jax import viz
+
+
+def test_draw_matches_layout_and_colour(tmp_path):
+    a = np.zeros((40, 60), np.uint8)  # gray input
+    b = np.zeros((50, 30, 3), np.uint8)  # RGB input, taller
+    k0 = np.array([[10.0, 20.0]])
+    k1 = np.array([[10.0, 20.0]])
+    out = viz.draw_matches(a, b, k0, k1, np.array([1.0]), path=tmp_path / "m.png", line_alpha=1.0)
+    assert out.shape == (50, 60 + viz.GAP + 30, 3) and out.dtype == np.uint8
+    # the line is horizontal at y = 20 from x = 10 to x = 60 + GAP + 10; it has jet(1.0)'s hue (dark red;
+    # anti-aliasing of a 1-px line lowers the intensity a little)
+    jet1 = np.array(matplotlib.colormaps["jet"](1.0)[:3])
+    assert jet1[0] > 0.4 and jet1[1] == 0 and jet1[2] == 0
+    r, g, bl = out[20, 40].astype(int)
+    assert r > 90 and g == 0 and bl == 0
+    assert out[5, 40].sum() == 0  # away from the line: black image pixel
+    gap = out[:, 60 : 60 + viz.GAP]
+    assert (gap[[y for y in range(50) if abs(y - 20) > 2]] == 255).all()  # white gap, except where the line is
+    assert out[45, 20].tolist() == [255, 255, 255]  # below the shorter image0: white canvas
+    back = cv2.cvtColor(cv2.imread(str(tmp_path / "m.png")), cv2.COLOR_BGR2RGB)
+    np.testing.assert_array_equal(back, out)
+
+
+def test_draw_matches_low_confidence_is_blue_and_checks_lengths():
+    a = np.zeros((40, 60), np.uint8)
+    out = viz.draw_matches(a, a, [[5.0, 10.0]], [[5.0, 10.0]], [0.0], line_alpha=1.0)
+    r, g, bl = out[10, 40].astype(int)
+    assert bl > 100 and r < 20  # jet(0) is dark blue
+    with pytest.raises(ValueError, match="differ"):
+        viz.draw_matches(a, a, np.zeros((2, 2)), np.zeros((3, 2)), np.zeros(2))
+
+
+def test_draw_topics_colours_covisible_cells(tmp_path):
+    img = np.full((48, 64, 3), 200, np.uint8)  # 6 x 8 cells at stride 8
+    tm = np.array([[3, 3, 1, 1, 1, 1, 1], [1] * 7, [1] * 7, [1] * 7, [5] * 7])  # [5, 7]: padding-cropped
+    out = viz.draw_topics(img, img, tm, tm, covisible_ids=[3, 5], path=tmp_path / "t.png")
+    assert out.shape == (48, 64 * 2 + viz.GAP, 3)
+    c3, c5 = viz.topic_colors(2).astype(float)
+    alpha = 0.55
+    np.testing.assert_allclose(out[4, 4], (1 - alpha) * 200 + alpha * c3, atol=1.0)  # cell (0, 0): topic 3
+    np.testing.assert_allclose(out[36, 20], (1 - alpha) * 200 + alpha * c5, atol=1.0)  # row 4: topic 5
+    right = 64 + viz.GAP
+    np.testing.assert_allclose(out[4, right + 4], out[4, 4])  # same colour for the topic in image1
+    for y, x in [(12, 30), (44, 10), (10, 60)]:  # topic 1 (not covisible), below the map, right of it
+        p = out[y, x].astype(int)
+        assert p[0] == p[1] == p[2] and p[0] < 200  # greyed and dimmed
+    assert (tmp_path / "t.png").is_file()
+    with pytest.raises(ValueError, match="larger"):
+        viz.draw_topics(img, img, np.zeros((10, 10), int), tm, [0])
+
+
+def test_match_grid_and_curves(tmp_path):
+    pics = [[np.zeros((100, 200, 3), np.uint8), np.zeros((50, 50), np.uint8)], [None, np.ones((80, 80, 3), np.uint8)]]
+    g = viz.match_grid(pics, captions=[["a", "b"], [None, ["c", "d"]]], cell_height=60, path=tmp_path / "g.png")
+    assert g.shape[0] == 2 * 60 + 3 * 6 and g.shape[1] == 2 * 120 + 3 * 6  # widest cell: 200 * 60/100
+    assert (tmp_path / "g.png").is_file()
+    x, y = viz.cumulative_curve([1.0, 2.0, np.inf, 5.0], [1, 3, 10])
+    np.testing.assert_allclose(y, [0.25, 0.5, 0.75])
+    viz.plot_curves({"p1": {"sift": (x, y), "orb": (x, y / 2)}, "p2": {"sift": (x, y)}}, path=tmp_path / "c.png")
+    assert cv2.imread(str(tmp_path / "c.png")) is not None
+    with pytest.raises(ValueError):
+        viz.match_grid([[None]])
