@@ -44,7 +44,9 @@ def _inputs(seed=0):
 
 def _gt(j_ids, valid):
     w = np.zeros((B, L, 2), np.float32)
-    return CoarseGT(jnp.asarray(j_ids), jnp.asarray(valid), jnp.asarray(w), jnp.zeros((B, S, 2)), jnp.asarray(valid))
+    return CoarseGT(
+        jnp.asarray(j_ids), jnp.asarray(valid), jnp.asarray(w), jnp.zeros((B, S, 2)), jnp.asarray(valid)
+    )
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -56,7 +58,10 @@ def test_coarse_loss_matches_numpy_and_clamps():
     conf[0, 0, j[0, 0]] = 0.0  # clamped to 1e-6, not -log(0)
     got = float(coarse_loss(conf, j, v, ALPHA))
     vals = [
-        -ALPHA * np.log(np.clip(conf[b, i, j[b, i]], 1e-6, 1 - 1e-6)) for b in range(B) for i in range(L) if v[b, i]
+        -ALPHA * np.log(np.clip(conf[b, i, j[b, i]], 1e-6, 1 - 1e-6))
+        for b in range(B)
+        for i in range(L)
+        if v[b, i]
     ]
     np.testing.assert_allclose(got, np.mean(vals), rtol=1e-5)
     assert got > -ALPHA * np.log(1e-6) / len(vals)  # the clamped entry contributes ~13.8 * alpha
@@ -148,7 +153,9 @@ def test_topic_loss_empty_is_zero_with_finite_grad():
     _, t0, t1, j, v = _inputs()
     none = np.zeros_like(v)
     assert float(topic_loss(t0, t1, j, none)) == 0.0
-    g0, g1 = jax.grad(lambda a, b: topic_loss(a, b, j, none), argnums=(0, 1))(jnp.asarray(t0), jnp.asarray(t1))
+    g0, g1 = jax.grad(lambda a, b: topic_loss(a, b, j, none), argnums=(0, 1))(
+        jnp.asarray(t0), jnp.asarray(t1)
+    )
     assert np.isfinite(np.asarray(g0)).all() and np.isfinite(np.asarray(g1)).all()
 
 
@@ -158,7 +165,9 @@ def test_topic_loss_empty_is_zero_with_finite_grad():
 
 def _fine_inputs(seed=0, M=9):
     rng = np.random.default_rng(seed)
-    f = np.concatenate([rng.uniform(-1, 1, (B, M, 2)), rng.uniform(0.05, 1.0, (B, M, 1))], -1).astype(np.float32)
+    f = np.concatenate([rng.uniform(-1, 1, (B, M, 2)), rng.uniform(0.05, 1.0, (B, M, 1))], -1).astype(
+        np.float32
+    )
     gt = rng.uniform(-1.4, 1.4, (B, M, 2)).astype(np.float32)
     mask = rng.random((B, M)) < 0.8
     return f, gt, mask
@@ -226,9 +235,15 @@ def test_elbo_topic_reduces_to_topic_and_samples_are_finite():
         s1 = sample_topics(k1, b, 8, temperature=0.5, hard=hard)
         return elbo_topic_loss(s0, s1, j, v)
 
-    both = jax.jit(lambda a, b: [jax.value_and_grad(loss, argnums=(0, 1))(a, b, hard) for hard in (False, True)])
+    both = jax.jit(
+        lambda a, b: [jax.value_and_grad(loss, argnums=(0, 1))(a, b, hard) for hard in (False, True)]
+    )
     for val, (g0, g1) in both(jnp.asarray(t0), jnp.asarray(t1)):
-        assert np.isfinite(float(val)) and np.isfinite(np.asarray(g0)).all() and np.isfinite(np.asarray(g1)).all()
+        assert (
+            np.isfinite(float(val))
+            and np.isfinite(np.asarray(g0)).all()
+            and np.isfinite(np.asarray(g1)).all()
+        )
         assert float(jnp.abs(g0).max()) > 0
 
 
@@ -252,7 +267,9 @@ def test_sample_topics_hard_draws_follow_theta():
 def _outputs(seed=0):
     conf, t0, t1, j, v = _inputs(seed)
     f, fgt, fm = _fine_inputs(seed)
-    return dict(conf_matrix=conf, prob_topics0=t0, prob_topics1=t1, expec_f=f, expec_f_gt=fgt, fine_mask=fm), (j, v)
+    return dict(
+        conf_matrix=conf, prob_topics0=t0, prob_topics1=t1, expec_f=f, expec_f_gt=fgt, fine_mask=fm
+    ), (j, v)
 
 
 def test_total_loss_is_the_weighted_sum():
@@ -263,7 +280,9 @@ def test_total_loss_is_the_weighted_sum():
     lt = float(topic_loss(out["prob_topics0"], out["prob_topics1"], j, v, cfg.focal_alpha, cfg.n_negatives))
     lf = float(fine_loss(out["expec_f"], out["expec_f_gt"], out["fine_mask"], cfg.fine_correct_thr)[0])
     np.testing.assert_allclose(float(loss), 0.5 * lc + 2.0 * lt + 3.0 * lf, rtol=1e-5)
-    np.testing.assert_allclose([float(m["loss_c"]), float(m["loss_t"]), float(m["loss_f"])], [lc, lt, lf], rtol=1e-5)
+    np.testing.assert_allclose(
+        [float(m["loss_c"]), float(m["loss_t"]), float(m["loss_f"])], [lc, lt, lf], rtol=1e-5
+    )
     assert int(m["n_gt"]) == v.sum() and float(m["loss"]) == float(loss)
 
 
@@ -301,7 +320,9 @@ def test_total_loss_without_any_gt_is_zero_with_finite_grads(elbo):
 
     def loss_of(valid):
         gt = _gt(j, valid)
-        return jax.jit(jax.value_and_grad(lambda o: total_loss(o | {"fine_mask": fine_mask}, gt, cfg)[0]))(floats)
+        return jax.jit(jax.value_and_grad(lambda o: total_loss(o | {"fine_mask": fine_mask}, gt, cfg)[0]))(
+            floats
+        )
 
     val, grads = loss_of(np.zeros_like(v))
     assert float(val) == 0.0

@@ -38,7 +38,9 @@ class PhotometricConfig:
         for name in ("blur_sigma", "brightness", "contrast", "gamma", "noise_std", "jpeg_quality"):
             lo, hi = getattr(self, name)
             if lo > hi:
-                raise ValueError(f"PhotometricConfig.{name} must be (low, high) with low <= high, got {(lo, hi)}")
+                raise ValueError(
+                    f"PhotometricConfig.{name} must be (low, high) with low <= high, got {(lo, hi)}"
+                )
         if self.blur_sigma[0] <= 0 or self.contrast[0] < 0 or self.gamma[0] <= 0 or self.noise_std[0] < 0:
             raise ValueError("blur_sigma and gamma must be > 0, contrast and noise_std >= 0")
         if not 1 <= self.jpeg_quality[0] <= self.jpeg_quality[1] <= 100:

@@ -72,7 +72,9 @@ class HomographyConfig:
             raise ValueError(f"scale_range must be (low, high) with 0 < low <= high, got {self.scale_range}")
         lo, hi = self.crop_scale_range
         if not 0 < lo <= hi <= 1:
-            raise ValueError(f"crop_scale_range must satisfy 0 < low <= high <= 1, got {self.crop_scale_range}")
+            raise ValueError(
+                f"crop_scale_range must satisfy 0 < low <= high <= 1, got {self.crop_scale_range}"
+            )
         if not 0 <= self.max_perspective < 0.25:
             raise ValueError(f"max_perspective must lie in [0, 0.25), got {self.max_perspective}")
         if self.max_rotation_deg < 0 or self.max_translation < 0:
@@ -272,7 +274,9 @@ class SyntheticPairs:
         elif isinstance(source, str | os.PathLike):
             src.files = list_images(source)
         elif isinstance(source, np.ndarray):
-            raise TypeError("source must be a folder, a sequence of images, or None; wrap one array in a list")
+            raise TypeError(
+                "source must be a folder, a sequence of images, or None; wrap one array in a list"
+            )
         else:
             for k, item in enumerate(source):
                 if isinstance(item, str | os.PathLike):
@@ -340,7 +344,9 @@ class SyntheticPairs:
         y0 = rng.uniform(0.0, hs - 1.0 - crop_h)
         sx = W / crop_w  # image0 pixel u <-> photo x0 + u / sx, inside [x0, x0 + crop_w)
         A = np.array([[sx, 0.0, -x0 * sx], [0.0, sx, -y0 * sx], [0.0, 0.0, 1.0]])
-        image0 = cv2.warpPerspective(photo, A, (W, H), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        image0 = cv2.warpPerspective(
+            photo, A, (W, H), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
+        )
 
         best = None
         for _ in range(cfg.max_tries):
