@@ -12,6 +12,8 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+import time
+from collections.abc import Mapping
 from pathlib import Path
 
 import cv2
@@ -99,8 +101,8 @@ def _valid_hw(mask_c):
     return jnp.stack([rows, cols], axis=-1).astype(jnp.int32) * COARSE_STRIDE
 
 
-@functools.partial(jax.jit, static_argnames=("cfg", "intermediates", "mask_backbone"))
-def _match_core(variables, cfg: ModelConfig, image0, image1, mask0, mask1, intermediates: bool, mask_backbone: bool):
+def _forward(variables, cfg: ModelConfig, image0, image1, mask0, mask1, intermediates: bool, mask_backbone: bool):
+    """The whole network, unjitted. image0/1 [B, H, W, 1], masks [B, H/8, W/8] bool or None."""
     vhw0 = vhw1 = None
     if mask_backbone and mask0 is not None:
         vhw0, vhw1 = _valid_hw(mask0), _valid_hw(mask1)
@@ -123,6 +125,9 @@ def _match_core(variables, cfg: ModelConfig, image0, image1, mask0, mask1, inter
         covisible_probs=out.get("topk_probs", jnp.zeros((b, k), jnp.float32)),
     )
     return (res, out) if intermediates else (res, None)
+
+
+_match_core = jax.jit(_forward, static_argnames=("cfg", "intermediates", "mask_backbone"))
 
 
 def match(variables, cfg: ModelConfig, image0, image1, mask0=None, mask1=None, return_intermediates=False,
@@ -217,6 +222,77 @@ def fine_at(variables, cfg: ModelConfig, feat_f0, feat_f1, b_ids, i_ids, j_ids, 
 
 
 # --------------------------------------------------------------------------------------------
+# The network for one size bucket: pure function, AOT compile cache
+# --------------------------------------------------------------------------------------------
+
+
+def network_fn(cfg: ModelConfig):
+    """-> f(variables, image0, image1, mask0, mask1) -> MatchOutput, pure and jittable.
+
+    image0 [B, H0, W0], image1 [B, H1, W1] float32 in [0, 1] (H, W multiples of 16); mask0
+    [B, H0/8, W0/8], mask1 [B, H1/8, W1/8] bool (True = real, padding at the bottom/right).
+    The backbone ignores the padding (`mask_backbone=True`), so a padded image gives the result
+    of the image alone. This is what `Matcher` compiles per bucket and `export` serialises.
+    """
+
+    def f(variables, image0, image1, mask0, mask1):
+        return _forward(variables, cfg, image0[..., None], image1[..., None], mask0, mask1, False, True)[0]
+
+    return f
+
+
+def network_specs(batch: int, shape0: tuple[int, int], shape1: tuple[int, int]) -> tuple[jax.ShapeDtypeStruct, ...]:
+    """Abstract (image0, image1, mask0, mask1) of one bucket, for lowering and export."""
+    for name, (h, w) in (("shape0", shape0), ("shape1", shape1)):
+        if h % NETWORK_MULTIPLE or w % NETWORK_MULTIPLE or h <= 0 or w <= 0:
+            raise InputError(f"{name}: bucket (H, W) must be positive multiples of {NETWORK_MULTIPLE}, got {h}x{w}")
+    f32, b = jnp.float32, int(batch)
+    return (
+        jax.ShapeDtypeStruct((b, *shape0), f32),
+        jax.ShapeDtypeStruct((b, *shape1), f32),
+        jax.ShapeDtypeStruct((b, shape0[0] // COARSE_STRIDE, shape0[1] // COARSE_STRIDE), jnp.bool_),
+        jax.ShapeDtypeStruct((b, shape1[0] // COARSE_STRIDE, shape1[1] // COARSE_STRIDE), jnp.bool_),
+    )
+
+
+def _avals_key(variables) -> tuple:
+    leaves = jax.tree_util.tree_flatten_with_path(variables)[0]
+    return tuple((jax.tree_util.keystr(k), tuple(np.shape(v)), str(jnp.result_type(v))) for k, v in leaves)
+
+
+_EXECUTABLES: dict[tuple, jax.stages.Compiled] = {}
+_COMPILE_SECONDS: dict[tuple, float] = {}
+
+
+def compiled_network(cfg: ModelConfig, variables, batch: int, shape0, shape1, avals_key: tuple | None = None):
+    """AOT-compiled `network_fn(cfg)` for one bucket; cached on (cfg, batch, shape0, shape1, variable avals).
+
+    Returns (executable, seconds spent compiling now: 0.0 on a cache hit).
+    """
+    shape0, shape1 = tuple(int(x) for x in shape0), tuple(int(x) for x in shape1)
+    key = (cfg, int(batch), shape0, shape1, avals_key if avals_key is not None else _avals_key(variables))
+    exe = _EXECUTABLES.get(key)
+    if exe is not None:
+        return exe, 0.0
+    t = time.perf_counter()
+    exe = jax.jit(network_fn(cfg)).lower(variables, *network_specs(batch, shape0, shape1)).compile()
+    _EXECUTABLES[key] = exe
+    _COMPILE_SECONDS[key] = time.perf_counter() - t
+    return exe, _COMPILE_SECONDS[key]
+
+
+def compile_count() -> int:
+    """Compiled variants so far: `match`'s jit cache plus the Matcher's per-bucket executables."""
+    return _match_core._cache_size() + len(_EXECUTABLES)
+
+
+def clear_compile_cache() -> None:
+    _EXECUTABLES.clear()
+    _COMPILE_SECONDS.clear()
+    _match_core.clear_cache()
+
+
+# --------------------------------------------------------------------------------------------
 # User-facing matcher
 # --------------------------------------------------------------------------------------------
 
@@ -226,8 +302,9 @@ class MatchResult:
     """Matches of one pair, in the ORIGINAL image coordinates. N valid matches.
 
     keypoints0, keypoints1 [N, 2] (x, y) float32; confidence [N] descending; topic_map0/1 [h, w]
-    int (hard topic per 8x8 cell of the resized image, padding cropped); covisible_topics,
-    covisible_probs [K_co]; scale0/1 (sx, sy) from the resized image to the original.
+    int32 (hard topic per 8x8 cell of the RESIZED image, padding cropped: h = H_resized / 8);
+    covisible_topics [K_co] int32 and covisible_probs [K_co] (descending); scale0/1 (sx, sy)
+    from the resized image to the original (x_orig = x_resized * sx).
     """
 
     keypoints0: np.ndarray
@@ -245,17 +322,20 @@ class MatchResult:
 
 
 def to_gray_float(image, name: str = "image") -> np.ndarray:
-    """numpy/jax image, uint8 or float, [H, W], [H, W, 1|3|4] -> float32 [H, W] in [0, 1].
+    """numpy/jax image, uint8/uint16 or float, [H, W] or [H, W, 1|3|4] -> float32 [H, W] in [0, 1].
 
-    RGB is converted with the BT.601 weights (what cv2's grayscale read does to a colour file).
+    RGB(A) is converted with the BT.601 weights (cv2 RGB2GRAY). Floats are taken as [0, 1], or
+    as [0, 255] when their maximum exceeds 1.
     """
     a = np.asarray(image)
+    if a.dtype == bool or not (np.issubdtype(a.dtype, np.integer) or np.issubdtype(a.dtype, np.floating)):
+        raise InputError(f"{name}: expected a numeric image (uint8, uint16 or float), got dtype {a.dtype}")
     if a.ndim == 3 and a.shape[-1] in (1, 3, 4):
         if a.shape[-1] == 1:
             a = a[..., 0]
         else:
-            a = a[..., :3]
-            if a.dtype != np.uint8:
+            a = np.ascontiguousarray(a[..., :3])
+            if a.dtype not in (np.uint8, np.uint16, np.float32):
                 a = a.astype(np.float32)
             a = cv2.cvtColor(a, cv2.COLOR_RGB2GRAY)
     if a.ndim != 2:
@@ -265,13 +345,19 @@ def to_gray_float(image, name: str = "image") -> np.ndarray:
     if a.dtype == np.uint16:
         return a.astype(np.float32) / 65535.0
     a = a.astype(np.float32)
-    if a.size and a.max() > 1.0 + 1e-3:  # floats in 0..255
+    if a.size and not np.isfinite(a).all():
+        raise InputError(f"{name}: the image holds NaN or inf values")
+    if a.size and a.max() > 1.0 + 1e-3:  # 0..255 floats (or integers other than uint8/uint16)
         a = a / 255.0
     return np.clip(a, 0.0, 1.0)
 
 
 def resized_shape(h: int, w: int, rule: ResizeConfig) -> tuple[int, int]:
-    """(H, W) after the resize rule, floored to the network multiple (16)."""
+    """(H, W) after the resize rule, floored to the network multiple (16).
+
+    mode 'longer'/'shorter': that side becomes `size` (never larger with only_downscale); 'none'
+    keeps the size. The other side keeps the aspect ratio (rounded), then both are floored to 16.
+    """
     if rule.mode == "none" or rule.size <= 0:
         s = 1.0
     else:
@@ -285,35 +371,72 @@ def resized_shape(h: int, w: int, rule: ResizeConfig) -> tuple[int, int]:
 
 
 def bucket_shape(h: int, w: int, bucket: int) -> tuple[int, int]:
+    """(H, W) rounded up to multiples of `bucket` pixels (the padded, compiled size)."""
     return int(math.ceil(h / bucket) * bucket), int(math.ceil(w / bucket) * bucket)
+
+
+@functools.lru_cache(maxsize=16)
+def _expected_shapes(backbone, coarse, fine) -> dict:
+    from topicfm_jax.convert import expected_shapes
+
+    return expected_shapes(ModelConfig(backbone=backbone, coarse=coarse, fine=fine))
+
+
+def prepare_variables(cfg: ModelConfig, variables) -> dict:
+    """{'params', 'batch_stats'} as float32 device arrays, checked against cfg (InputError names each misfit)."""
+    from flax import traverse_util
+
+    if not isinstance(variables, Mapping) or "params" not in variables:
+        raise InputError(f"variables: expected a dict with 'params' and 'batch_stats', got {type(variables).__name__}")
+    v = {k: _plain(variables[k]) for k in ("params", "batch_stats") if k in variables}
+    want = _expected_shapes(cfg.backbone, cfg.coarse, cfg.fine)
+    got = {k: tuple(np.shape(x)) for k, x in traverse_util.flatten_dict(v).items()}
+    bad = [f"{'/'.join(k)}: variables {got.get(k)} vs config {s}" for k, s in want.items() if got.get(k) != s]
+    bad += [f"{'/'.join(k)}: not in the model" for k in got if k not in want]
+    if bad:
+        raise InputError(f"variables do not fit the config ({len(bad)} problems): " + "; ".join(bad[:8]))
+    return jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), v)
+
+
+def _plain(tree):
+    """Nested mappings (dict, FrozenDict) -> nested dicts."""
+    return {k: _plain(v) for k, v in tree.items()} if isinstance(tree, Mapping) else tree
 
 
 class Matcher:
     """TopicFM for users: any images in, keypoints in original coordinates out.
 
     `Matcher(cfg, variables)`, `Matcher.from_checkpoint(dir)`, `Matcher.random(preset)`,
-    `Matcher.default()`. Images are resized by `cfg.resize`, floored to multiples of 16, padded
-    (bottom/right) to a `bucket`-pixel grid with masks; the backbone ignores the padding, so the
-    result does not depend on the bucket. One compilation per bucket shape and batch size.
+    `Matcher.default()`. Each image is made gray float32, resized by `cfg.resize` (cv2
+    INTER_LINEAR, as the reference's loaders) with both sides floored to multiples of 16, then
+    padded (bottom/right) to a `bucket`-pixel grid with masks; the backbone ignores the padding,
+    so results do not depend on the bucket. One compilation per (batch, bucket0, bucket1), cached.
+
+    threshold: coarse confidence threshold (default: the preset's); max_matches: size of the
+    static match buffer per pair (default min(L, S), which holds every mutual nearest neighbour;
+    the fine stage runs on every slot, so a smaller buffer is faster but keeps only the best).
     """
 
     def __init__(self, cfg: ModelConfig, variables, bucket: int = 64, threshold: float | None = None,
                  max_matches: int | None = None):
-        if bucket % NETWORK_MULTIPLE:
-            raise InputError(f"bucket must be a multiple of {NETWORK_MULTIPLE}, got {bucket}")
+        if bucket <= 0 or bucket % NETWORK_MULTIPLE:
+            raise InputError(f"bucket must be a positive multiple of {NETWORK_MULTIPLE}, got {bucket}")
         match_cfg = cfg.match
         if threshold is not None:
             match_cfg = dataclasses.replace(match_cfg, thr=float(threshold))
         if max_matches is not None:
             match_cfg = dataclasses.replace(match_cfg, max_matches=int(max_matches))
         self.cfg = dataclasses.replace(cfg, match=match_cfg)
-        self.variables = variables
+        self.variables = prepare_variables(self.cfg, variables)
+        self._avals = _avals_key(self.variables)
         self.bucket = bucket
         self.random_weights = False
+        self.last_timing: dict[str, float] = {}
 
     # -- constructors ---------------------------------------------------------------------
     @classmethod
     def from_checkpoint(cls, path: str | Path, **kw) -> Matcher:
+        """A model directory (config.json + variables/) as `topicfm-jax convert` or train.py write it."""
         from topicfm_jax.checkpoint import load_model
 
         cfg, variables = load_model(path)
@@ -321,7 +444,7 @@ class Matcher:
 
     @classmethod
     def random(cls, preset_name: str = "small", seed: int = 0, **kw) -> Matcher:
-        """Random weights (matches are meaningless; for tests and plumbing)."""
+        """Random weights (matches are meaningless; for tests, timing and plumbing)."""
         cfg = preset(preset_name)
         m = cls(cfg, init_variables(cfg, jax.random.PRNGKey(seed)), **kw)
         m.random_weights = True
@@ -329,84 +452,112 @@ class Matcher:
 
     @classmethod
     def default(cls, preset_name: str | None = None, **kw) -> Matcher:
-        """The weights shipped inside the package (topicfm_jax/weights/<preset>/)."""
+        """The weights shipped inside the package (topicfm_jax/weights/<preset>/).
+
+        Raises checkpoint.CheckpointError (saying how to convert or train weights) when none are installed.
+        """
         from topicfm_jax.checkpoint import shipped_weights_dir
 
         return cls.from_checkpoint(shipped_weights_dir(preset_name), **kw)
 
-    def with_resize(self, rule: ResizeConfig) -> Matcher:
-        m = Matcher(dataclasses.replace(self.cfg, resize=rule), self.variables, self.bucket)
-        m.random_weights = self.random_weights
+    def _with_cfg(self, cfg: ModelConfig) -> Matcher:
+        m = object.__new__(Matcher)
+        m.__dict__.update(self.__dict__)
+        m.cfg, m.last_timing = cfg, {}
         return m
+
+    def with_resize(self, rule: ResizeConfig) -> Matcher:
+        """The same weights with another resize rule."""
+        return self._with_cfg(dataclasses.replace(self.cfg, resize=rule))
 
     def with_dtype(self, dtype: str) -> Matcher:
-        m = Matcher(dataclasses.replace(self.cfg, compute_dtype=dtype), self.variables, self.bucket)
-        m.random_weights = self.random_weights
-        return m
+        """The same weights computing in 'float32' or 'bfloat16' (weights stay float32)."""
+        return self._with_cfg(dataclasses.replace(self.cfg, compute_dtype=dtype))
 
     # -- matching -------------------------------------------------------------------------
-    def _prepare(self, image, name):
+    def prepare(self, image, name: str = "image") -> tuple[np.ndarray, tuple[float, float]]:
+        """Any image -> (gray float32 [H', W'] resized by the rule, (sx, sy) back to the original)."""
         g = to_gray_float(image, name)
         h, w = g.shape
         nh, nw = resized_shape(h, w, self.cfg.resize)
-        if min(nh, nw) < MIN_SIZE:
+        if min(h, w) < NETWORK_MULTIPLE or min(nh, nw) < MIN_SIZE:
             raise InputError(
-                f"{name} is too small: {w}x{h} becomes {nw}x{nh} after resizing; each side must be at least "
-                f"{MIN_SIZE} px (use a larger image or a larger resize size)"
+                f"{name} is too small: {w}x{h} (WxH) becomes {nw}x{nh} after resizing "
+                f"({self.cfg.resize.mode} side to {self.cfg.resize.size}); each side must be at least {MIN_SIZE} px "
+                "after resizing (use a larger image, or a larger resize size)"
             )
         if (nh, nw) != (h, w):
-            g = cv2.resize(g, (nw, nh), interpolation=cv2.INTER_AREA if nh < h else cv2.INTER_LINEAR)
+            g = cv2.resize(g, (nw, nh), interpolation=cv2.INTER_LINEAR)
         return g, (w / nw, h / nh)
 
+    def compile(self, batch: int, shape0: tuple[int, int], shape1: tuple[int, int]) -> float:
+        """Compile one bucket ahead of time (padded (H, W) of image0 and image1). Returns seconds (0 if cached)."""
+        return compiled_network(self.cfg, self.variables, batch, shape0, shape1, self._avals)[1]
+
     def match_batch(self, pairs) -> list[MatchResult]:
-        """Match B pairs [(image0, image1), ...] in one call, padded to a common bucket."""
-        prepped = [(self._prepare(a, f"pair {i} image0"), self._prepare(b, f"pair {i} image1"))
+        """Match B pairs [(image0, image1), ...] in one call, padded to a common bucket.
+
+        Equal, to float tolerance, to matching each pair alone. Times in `self.last_timing`.
+        """
+        t0 = time.perf_counter()
+        pairs = list(pairs)
+        prepped = [(self.prepare(a, f"pair {i} image0"), self.prepare(b, f"pair {i} image1"))
                    for i, (a, b) in enumerate(pairs)]
         if not prepped:
             return []
-        def common_bucket(idx):
-            shapes = [bucket_shape(*p[idx][0].shape, self.bucket) for p in prepped]
-            return max(s[0] for s in shapes), max(s[1] for s in shapes)
-
-        hb0, hb1 = common_bucket(0), common_bucket(1)
-
-        def stack(idx, hb):
-            ims = np.zeros((len(prepped), *hb), np.float32)
-            masks = np.zeros((len(prepped), hb[0] // COARSE_STRIDE, hb[1] // COARSE_STRIDE), bool)
-            for k, p in enumerate(prepped):
-                g = p[idx][0]
-                ims[k, : g.shape[0], : g.shape[1]] = g
-                masks[k, : g.shape[0] // COARSE_STRIDE, : g.shape[1] // COARSE_STRIDE] = True
-            return ims, masks
-
-        im0, m0 = stack(0, hb0)
-        im1, m1 = stack(1, hb1)
-        out = jax.device_get(match(self.variables, self.cfg, im0, im1, m0, m1, mask_backbone=True))
-        results = []
-        for k, ((g0, s0), (g1, s1)) in enumerate(prepped):
-            v = out.valid[k]
-            kp0 = out.keypoints0[k][v] * np.asarray(s0, np.float32)
-            kp1 = out.keypoints1[k][v] * np.asarray(s1, np.float32)
-            h0, w0 = g0.shape[0] // COARSE_STRIDE, g0.shape[1] // COARSE_STRIDE
-            h1, w1 = g1.shape[0] // COARSE_STRIDE, g1.shape[1] // COARSE_STRIDE
-            results.append(MatchResult(
-                keypoints0=kp0.astype(np.float32), keypoints1=kp1.astype(np.float32),
-                confidence=out.confidence[k][v].astype(np.float32),
-                topic_map0=np.asarray(out.topic_map0[k][:h0, :w0]),
-                topic_map1=np.asarray(out.topic_map1[k][:h1, :w1]),
-                covisible_topics=np.asarray(out.covisible_topics[k]),
-                covisible_probs=np.asarray(out.covisible_probs[k]),
-                scale0=tuple(float(x) for x in s0), scale1=tuple(float(x) for x in s1),
-            ))
+        hb0 = _common_bucket([p[0][0].shape for p in prepped], self.bucket)
+        hb1 = _common_bucket([p[1][0].shape for p in prepped], self.bucket)
+        im0, m0 = _pad_stack([p[0][0] for p in prepped], hb0)
+        im1, m1 = _pad_stack([p[1][0] for p in prepped], hb1)
+        t1 = time.perf_counter()
+        exe, compile_s = compiled_network(self.cfg, self.variables, len(prepped), hb0, hb1, self._avals)
+        t2 = time.perf_counter()
+        out = jax.device_get(exe(self.variables, im0, im1, m0, m1))
+        t3 = time.perf_counter()
+        results = [_result(out, k, g0.shape, g1.shape, s0, s1) for k, ((g0, s0), (g1, s1)) in enumerate(prepped)]
+        self.last_timing = dict(prepare_s=t1 - t0, compile_s=compile_s, run_s=t3 - t2,
+                                total_s=time.perf_counter() - t0)
         return results
 
     def __call__(self, image0, image1) -> MatchResult:
+        """Match one pair: numpy or jax images, uint8 or float, gray or RGB, any size."""
         return self.match_batch([(image0, image1)])[0]
 
 
-def compile_count() -> int:
-    """Number of compiled variants of the jitted matcher core (for tests and diagnostics)."""
-    return _match_core._cache_size()
+def _common_bucket(shapes, bucket: int) -> tuple[int, int]:
+    bs = [bucket_shape(h, w, bucket) for h, w in shapes]
+    return max(s[0] for s in bs), max(s[1] for s in bs)
 
 
-__all__ = ["MatchOutput", "MatchResult", "Matcher", "match", "fine_at", "reference_intermediates", "InputError"]
+def _pad_stack(images: list[np.ndarray], hw: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """[H_k, W_k] images -> ([B, H, W] float32 zero-padded bottom/right, [B, H/8, W/8] bool real cells)."""
+    ims = np.zeros((len(images), *hw), np.float32)
+    masks = np.zeros((len(images), hw[0] // COARSE_STRIDE, hw[1] // COARSE_STRIDE), bool)
+    for k, g in enumerate(images):
+        ims[k, : g.shape[0], : g.shape[1]] = g
+        masks[k, : g.shape[0] // COARSE_STRIDE, : g.shape[1] // COARSE_STRIDE] = True
+    return ims, masks
+
+
+def _result(out: MatchOutput, k: int, hw0, hw1, s0, s1) -> MatchResult:
+    """Pair k of a host MatchOutput -> MatchResult: valid slots only, keypoints scaled to the original."""
+    v = np.asarray(out.valid[k], bool)
+    h0, w0 = hw0[0] // COARSE_STRIDE, hw0[1] // COARSE_STRIDE
+    h1, w1 = hw1[0] // COARSE_STRIDE, hw1[1] // COARSE_STRIDE
+    return MatchResult(
+        keypoints0=(np.asarray(out.keypoints0[k])[v] * np.asarray(s0, np.float32)).astype(np.float32),
+        keypoints1=(np.asarray(out.keypoints1[k])[v] * np.asarray(s1, np.float32)).astype(np.float32),
+        confidence=np.asarray(out.confidence[k])[v].astype(np.float32),
+        topic_map0=np.asarray(out.topic_map0[k][:h0, :w0], np.int32),
+        topic_map1=np.asarray(out.topic_map1[k][:h1, :w1], np.int32),
+        covisible_topics=np.asarray(out.covisible_topics[k], np.int32),
+        covisible_probs=np.asarray(out.covisible_probs[k], np.float32),
+        scale0=(float(s0[0]), float(s0[1])), scale1=(float(s1[0]), float(s1[1])),
+    )
+
+
+__all__ = [
+    "MatchOutput", "MatchResult", "Matcher", "match", "fine_at", "reference_intermediates", "InputError",
+    "network_fn", "network_specs", "compiled_network", "compile_count", "clear_compile_cache",
+    "to_gray_float", "resized_shape", "bucket_shape", "prepare_variables",
+]
