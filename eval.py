@@ -471,8 +471,6 @@ def build_methods(args) -> tuple[dict, dict]:
             methods[label] = baselines.topicfm_method(matcher)
         else:
             raise SystemExit(f"unknown method {name!r}; choose from topicfm, sift, orb")
-    if not methods:
-        raise SystemExit("--methods is empty")
     return methods, about
 
 
@@ -509,6 +507,8 @@ def main(argv=None, extra_methods: dict | None = None) -> dict:
     for label, m in (extra_methods or {}).items():
         methods[label] = m
         about[label] = getattr(m, "__doc__", None) or label
+    if not methods:
+        raise SystemExit("no methods: --methods is empty")
     names = list(methods)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -23,7 +23,7 @@ def test_draw_matches_layout_and_colour(tmp_path):
     assert r > 90 and g == 0 and bl == 0
     assert out[5, 40].sum() == 0  # away from the line: black image pixel
     gap = out[:, 60 : 60 + viz.GAP]
-    assert (gap[[y for y in range(50) if abs(y - 20) > 2]] == 255).all()  # white gap, except where the line is
+    assert (gap[[y for y in range(50) if abs(y - 20) > 2]] == 255).all()  # white gap, except at the line
     assert out[45, 20].tolist() == [255, 255, 255]  # below the shorter image0: white canvas
     back = cv2.cvtColor(cv2.imread(str(tmp_path / "m.png")), cv2.COLOR_BGR2RGB)
     np.testing.assert_array_equal(back, out)
@@ -58,13 +58,16 @@ def test_draw_topics_colours_covisible_cells(tmp_path):
 
 
 def test_match_grid_and_curves(tmp_path):
-    pics = [[np.zeros((100, 200, 3), np.uint8), np.zeros((50, 50), np.uint8)], [None, np.ones((80, 80, 3), np.uint8)]]
-    g = viz.match_grid(pics, captions=[["a", "b"], [None, ["c", "d"]]], cell_height=60, path=tmp_path / "g.png")
+    pics = [[np.zeros((100, 200, 3), np.uint8), np.zeros((50, 50), np.uint8)],
+            [None, np.ones((80, 80, 3), np.uint8)]]
+    caps = [["a", "b"], [None, ["c", "d"]]]
+    g = viz.match_grid(pics, captions=caps, cell_height=60, path=tmp_path / "g.png")
     assert g.shape[0] == 2 * 60 + 3 * 6 and g.shape[1] == 2 * 120 + 3 * 6  # widest cell: 200 * 60/100
     assert (tmp_path / "g.png").is_file()
     x, y = viz.cumulative_curve([1.0, 2.0, np.inf, 5.0], [1, 3, 10])
     np.testing.assert_allclose(y, [0.25, 0.5, 0.75])
-    viz.plot_curves({"p1": {"sift": (x, y), "orb": (x, y / 2)}, "p2": {"sift": (x, y)}}, path=tmp_path / "c.png")
+    panels = {"p1": {"sift": (x, y), "orb": (x, y / 2)}, "p2": {"sift": (x, y)}}
+    viz.plot_curves(panels, path=tmp_path / "c.png")
     assert cv2.imread(str(tmp_path / "c.png")) is not None
     with pytest.raises(ValueError):
         viz.match_grid([[None]])
