@@ -3,8 +3,7 @@
     python eval.py --weights DIR --manifest ../shared/data/manifest.json --out runs/eval
     python eval.py --random-weights --preset small --manifest ../shared/data/manifest.json --limit 4
     python eval.py --methods sift,orb --manifest ../shared/data/manifest.json --hpatches /data/hpatches
-    python eval.py --weights DIR --scene-info ../shared/data/indices/scannet_test_1500/test.npz \
-        --data-root /data/scannet_test_1500
+    python eval.py --weights DIR --scene-info indices/scannet_test_1500/test.npz --data-root /data/scannet
 
 Every method sees the same protocol-resized images and goes through the same solvers:
 - homography (HPatches as TopicFM/LoFTR report it): shorter side to 480 when larger, sides floored

@@ -229,15 +229,19 @@ def test_real_manifest_reads():
     assert hp.H_0to1[0, 0] == pytest.approx(0.87976964)  # the well-known graf H1to2p value
 
 
-def test_hpatches_layout(tmp_path):
+def _hpatches_layout(root: Path, size=(32, 24)):
     for seq in ("v_a", "i_b"):
-        d = tmp_path / seq
-        d.mkdir()
+        d = root / seq
+        d.mkdir(parents=True)
         for k in range(1, 7):
-            cv2.imwrite(str(d / f"{k}.ppm"), np.full((24, 32, 3), 10 * k, np.uint8))
+            cv2.imwrite(str(d / f"{k}.ppm"), np.full((size[1], size[0], 3), 10 * k, np.uint8))
         for k in range(2, 7):
             np.savetxt(d / f"H_1_{k}", np.diag([1.0, 1.0, 1.0]) + np.array([[0, 0, k], [0, 0, 0], [0, 0, 0]]))
-    (tmp_path / "notes").mkdir()  # not a sequence
+    (root / "notes").mkdir()  # not a sequence
+
+
+def test_hpatches_layout(tmp_path):
+    _hpatches_layout(tmp_path)
     pairs = load_hpatches(tmp_path)
     assert len(pairs) == 10
     assert [p.category for p in pairs] == ["illumination"] * 5 + ["viewpoint"] * 5  # sorted: i_b, v_a
@@ -247,6 +251,23 @@ def test_hpatches_layout(tmp_path):
     (tmp_path / "v_a" / "H_1_4").unlink()
     with pytest.raises(ManifestError, match="H_1_4"):
         load_hpatches(tmp_path)
+
+
+def test_eval_hpatches_folder(ev, tmp_path):
+    _hpatches_layout(tmp_path / "hp", size=(64, 48))
+
+    def no_matches(image0, image1):
+        return {"keypoints0": np.zeros((0, 2), np.float32), "keypoints1": np.zeros((0, 2), np.float32),
+                "confidence": np.zeros(0, np.float32)}
+
+    doc = ev.main(["--methods", "", "--hpatches", str(tmp_path / "hp"), "--out", str(tmp_path / "o"),
+                   "--no-progress"], extra_methods={"none": no_matches})
+    s = doc["summary"]
+    for cat in ("viewpoint", "illumination"):
+        assert s[f"homography/hpatches/{cat}"]["none"]["pairs"] == 5
+        assert s[f"homography/hpatches/{cat}"]["none"]["failures"] == 5
+        assert s[f"homography/hpatches/{cat}"]["none"]["mma@10"] == 0.0
+    assert s["homography/hpatches/all"]["none"]["pairs"] == 10
 
 
 # ----------------------------------------------------------------------------- real dev data
