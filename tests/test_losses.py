@@ -213,6 +213,11 @@ def test_fine_loss_empty_is_zero_with_finite_grad():
 # ELBO
 
 
+def _key(seed):
+    # RBG keys: the sampler compiles several times faster on CPU than with the default threefry
+    return jax.random.key(seed, impl="rbg")
+
+
 def test_elbo_coarse_reduces_to_coarse_and_averages_samples():
     conf, _, _, j, v = _inputs()
     conf_b = _inputs(3)[0]
@@ -228,36 +233,32 @@ def test_elbo_topic_reduces_to_topic_and_samples_are_finite():
     _, t0, t1, j, v = _inputs()
     base = float(topic_loss(t0, t1, j, v))
     assert float(elbo_topic_loss(t0[None], t1[None], j, v)) == pytest.approx(base, rel=1e-6)
-    k0, k1 = jax.random.split(jax.random.PRNGKey(0))
 
-    def loss(a, b, hard):
-        s0 = sample_topics(k0, a, 8, temperature=0.5, hard=hard)
-        s1 = sample_topics(k1, b, 8, temperature=0.5, hard=hard)
-        return elbo_topic_loss(s0, s1, j, v)
+    def loss(a, b):
+        # one draw for both images (one sampler to compile); hard samples with straight-through
+        # gradients, which flow through the relaxed sample, so this covers the soft path too
+        z = sample_topics(_key(0), jnp.concatenate([a, b], 1), 8, temperature=0.5, hard=True)
+        return elbo_topic_loss(z[:, :, :L], z[:, :, L:], j, v)
 
-    both = jax.jit(
-        lambda a, b: [jax.value_and_grad(loss, argnums=(0, 1))(a, b, hard) for hard in (False, True)]
-    )
-    for val, (g0, g1) in both(jnp.asarray(t0), jnp.asarray(t1)):
-        assert (
-            np.isfinite(float(val))
-            and np.isfinite(np.asarray(g0)).all()
-            and np.isfinite(np.asarray(g1)).all()
-        )
-        assert float(jnp.abs(g0).max()) > 0
+    val, (g0, g1) = jax.jit(jax.value_and_grad(loss, argnums=(0, 1)))(jnp.asarray(t0), jnp.asarray(t1))
+    assert np.isfinite(float(val)) and float(val) > 0
+    assert np.isfinite(np.asarray(g0)).all() and np.isfinite(np.asarray(g1)).all()
+    assert float(jnp.abs(g0).max()) > 0
 
 
 def test_sample_topics_hard_draws_follow_theta():
     theta = jnp.asarray([[[0.7, 0.2, 0.1, 0.0]]], jnp.float32)  # [1, 1, 4]
-    z = sample_topics(jax.random.PRNGKey(1), theta, 4000, hard=True)
+    z = sample_topics(_key(1), theta, 4000, hard=True)
     assert z.shape == (4000, 1, 1, 4)
     z = np.asarray(z)
     np.testing.assert_allclose(z.sum(-1), 1.0, atol=1e-6)
     assert set(np.unique(np.round(z, 6))) <= {0.0, 1.0}
     np.testing.assert_allclose(z.mean((0, 1, 2)), [0.7, 0.2, 0.1, 0.0], atol=0.03)
-    soft = np.asarray(sample_topics(jax.random.PRNGKey(1), theta, 16, temperature=0.5))
+    soft = np.asarray(sample_topics(_key(1), theta, 4000, temperature=0.5))
     np.testing.assert_allclose(soft.sum(-1), 1.0, atol=1e-5)
-    assert (soft[..., 3] < 1e-6).all()
+    assert (soft[..., 3] < 1e-6).all() and 0.0 < soft[..., 1].mean() < 1.0
+    # same key: the relaxed sample's argmax is the hard draw
+    np.testing.assert_array_equal(soft.argmax(-1), z.argmax(-1))
 
 
 # ---------------------------------------------------------------------------------------------------

@@ -18,6 +18,8 @@ then succeeds only for part of the cells (e.g. a pure (12, 8) px shift: only eve
 
 from __future__ import annotations
 
+from functools import partial
+
 import jax
 import jax.numpy as jnp
 from flax import struct
@@ -157,6 +159,11 @@ def homography_gt(H_0to1, hw0_c, hw1_c, mask0=None, mask1=None) -> CoarseGT:
     (LoFTR's) also drops points landing exactly on x = 0 or y = 0.
     """
     hw0, hw1 = _check_hw("hw0_c", hw0_c), _check_hw("hw1_c", hw1_c)
+    return _homography_gt(H_0to1, hw0, hw1, mask0, mask1)
+
+
+@partial(jax.jit, static_argnames=("hw0", "hw1"))
+def _homography_gt(H_0to1, hw0, hw1, mask0, mask1) -> CoarseGT:
     H = jnp.asarray(H_0to1, jnp.float32)
     if H.ndim != 3 or H.shape[1:] != (3, 3):
         raise ValueError(f"H_0to1 must have shape [B, 3, 3], got {H.shape}")
@@ -225,6 +232,11 @@ def depth_pose_gt(depth0, depth1, K0, K1, T_0to1, T_1to0, hw0_c, hw1_c, mask0=No
     a cell is a GT match only when the round trip returns to it and both cells are real.
     """
     hw0, hw1 = _check_hw("hw0_c", hw0_c), _check_hw("hw1_c", hw1_c)
+    return _depth_pose_gt(depth0, depth1, K0, K1, T_0to1, T_1to0, hw0, hw1, mask0, mask1)
+
+
+@partial(jax.jit, static_argnames=("hw0", "hw1"))
+def _depth_pose_gt(depth0, depth1, K0, K1, T_0to1, T_1to0, hw0, hw1, mask0, mask1) -> CoarseGT:
     depth0 = jnp.asarray(depth0, jnp.float32)
     depth1 = jnp.asarray(depth1, jnp.float32)
     if depth0.ndim != 3 or depth1.ndim != 3:
@@ -263,6 +275,7 @@ def depth_pose_gt(depth0, depth1, K0, K1, T_0to1, T_1to0, hw0_c, hw1_c, mask0=No
 # fine level
 
 
+@partial(jax.jit, static_argnames=("window", "fine_stride"))
 def fine_targets(
     w_pt0_i,
     pt1_i,

@@ -41,6 +41,7 @@ def positive_nll(conf_matrix: jax.Array, j_ids: jax.Array, alpha: float = 0.25) 
     return -alpha * jnp.log(conf)
 
 
+@jax.jit
 def coarse_loss(conf_matrix, j_ids, valid, alpha: float = 0.25) -> jax.Array:
     """Mean over GT matches of -alpha * log(conf): a scalar.
 
@@ -53,6 +54,7 @@ def coarse_loss(conf_matrix, j_ids, valid, alpha: float = 0.25) -> jax.Array:
     return safe_mean(positive_nll(conf_matrix, j_ids, alpha), valid)
 
 
+@jax.jit
 def elbo_coarse_loss(conf_samples, j_ids, valid, alpha: float = 0.25) -> jax.Array:
     """Monte-Carlo estimate of the data term -E_q(z)[log p(M | z, I)] of the paper's ELBO.
 

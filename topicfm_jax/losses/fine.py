@@ -8,6 +8,7 @@ import jax.numpy as jnp
 STD_MIN = 1e-10
 
 
+@jax.jit
 def fine_loss(expec_f, expec_f_gt, mask, correct_thr: float = 1.0):
     """Scalar fine loss and the number of slots it used.
 

@@ -13,6 +13,8 @@ dropped at trace time, and negatives on padded image1 cells are masked out when 
 
 from __future__ import annotations
 
+from functools import partial
+
 import jax
 import jax.numpy as jnp
 
@@ -74,6 +76,7 @@ def topic_terms(prob_topics0, prob_topics1, j_ids, valid, n_negatives: int = 10,
     return pos_nll, valid, neg_nll, neg_mask
 
 
+@partial(jax.jit, static_argnames=("n_negatives",))
 def topic_loss(
     prob_topics0, prob_topics1, j_ids, valid, alpha: float = 0.25, n_negatives: int = 10, mask1=None
 ) -> jax.Array:
@@ -86,6 +89,7 @@ def topic_loss(
 # ELBO variant
 
 
+@partial(jax.jit, static_argnames=("n_samples", "temperature", "hard"))
 def sample_topics(key, prob_topics, n_samples: int, temperature: float = 1.0, hard: bool = False):
     """Monte-Carlo topic assignments z^(n) ~ Cat(theta) per cell, reparameterised (Gumbel-softmax).
 
@@ -108,6 +112,7 @@ def sample_topics(key, prob_topics, n_samples: int, temperature: float = 1.0, ha
     return onehot + soft - jax.lax.stop_gradient(soft)
 
 
+@partial(jax.jit, static_argnames=("n_negatives",))
 def elbo_topic_loss(
     topic_samples0, topic_samples1, j_ids, valid, alpha: float = 0.25, n_negatives: int = 10, mask1=None
 ) -> jax.Array:
