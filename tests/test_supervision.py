@@ -176,8 +176,11 @@ def _rot(axis, deg):
     return np.eye(3) + np.sin(t) * K + (1 - np.cos(t)) * K @ K
 
 
-def _plane_scene(deg, t, hw=(16, 20), d=5.0):
-    """A fronto-parallel plane z = d in camera 0, seen from a second camera X1 = R X0 + t."""
+def _plane_scene(deg, t, hw=(16, 20), d=5.0, depth_scale=1, depth_pad=0):
+    """A fronto-parallel plane z = d in camera 0, seen from a second camera X1 = R X0 + t.
+
+    depth_scale > 1 gives depth maps at depth_scale x the image resolution (image pixel p has its
+    depth at p * depth_scale), zero-padded by depth_pad on the bottom and right."""
     Hi, Wi = 8 * hw[0], 8 * hw[1]
     K = np.array([[150.0, 0, Wi / 2], [0, 150.0, Hi / 2], [0, 0, 1]])
     R = _rot([0.2, 1.0, 0.1], deg)
@@ -185,11 +188,13 @@ def _plane_scene(deg, t, hw=(16, 20), d=5.0):
     n = np.array([0.0, 0.0, 1.0])
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = R, t
-    depth0 = np.full((Hi, Wi), d)
-    ys, xs = np.mgrid[0:Hi, 0:Wi]
+    Dh, Dw = Hi * depth_scale, Wi * depth_scale
+    depth0 = np.full((Dh, Dw), d)
+    ys, xs = np.mgrid[0:Dh, 0:Dw] / depth_scale  # image pixels of the depth pixels
     rays1 = np.stack([xs, ys, np.ones_like(xs)], -1) @ np.linalg.inv(K).T  # K^-1 u1
     rn = R @ n  # the plane in camera 1: (R n) . X1 = d + (R n) . t
     depth1 = (d + rn @ t) / (rays1 @ rn)
+    depth0, depth1 = (np.pad(x, ((0, depth_pad), (0, depth_pad))) for x in (depth0, depth1))
     # plane-induced homography (plane n . X0 = d): X1 = (R + t n^T / d) X0
     H = K @ (R + np.outer(t, n) / d) @ np.linalg.inv(K)
     f32 = lambda a: np.asarray(a, np.float32)[None]
@@ -222,6 +227,21 @@ def test_plane_depth_agrees_with_plane_homography(deg, t):
     np.testing.assert_array_equal(np.asarray(g_d.j_ids), np.asarray(g_h.j_ids))
     wv = np.asarray(g_d.warp_valid)
     np.testing.assert_allclose(np.asarray(g_d.w_pt0_i)[wv], np.asarray(g_h.w_pt0_i)[wv], atol=1e-3)
+
+
+def test_native_resolution_depth_with_scale_gives_the_same_gt():
+    # MegaDepth convention: depth at the native resolution (here 2x, zero-padded), K of the resized
+    # image, depth of image pixel p at p * scale
+    sc = _plane_scene(8.0, (0.5, 0.2, 0.3))
+    big = _plane_scene(8.0, (0.5, 0.2, 0.3), depth_scale=2, depth_pad=24)
+    assert big["depth0"].shape == (1, 2 * 128 + 24, 2 * 160 + 24)
+    scale = np.full((1, 2), 2.0, np.float32)
+    g, g_big = _depth_gt(sc), _depth_gt(big, scale0=scale, scale1=scale)
+    assert int(g.valid.sum()) > 50
+    np.testing.assert_array_equal(np.asarray(g_big.valid), np.asarray(g.valid))
+    np.testing.assert_array_equal(np.asarray(g_big.j_ids), np.asarray(g.j_ids))
+    # ignoring the scale would sample the wrong depth pixels: the GT changes
+    assert not np.array_equal(np.asarray(_depth_gt(big).valid), np.asarray(g.valid))
 
 
 def test_zero_depth_gives_no_gt():

@@ -188,20 +188,22 @@ def _homography_gt(H_0to1, hw0, hw1, mask0, mask1) -> CoarseGT:
 # (b) depth + pose
 
 
-def _warp_depth(pts, depth_a, depth_b, K_a, K_b, T_ab):
-    """Warp integer pixel points of image a into image b through depth (LoFTR's warp_kpts).
+def _warp_depth(pts, depth_a, depth_b, K_a, K_b, T_ab, scale_a, scale_b, img_hw_b):
+    """Warp pixel points of image a into image b through depth (LoFTR's warp_kpts).
 
-    pts [N, 2] (integer valued), depth_a [Ha, Wa], depth_b [Hb, Wb], K_a, K_b [3, 3], T_ab [4, 4].
-    Returns (warped [N, 2] (0 where invalid), valid [N] bool). Valid = nonzero depth at the point,
-    in front of camera b, strictly inside image b (0 < x < Wb - 1, 0 < y < Hb - 1) and the depth of
-    the transformed point agrees with depth_b sampled there (truncated pixel, as LoFTR) within 20 %.
+    pts [N, 2] image-a pixels; depth_a [Da_h, Da_w], depth_b [Db_h, Db_w], where image pixel p has
+    its depth at depth pixel p * scale ([2] (x, y) factors, 1 when depth is at image resolution);
+    K_a, K_b [3, 3] intrinsics of the images (not of the depth maps); T_ab [4, 4]; img_hw_b: static
+    (H, W) of image b. Returns (warped [N, 2] in image-b pixels (0 where invalid), valid [N] bool).
+    Valid = nonzero depth at round(p * scale_a), in front of camera b, strictly inside image b
+    (0 < x < W - 1, 0 < y < H - 1), and the depth of the transformed point agrees within 20 % with
+    depth_b at the truncated pixel (as LoFTR's .long()) of w * scale_b.
     """
     Ha, Wa = depth_a.shape
     Hb, Wb = depth_b.shape
-    xa = jnp.round(pts[:, 0]).astype(jnp.int32)
-    ya = jnp.round(pts[:, 1]).astype(jnp.int32)
-    in_a = (xa >= 0) & (xa < Wa) & (ya >= 0) & (ya < Ha)
-    d = depth_a[jnp.clip(ya, 0, Ha - 1), jnp.clip(xa, 0, Wa - 1)]
+    qa = jnp.round(pts * scale_a).astype(jnp.int32)
+    in_a = (qa[:, 0] >= 0) & (qa[:, 0] < Wa) & (qa[:, 1] >= 0) & (qa[:, 1] < Ha)
+    d = depth_a[jnp.clip(qa[:, 1], 0, Ha - 1), jnp.clip(qa[:, 0], 0, Wa - 1)]
     nonzero = in_a & (d > 0)
     hom = jnp.stack([pts[:, 0] * d, pts[:, 1] * d, d], -1)  # [N, 3]
     X_a = hom @ jnp.linalg.inv(K_a).T
@@ -211,62 +213,85 @@ def _warp_depth(pts, depth_a, depth_b, K_a, K_b, T_ab):
     uvw = X_b @ K_b.T
     w = uvw[:, :2] / jnp.where(front, uvw[:, 2], 1.0)[:, None]
     w = jnp.clip(jnp.where(jnp.isfinite(w), w, -1.0), -_COORD_CLIP, _COORD_CLIP)
-    covis = (w[:, 0] > 0) & (w[:, 0] < Wb - 1) & (w[:, 1] > 0) & (w[:, 1] < Hb - 1)
-    xb = jnp.clip(w[:, 0].astype(jnp.int32), 0, Wb - 1)  # truncation, as LoFTR's .long()
-    yb = jnp.clip(w[:, 1].astype(jnp.int32), 0, Hb - 1)
-    d_b = depth_b[yb, xb]
-    consistent = (d_b > 0) & (jnp.abs(d_b - z) < DEPTH_REL_THR * d_b)
+    H_img, W_img = img_hw_b
+    covis = (w[:, 0] > 0) & (w[:, 0] < W_img - 1) & (w[:, 1] > 0) & (w[:, 1] < H_img - 1)
+    qb = (w * scale_b).astype(jnp.int32)  # truncation; w > 0 here wherever it matters
+    in_b = (qb[:, 0] < Wb) & (qb[:, 1] < Hb)
+    d_b = depth_b[jnp.clip(qb[:, 1], 0, Hb - 1), jnp.clip(qb[:, 0], 0, Wb - 1)]
+    consistent = in_b & (d_b > 0) & (jnp.abs(d_b - z) < DEPTH_REL_THR * d_b)
     valid = nonzero & front & covis & consistent
     return jnp.where(valid[:, None], w, 0.0), valid
 
 
-def depth_pose_gt(depth0, depth1, K0, K1, T_0to1, T_1to0, hw0_c, hw1_c, mask0=None, mask1=None) -> CoarseGT:
+def depth_pose_gt(
+    depth0,
+    depth1,
+    K0,
+    K1,
+    T_0to1,
+    T_1to0,
+    hw0_c,
+    hw1_c,
+    mask0=None,
+    mask1=None,
+    *,
+    scale0=None,
+    scale1=None,
+) -> CoarseGT:
     """Coarse GT from depth maps and relative pose (LoFTR / TopicFM `spvs_coarse`).
 
-    depth0: [B, H0, W0], depth1: [B, H1, W1] float, in the images' pixel frames (0 = no depth).
-    K0, K1: [B, 3, 3] intrinsics. T_0to1, T_1to0: [B, 4, 4] (X1 = R X0 + t).
-    hw0_c, hw1_c: static coarse grid sizes (h, w). mask0 [B, h0, w0], mask1 [B, h1, w1] bool or None.
+    depth0: [B, D0h, D0w], depth1: [B, D1h, D1w] float (0 = no depth). K0, K1: [B, 3, 3] intrinsics
+    of the (resized) images. T_0to1, T_1to0: [B, 4, 4] (X1 = R X0 + t). hw0_c, hw1_c: static coarse
+    grid sizes (h, w); the images are (8 h) x (8 w). mask0 [B, h0, w0], mask1 [B, h1, w1] bool or None.
+    scale0, scale1: [B, 2] (x, y) or None: image pixel p has its depth at depth pixel p * scale (the
+    MegaDepth reader's convention: native-resolution depth, K scaled to the resized image); None
+    means the depth maps are at image resolution.
 
     Image0's cell points are warped into image1 (see `_warp_depth` for the per-point checks), rounded
     to the nearest image1 cell; image1's cell points are warped back the same way with T_1to0, and
     a cell is a GT match only when the round trip returns to it and both cells are real.
     """
     hw0, hw1 = _check_hw("hw0_c", hw0_c), _check_hw("hw1_c", hw1_c)
-    return _depth_pose_gt(depth0, depth1, K0, K1, T_0to1, T_1to0, hw0, hw1, mask0, mask1)
+    return _depth_pose_gt(depth0, depth1, K0, K1, T_0to1, T_1to0, hw0, hw1, mask0, mask1, scale0, scale1)
 
 
 @partial(jax.jit, static_argnames=("hw0", "hw1"))
-def _depth_pose_gt(depth0, depth1, K0, K1, T_0to1, T_1to0, hw0, hw1, mask0, mask1) -> CoarseGT:
+def _depth_pose_gt(depth0, depth1, K0, K1, T_0to1, T_1to0, hw0, hw1, mask0, mask1, scale0, scale1):
     depth0 = jnp.asarray(depth0, jnp.float32)
     depth1 = jnp.asarray(depth1, jnp.float32)
     if depth0.ndim != 3 or depth1.ndim != 3:
         raise ValueError(f"depth0/depth1 must be [B, H, W], got {depth0.shape} and {depth1.shape}")
     B = depth0.shape[0]
+    if depth1.shape[0] != B:
+        raise ValueError(f"depth1 batch {depth1.shape[0]} != depth0 batch {B}")
+    ones = jnp.ones((B, 2), jnp.float32)
     arrs = {}
     for name, a, shape in (
         ("K0", K0, (3, 3)),
         ("K1", K1, (3, 3)),
         ("T_0to1", T_0to1, (4, 4)),
         ("T_1to0", T_1to0, (4, 4)),
+        ("scale0", ones if scale0 is None else scale0, (2,)),
+        ("scale1", ones if scale1 is None else scale1, (2,)),
     ):
         a = jnp.asarray(a, jnp.float32)
         if a.shape != (B, *shape):
             raise ValueError(f"{name} must have shape {(B, *shape)}, got {a.shape}")
         arrs[name] = a
-    if depth1.shape[0] != B:
-        raise ValueError(f"depth1 batch {depth1.shape[0]} != depth0 batch {B}")
     m0 = _mask_or_ones(mask0, B, hw0, "mask0")
     m1 = _mask_or_ones(mask1, B, hw1, "mask1")
     pt0, pt1 = grid_points(*hw0), grid_points(*hw1)
+    img0 = (hw0[0] * COARSE_STRIDE, hw0[1] * COARSE_STRIDE)
+    img1 = (hw1[0] * COARSE_STRIDE, hw1[1] * COARSE_STRIDE)
 
-    def one(d0, d1, k0, k1, t01, t10, m0b, m1b):
-        w0, wv0 = _warp_depth(pt0, d0, d1, k0, k1, t01)
-        w1, wv1 = _warp_depth(pt1, d1, d0, k1, k0, t10)
+    def one(d0, d1, k0, k1, t01, t10, s0, s1, m0b, m1b):
+        w0, wv0 = _warp_depth(pt0, d0, d1, k0, k1, t01, s0, s1, img1)
+        w1, wv1 = _warp_depth(pt1, d1, d0, k1, k0, t10, s1, s0, img0)
         j, valid, wvalid = _gt_from_warps(w0, wv0, w1, wv1, m0b, m1b, hw0, hw1)
         return j, valid, w0, wvalid
 
     j, valid, w0, wvalid = jax.vmap(one)(
-        depth0, depth1, arrs["K0"], arrs["K1"], arrs["T_0to1"], arrs["T_1to0"], m0, m1
+        depth0, depth1, *(arrs[k] for k in ("K0", "K1", "T_0to1", "T_1to0", "scale0", "scale1")), m0, m1
     )
     return CoarseGT(j, valid, w0, jnp.broadcast_to(pt1, (B, *pt1.shape)), wvalid)
 
