@@ -38,12 +38,13 @@ class CoarseGT:
 
     j_ids:      [B, L] int32  GT cell in image1 of each image0 cell (0 where `valid` is False).
     valid:      [B, L] bool   image0 cell i has a (mutual, in-bounds, unpadded) GT match j_ids[b, i].
-    w_pt0_i:    [B, L, 2] float32  image0 cell points warped into image1 pixels (0 where the warp
-                is undefined: zero depth, behind a camera, inconsistent depth).
+    w_pt0_i:    [B, L, 2] float32  image0 cell points warped into image1 pixels. Homography GT: the
+                exact warp (0 only beyond the horizon). Depth GT: 0 wherever the depth warp fails
+                (zero depth, behind camera 1, outside image1, inconsistent depth), as LoFTR.
     pt1_i:      [B, S, 2] float32  image1 cell points (8 * x, 8 * y).
-    warp_valid: [B, L] bool   the warp w_pt0_i of cell i is trustworthy and lands inside image1's
-                real (unpadded) grid, before the mutual check (used to mask fine targets of slots
-                that the model fills with predicted, possibly non-GT, matches).
+    warp_valid: [B, L] bool   cell i is real and its warp w_pt0_i is trustworthy and lands on a
+                real (unpadded) cell of image1's grid, before the mutual check (used to mask fine
+                targets of slots that the model fills with predicted, possibly non-GT, matches).
     """
 
     j_ids: jax.Array
