@@ -375,6 +375,26 @@ def bucket_shape(h: int, w: int, bucket: int) -> tuple[int, int]:
     return int(math.ceil(h / bucket) * bucket), int(math.ceil(w / bucket) * bucket)
 
 
+def prepare_image(image, rule: ResizeConfig, name: str = "image") -> tuple[np.ndarray, tuple[float, float]]:
+    """Any image -> (gray float32 [H', W'] resized by `rule` (cv2 INTER_LINEAR), (sx, sy) = (W / W', H / H')).
+
+    Raises InputError when a side is under 16 px, or under MIN_SIZE after resizing.
+    """
+    g = to_gray_float(image, name)
+    h, w = g.shape
+    nh, nw = resized_shape(h, w, rule)
+    if min(h, w) < NETWORK_MULTIPLE or min(nh, nw) < MIN_SIZE:
+        how = "no resize" if rule.mode == "none" or rule.size <= 0 else f"{rule.mode} side resized to {rule.size}"
+        raise InputError(
+            f"{name} is too small: {w}x{h} (WxH) becomes {nw}x{nh} for the network ({how}, floored to "
+            f"multiples of {NETWORK_MULTIPLE}); each side must be at least {MIN_SIZE} px there "
+            "(use a larger image, or a larger resize size)"
+        )
+    if (nh, nw) != (h, w):
+        g = cv2.resize(g, (nw, nh), interpolation=cv2.INTER_LINEAR)
+    return g, (w / nw, h / nh)
+
+
 @functools.lru_cache(maxsize=16)
 def _expected_shapes(backbone, coarse, fine) -> dict:
     from topicfm_jax.convert import expected_shapes
@@ -443,10 +463,18 @@ class Matcher:
         return cls(cfg, variables, **kw)
 
     @classmethod
-    def random(cls, preset_name: str = "small", seed: int = 0, **kw) -> Matcher:
-        """Random weights (matches are meaningless; for tests, timing and plumbing)."""
+    def random(cls, preset_name: str = "small", seed: int = 0, calibrate_on=None, **kw) -> Matcher:
+        """Random weights (matches are meaningless; for tests, timing and plumbing).
+
+        `calibrate_on`: images whose BatchNorm statistics replace the random ones (see
+        `calibrate_batch_stats`); random features then vary across the image instead of being one
+        shared vector, which gives many confident (still meaningless) matches to test and measure with.
+        """
         cfg = preset(preset_name)
-        m = cls(cfg, init_variables(cfg, jax.random.PRNGKey(seed)), **kw)
+        variables = random_variables(cfg, seed)
+        if calibrate_on is not None:
+            variables = calibrate_batch_stats(cfg, variables, calibrate_on)
+        m = cls(cfg, variables, **kw)
         m.random_weights = True
         return m
 
@@ -476,19 +504,8 @@ class Matcher:
 
     # -- matching -------------------------------------------------------------------------
     def prepare(self, image, name: str = "image") -> tuple[np.ndarray, tuple[float, float]]:
-        """Any image -> (gray float32 [H', W'] resized by the rule, (sx, sy) back to the original)."""
-        g = to_gray_float(image, name)
-        h, w = g.shape
-        nh, nw = resized_shape(h, w, self.cfg.resize)
-        if min(h, w) < NETWORK_MULTIPLE or min(nh, nw) < MIN_SIZE:
-            raise InputError(
-                f"{name} is too small: {w}x{h} (WxH) becomes {nw}x{nh} after resizing "
-                f"({self.cfg.resize.mode} side to {self.cfg.resize.size}); each side must be at least {MIN_SIZE} px "
-                "after resizing (use a larger image, or a larger resize size)"
-            )
-        if (nh, nw) != (h, w):
-            g = cv2.resize(g, (nw, nh), interpolation=cv2.INTER_LINEAR)
-        return g, (w / nw, h / nh)
+        """Any image -> (gray float32 [H', W'] resized by cfg.resize, (sx, sy) back to the original)."""
+        return prepare_image(image, self.cfg.resize, name)
 
     def compile(self, batch: int, shape0: tuple[int, int], shape1: tuple[int, int]) -> float:
         """Compile one bucket ahead of time (padded (H, W) of image0 and image1). Returns seconds (0 if cached)."""
@@ -522,6 +539,48 @@ class Matcher:
     def __call__(self, image0, image1) -> MatchResult:
         """Match one pair: numpy or jax images, uint8 or float, gray or RGB, any size."""
         return self.match_batch([(image0, image1)])[0]
+
+
+def random_variables(cfg: ModelConfig, seed: int = 0) -> dict:
+    """`init_variables(cfg, PRNGKey(seed))`, the same values, compiled without XLA optimisations.
+
+    Initialisation runs once, so optimising it is wasted time (11 s -> 4 s for the small preset on a
+    2-core CPU). Falls back to `init_variables` if the backend rejects the option.
+    """
+    x = jax.ShapeDtypeStruct((1, 64, 64, 1), jnp.float32)
+    rng = jax.random.PRNGKey(seed)
+    try:
+        init = jax.jit(TopicFM(cfg).init).lower(rng, x, x).compile({"xla_backend_optimization_level": 0})
+    except Exception:  # noqa: BLE001 - an unknown compiler option on some backend
+        return init_variables(cfg, rng)
+    z = jnp.zeros(x.shape, x.dtype)
+    return init(rng, z, z)
+
+
+def calibrate_batch_stats(cfg: ModelConfig, variables, images) -> dict:
+    """Variables whose BatchNorm running statistics are those of `images` (any images, resized by cfg.resize).
+
+    The images are cropped to their common size (multiples of 16) and run through the backbone in
+    training mode twice, from running statistics 0 and 1: with n = m * old + (1 - m) * batch this gives
+    the momentum m and the batch statistics exactly, whatever m is. Params are unchanged.
+    """
+    gs = [prepare_image(im, cfg.resize, f"calibration image {k}")[0] for k, im in enumerate(images)]
+    if not gs:
+        raise InputError("calibrate_batch_stats: no images")
+    h, w = min(g.shape[0] for g in gs), min(g.shape[1] for g in gs)
+    x = jnp.asarray(np.stack([g[:h, :w] for g in gs])[..., None])
+    v = prepare_variables(cfg, variables)
+
+    @jax.jit
+    def run(params, stats, x):  # everything an argument: closed-over arrays would be constant-folded
+        _, upd = TopicFM(cfg).apply(dict(params=params, batch_stats=stats), x, x, True,
+                                    method=TopicFM.extract, mutable=["batch_stats"])
+        return upd["batch_stats"]
+
+    n0 = run(v["params"], jax.tree.map(jnp.zeros_like, v["batch_stats"]), x)
+    n1 = run(v["params"], jax.tree.map(jnp.ones_like, v["batch_stats"]), x)
+    stats = jax.tree.map(lambda a, b: a / jnp.maximum(1.0 - (b - a), 1e-6), n0, n1)
+    return dict(params=v["params"], batch_stats=stats)
 
 
 def _common_bucket(shapes, bucket: int) -> tuple[int, int]:
@@ -559,5 +618,6 @@ def _result(out: MatchOutput, k: int, hw0, hw1, s0, s1) -> MatchResult:
 __all__ = [
     "MatchOutput", "MatchResult", "Matcher", "match", "fine_at", "reference_intermediates", "InputError",
     "network_fn", "network_specs", "compiled_network", "compile_count", "clear_compile_cache",
-    "to_gray_float", "resized_shape", "bucket_shape", "prepare_variables",
+    "to_gray_float", "prepare_image", "resized_shape", "bucket_shape", "prepare_variables",
+    "random_variables", "calibrate_batch_stats",
 ]
