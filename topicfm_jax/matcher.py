@@ -511,17 +511,17 @@ class Matcher:
         """Compile one bucket ahead of time (padded (H, W) of image0 and image1). Returns seconds (0 if cached)."""
         return compiled_network(self.cfg, self.variables, batch, shape0, shape1, self._avals)[1]
 
-    def match_batch(self, pairs) -> list[MatchResult]:
-        """Match B pairs [(image0, image1), ...] in one call, padded to a common bucket.
+    def match_batch_raw(self, pairs) -> tuple[MatchOutput, list[tuple]]:
+        """B pairs -> (host MatchOutput of the padded batch, [(hw0, hw1, scale0, scale1)] per pair).
 
-        Equal, to float tolerance, to matching each pair alone. Times in `self.last_timing`.
+        The full static buffer (all slots, `valid` mask, network-pixel keypoints, cell ids): for
+        measurements. hw = resized (H, W); scale = (sx, sy) back to the original image.
         """
         t0 = time.perf_counter()
-        pairs = list(pairs)
         prepped = [(self.prepare(a, f"pair {i} image0"), self.prepare(b, f"pair {i} image1"))
                    for i, (a, b) in enumerate(pairs)]
         if not prepped:
-            return []
+            raise InputError("match_batch: no pairs")
         hb0 = _common_bucket([p[0][0].shape for p in prepped], self.bucket)
         hb1 = _common_bucket([p[1][0].shape for p in prepped], self.bucket)
         im0, m0 = _pad_stack([p[0][0] for p in prepped], hb0)
@@ -531,9 +531,21 @@ class Matcher:
         t2 = time.perf_counter()
         out = jax.device_get(exe(self.variables, im0, im1, m0, m1))
         t3 = time.perf_counter()
-        results = [_result(out, k, g0.shape, g1.shape, s0, s1) for k, ((g0, s0), (g1, s1)) in enumerate(prepped)]
-        self.last_timing = dict(prepare_s=t1 - t0, compile_s=compile_s, run_s=t3 - t2,
-                                total_s=time.perf_counter() - t0)
+        self.last_timing = dict(prepare_s=t1 - t0, compile_s=compile_s, run_s=t3 - t2)
+        return out, [(g0.shape, g1.shape, s0, s1) for (g0, s0), (g1, s1) in prepped]
+
+    def match_batch(self, pairs) -> list[MatchResult]:
+        """Match B pairs [(image0, image1), ...] in one call, padded to a common bucket.
+
+        Equal, to float tolerance, to matching each pair alone. Times in `self.last_timing`.
+        """
+        t0 = time.perf_counter()
+        pairs = list(pairs)
+        if not pairs:
+            return []
+        out, info = self.match_batch_raw(pairs)
+        results = [_result(out, k, *inf) for k, inf in enumerate(info)]
+        self.last_timing["total_s"] = time.perf_counter() - t0
         return results
 
     def __call__(self, image0, image1) -> MatchResult:
