@@ -1,0 +1,111 @@
+"""Serialise the jitted matcher for one size bucket with `jax.export`; run it with no model code.
+
+    blob = export_matcher(variables, cfg, shape0=(480, 640), shape1=(480, 640), batch=1)
+    Path("topicfm_480x640.jaxexp").write_bytes(blob)
+    run = load_exported("topicfm_480x640.jaxexp")     # jax + numpy only, no topicfm_jax.models
+    out = run(image0, image1)                          # dict of numpy arrays, see OUTPUT_KEYS
+
+Choice: the weights are baked into the module as constants, so one file is the whole model for
+that bucket (outdoor: ~47 MB, small: ~3 MB); there is no second file to keep next to it.
+Inputs are network-ready: image0 [B, H0, W0], image1 [B, H1, W1] float32 in [0, 1] at exactly
+the exported shapes, optional padding masks [B, H/8, W/8] bool (True = real cell; default all
+real). Images smaller than the bucket are zero-padded at the bottom/right with the mask marking
+the real cells, as `Matcher` does; the backbone ignores the padding. Keypoints come back in the
+padded network input's pixels (scale them to your original image yourself).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import jax
+import numpy as np
+
+COARSE_STRIDE = 8
+OUTPUT_KEYS = (
+    "keypoints0", "keypoints1", "confidence", "valid", "i_ids", "j_ids", "expec_f",
+    "topic_map0", "topic_map1", "covisible_topics", "covisible_probs",
+)
+
+
+class ExportError(ValueError):
+    """A file that is not an exported matcher, or inputs that do not fit it (names expected vs actual)."""
+
+
+def export_matcher(variables, cfg, shape0: tuple[int, int], shape1: tuple[int, int], batch: int = 1,
+                   platforms: tuple[str, ...] | None = None) -> bytes:
+    """Serialised `jax.export.Exported` of the matcher for one bucket, weights as constants.
+
+    shape0/1: (H, W) multiples of 16; batch: B; platforms: e.g. ('cpu', 'cuda') (default: the
+    current backend). cfg.compute_dtype and cfg.match (threshold, buffer size) are baked in too.
+    """
+    from topicfm_jax.matcher import network_fn, network_specs, prepare_variables
+
+    v = prepare_variables(cfg, variables)
+    net = network_fn(cfg)
+
+    def matcher(image0, image1, mask0, mask1):
+        out = net(v, image0, image1, mask0, mask1)
+        return {k: getattr(out, k) for k in OUTPUT_KEYS}
+
+    specs = network_specs(batch, tuple(shape0), tuple(shape1))
+    exp = jax.export.export(jax.jit(matcher), platforms=platforms)(*specs)
+    _need_flatbuffers()
+    return bytes(exp.serialize())
+
+
+def _need_flatbuffers() -> None:
+    try:
+        import flatbuffers  # noqa: F401
+    except ImportError:
+        raise ExportError("jax.export (de)serialisation needs the 'flatbuffers' package: "
+                          "pip install flatbuffers") from None
+
+
+class ExportedMatcher:
+    """A deserialised matcher: `run(image0, image1, mask0=None, mask1=None) -> dict[str, np.ndarray]`."""
+
+    def __init__(self, exported: jax.export.Exported, source: str = "exported matcher"):
+        avals = exported.in_avals
+        if len(avals) != 4 or len(avals[0].shape) != 3:
+            raise ExportError(f"{source}: not an exported TopicFM matcher (inputs {[a.shape for a in avals]})")
+        self.exported, self.source = exported, source
+        self.batch = int(avals[0].shape[0])
+        self.shape0 = tuple(int(x) for x in avals[0].shape[1:])
+        self.shape1 = tuple(int(x) for x in avals[1].shape[1:])
+        self._call = jax.jit(exported.call)
+
+    def _check(self, x, shape, dtype, name):
+        a = np.asarray(x)
+        if a.ndim == len(shape) - 1 and self.batch == 1:
+            a = a[None]
+        if a.shape != shape:
+            raise ExportError(f"{self.source}: {name} must be {shape} (exported bucket), got {a.shape}; "
+                              "pad smaller images at the bottom/right and pass a mask, or export another bucket")
+        return a.astype(dtype)
+
+    def __call__(self, image0, image1, mask0=None, mask1=None) -> dict[str, np.ndarray]:
+        b, (h0, w0), (h1, w1) = self.batch, self.shape0, self.shape1
+        ms0, ms1 = (b, h0 // COARSE_STRIDE, w0 // COARSE_STRIDE), (b, h1 // COARSE_STRIDE, w1 // COARSE_STRIDE)
+        im0 = self._check(image0, (b, h0, w0), np.float32, "image0")
+        im1 = self._check(image1, (b, h1, w1), np.float32, "image1")
+        m0 = np.ones(ms0, bool) if mask0 is None else self._check(mask0, ms0, bool, "mask0")
+        m1 = np.ones(ms1, bool) if mask1 is None else self._check(mask1, ms1, bool, "mask1")
+        out = self._call(im0, im1, m0, m1)
+        return {k: np.asarray(v) for k, v in out.items()}
+
+
+def load_exported(path: str | Path) -> ExportedMatcher:
+    """Read a file written from `export_matcher`'s bytes. Needs jax and numpy only."""
+    path = Path(path)
+    if not path.is_file():
+        raise ExportError(f"exported matcher not found: {path}")
+    _need_flatbuffers()
+    try:
+        exp = jax.export.deserialize(bytearray(path.read_bytes()))
+    except Exception as e:  # noqa: BLE001 - flatbuffer / version errors come in many types
+        raise ExportError(f"{path}: cannot deserialise (not a jax.export file, or from another jax): {e}") from e
+    return ExportedMatcher(exp, str(path))
+
+
+__all__ = ["export_matcher", "load_exported", "ExportedMatcher", "ExportError", "OUTPUT_KEYS"]
