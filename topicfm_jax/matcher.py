@@ -418,6 +418,9 @@ def prepare_variables(cfg: ModelConfig, variables) -> dict:
     return jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), v)
 
 
+_RANDOM_CACHE: dict[tuple[str, int], dict] = {}  # (preset, seed) -> random variables (immutable arrays)
+
+
 def _plain(tree):
     """Nested mappings (dict, FrozenDict) -> nested dicts."""
     return {k: _plain(v) for k, v in tree.items()} if isinstance(tree, Mapping) else tree
@@ -471,12 +474,11 @@ class Matcher:
         shared vector, which gives many confident (still meaningless) matches to test and measure with.
         """
         cfg = preset(preset_name)
-        variables = random_variables(cfg, seed)
-        if calibrate_on is not None:
-            variables = calibrate_batch_stats(cfg, variables, calibrate_on)
-        m = cls(cfg, variables, **kw)
+        if (preset_name, seed) not in _RANDOM_CACHE:
+            _RANDOM_CACHE[(preset_name, seed)] = random_variables(cfg, seed)
+        m = cls(cfg, _RANDOM_CACHE[(preset_name, seed)], **kw)
         m.random_weights = True
-        return m
+        return m if calibrate_on is None else m.calibrated(calibrate_on)
 
     @classmethod
     def default(cls, preset_name: str | None = None, **kw) -> Matcher:
@@ -498,6 +500,12 @@ class Matcher:
         """The same weights with another resize rule."""
         return self._with_cfg(dataclasses.replace(self.cfg, resize=rule))
 
+    def calibrated(self, images) -> Matcher:
+        """The same params with the BatchNorm statistics of `images` (see `calibrate_batch_stats`)."""
+        m = self._with_cfg(self.cfg)
+        m.variables = prepare_variables(self.cfg, calibrate_batch_stats(self.cfg, self.variables, images))
+        return m
+
     def with_dtype(self, dtype: str) -> Matcher:
         """The same weights computing in 'float32' or 'bfloat16' (weights stay float32)."""
         return self._with_cfg(dataclasses.replace(self.cfg, compute_dtype=dtype))
@@ -518,10 +526,12 @@ class Matcher:
         measurements. hw = resized (H, W); scale = (sx, sy) back to the original image.
         """
         t0 = time.perf_counter()
-        prepped = [(self.prepare(a, f"pair {i} image0"), self.prepare(b, f"pair {i} image1"))
-                   for i, (a, b) in enumerate(pairs)]
-        if not prepped:
+        pairs = list(pairs)
+        if not pairs:
             raise InputError("match_batch: no pairs")
+        tag = (lambda i: "") if len(pairs) == 1 else (lambda i: f"pair {i} ")
+        prepped = [(self.prepare(a, f"{tag(i)}image0"), self.prepare(b, f"{tag(i)}image1"))
+                   for i, (a, b) in enumerate(pairs)]
         hb0 = _common_bucket([p[0][0].shape for p in prepped], self.bucket)
         hb1 = _common_bucket([p[1][0].shape for p in prepped], self.bucket)
         im0, m0 = _pad_stack([p[0][0] for p in prepped], hb0)

@@ -1,0 +1,90 @@
+"""`topicfm-jax match`, in-process: pictures and match files written, random-weight warning, user errors -> 2."""
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+from test_matcher import scene
+
+from topicfm_jax import checkpoint
+from topicfm_jax.checkpoint import save_model
+from topicfm_jax.cli import main
+from topicfm_jax.match_cli import RANDOM_WARNING
+from topicfm_jax.matcher import Matcher
+
+# --resize 160 keeps the 128x160 images at their size: one small bucket
+RANDOM = ["--random-weights", "--preset", "small", "--threshold", "0", "--resize", "160"]
+
+
+@pytest.fixture
+def images(tmp_path):
+    big = scene(176, 208, 5)
+    a, b = tmp_path / "a.png", tmp_path / "b.jpg"
+    cv2.imwrite(str(a), big[:128, :160])
+    cv2.imwrite(str(b), cv2.cvtColor(big[40:168, 30:190], cv2.COLOR_GRAY2BGR))  # colour file
+    return str(a), str(b)
+
+
+def test_match_writes_pictures_and_matches(images, tmp_path, capsys):
+    out, js = tmp_path / "o" / "res.png", tmp_path / "o" / "m.json"
+    rc = main(["match", *images, *RANDOM, "--out", str(out), "--json", str(js), "--topics", "--max-matches", "12"])
+    cap = capsys.readouterr()
+    assert rc == 0, cap.err
+    assert RANDOM_WARNING in cap.err
+    line = cap.out.strip().splitlines()
+    assert len(line) == 1 and " matches in " in line[0] and str(out) in line[0]
+    pic = cv2.imread(str(out))
+    assert pic.shape == (128, 160 + 10 + 160, 3)
+    topics = cv2.imread(str(tmp_path / "o" / "res_topics.png"))
+    assert topics.shape == pic.shape
+    d = json.loads(js.read_text())
+    n = d["num_matches"]
+    assert line[0].startswith(f"{n} matches")
+    assert 0 < n <= 12 and len(d["keypoints0"]) == len(d["keypoints1"]) == len(d["confidence"]) == n
+    assert d["random_weights"] is True and d["size0"] == [160, 128] and d["threshold"] == 0.0
+    assert len(d["covisible_topics"]) == 4 and np.asarray(d["topic_map0"]).shape == (16, 20)
+    assert d["confidence"] == sorted(d["confidence"], reverse=True)
+
+    npz = tmp_path / "m.npz"  # the same matches as arrays (same bucket: no new compilation)
+    assert main(["match", *images, *RANDOM, "--out", str(out), "--json", str(npz), "--max-matches", "12"]) == 0
+    z = np.load(npz)
+    np.testing.assert_allclose(z["keypoints0"], d["keypoints0"], atol=1e-3)
+    assert json.loads(str(z["info"]))["model"] == "random weights, preset small"
+
+
+def test_user_errors_exit_2_with_what_to_do(images, tmp_path, capsys, monkeypatch):
+    a, b = images
+    out = ["--out", str(tmp_path / "r.png")]
+
+    def err(argv):
+        rc = main(["match", *argv])
+        e = capsys.readouterr().err
+        assert rc == 2, e
+        return e
+
+    missing = str(tmp_path / "nope.png")
+    assert f"image1: file not found: {missing}" in err([a, missing, *RANDOM, *out])
+    junk = tmp_path / "junk.png"
+    junk.write_text("not a picture")
+    assert f"cannot read {junk} as an image" in err([str(junk), b, *RANDOM, *out])
+    tiny = tmp_path / "tiny.png"
+    cv2.imwrite(str(tiny), np.zeros((30, 400), np.uint8))
+    e = err([a, str(tiny), *RANDOM, *out])
+    assert "too small" in e and str(tiny) in e and "larger" in e
+    assert "--json must end in .json or .npz" in err([a, b, *RANDOM, *out, "--json", "m.txt"])
+    assert "--threshold" in err([a, b, *RANDOM[:-4], "--threshold", "1.5", *out])
+
+    monkeypatch.setattr(checkpoint, "WEIGHTS_ROOT", tmp_path / "no_weights")
+    e = err([a, b, *out])
+    assert "no shipped weights" in e and "topicfm-jax convert" in e and "train" in e
+
+    m = Matcher.random("small")
+    d = save_model(tmp_path / "model", m.cfg, m.variables)
+    cfg = json.loads((d / "config.json").read_text())
+    cfg["model"]["backbone"]["initial_dim"] = 48  # config no longer fits the weights
+    (d / "config.json").write_text(json.dumps(cfg))
+    e = err([a, b, "--weights", str(d), *out])
+    assert "do not fit" in e and "conv1" in e
+    assert "not found" in err([a, b, "--weights", str(tmp_path / "none"), *out])
+    assert "--preset selects" in err([a, b, "--weights", str(d), "--preset", "small", *out])

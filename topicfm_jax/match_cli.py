@@ -1,0 +1,185 @@
+"""`topicfm-jax match IMG0 IMG1`: match two image files, draw the matches, optionally save them.
+
+Exit codes: 0 ok, 2 user error (missing/unreadable/too small image, bad option, weights that do
+not load or do not fit their config, no weights installed). Every error says what to do.
+
+Outputs: --out PNG (both images side by side, a line per match coloured by confidence);
+with --topics a second picture `<out stem>_topics.png` (the covisible topics, one colour per topic,
+on both images); --json FILE.json or FILE.npz (keypoints in original pixels, confidence, covisible
+topics and probabilities, topic maps at 1/8 of the resized image). One summary line on stdout.
+--random-weights (plumbing only, with a warning): random params, BatchNorm statistics from the pair.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+RANDOM_WARNING = ("warning: --random-weights: the weights are random, so the matches are meaningless "
+                  "(use it to check the plumbing only)")
+
+
+class UserError(Exception):
+    """An error the user can fix; the message says how."""
+
+
+def _fail(msg: str) -> int:
+    print(f"topicfm-jax match: error: {msg}", file=sys.stderr)
+    return 2
+
+
+def read_image(path: str, name: str) -> tuple[np.ndarray, np.ndarray]:
+    """-> (gray uint8 [H, W] for matching, as the reference reads images; RGB uint8 [H, W, 3] for drawing)."""
+    import cv2
+
+    p = Path(path)
+    if not p.exists():
+        raise UserError(f"{name}: file not found: {p}")
+    if not p.is_file():
+        raise UserError(f"{name}: {p} is not a file")
+    gray = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
+    colour = cv2.imread(str(p), cv2.IMREAD_COLOR)
+    if gray is None or colour is None:
+        raise UserError(f"{name}: cannot read {p} as an image (OpenCV could not decode it); use a PNG, JPEG, "
+                        "BMP, TIFF or WebP file")
+    return gray, cv2.cvtColor(colour, cv2.COLOR_BGR2RGB)
+
+
+def build_matcher(args):
+    """The Matcher the options ask for, with a description for the summary. Raises UserError."""
+    from topicfm_jax.checkpoint import DEFAULT_SHIPPED, CheckpointError
+    from topicfm_jax.config import ConfigError, ResizeConfig
+    from topicfm_jax.matcher import InputError, Matcher
+
+    if args.threshold is not None and not 0.0 <= args.threshold < 1.0:
+        raise UserError(f"--threshold must be in [0, 1), got {args.threshold}")
+    if args.max_matches is not None and args.max_matches < 1:
+        raise UserError(f"--max-matches must be >= 1, got {args.max_matches}")
+    if args.resize is not None and args.resize < 64:
+        raise UserError(f"--resize must be at least 64 (pixels of the resized side), got {args.resize}")
+    kw = dict(threshold=args.threshold, max_matches=args.max_matches)
+    if args.weights and args.random_weights:
+        raise UserError("give either --weights DIR or --random-weights, not both")
+    if args.weights and args.preset:
+        raise UserError("--preset selects shipped or random weights; with --weights the model comes from "
+                        f"{args.weights}/config.json (change its resize and threshold with --resize, --threshold)")
+    known = (CheckpointError, ConfigError, InputError)
+    try:
+        if args.random_weights:
+            name = args.preset or DEFAULT_SHIPPED
+            m, what = Matcher.random(name, **kw), f"random weights, preset {name}"
+        elif args.weights:
+            m, what = Matcher.from_checkpoint(args.weights, **kw), f"weights {args.weights}"
+        else:
+            m = Matcher.default(args.preset, **kw)
+            what = f"shipped weights {args.preset or DEFAULT_SHIPPED}"
+    except known as e:
+        raise UserError(str(e)) from e
+    except Exception as e:  # noqa: BLE001 - orbax raises many types for a damaged model directory
+        if not args.weights:
+            raise
+        raise UserError(f"cannot load weights from {args.weights}: {type(e).__name__}: {e}. A model directory "
+                        "holds config.json and variables/ as `topicfm-jax convert` writes them") from e
+    if args.resize is not None:
+        r = m.cfg.resize
+        m = m.with_resize(ResizeConfig("longer" if r.mode == "none" else r.mode, int(args.resize), r.only_downscale))
+    return m, what
+
+
+def _nearest(topic_map: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
+    """[h, w] cell map -> [H, W] per pixel, nearest neighbour (cell of pixel y is floor(y * h / H))."""
+    H, W = hw
+    h, w = topic_map.shape
+    return topic_map[(np.arange(H) * h) // H][:, (np.arange(W) * w) // W]
+
+
+def draw_topics_panel(rgb0, rgb1, result, path: Path) -> Path:
+    """Covisible topics painted per topic on both original images (maps upsampled nearest, stride 1)."""
+    from topicfm_jax.viz import annotate, paint_topics, save_png, side_by_side
+
+    ids = result.covisible_topics.tolist()
+    a = paint_topics(rgb0, _nearest(result.topic_map0, rgb0.shape[:2]), ids, stride=1)
+    b = paint_topics(rgb1, _nearest(result.topic_map1, rgb1.shape[:2]), ids, stride=1)
+    canvas, _ = side_by_side(a, b)
+    probs = ", ".join(f"{t} ({p:.2f})" for t, p in zip(ids, result.covisible_probs.tolist()))
+    annotate(canvas, [f"covisible topics: {probs}"])
+    return save_png(canvas, path)
+
+
+def write_matches(path: Path, result, info: dict) -> None:
+    """Matches to .json (lists) or .npz (arrays); keypoints (x, y) in original image pixels."""
+    arrays = dict(
+        keypoints0=result.keypoints0, keypoints1=result.keypoints1, confidence=result.confidence,
+        covisible_topics=result.covisible_topics, covisible_probs=result.covisible_probs,
+        topic_map0=result.topic_map0, topic_map1=result.topic_map1,
+        scale0=np.asarray(result.scale0), scale1=np.asarray(result.scale1),
+    )
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if path.suffix == ".npz":
+        np.savez(path, **arrays, info=np.asarray(json.dumps(info)))
+        return
+    d = dict(info, num_matches=len(result))
+    d.update({k: np.round(v.astype(np.float64), 4).tolist() if v.dtype.kind == "f" else v.tolist()
+              for k, v in arrays.items()})
+    d["confidence"] = [float(f"{c:.6g}") for c in result.confidence.tolist()]
+    path.write_text(json.dumps(d))
+
+
+def run_match(args) -> int:
+    t0 = time.perf_counter()
+    try:
+        out = Path(args.out)
+        if out.suffix.lower() != ".png":
+            raise UserError(f"--out must name a .png file, got {out}")
+        js = Path(args.json) if args.json else None
+        if js is not None and js.suffix not in (".json", ".npz"):
+            raise UserError(f"--json must end in .json or .npz, got {js}")
+        gray0, rgb0 = read_image(args.image0, "image0")
+        gray1, rgb1 = read_image(args.image1, "image1")
+        matcher, what = build_matcher(args)
+        if matcher.random_weights:
+            print(RANDOM_WARNING, file=sys.stderr)
+        from topicfm_jax.matcher import InputError
+
+        try:
+            matcher.prepare(gray0, f"image0 ({args.image0})")
+            matcher.prepare(gray1, f"image1 ({args.image1})")
+        except InputError as e:
+            raise UserError(str(e)) from e
+        if matcher.random_weights:  # BatchNorm statistics of this pair: lines to look at (still meaningless)
+            matcher = matcher.calibrated([gray0, gray1])
+        result = matcher(gray0, gray1)
+        timing = dict(matcher.last_timing)
+
+        from topicfm_jax.viz import draw_matches
+
+        title = [f"TopicFM ({what}): {len(result)} matches"]
+        if matcher.random_weights:
+            title.append("RANDOM WEIGHTS - matches are meaningless")
+        try:
+            draw_matches(rgb0, rgb1, result.keypoints0, result.keypoints1, result.confidence, path=out, title=title)
+            written = [str(out)]
+            if args.topics:
+                written.append(str(draw_topics_panel(rgb0, rgb1, result, out.with_name(f"{out.stem}_topics.png"))))
+            if js is not None:
+                info = dict(image0=str(args.image0), image1=str(args.image1),
+                            size0=[int(gray0.shape[1]), int(gray0.shape[0])],
+                            size1=[int(gray1.shape[1]), int(gray1.shape[0])], model=what,
+                            random_weights=matcher.random_weights, threshold=matcher.cfg.match.thr,
+                            compute_dtype=matcher.cfg.compute_dtype, resize=dataclasses.asdict(matcher.cfg.resize),
+                            timing=timing)
+                write_matches(js, result, info)
+                written.append(str(js))
+        except OSError as e:
+            raise UserError(f"cannot write the output: {e}") from e
+    except UserError as e:
+        return _fail(str(e))
+    total = time.perf_counter() - t0
+    print(f"{len(result)} matches in {timing['total_s']:.2f} s (compile {timing['compile_s']:.2f} s, run "
+          f"{timing['run_s']:.2f} s; {total:.2f} s in all) -> {', '.join(written)}")
+    return 0
