@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from topicfm_jax.config import COARSE_STRIDE, NETWORK_MULTIPLE, ModelConfig, ResizeConfig, preset
+from topicfm_jax.config import COARSE_STRIDE, NETWORK_MULTIPLE, LossConfig, ModelConfig, ResizeConfig, preset
 from topicfm_jax.models.coarse import cell_to_pixel
 from topicfm_jax.models.fine import refine_keypoints
 from topicfm_jax.models.topicfm import TopicFM, init_variables
@@ -264,12 +264,18 @@ _EXECUTABLES: dict[tuple, jax.stages.Compiled] = {}
 _COMPILE_SECONDS: dict[tuple, float] = {}
 
 
+def network_config(cfg: ModelConfig) -> ModelConfig:
+    """cfg without the parts the network does not use (resize rule, losses): the compile-cache key."""
+    return dataclasses.replace(cfg, resize=ResizeConfig("none", 0), loss=LossConfig())
+
+
 def compiled_network(cfg: ModelConfig, variables, batch: int, shape0, shape1, avals_key: tuple | None = None):
     """AOT-compiled `network_fn(cfg)` for one bucket; cached on (cfg, batch, shape0, shape1, variable avals).
 
     Returns (executable, seconds spent compiling now: 0.0 on a cache hit).
     """
     shape0, shape1 = tuple(int(x) for x in shape0), tuple(int(x) for x in shape1)
+    cfg = network_config(cfg)
     key = (cfg, int(batch), shape0, shape1, avals_key if avals_key is not None else _avals_key(variables))
     exe = _EXECUTABLES.get(key)
     if exe is not None:
@@ -639,7 +645,7 @@ def _result(out: MatchOutput, k: int, hw0, hw1, s0, s1) -> MatchResult:
 
 __all__ = [
     "MatchOutput", "MatchResult", "Matcher", "match", "fine_at", "reference_intermediates", "InputError",
-    "network_fn", "network_specs", "compiled_network", "compile_count", "clear_compile_cache",
+    "network_fn", "network_specs", "network_config", "compiled_network", "compile_count", "clear_compile_cache",
     "to_gray_float", "prepare_image", "resized_shape", "bucket_shape", "prepare_variables",
     "random_variables", "calibrate_batch_stats",
 ]

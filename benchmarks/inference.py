@@ -1,0 +1,275 @@
+"""Inference benchmark: compile time, steady-state latency per pair, memory, stage profile, FPN ratio.
+
+    python benchmarks/inference.py                                  # outdoor, 3 sizes, batch 1 and 4
+    python benchmarks/inference.py --sizes 640x480 --batches 1,4 --runs 5 --json bench.json
+    python benchmarks/inference.py --preset small --quick           # smoke test
+
+Sizes are network input sizes W x H (multiples of 16), both images of a pair the same size, no
+padding (masks all real). Random weights (timing does not depend on them): the match buffer has
+min(L, S) slots and the fine stage runs on every slot whatever its validity, so the measured cost
+is the full-buffer cost. Per (size, batch):
+  - compile: seconds to lower + compile the whole matcher (as `Matcher` does per bucket);
+  - latency per pair: median and p90 over --runs calls after --warmup calls, divided by the batch;
+  - memory: XLA's estimate for the executable (arguments + outputs + temporaries, from
+    memory_analysis()), host peak RSS so far (resource), device peak bytes (memory_stats(), GPU);
+  - stages, each jitted alone on the previous stage's outputs: backbone (TopicFM.extract, with
+    the padding masks as the matcher runs it), coarse (TopicFM.coarse: TopicFormer + dual
+    softmax; the dual softmax is also timed alone), match_buffer (mutual NN + fixed buffer),
+    fine (TopicFM.fine on the full buffer);
+  - a bare float32 FPN of the same dims on the same 2B images, and the ratio matcher / FPN.
+Runs unchanged on CPU and GPU. Prints tables and writes JSON (--json).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import platform
+import resource
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from topicfm_jax.config import preset  # noqa: E402
+from topicfm_jax.matcher import _avals_key, compiled_network, prepare_variables, random_variables  # noqa: E402
+from topicfm_jax.models.backbone import FPN  # noqa: E402
+from topicfm_jax.models.coarse import dual_softmax, match_buffer  # noqa: E402
+from topicfm_jax.models.topicfm import TopicFM  # noqa: E402
+
+FPN_TARGET = 1.15
+
+
+def parse_sizes(s: str) -> list[tuple[int, int]]:
+    """'640x480,896x672' -> [(W, H), ...] (multiples of 16)."""
+    out = []
+    for tok in s.split(","):
+        w, h = (int(x) for x in tok.lower().split("x"))
+        if w % 16 or h % 16:
+            raise SystemExit(f"--sizes: {tok} is not a multiple of 16 on both sides (the FPN needs it)")
+        out.append((w, h))
+    return out
+
+
+def timed(fn, args, warmup: int, runs: int) -> list[float]:
+    """Seconds per call of fn(*args), after warmup calls, each blocked until ready."""
+    for _ in range(warmup):
+        jax.block_until_ready(fn(*args))
+    ts = []
+    for _ in range(runs):
+        t = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        ts.append(time.perf_counter() - t)
+    return ts
+
+
+def compile_timed(fn, *args):
+    """(compiled executable, compile seconds) of jax.jit(fn) for these arguments."""
+    t = time.perf_counter()
+    exe = jax.jit(fn).lower(*args).compile()
+    return exe, time.perf_counter() - t
+
+
+def xla_bytes(exe) -> int | None:
+    try:
+        m = exe.memory_analysis()
+        return int(m.argument_size_in_bytes + m.output_size_in_bytes + m.temp_size_in_bytes
+                   - m.alias_size_in_bytes)
+    except Exception:  # noqa: BLE001 - not every backend reports it
+        return None
+
+
+def host_peak_mb() -> float:
+    r = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return r / 1024 if sys.platform != "darwin" else r / 2**20  # KiB on Linux, bytes on macOS
+
+
+def device_peak_mb() -> float | None:
+    d = jax.devices()[0]
+    if d.platform == "cpu":
+        return None
+    try:
+        return d.memory_stats()["peak_bytes_in_use"] / 2**20
+    except Exception:  # noqa: BLE001
+        return None
+
+
+def stats(ts: list[float], batch: int) -> dict:
+    a = np.asarray(ts) / batch
+    return dict(median_ms=float(np.median(a) * 1e3), p90_ms=float(np.percentile(a, 90) * 1e3))
+
+
+def images(batch: int, h: int, w: int, seed: int = 0) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+    """Two textured [B, H, W] float32 batches (smooth noise) and all-real [B, H/8, W/8] masks."""
+    rng = np.random.default_rng(seed)
+    small = rng.uniform(size=(2 * batch, h // 8 + 1, w // 8 + 1)).astype(np.float32)
+    big = np.repeat(np.repeat(small, 8, axis=1), 8, axis=2)[:, :h, :w]
+    big = 0.7 * big + 0.3 * rng.uniform(size=big.shape).astype(np.float32)
+    mask = jnp.ones((batch, h // 8, w // 8), bool)
+    return jnp.asarray(big[:batch]), jnp.asarray(big[batch:]), mask, mask
+
+
+def bench_one(cfg, v, w: int, h: int, batch: int, warmup: int, runs: int, stages: bool) -> dict:
+    """All measurements for one (size, batch)."""
+    im0, im1, m0, m1 = images(batch, h, w)
+    row: dict = dict(size=f"{w}x{h}", batch=batch)
+
+    exe, row["compile_s"] = compiled_network(cfg, v, batch, (h, w), (h, w), _avals_key(v))
+    out = exe(v, im0, im1, m0, m1)
+    L = (h // 8) * (w // 8)
+    slots = int(out.keypoints0.shape[1])
+    assert slots == L, f"match buffer has {slots} slots, expected min(L, S) = {L} (full buffer)"
+    row["buffer_slots"] = slots
+    row["valid_matches"] = int(np.asarray(out.valid).sum())
+    row.update(stats(timed(exe, (v, im0, im1, m0, m1), warmup, runs), batch))
+    row["xla_mb"] = (xla_bytes(exe) or 0) / 2**20
+
+    # bare float32 FPN, same dims, the 2B images in one batch (as the matcher's backbone runs them)
+    bb = dict(params=v["params"]["backbone"], batch_stats=v["batch_stats"]["backbone"])
+    fpn = FPN(cfg.backbone.initial_dim, tuple(cfg.backbone.block_dims))
+    x = jnp.concatenate([im0, im1], axis=0)[..., None]
+    fexe, _ = compile_timed(lambda p, x: fpn.apply(p, x), bb, x)
+    f = stats(timed(fexe, (bb, x), warmup, runs), batch)
+    row["fpn_median_ms"], row["fpn_p90_ms"] = f["median_ms"], f["p90_ms"]
+    row["ratio_matcher_fpn"] = row["median_ms"] / f["median_ms"]
+
+    if stages:
+        row["stages"] = stage_profile(cfg, v, im0, im1, m0, m1, warmup, runs, batch)
+    row["host_peak_rss_mb"] = host_peak_mb()
+    row["device_peak_mb"] = device_peak_mb()
+    return row
+
+
+def stage_profile(cfg, v, im0, im1, m0, m1, warmup, runs, batch) -> dict:
+    """Median ms per pair of each stage jitted alone, fed with the previous stage's outputs."""
+    model = TopicFM(cfg)
+    h8, w8 = m0.shape[1:]
+    vhw = jnp.tile(jnp.asarray([[h8 * 8, w8 * 8]], jnp.int32), (im0.shape[0], 1))
+    res: dict = {}
+
+    def run(name, fn, *args):
+        exe, _ = compile_timed(fn, *args)
+        res[name] = stats(timed(exe, args, warmup, runs), batch)["median_ms"]
+        return exe(*args)
+
+    c0, f0, c1, f1 = run("backbone", lambda v, a, b, p, q: model.apply(v, a, b, False, p, q, method=TopicFM.extract),
+                         v, im0[..., None], im1[..., None], vhw, vhw)
+    co = run("coarse", lambda v, a, b, p, q: _pick(model.apply(v, a, b, p, q, method=TopicFM.coarse)),
+             v, c0, c1, m0, m1)
+    run("dual_softmax", lambda a, b, p, q: dual_softmax(a, b, p, q), co["feat0"], co["feat1"],
+        m0.reshape(m0.shape[0], -1), m1.reshape(m1.shape[0], -1))
+    hw = (int(h8), int(w8))
+    cm = run("match_buffer", lambda c, p, q: match_buffer(c, hw, hw, 8.0, cfg.match.thr, cfg.match.border_rm,
+                                                            cfg.match.max_matches, p, q),
+             co["conf_matrix"], m0, m1)
+    run("fine", lambda v, a, b, i, j: model.apply(v, a, b, i, j, hw, hw, method=TopicFM.fine)[-1],
+        v, f0, f1, cm.i_ids, cm.j_ids)
+    res["topicformer"] = res["coarse"] - res["dual_softmax"]
+    res["sum"] = res["backbone"] + res["coarse"] + res["match_buffer"] + res["fine"]
+    return res
+
+
+def _pick(out: dict) -> dict:
+    """What the rest of the matcher uses from TopicFM.coarse (so unused outputs are not materialised)."""
+    keep = ("conf_matrix", "feat0", "feat1", "topic_assign0", "topic_assign1", "topk_ids", "topk_probs")
+    return {k: out[k] for k in keep if k in out}
+
+
+def fmt_table(rows: list[dict]) -> str:
+    head = (f"{'size':>9} {'B':>2} {'compile s':>9} {'ms/pair med':>11} {'p90':>8} {'FPN ms/pair':>11} "
+            f"{'ratio':>6} {'XLA MB':>8} {'RSS MB':>8} {'dev MB':>7} {'matches':>7}")
+    lines = [head, "-" * len(head)]
+    for r in rows:
+        dev = "-" if r["device_peak_mb"] is None else f"{r['device_peak_mb']:.0f}"
+        lines.append(f"{r['size']:>9} {r['batch']:>2} {r['compile_s']:>9.1f} {r['median_ms']:>11.1f} "
+                     f"{r['p90_ms']:>8.1f} {r['fpn_median_ms']:>11.1f} {r['ratio_matcher_fpn']:>6.2f} "
+                     f"{r['xla_mb']:>8.0f} {r['host_peak_rss_mb']:>8.0f} {dev:>7} {r['valid_matches']:>7}")
+    return "\n".join(lines)
+
+
+def fmt_stages(rows: list[dict]) -> str:
+    names = ("backbone", "topicformer", "dual_softmax", "coarse", "match_buffer", "fine", "sum")
+    head = f"{'size':>9} {'B':>2} " + " ".join(f"{n:>12}" for n in names) + f" {'whole':>8}   (ms per pair)"
+    lines = [head, "-" * len(head)]
+    for r in rows:
+        if "stages" in r:
+            s = r["stages"]
+            lines.append(f"{r['size']:>9} {r['batch']:>2} " + " ".join(f"{s[n]:>12.1f}" for n in names)
+                         + f" {r['median_ms']:>8.1f}")
+    return "\n".join(lines)
+
+
+def batch_scaling(rows: list[dict]) -> list[str]:
+    """Per size: per-pair cost of each batch relative to batch 1 (should be <= 1)."""
+    out = []
+    for size in dict.fromkeys(r["size"] for r in rows):
+        per = {r["batch"]: r["median_ms"] for r in rows if r["size"] == size}
+        if 1 in per:
+            for b, ms in sorted(per.items()):
+                if b != 1:
+                    verdict = "ok" if ms <= per[1] * 1.02 else "MORE per pair than batch 1"
+                    out.append(f"{size}: batch {b} / batch 1 per pair = {ms / per[1]:.2f} ({verdict})")
+    return out
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--preset", default="outdoor")
+    p.add_argument("--sizes", default="640x480,896x672,1200x896", help="W x H network sizes, comma separated")
+    p.add_argument("--batches", default="1,4")
+    p.add_argument("--runs", type=int, default=10)
+    p.add_argument("--warmup", type=int, default=2)
+    p.add_argument("--dtype", default="float32", choices=("float32", "bfloat16"))
+    p.add_argument("--no-stages", action="store_true", help="skip the per-stage profile")
+    p.add_argument("--json", help="write the results here")
+    p.add_argument("--quick", action="store_true", help="smoke test: one small size, batch 1, 2 runs")
+    a = p.parse_args(argv)
+    if a.quick:
+        a.sizes, a.runs, a.warmup = "160x128", 2, 1
+        if "--batches" not in (argv if argv is not None else sys.argv[1:]):
+            a.batches = "1"
+    sizes = parse_sizes(a.sizes)
+    batches = [int(b) for b in a.batches.split(",")]
+
+    cfg = dataclasses.replace(preset(a.preset), compute_dtype=a.dtype)
+    t = time.perf_counter()
+    v = prepare_variables(cfg, random_variables(cfg, 0))
+    dev = jax.devices()[0]
+    env = dict(preset=a.preset, dtype=a.dtype, device=f"{dev.platform}: {dev.device_kind}", jax=jax.__version__,
+               cpu_count=os.cpu_count(), machine=platform.machine(), runs=a.runs, warmup=a.warmup,
+               init_s=time.perf_counter() - t, xla_flags=os.environ.get("XLA_FLAGS", ""))
+    print(f"TopicFM inference benchmark: preset {a.preset}, {a.dtype}, {env['device']}, jax {jax.__version__}, "
+          f"{os.cpu_count()} CPUs, {a.runs} runs after {a.warmup} warm-up", flush=True)
+    rows = []
+    for w, h in sizes:
+        for b in batches:
+            r = bench_one(cfg, v, w, h, b, a.warmup, a.runs, not a.no_stages)
+            rows.append(r)
+            print(f"  {r['size']} batch {b}: {r['median_ms']:.1f} ms/pair (compile {r['compile_s']:.1f} s, "
+                  f"matcher/FPN {r['ratio_matcher_fpn']:.2f})", flush=True)
+    print()
+    print(fmt_table(rows))
+    if any("stages" in r for r in rows):
+        print()
+        print(fmt_stages(rows))
+    print()
+    for line in batch_scaling(rows):
+        print(line)
+    worst = max(r["ratio_matcher_fpn"] for r in rows)
+    print(f"matcher / bare FPN: max {worst:.2f} (target <= {FPN_TARGET}; the PyTorch reference ~1.28)")
+    if a.json:
+        Path(a.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(a.json).write_text(json.dumps(dict(env=env, results=rows), indent=1))
+        print(f"wrote {a.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
