@@ -9,9 +9,9 @@ Choice: the weights are baked into the module as constants, so one file is the w
 that bucket (outdoor: ~47 MB, small: ~3 MB); there is no second file to keep next to it.
 Inputs are network-ready: image0 [B, H0, W0], image1 [B, H1, W1] float32 in [0, 1] at exactly
 the exported shapes, optional padding masks [B, H/8, W/8] bool (True = real cell; default all
-real). Images smaller than the bucket are zero-padded at the bottom/right with the mask marking
-the real cells, as `Matcher` does; the backbone ignores the padding. Keypoints come back in the
-padded network input's pixels (scale them to your original image yourself).
+real). Images smaller than the bucket (real H, W multiples of 16) are zero-padded at the
+bottom/right, the mask marking the real cells, as `Matcher` does; the backbone ignores the padding.
+Keypoints come back in the padded network input's pixels (scale them to your original image yourself).
 """
 
 from __future__ import annotations
