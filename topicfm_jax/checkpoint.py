@@ -58,9 +58,7 @@ def load_model(path: str | Path) -> tuple[ModelConfig, dict]:
     if var_dir.exists():
         tree = ocp.PyTreeCheckpointer().restore(var_dir)
     else:
-        from topicfm_jax.training_checkpoint import restore_variables
-
-        tree = restore_variables(path)
+        tree = TrainCheckpoints(path).restore_variables()
     variables = {"params": tree["params"], "batch_stats": tree.get("batch_stats", {})}
     _check_fits(cfg, variables, path)
     return cfg, variables
@@ -92,3 +90,99 @@ def shipped_weights_dir(preset_name: str | None = None) -> Path:
             "or train your own with `python train.py ...`"
         )
     return d
+
+
+# --------------------------------------------------------------------------------------------
+# Training checkpoints
+# --------------------------------------------------------------------------------------------
+
+
+class TrainCheckpoints:
+    """Orbax CheckpointManagers for a training run under DIR.
+
+    DIR/config.json   model + train config (so DIR also loads with `Matcher.from_checkpoint`)
+    DIR/last/<step>/  the last `keep` checkpoints: state (params, batch_stats, opt_state, step,
+                      rng) and `extra` JSON (data-iterator position, metrics)
+    DIR/best/<step>/  the best checkpoint by `best_metric` (higher is better), if one is given
+
+    Orbax writes each step to a temporary folder and renames it when complete, so an
+    interrupted save leaves the previous checkpoint as the latest loadable one.
+    """
+
+    def __init__(self, path: str | Path, keep: int = 3, best_metric: str | None = None):
+        self.path = Path(path).resolve()
+        self.best_metric = best_metric
+        opts = dict(enable_async_checkpointing=False, create=True)
+        self.last = ocp.CheckpointManager(self.path / "last", options=ocp.CheckpointManagerOptions(
+            max_to_keep=keep, **opts))
+        self.best = None
+        if best_metric:
+            self.best = ocp.CheckpointManager(self.path / "best", options=ocp.CheckpointManagerOptions(
+                max_to_keep=1, best_fn=lambda m: float(m[best_metric]), best_mode="max",
+                keep_checkpoints_without_metrics=False, **opts))
+
+    def write_config(self, meta: dict) -> None:
+        self.path.mkdir(parents=True, exist_ok=True)
+        (self.path / CONFIG_FILE).write_text(json.dumps(meta, indent=1))
+
+    def read_config(self) -> dict | None:
+        f = self.path / CONFIG_FILE
+        return json.loads(f.read_text()) if f.exists() else None
+
+    @staticmethod
+    def _tree(state) -> dict:
+        return {"step": state.step, "params": state.params, "batch_stats": state.batch_stats,
+                "opt_state": state.opt_state, "rng": state.rng}
+
+    def save(self, state, extra: dict, metrics: dict | None = None) -> int:
+        step = int(jax.device_get(state.step))
+        tree = jax.device_get(self._tree(state))
+        args = ocp.args.Composite(state=ocp.args.StandardSave(tree), extra=ocp.args.JsonSave(extra))
+        self.last.save(step, args=args, force=True)
+        if self.best is not None and metrics and self.best_metric in metrics:
+            self.best.save(step, args=args, metrics={k: float(v) for k, v in metrics.items()}, force=True)
+        return step
+
+    def latest_step(self) -> int | None:
+        return self.last.latest_step()
+
+    def restore(self, state_template, step: int | None = None):
+        """-> (state, extra) of `step` (default latest) with the structure of `state_template`."""
+        step = self.latest_step() if step is None else step
+        if step is None:
+            raise CheckpointError(f"no checkpoint in {self.path / 'last'}")
+        target = jax.device_get(self._tree(state_template))
+        target = jax.tree.map(lambda x: np.asarray(x), target)
+        try:
+            got = self.last.restore(step, args=ocp.args.Composite(
+                state=ocp.args.StandardRestore(target), extra=ocp.args.JsonRestore()))
+        except (ValueError, KeyError, TypeError) as e:
+            raise CheckpointError(
+                f"checkpoint {self.path / 'last' / str(step)} does not fit the current model/optimiser "
+                f"(different preset or config?): {e}") from e
+        t = got["state"]
+        want = jax.tree_util.tree_flatten_with_path(target)[0]
+        have = dict(jax.tree_util.tree_flatten_with_path(t)[0])
+        bad = [f"{jax.tree_util.keystr(k)}: checkpoint {np.shape(have.get(k))} vs model {np.shape(v)}"
+               for k, v in want if k not in have or np.shape(have[k]) != np.shape(v)]
+        if bad:
+            raise CheckpointError(
+                f"checkpoint {self.path / 'last' / str(step)} does not fit the current model/optimiser "
+                f"(different preset or config?): {len(bad)} arrays differ, e.g. " + "; ".join(bad[:4]))
+        state = state_template.replace(step=t["step"], params=t["params"], batch_stats=t["batch_stats"],
+                                       opt_state=t["opt_state"], rng=t["rng"])
+        return state, got["extra"]
+
+    def restore_variables(self) -> dict:
+        """params and batch_stats of the best step (if any) or else the latest, without a template."""
+        for mngr in (self.best, self.last):
+            if mngr is not None and mngr.latest_step() is not None:
+                step = mngr.best_step() if mngr is self.best else mngr.latest_step()
+                got = mngr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore()))
+                return {"params": got["state"]["params"], "batch_stats": got["state"]["batch_stats"]}
+        raise CheckpointError(f"{self.path}: neither {VARIABLES_DIR}/ nor training checkpoints (last/, best/)")
+
+    def close(self) -> None:
+        self.last.close()
+        if self.best is not None:
+            self.best.close()

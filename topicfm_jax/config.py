@@ -133,6 +133,33 @@ class ModelConfig:
         return ModelConfig.from_dict(json.loads(s))
 
 
+@dataclass(frozen=True)
+class TrainConfig:
+    """Optimiser, schedule and run settings (reference TopicFM/LoFTR trainer defaults).
+
+    The learning rate is `canonical_lr * batch_size / canonical_bs` unless `lr` is given. The
+    schedule warms up linearly from `warmup_ratio * lr` over `warmup_steps`, then multiplies by
+    `gamma` at each milestone (in steps).
+    """
+
+    batch_size: int = 2
+    canonical_lr: float = 1e-2
+    canonical_bs: int = 64
+    lr: float | None = None
+    weight_decay: float = 0.1
+    warmup_ratio: float = 0.1
+    warmup_steps: int = 1875
+    milestones: tuple[int, ...] = (30_000, 60_000, 90_000, 120_000)
+    gamma: float = 0.5
+    grad_clip: float = 0.5
+    image_hw: tuple[int, int] = (240, 320)
+    seed: int = 0
+
+    @property
+    def base_lr(self) -> float:
+        return self.lr if self.lr is not None else self.canonical_lr * self.batch_size / self.canonical_bs
+
+
 def validate(cfg: ModelConfig) -> None:
     b, c, f = cfg.backbone, cfg.coarse, cfg.fine
     if len(b.block_dims) != 4:

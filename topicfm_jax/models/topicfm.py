@@ -7,6 +7,8 @@ Images enter as [B, H, W, 1] (NHWC, H and W multiples of 16), padding masks at 1
 
 from __future__ import annotations
 
+import math
+
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
@@ -81,6 +83,44 @@ class TopicFM(nn.Module):
         o0, o1 = o0.reshape(B, M, WW, Cf), o1.reshape(B, M, WW, Cf)
         return win0, win1, o0, o1, fine_expectation(o0, o1)
 
+    # -- training -------------------------------------------------------------------------
+    def forward_train(self, image0, image1, mask0, mask1, rng, gt):
+        """Training forward (BatchNorm in training mode, Gumbel-top-k covisible topics per pair).
+
+        image0/1 [B, H, W, 1]; mask0/1 [B, h, w] padding masks or None; gt a `CoarseGT`.
+        Returns the outputs `losses.total_loss` reads: conf_matrix [B, L, S] (masked to same-topic
+        pairs), prob_topics0/1, the fine slots (b_ids, i_ids, j_ids, fine_mask [B, M]) and their
+        expec_f [B, M, 3]; with cfg.loss.elbo_samples = N also conf_matrix_samples [N, B, L, S].
+        """
+        cfg = self.cfg
+        r_topic, r_slots = jax.random.split(rng)
+        c0, f0, c1, f1 = self.extract(image0, image1, train=True)
+        hw0_c, hw1_c = c0.shape[1:3], c1.shape[1:3]
+        n = cfg.loss.elbo_samples
+        if n > 0:
+            samples = [self.coarse(c0, c1, mask0, mask1, r, topic_mask_conf=True)
+                       for r in jax.random.split(r_topic, n)]
+            out = dict(samples[0])
+            out["conf_matrix_samples"] = jnp.stack([s["conf_matrix"] for s in samples])
+        else:
+            out = self.coarse(c0, c1, mask0, mask1, r_topic, topic_mask_conf=True)
+        i_ids, j_ids, fmask = training_slots(r_slots, out["conf_matrix"], gt, hw0_c, hw1_c, cfg, mask0, mask1)
+        *_, expec = self.fine(f0, f1, i_ids, j_ids, hw0_c, hw1_c)
+        B = i_ids.shape[0]
+        return dict(
+            conf_matrix=out["conf_matrix"],
+            prob_topics0=out["prob_topics0"],
+            prob_topics1=out["prob_topics1"],
+            topk_ids=out.get("topk_ids"),
+            b_ids=jnp.broadcast_to(jnp.arange(B)[:, None], i_ids.shape),
+            i_ids=i_ids,
+            j_ids=j_ids,
+            fine_mask=fmask,
+            expec_f=expec,
+            **({"conf_matrix_samples": out["conf_matrix_samples"]} if n > 0 else {}),
+            **({"mask1": mask1} if mask1 is not None else {}),
+        )
+
     # -- inference ------------------------------------------------------------------------
     def __call__(self, image0, image1, mask0=None, mask1=None, max_matches=None, valid_hw0=None, valid_hw1=None):
         """Inference forward. image0 [B, H0, W0, 1], image1 [B, H1, W1, 1] -> dict of arrays.
@@ -112,6 +152,47 @@ class TopicFM(nn.Module):
             mkpts1_f=refine_keypoints(cm.mkpts1_c, expec, cfg.fine.window, scale_f),
         )
         return out
+
+
+def num_train_slots(L: int, S: int, cfg: ModelConfig) -> tuple[int, int]:
+    """(fine slots per pair, of which at least this many are ground-truth pads).
+
+    The reference draws max(L, S) * train_coarse_percent slots per pair (over the batch), filling
+    them with predicted coarse matches and padding with at least `train_pad_num_gt_min` GT matches.
+    """
+    m = max(1, int(math.ceil(max(L, S) * cfg.match.train_coarse_percent)))
+    return m, min(cfg.match.train_pad_num_gt_min, m)
+
+
+def training_slots(rng, conf, gt, hw0_c, hw1_c, cfg: ModelConfig, mask0=None, mask1=None):
+    """Fine-level slots for training: predicted mutual-NN matches first, then sampled GT matches.
+
+    conf [B, L, S]; gt a `CoarseGT`. Returns (i_ids, j_ids, mask) [B, M]. Slot k < M - n_pad holds
+    the k-th most confident predicted match when there is one; every other slot holds a GT match
+    drawn uniformly (with replacement, as the reference's randint). mask is False where a slot holds
+    nothing (a pair without GT and without predictions).
+    """
+    B, L, S = conf.shape
+    M, n_pad = num_train_slots(L, S, cfg)
+    n_pred = M - n_pad
+    k = jnp.arange(M)[None]
+    if n_pred > 0:
+        pred = match_buffer(jax.lax.stop_gradient(conf), hw0_c, hw1_c, 1.0, cfg.match.thr, cfg.match.border_rm,
+                            n_pred, mask0, mask1)
+        pad = lambda x: jnp.pad(x, ((0, 0), (0, n_pad)))  # noqa: E731
+        p_i, p_j, p_v = pad(pred.i_ids), pad(pred.j_ids), pad(pred.valid)
+    else:
+        p_i = p_j = jnp.zeros((B, M), jnp.int32)
+        p_v = jnp.zeros((B, M), bool)
+    logits = jnp.where(gt.valid, 0.0, -jnp.inf)
+    has_gt = gt.valid.any(axis=1, keepdims=True)
+    g_i = jax.random.categorical(rng, jnp.where(has_gt, logits, 0.0), axis=-1, shape=(M, B)).T.astype(jnp.int32)
+    g_j = jnp.take_along_axis(gt.j_ids, g_i, axis=1)
+    use_pred = p_v & (k < n_pred)
+    i_ids = jnp.where(use_pred, p_i, g_i)
+    j_ids = jnp.where(use_pred, p_j, g_j)
+    mask = use_pred | jnp.broadcast_to(has_gt, (B, M))
+    return i_ids, j_ids, mask
 
 
 def init_variables(cfg: ModelConfig, rng=None, image_hw=(64, 64)):

@@ -1,0 +1,201 @@
+"""Training: overfitting, finite gradients, Gumbel sampling, optimiser schedule, checkpoints, resume."""
+
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from topicfm_jax.checkpoint import CheckpointError, TrainCheckpoints, load_model
+from topicfm_jax.config import TrainConfig, preset
+from topicfm_jax.data.loader import Loader
+from topicfm_jax.data.sources import make_source
+from topicfm_jax.models.topic import gumbel_top_k
+from topicfm_jax.parallel import make_mesh, shard_batch
+from topicfm_jax.training import create_state, jit_train_step, learning_rate_schedule, replicate_state
+from topicfm_jax.validation import validate
+
+SIZE = (96, 128)
+CFG = preset("small")
+TC = TrainConfig(batch_size=2, lr=2e-3, warmup_steps=1)
+
+
+@pytest.fixture(scope="module")
+def setup():
+    mesh = make_mesh(1)
+    src = make_source("synthetic", size=SIZE, seed=1, length=64)
+    return mesh, src, jit_train_step(CFG, TC, mesh)
+
+
+def fresh(mesh):
+    return replicate_state(create_state(CFG, TC), mesh)
+
+
+def test_small_overfits_two_pairs(setup):
+    mesh, src, step = setup
+    batch = {k: np.stack([src[0][k], src[1][k]]) for k in src[0]}
+    state, losses = fresh(mesh), []
+    for _ in range(60):
+        state, m = step(state, shard_batch(batch, mesh))
+        m = jax.device_get(m)
+        assert np.isfinite(m["grad_norm"]) and np.isfinite(m["loss"])
+        losses.append(float(m["loss"]))
+    assert losses[-1] < losses[0] / 5, f"loss {losses[0]:.3f} -> {losses[-1]:.3f}"
+    # its coarse matches on those pairs are mostly correct by the GT
+    v = validate({"params": state.params, "batch_stats": state.batch_stats}, CFG.replace(
+        match=CFG.match.__class__(**{**CFG.match.__dict__, "thr": 0.05})), src, [0, 1])
+    assert v["n_matches"] >= 10 and v["precision"] > 0.7, v
+
+
+def test_no_ground_truth_gives_finite_loss_and_gradients(setup):
+    mesh, src, step = setup
+    s = src[0]
+    batch = {k: np.stack([s[k], s[k]]) for k in s}
+    batch["H_0to1"] = np.stack([np.array([[1, 0, 5000], [0, 1, 5000], [0, 0, 1]], np.float32)] * 2)
+    state, m = step(fresh(mesh), shard_batch(batch, mesh))
+    m = jax.device_get(m)
+    assert m["n_gt"] == 0
+    assert np.isfinite(m["loss"]) and np.isfinite(m["grad_norm"])
+    assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(state.params))
+
+
+def test_gumbel_top_k_follows_theta():
+    theta = jnp.asarray([0.5, 0.25, 0.15, 0.1])
+    keys = jax.random.split(jax.random.PRNGKey(0), 20000)
+    first = np.asarray(jax.vmap(lambda k: gumbel_top_k(k, theta, 1))(keys))[:, 0]
+    freq = np.bincount(first, minlength=4) / len(first)
+    np.testing.assert_allclose(freq, np.asarray(theta), atol=0.015)
+    two = np.asarray(jax.vmap(lambda k: gumbel_top_k(k, theta, 2))(keys))
+    assert np.all(two[:, 0] != two[:, 1])  # without replacement
+    incl = np.array([(two == t).any(1).mean() for t in range(4)])
+    # inclusion probability of a 2-draw without replacement, computed exactly
+    th = np.asarray(theta)
+    exact = np.array([th[t] + sum(th[u] * th[t] / (1 - th[u]) for u in range(4) if u != t) for t in range(4)])
+    np.testing.assert_allclose(incl, exact, atol=0.015)
+    zero = np.asarray(jax.vmap(lambda k: gumbel_top_k(k, jnp.asarray([0.0, 0.7, 0.3, 0.0]), 2))(keys[:500]))
+    assert set(np.unique(zero)) == {1, 2}  # zero-probability topics are never drawn before others
+
+
+def test_schedule_warmup_and_milestones():
+    tc = TrainConfig(batch_size=8, warmup_steps=100, warmup_ratio=0.1, milestones=(200, 300), gamma=0.5)
+    f = learning_rate_schedule(tc)
+    base = 1e-2 * 8 / 64
+    assert tc.base_lr == pytest.approx(base)
+    assert float(f(0)) == pytest.approx(0.1 * base)
+    assert float(f(50)) == pytest.approx(0.55 * base, rel=1e-5)
+    assert float(f(150)) == pytest.approx(base)
+    assert float(f(250)) == pytest.approx(base / 2)
+    assert float(f(350)) == pytest.approx(base / 4)
+
+
+def _params(state):
+    return [np.asarray(x) for x in jax.tree.leaves(jax.device_get(state.params))]
+
+
+def test_exact_resume_and_checkpoint_policy(setup, tmp_path):
+    mesh, src, step = setup
+
+    def run(state, loader, n):
+        for _ in range(n):
+            state, _ = step(state, shard_batch(next(loader), mesh))
+        return state
+
+    with Loader(src, 2, seed=3) as ld:
+        straight = run(fresh(mesh), ld, 4)
+
+    ck = TrainCheckpoints(tmp_path / "run", keep=2, best_metric="score")
+    with Loader(src, 2, seed=3) as ld:
+        s = run(fresh(mesh), ld, 2)
+        ck.save(s, {"loader": ld.state()}, {"score": 0.5})
+    ck.close()
+    ck = TrainCheckpoints(tmp_path / "run", keep=2, best_metric="score")  # a new process, in effect
+    restored, extra = ck.restore(create_state(CFG, TC))
+    assert int(restored.step) == 2 and extra["loader"] == {"epoch": 0, "step_in_epoch": 2}
+    with Loader(src, 2, seed=3, start=extra["loader"]) as ld:
+        resumed = run(replicate_state(restored, mesh), ld, 2)
+    for a, b in zip(_params(straight), _params(resumed), strict=True):
+        np.testing.assert_array_equal(a, b)
+
+    # keep-last-N and best-by-metric
+    for k, score in zip(range(3, 6), (0.9, 0.1, 0.2), strict=True):
+        ck.save(resumed.replace(step=jnp.asarray(k, jnp.int32)), {"loader": {}}, {"score": score})
+    assert ck.last.all_steps() == [4, 5]
+    assert ck.best.all_steps() == [3]
+
+    # an interrupted save (a temporary folder that was never finalised) leaves step 5 loadable
+    tmp = tmp_path / "run" / "last" / "6.orbax-checkpoint-tmp-1234567890"
+    (tmp / "state").mkdir(parents=True)
+    (tmp / "state" / "partial").write_bytes(b"\0" * 10)
+    ck.close()
+    ck = TrainCheckpoints(tmp_path / "run", keep=2)
+    assert ck.latest_step() == 5
+    st, _ = ck.restore(create_state(CFG, TC))
+    assert int(st.step) == 5
+
+    # the training directory loads as a model (best step) without a template
+    ck.write_config({"model": CFG.to_dict()})
+    cfg2, var = load_model(tmp_path / "run")
+    assert cfg2 == CFG and set(var) == {"params", "batch_stats"}
+
+    # an incompatible model is refused with a clear message
+    with pytest.raises(CheckpointError, match="does not fit"):
+        ck.restore(create_state(preset("lite"), TC))
+
+
+def test_train_py_errors(tmp_path, capsys):
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    import train
+
+    assert train.main(["--steps", "1", "--ckpt-dir", str(tmp_path / "a"), "--data-dir", str(tmp_path / "nope")]) == 2
+    assert "not a directory of photos" in capsys.readouterr().err
+    assert train.main(["--steps", "1", "--ckpt-dir", str(tmp_path / "b"), "--data", "megadepth"]) == 2
+    assert "needs --data-dir" in capsys.readouterr().err
+
+
+MULTI = textwrap.dedent("""
+    import json, sys
+    import jax, numpy as np
+    from topicfm_jax.config import TrainConfig, preset
+    from topicfm_jax.data.sources import make_source
+    from topicfm_jax.parallel import make_mesh, shard_batch
+    from topicfm_jax.training import create_state, jit_train_step, replicate_state
+    cfg, tc = preset("small"), TrainConfig(batch_size=8, lr=1e-3, warmup_steps=1)
+    src = make_source("synthetic", size=(64, 96), seed=2, length=8)
+    batch = {k: np.stack([src[i][k] for i in range(8)]) for k in src[0]}
+    out = {}
+    for n in (1, 8):
+        mesh = make_mesh(n)
+        state, m = jit_train_step(cfg, tc, mesh)(replicate_state(create_state(cfg, tc), mesh), shard_batch(batch, mesh))
+        if n == 8:
+            assert len(state.params["backbone"]["conv1"]["kernel"].sharding.device_set) == 8
+        leaves = [np.asarray(x).ravel() for x in jax.tree.leaves(jax.device_get(state.params))]
+        bs = [np.asarray(x).ravel() for x in jax.tree.leaves(jax.device_get(state.batch_stats))]
+        out[n] = (float(m["loss"]), np.concatenate(leaves), np.concatenate(bs), float(m["grad_norm"]))
+    dl = abs(out[1][0] - out[8][0]) / abs(out[1][0])
+    dp = float(np.abs(out[1][1] - out[8][1]).max())
+    db = float(np.abs(out[1][2] - out[8][2]).max())
+    frac = float((np.abs(out[1][1] - out[8][1]) > 1e-6).mean())
+    dg = abs(out[1][3] - out[8][3]) / out[1][3]
+    print(json.dumps({"loss1": out[1][0], "loss8": out[8][0], "dl": dl, "dp": dp, "db": db, "frac": frac, "dg": dg}))
+""")
+
+
+def test_eight_simulated_devices_match_one():
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=8", JAX_PLATFORMS="cpu")
+    r = subprocess.run([sys.executable, "-c", MULTI], env=env, capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stderr[-3000:]
+    import json
+
+    res = json.loads(r.stdout.strip().splitlines()[-1])
+    assert res["dl"] < 1e-4, res
+    assert res["dg"] < 1e-4, res  # the gradient
+    # Parameters after one AdamW step: the first step moves each weight by about lr * sign(grad), so a
+    # weight whose gradient is ~0 may move differently under a different summation order; all but a
+    # tiny fraction agree to 1e-6, and none by more than 2 * lr.
+    assert res["frac"] < 1e-3 and res["dp"] <= 2e-3, res
+    assert res["db"] < 1e-4, res  # BatchNorm statistics over the global batch

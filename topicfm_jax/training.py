@@ -1,0 +1,139 @@
+"""Training: state, Optax optimiser and schedule, ground truth per batch, the sharded train step.
+
+One jitted `train_step(state, batch) -> (state, metrics)` over a 1-D `data` mesh: the batch is
+sharded along its first axis, parameters and optimiser state are replicated, the state is
+donated. BatchNorm statistics are computed over the global batch (XLA inserts the reduction).
+The step's PRNG key is `fold_in(state.rng, state.step)`, so a resumed run draws the same keys.
+
+Batch layout (numpy on the host, global arrays on the mesh):
+    image0, image1  [B, H, W] float32 in [0, 1]
+    mask0, mask1    [B, H/8, W/8] bool, optional padding masks (fed to the model and the GT)
+    gt_mask0/1      [B, H/8, W/8] bool, optional GT-only masks (synthetic warps: cells from the source)
+    and either      H_0to1 [B, 3, 3]                                   (homography GT)
+    or              depth0/1 [B, H, W], K0/K1 [B, 3, 3], T_0to1/T_1to0 [B, 4, 4]   (depth + pose GT)
+                    with depth in the (resized) image frame and K for that frame: `data.sources`
+                    brings MegaDepth's native-resolution depth into the image frame.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from topicfm_jax.config import COARSE_STRIDE, ModelConfig, TrainConfig
+from topicfm_jax.losses import total_loss
+from topicfm_jax.models.topicfm import TopicFM, init_variables
+from topicfm_jax.parallel import batch_sharding, replicated
+from topicfm_jax.supervision import CoarseGT, depth_pose_gt, homography_gt
+
+
+@struct.dataclass
+class TrainState:
+    step: jax.Array  # int32 scalar
+    params: Any
+    batch_stats: Any
+    opt_state: Any
+    rng: jax.Array  # uint32[2] base key
+
+
+def learning_rate_schedule(tc: TrainConfig) -> optax.Schedule:
+    """Linear warm-up from warmup_ratio * lr over warmup_steps, then x gamma at each milestone."""
+    lr = tc.base_lr
+    warm = optax.linear_schedule(tc.warmup_ratio * lr, lr, max(tc.warmup_steps, 1))
+    decay = optax.piecewise_constant_schedule(lr, {int(m): tc.gamma for m in tc.milestones})
+
+    def schedule(step):
+        return jnp.where(step < tc.warmup_steps, warm(step), decay(step))
+
+    return schedule
+
+
+def make_optimizer(tc: TrainConfig) -> optax.GradientTransformation:
+    """Global-norm clipping, then AdamW (decoupled weight decay) on the schedule."""
+    return optax.chain(
+        optax.clip_by_global_norm(tc.grad_clip),
+        optax.adamw(learning_rate_schedule(tc), weight_decay=tc.weight_decay),
+    )
+
+
+def create_state(cfg: ModelConfig, tc: TrainConfig, variables=None) -> TrainState:
+    key = jax.random.PRNGKey(tc.seed)
+    if variables is None:
+        variables = init_variables(cfg, jax.random.fold_in(key, 1))
+    tx = make_optimizer(tc)
+    params = variables["params"]
+    return TrainState(
+        step=jnp.zeros((), jnp.int32),
+        params=params,
+        batch_stats=variables["batch_stats"],
+        opt_state=tx.init(params),
+        rng=key,
+    )
+
+
+def ground_truth(batch, hw0_c, hw1_c) -> CoarseGT:
+    """Coarse GT of a batch, from a homography or from depth + pose (see the module doc)."""
+    m0 = batch.get("gt_mask0", batch.get("mask0"))
+    m1 = batch.get("gt_mask1", batch.get("mask1"))
+    if "H_0to1" in batch:
+        return homography_gt(batch["H_0to1"], hw0_c, hw1_c, m0, m1)
+    need = ("depth0", "depth1", "K0", "K1", "T_0to1", "T_1to0")
+    missing = [k for k in need if k not in batch]
+    if missing:
+        raise KeyError(f"a training batch needs H_0to1, or {list(need)}; missing {missing} (keys: {sorted(batch)})")
+    return depth_pose_gt(batch["depth0"], batch["depth1"], batch["K0"], batch["K1"], batch["T_0to1"],
+                         batch["T_1to0"], hw0_c, hw1_c, m0, m1)
+
+
+def _coarse_hw(image):
+    return image.shape[1] // COARSE_STRIDE, image.shape[2] // COARSE_STRIDE
+
+
+def loss_and_aux(params, batch_stats, batch, rng, cfg: ModelConfig):
+    hw0_c, hw1_c = _coarse_hw(batch["image0"]), _coarse_hw(batch["image1"])
+    gt = ground_truth(batch, hw0_c, hw1_c)
+    out, mutated = TopicFM(cfg).apply(
+        {"params": params, "batch_stats": batch_stats},
+        batch["image0"][..., None], batch["image1"][..., None], batch.get("mask0"), batch.get("mask1"), rng, gt,
+        method=TopicFM.forward_train, mutable=["batch_stats"],
+    )
+    loss, metrics = total_loss(out, gt, cfg)
+    return loss, (metrics, mutated["batch_stats"])
+
+
+def train_step(state: TrainState, batch, cfg: ModelConfig, tc: TrainConfig):
+    """One optimiser step. Pure; jit it with `jit_train_step`."""
+    rng = jax.random.fold_in(state.rng, state.step)
+    (_, (metrics, batch_stats)), grads = jax.value_and_grad(loss_and_aux, has_aux=True)(
+        state.params, state.batch_stats, batch, rng, cfg
+    )
+    tx = make_optimizer(tc)
+    updates, opt_state = tx.update(grads, state.opt_state, state.params)
+    params = optax.apply_updates(state.params, updates)
+    metrics = dict(metrics, lr=learning_rate_schedule(tc)(state.step), grad_norm=optax.global_norm(grads))
+    new = state.replace(step=state.step + 1, params=params, batch_stats=batch_stats, opt_state=opt_state)
+    return new, metrics
+
+
+def jit_train_step(cfg: ModelConfig, tc: TrainConfig, mesh):
+    """`train_step` jitted over `mesh`: batch P('data'), state P() (replicated) and donated."""
+    rep, data = replicated(mesh), batch_sharding(mesh)
+    return jax.jit(
+        functools.partial(train_step, cfg=cfg, tc=tc),
+        in_shardings=(rep, data),
+        out_shardings=(rep, rep),
+        donate_argnums=(0,),
+    )
+
+
+def replicate_state(state: TrainState, mesh) -> TrainState:
+    return jax.device_put(state, replicated(mesh))
+
+
+def variables_of(state: TrainState) -> dict:
+    return {"params": state.params, "batch_stats": state.batch_stats}

@@ -1,0 +1,177 @@
+"""Train TopicFM.
+
+    python train.py --preset small --data synthetic --steps 200 --batch-size 2 --ckpt-dir runs/small
+    python train.py --preset outdoor --data megadepth --data-dir /data/megadepth \
+        --index /data/megadepth/index/scene_info_0.1_0.7 --steps 100000 --batch-size 8 --ckpt-dir runs/md
+    python train.py ... --resume            # continue from the latest checkpoint in --ckpt-dir
+
+Several hosts (JAX's multi-controller runtime; see README "Training on several machines"):
+    python train.py ... --coordinator HOST:PORT --num-processes N --process-id I
+
+Reads top to bottom: config -> (distributed init) -> mesh -> data -> state (fresh or restored)
+-> jitted sharded step -> loop with progress bar, JSONL metrics, periodic validation and
+checkpoints -> final checkpoint (also on Ctrl-C).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--preset", default="small", help="model preset: outdoor, indoor, hpatches, small, lite")
+    p.add_argument("--data", default="synthetic", choices=["synthetic", "megadepth", "scannet"])
+    p.add_argument("--data-dir", help="photos folder (synthetic; default: scikit-image's photos) or dataset root")
+    p.add_argument("--index", help="megadepth/scannet: scene-info npz, index list or folder")
+    p.add_argument("--intrinsics", help="scannet: intrinsics npz")
+    p.add_argument("--size", default="240x320", help="synthetic pair size HxW (multiples of 16)")
+    p.add_argument("--steps", type=int, required=True, help="total optimiser steps (a resumed run stops there too)")
+    p.add_argument("--batch-size", type=int, default=2, help="global batch size (all devices, all processes)")
+    p.add_argument("--lr", type=float, help="learning rate (default: 1e-2 * batch / 64)")
+    p.add_argument("--warmup-steps", type=int, help="linear warm-up steps (default 1875)")
+    p.add_argument("--milestones", help="comma-separated steps where the lr halves")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--ckpt-dir", required=True)
+    p.add_argument("--resume", action="store_true", help="continue from the latest checkpoint in --ckpt-dir")
+    p.add_argument("--save-every", type=int, default=200)
+    p.add_argument("--keep", type=int, default=3, help="keep the last N checkpoints (plus the best)")
+    p.add_argument("--val-every", type=int, default=200)
+    p.add_argument("--val-pairs", type=int, default=8, help="held-out pairs for validation (0: none)")
+    p.add_argument("--epoch-length", type=int, help="synthetic: pairs per epoch")
+    p.add_argument("--workers", type=int, default=4, help="reader threads")
+    p.add_argument("--export", help="also write the final model directory (config.json + variables/) here")
+    p.add_argument("--coordinator", help="HOST:PORT of process 0 (multi-process runs)")
+    p.add_argument("--num-processes", type=int)
+    p.add_argument("--process-id", type=int)
+    p.add_argument("--no-progress", action="store_true")
+    return p.parse_args(argv)
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    import jax
+
+    if args.coordinator or args.num_processes:
+        jax.distributed.initialize(coordinator_address=args.coordinator, num_processes=args.num_processes,
+                                   process_id=args.process_id)
+    import numpy as np
+    from tqdm import tqdm
+
+    from topicfm_jax.checkpoint import CheckpointError, TrainCheckpoints, save_model
+    from topicfm_jax.config import ModelConfig, TrainConfig, preset
+    from topicfm_jax.data.loader import Loader, held_out, training_indices
+    from topicfm_jax.data.sources import make_source
+    from topicfm_jax.parallel import make_mesh, shard_batch
+    from topicfm_jax.training import create_state, jit_train_step, replicate_state, variables_of
+    from topicfm_jax.validation import validate
+
+    lead = jax.process_index() == 0
+    cfg = preset(args.preset)
+    h, w = (int(x) for x in args.size.lower().split("x"))
+    tc_kw = dict(batch_size=args.batch_size, lr=args.lr, seed=args.seed, image_hw=(h, w))
+    if args.warmup_steps is not None:
+        tc_kw["warmup_steps"] = args.warmup_steps
+    if args.milestones:
+        tc_kw["milestones"] = tuple(int(m) for m in args.milestones.split(","))
+    tc = TrainConfig(**tc_kw)
+
+    try:
+        source = make_source(args.data, args.data_dir, args.index, (h, w), args.seed, args.intrinsics,
+                             args.epoch_length)
+    except (FileNotFoundError, ValueError) as e:
+        print(f"train.py: error: {e}", file=sys.stderr)
+        return 2
+    val_idx = held_out(source, args.val_pairs) if args.val_pairs else np.zeros(0, np.int64)
+    train_idx = training_indices(source, val_idx)
+
+    mesh = make_mesh()
+    ckpts = TrainCheckpoints(args.ckpt_dir, keep=args.keep, best_metric="val_score" if args.val_pairs else None)
+    meta = {"model": cfg.to_dict(), "train": dataclasses.asdict(tc), "data": args.data,
+            "command": " ".join(["python", "train.py", *(argv if argv is not None else sys.argv[1:])])}
+    state = create_state(cfg, tc)
+    start = None
+    if args.resume and ckpts.latest_step() is not None:
+        old = ckpts.read_config()
+        if old is not None and ModelConfig.from_dict(old["model"]) != cfg:
+            print(f"train.py: error: {args.ckpt_dir} holds a different model config than --preset {args.preset}; "
+                  "use another --ckpt-dir or the same preset", file=sys.stderr)
+            return 2
+        try:
+            state, extra = ckpts.restore(state)
+        except CheckpointError as e:
+            print(f"train.py: error: {e}", file=sys.stderr)
+            return 2
+        start = extra["loader"]
+        if lead:
+            print(f"resumed from step {int(state.step)} ({args.ckpt_dir})")
+    elif ckpts.latest_step() is not None and not args.resume:
+        print(f"train.py: error: {args.ckpt_dir} already has checkpoints; pass --resume or use a new --ckpt-dir",
+              file=sys.stderr)
+        return 2
+    if lead:
+        ckpts.write_config(meta)
+
+    state = replicate_state(state, mesh)
+    step_fn = jit_train_step(cfg, tc, mesh)
+    loader = Loader(source, args.batch_size, args.seed, mesh=None, start=start, indices=train_idx,
+                    num_workers=args.workers)
+    log = open(Path(args.ckpt_dir) / "metrics.jsonl", "a") if lead else None
+    step = int(jax.device_get(state.step))
+    bar = tqdm(total=args.steps, initial=step, disable=not lead or args.no_progress, dynamic_ncols=True)
+    last_metrics: dict = {}
+
+    def save(extra_metrics=None):
+        ckpts.save(state, {"loader": loader.state(), "metrics": extra_metrics or {}}, extra_metrics)
+
+    t0, n0 = time.time(), step
+    try:
+        while step < args.steps:
+            batch = shard_batch(next(loader), mesh)
+            state, m = step_fn(state, batch)
+            step += 1
+            if step % 10 == 0 or step == args.steps:
+                m = {k: float(v) for k, v in jax.device_get(m).items()}
+                rate = (step - n0) * args.batch_size / max(time.time() - t0, 1e-9)
+                bar.set_postfix(loss=f"{m['loss']:.3f}", lr=f"{m['lr']:.1e}", pairs_s=f"{rate:.2f}")
+                if log:
+                    log.write(json.dumps({"step": step, "pairs_per_s": rate, **m}) + "\n")
+                    log.flush()
+                last_metrics = m
+            bar.update(1)
+            val = None
+            if args.val_pairs and (step % args.val_every == 0 or step == args.steps):
+                val = validate(variables_of(state), cfg, source, val_idx)
+                val["val_score"] = val.get("auc5", val["precision"])
+                if log:
+                    log.write(json.dumps({"step": step, **{f"val_{k}" if not k.startswith("val") else k: v
+                                                          for k, v in val.items()}}) + "\n")
+                    log.flush()
+                bar.write(f"step {step}: " + ", ".join(f"{k} {v:.3f}" for k, v in val.items()))
+            if step % args.save_every == 0 or step == args.steps or val is not None:
+                save(val)
+    except KeyboardInterrupt:
+        bar.write(f"interrupted at step {step}: saving")
+        save()
+        return 130
+    finally:
+        bar.close()
+        loader.close()
+        if log:
+            log.close()
+    if args.export and lead:
+        out = save_model(args.export, cfg, jax.device_get(variables_of(state)), extra={"train": meta})
+        print(f"exported {out}")
+    if lead:
+        print(json.dumps({"step": step, **last_metrics}))
+    ckpts.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
