@@ -7,7 +7,8 @@
 
 Every method sees the same protocol-resized images and goes through the same solvers:
 - homography (HPatches as TopicFM/LoFTR report it): shorter side to 480 when larger, sides floored
-  to a multiple of 8, GT H rescaled into the resized frames; top 1088 matches by confidence;
+  to the network multiple (16 for this FPN; --multiple), GT H rescaled into the resized frames;
+  top 1088 matches by confidence;
   cv2.findHomography RANSAC 3 px, confidence 0.99999; mean corner error in the resized frame,
   AUC@3/5/10 px (failure = inf); MMA@1..10 px of all matches under the GT H.
 - pose (MegaDepth-1500 / ScanNet-1500): ScanNet resized to 640x480 and evaluated there (K scaled);
@@ -488,7 +489,8 @@ def parse_args(argv=None):
     ap.add_argument("--limit", type=int, default=None, help="only the first N pairs (after --select)")
     ap.add_argument("--select", help="regex on pair ids, e.g. 'hpatches|wxbs'")
     ap.add_argument("--kinds", help="comma list of homography, pose, correspondences")
-    ap.add_argument("--multiple", type=int, default=8, help="floor resized sides to a multiple (default 8)")
+    ap.add_argument("--multiple", type=int, default=16,
+                    help="floor resized sides to this multiple (default 16, the FPN multiple)")
     ap.add_argument("--max-size", type=int, default=None,
                     help="cap the longer side after the protocol resize (quick runs; NOT the protocol)")
     ap.add_argument("--f-method", default="magsac", choices=sorted(geo.F_METHODS), help="F estimator (WxBS)")
