@@ -7,6 +7,10 @@
 
 Several hosts (JAX's multi-controller runtime; see README "Training on several machines"):
     python train.py ... --coordinator HOST:PORT --num-processes N --process-id I
+Run the same command on every host (only --process-id differs); --batch-size is the global batch.
+Each process reads its share of every global batch; process 0 logs, shows the progress bar and
+writes config.json / metrics.jsonl; all processes write the checkpoints together (--ckpt-dir on a
+shared filesystem). A checkpoint resumes on any process count whose devices divide --batch-size.
 
 Reads top to bottom: config -> (distributed init) -> mesh -> data -> state (fresh or restored)
 -> jitted sharded step -> loop with progress bar, JSONL metrics, periodic validation and
@@ -46,9 +50,10 @@ def parse_args(argv=None):
     p.add_argument("--epoch-length", type=int, help="synthetic: pairs per epoch")
     p.add_argument("--workers", type=int, default=4, help="reader threads")
     p.add_argument("--export", help="also write the final model directory (config.json + variables/) here")
-    p.add_argument("--coordinator", help="HOST:PORT of process 0 (multi-process runs)")
-    p.add_argument("--num-processes", type=int)
-    p.add_argument("--process-id", type=int)
+    p.add_argument("--coordinator", help="multi-process runs: HOST:PORT where process 0 listens (default: "
+                   "$JAX_COORDINATOR_ADDRESS)")
+    p.add_argument("--num-processes", type=int, help="multi-process runs: the number of processes (hosts)")
+    p.add_argument("--process-id", type=int, help="multi-process runs: this process's rank, 0 .. N-1")
     p.add_argument("--no-progress", action="store_true")
     return p.parse_args(argv)
 
@@ -57,9 +62,14 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     import jax
 
-    if args.coordinator or args.num_processes:
-        jax.distributed.initialize(coordinator_address=args.coordinator, num_processes=args.num_processes,
-                                   process_id=args.process_id)
+    from topicfm_jax.parallel import init_distributed  # touches no device
+
+    if args.coordinator or args.num_processes is not None or args.process_id is not None:
+        try:
+            init_distributed(args.coordinator, args.num_processes, args.process_id)  # before any other JAX call
+        except ValueError as e:
+            print(f"train.py: error: {e}", file=sys.stderr)
+            return 2
     import numpy as np
     from tqdm import tqdm
 
@@ -67,11 +77,12 @@ def main(argv=None) -> int:
     from topicfm_jax.config import ModelConfig, TrainConfig, preset
     from topicfm_jax.data.loader import Loader, held_out, training_indices
     from topicfm_jax.data.sources import make_source
-    from topicfm_jax.parallel import make_mesh, shard_batch
-    from topicfm_jax.training import create_state, jit_train_step, replicate_state, variables_of
+    from topicfm_jax.parallel import local_replica, make_mesh, replicate, shard_batch
+    from topicfm_jax.training import create_state, jit_train_step, variables_of
     from topicfm_jax.validation import validate
 
     lead = jax.process_index() == 0
+    n_proc = jax.process_count()
     cfg = preset(args.preset)
     h, w = (int(x) for x in args.size.lower().split("x"))
     tc_kw = dict(batch_size=args.batch_size, lr=args.lr, seed=args.seed, image_hw=(h, w))
@@ -92,9 +103,10 @@ def main(argv=None) -> int:
 
     mesh = make_mesh()
     ckpts = TrainCheckpoints(args.ckpt_dir, keep=args.keep, best_metric="val_score" if args.val_pairs else None)
-    meta = {"model": cfg.to_dict(), "train": dataclasses.asdict(tc), "data": args.data,
+    meta = {"model": cfg.to_dict(), "train": dataclasses.asdict(tc), "data": args.data, "processes": n_proc,
             "command": " ".join(["python", "train.py", *(argv if argv is not None else sys.argv[1:])])}
-    state = create_state(cfg, tc)
+    # the same state on every process, as global arrays replicated over the whole mesh
+    state = replicate(create_state(cfg, tc), mesh)
     start = None
     if args.resume and ckpts.latest_step() is not None:
         old = ckpts.read_config()
@@ -102,22 +114,27 @@ def main(argv=None) -> int:
             print(f"train.py: error: {args.ckpt_dir} holds a different model config than --preset {args.preset}; "
                   "use another --ckpt-dir or the same preset", file=sys.stderr)
             return 2
+        old_batch = (old or {}).get("train", {}).get("batch_size", args.batch_size)
+        if old_batch != args.batch_size:
+            print(f"train.py: error: {args.ckpt_dir} was trained with --batch-size {old_batch} (global); resume "
+                  "with the same global batch size (the data position counts global batches)", file=sys.stderr)
+            return 2
         try:
-            state, extra = ckpts.restore(state)
+            state, extra = ckpts.restore(state)  # every process takes part; arrays come back replicated
         except CheckpointError as e:
             print(f"train.py: error: {e}", file=sys.stderr)
             return 2
-        start = extra["loader"]
+        start = extra["loader"]  # a position in global batches: any process count reads on from there
         if lead:
-            print(f"resumed from step {int(state.step)} ({args.ckpt_dir})")
+            was = (old or {}).get("processes", 1)
+            print(f"resumed from step {int(state.step)} ({args.ckpt_dir})"
+                  + (f"; written by {was} processes, now {n_proc}" if was != n_proc else ""))
     elif ckpts.latest_step() is not None and not args.resume:
         print(f"train.py: error: {args.ckpt_dir} already has checkpoints; pass --resume or use a new --ckpt-dir",
               file=sys.stderr)
         return 2
-    if lead:
-        ckpts.write_config(meta)
+    ckpts.write_config(meta)  # process 0 only
 
-    state = replicate_state(state, mesh)
     step_fn = jit_train_step(cfg, tc, mesh)
     loader = Loader(source, args.batch_size, args.seed, mesh=None, start=start, indices=train_idx,
                     num_workers=args.workers)
@@ -135,7 +152,7 @@ def main(argv=None) -> int:
             batch = shard_batch(next(loader), mesh)
             state, m = step_fn(state, batch)
             step += 1
-            if step % 10 == 0 or step == args.steps:
+            if step % 10 == 0 or step == args.steps or step == n0 + 1:
                 m = {k: float(v) for k, v in jax.device_get(m).items()}
                 rate = (step - n0) * args.batch_size / max(time.time() - t0, 1e-9)
                 bar.set_postfix(loss=f"{m['loss']:.3f}", lr=f"{m['lr']:.1e}", pairs_s=f"{rate:.2f}")
@@ -146,27 +163,35 @@ def main(argv=None) -> int:
             bar.update(1)
             val = None
             if args.val_pairs and (step % args.val_every == 0 or step == args.steps):
-                val = validate(variables_of(state), cfg, source, val_idx)
+                # every process validates its local copy of the weights (the same numbers everywhere,
+                # so all take the same checkpoint decisions); process 0 reports them
+                val = validate(local_replica(variables_of(state)), cfg, source, val_idx)
                 val["val_score"] = val.get("auc5", val["precision"])
                 if log:
                     log.write(json.dumps({"step": step, **{f"val_{k}" if not k.startswith("val") else k: v
                                                           for k, v in val.items()}}) + "\n")
                     log.flush()
-                bar.write(f"step {step}: " + ", ".join(f"{k} {v:.3f}" for k, v in val.items()))
+                if lead:
+                    bar.write(f"step {step}: " + ", ".join(f"{k} {v:.3f}" for k, v in val.items()))
             if step % args.save_every == 0 or step == args.steps or val is not None:
                 save(val)
     except KeyboardInterrupt:
-        bar.write(f"interrupted at step {step}: saving")
-        save()
+        if n_proc == 1:
+            bar.write(f"interrupted at step {step}: saving")
+            save()
+        else:  # a save needs every process at the same step, which an interrupt does not guarantee
+            print(f"process {jax.process_index()} interrupted at step {step}; not saving (multi-process): "
+                  "resume from the last periodic checkpoint", file=sys.stderr)
         return 130
     finally:
         bar.close()
         loader.close()
         if log:
             log.close()
-    if args.export and lead:
+    if args.export:  # every process takes part in the Orbax write; process 0 writes config.json
         out = save_model(args.export, cfg, jax.device_get(variables_of(state)), extra={"train": meta})
-        print(f"exported {out}")
+        if lead:
+            print(f"exported {out}")
     if lead:
         print(json.dumps({"step": step, **last_metrics}))
     ckpts.close()

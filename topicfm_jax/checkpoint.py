@@ -33,7 +33,8 @@ def save_model(path: str | Path, cfg: ModelConfig, variables, extra: dict | None
     path = Path(path).resolve()
     path.mkdir(parents=True, exist_ok=True)
     meta = {"model": cfg.to_dict(), **(extra or {})}
-    (path / CONFIG_FILE).write_text(json.dumps(meta, indent=1))
+    if jax.process_index() == 0:  # in a multi-process run every process calls this (Orbax needs all)
+        (path / CONFIG_FILE).write_text(json.dumps(meta, indent=1))
     tree = jax.tree.map(lambda x: np.asarray(x), {k: variables[k] for k in ("params", "batch_stats")})
     ckptr = ocp.PyTreeCheckpointer()
     ckptr.save(path / VARIABLES_DIR, tree, force=True)
@@ -97,6 +98,17 @@ def shipped_weights_dir(preset_name: str | None = None) -> Path:
 # --------------------------------------------------------------------------------------------
 
 
+def _item_handlers() -> dict:
+    return {"state": ocp.StandardCheckpointHandler(), "extra": ocp.JsonCheckpointHandler()}
+
+
+def _abstract(x):
+    """A restore target leaf: shape, dtype and sharding of a jax array; numpy stays numpy."""
+    if isinstance(x, jax.Array):
+        return jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding)
+    return np.asarray(x)
+
+
 class TrainCheckpoints:
     """Orbax CheckpointManagers for a training run under DIR.
 
@@ -107,21 +119,29 @@ class TrainCheckpoints:
 
     Orbax writes each step to a temporary folder and renames it when complete, so an
     interrupted save leaves the previous checkpoint as the latest loadable one.
+
+    Multi-process runs: every process calls `save` and `restore` (Orbax synchronises them; DIR is
+    on a filesystem all of them see). The state's global arrays are saved as they are (a replicated
+    array is written once) and restored into the template's shardings, so a checkpoint written by
+    N processes restores on any process count. `write_config` writes on process 0 only.
     """
 
     def __init__(self, path: str | Path, keep: int = 3, best_metric: str | None = None):
         self.path = Path(path).resolve()
         self.best_metric = best_metric
         opts = dict(enable_async_checkpointing=False, create=True)
-        self.last = ocp.CheckpointManager(self.path / "last", options=ocp.CheckpointManagerOptions(
-            max_to_keep=keep, **opts))
+        self.last = ocp.CheckpointManager(self.path / "last", item_handlers=_item_handlers(),
+                                          options=ocp.CheckpointManagerOptions(max_to_keep=keep, **opts))
         self.best = None
         if best_metric:
-            self.best = ocp.CheckpointManager(self.path / "best", options=ocp.CheckpointManagerOptions(
+            self.best = ocp.CheckpointManager(self.path / "best", item_handlers=_item_handlers(),
+                                              options=ocp.CheckpointManagerOptions(
                 max_to_keep=1, best_fn=lambda m: float(m[best_metric]), best_mode="max",
                 keep_checkpoints_without_metrics=False, **opts))
 
     def write_config(self, meta: dict) -> None:
+        if jax.process_index() != 0:
+            return
         self.path.mkdir(parents=True, exist_ok=True)
         (self.path / CONFIG_FILE).write_text(json.dumps(meta, indent=1))
 
@@ -136,7 +156,7 @@ class TrainCheckpoints:
 
     def save(self, state, extra: dict, metrics: dict | None = None) -> int:
         step = int(jax.device_get(state.step))
-        tree = jax.device_get(self._tree(state))
+        tree = self._tree(state)  # jax arrays as they are: Orbax writes each shard from the process holding it
         args = ocp.args.Composite(state=ocp.args.StandardSave(tree), extra=ocp.args.JsonSave(extra))
         self.last.save(step, args=args, force=True)
         if self.best is not None and metrics and self.best_metric in metrics:
@@ -147,12 +167,15 @@ class TrainCheckpoints:
         return self.last.latest_step()
 
     def restore(self, state_template, step: int | None = None):
-        """-> (state, extra) of `step` (default latest) with the structure of `state_template`."""
+        """-> (state, extra) of `step` (default latest) with the structure of `state_template`.
+
+        Arrays come back with the template's shardings (jax arrays) or as numpy (numpy leaves): give
+        a state replicated over the mesh (`parallel.replicate`) to restore global arrays across processes.
+        """
         step = self.latest_step() if step is None else step
         if step is None:
             raise CheckpointError(f"no checkpoint in {self.path / 'last'}")
-        target = jax.device_get(self._tree(state_template))
-        target = jax.tree.map(lambda x: np.asarray(x), target)
+        target = jax.tree.map(_abstract, self._tree(state_template))
         try:
             got = self.last.restore(step, args=ocp.args.Composite(
                 state=ocp.args.StandardRestore(target), extra=ocp.args.JsonRestore()))
@@ -173,14 +196,30 @@ class TrainCheckpoints:
                                        opt_state=t["opt_state"], rng=t["rng"])
         return state, got["extra"]
 
-    def restore_variables(self) -> dict:
-        """params and batch_stats of the best step (if any) or else the latest, without a template."""
-        for mngr in (self.best, self.last):
-            if mngr is not None and mngr.latest_step() is not None:
-                step = mngr.best_step() if mngr is self.best else mngr.latest_step()
-                got = mngr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore()))
-                return {"params": got["state"]["params"], "batch_stats": got["state"]["batch_stats"]}
-        raise CheckpointError(f"{self.path}: neither {VARIABLES_DIR}/ nor training checkpoints (last/, best/)")
+    def restore_variables(self, step: int | None = None) -> dict:
+        """params and batch_stats (numpy) without a template, on any machine and whatever mesh wrote them.
+
+        `step` of last/, or by default the step in best/ (if any) or else the latest of last/.
+        """
+        mngr = self.last
+        if step is None:
+            best = self.best
+            if best is None and (self.path / "best").is_dir():  # opened without best_metric (load_model)
+                best = ocp.CheckpointManager(self.path / "best", item_handlers=_item_handlers(),
+                                             options=ocp.CheckpointManagerOptions(create=False))
+            if best is not None and best.latest_step() is not None:
+                mngr = best  # it keeps one step, the best
+            step = mngr.latest_step()
+            if step is None:
+                raise CheckpointError(
+                    f"{self.path}: neither {VARIABLES_DIR}/ nor training checkpoints (last/, best/)")
+        elif step not in self.last.all_steps():
+            raise CheckpointError(f"no step {step} in {self.path / 'last'} (have {self.last.all_steps()})")
+        # a numpy target from the metadata: the saved shardings name devices that may not exist here
+        meta = mngr.item_metadata(step)["state"]
+        target = jax.tree.map(lambda m: np.empty(m.shape, m.dtype), meta)
+        got = mngr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(target)))
+        return {"params": got["state"]["params"], "batch_stats": got["state"]["batch_stats"]}
 
     def close(self) -> None:
         self.last.close()
