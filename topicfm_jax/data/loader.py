@@ -5,6 +5,9 @@ Order: epoch e visits `indices[perm_e]`, `perm_e = np.random.default_rng([seed, 
 only its contiguous share `parallel.process_slice(B)` of it, so the processes together read each
 index of an epoch once. The position (epoch, step_in_epoch) of the next batch is the whole state:
 a loader started at a saved `state()` yields the same batches as one that never stopped.
+The position counts global batches, so it does not depend on the process count: a run saved on N
+processes and resumed on M (same seed, global batch size and indices) reads on with the same global
+batches, each process taking its share `process_slice(B)` of them.
 
 Batches are dicts of [B, ...] arrays (global `jax.Array`s sharded on 'data' with a mesh, this
 process's numpy share without one), plus `index` [B] int32, the source index of each row.
