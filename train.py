@@ -101,7 +101,11 @@ def main(argv=None) -> int:
     val_idx = held_out(source, args.val_pairs) if args.val_pairs else np.zeros(0, np.int64)
     train_idx = training_indices(source, val_idx)
 
-    mesh = make_mesh()
+    mesh = make_mesh()  # every device of every process
+    if args.batch_size % mesh.size:
+        print(f"train.py: error: --batch-size {args.batch_size} is the global batch and must divide by the "
+              f"{mesh.size} devices of the {n_proc} process(es)", file=sys.stderr)
+        return 2
     ckpts = TrainCheckpoints(args.ckpt_dir, keep=args.keep, best_metric="val_score" if args.val_pairs else None)
     meta = {"model": cfg.to_dict(), "train": dataclasses.asdict(tc), "data": args.data, "processes": n_proc,
             "command": " ".join(["python", "train.py", *(argv if argv is not None else sys.argv[1:])])}

@@ -59,7 +59,11 @@ def load_model(path: str | Path) -> tuple[ModelConfig, dict]:
     if var_dir.exists():
         tree = ocp.PyTreeCheckpointer().restore(var_dir)
     else:
-        tree = TrainCheckpoints(path).restore_variables()
+        ckpts = TrainCheckpoints(path)
+        try:
+            tree = ckpts.restore_variables()
+        finally:
+            ckpts.close()
     variables = {"params": tree["params"], "batch_stats": tree.get("batch_stats", {})}
     _check_fits(cfg, variables, path)
     return cfg, variables
@@ -206,7 +210,8 @@ class TrainCheckpoints:
             best = self.best
             if best is None and (self.path / "best").is_dir():  # opened without best_metric (load_model)
                 best = ocp.CheckpointManager(self.path / "best", item_handlers=_item_handlers(),
-                                             options=ocp.CheckpointManagerOptions(create=False))
+                                             options=ocp.CheckpointManagerOptions(
+                                                 create=False, enable_async_checkpointing=False))
             if best is not None and best.latest_step() is not None:
                 mngr = best  # it keeps one step, the best
             step = mngr.latest_step()
@@ -219,6 +224,8 @@ class TrainCheckpoints:
         meta = mngr.item_metadata(step)["state"]
         target = jax.tree.map(lambda m: np.empty(m.shape, m.dtype), meta)
         got = mngr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(target)))
+        if mngr not in (self.last, self.best):
+            mngr.close()
         return {"params": got["state"]["params"], "batch_stats": got["state"]["batch_stats"]}
 
     def close(self) -> None:
