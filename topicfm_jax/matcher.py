@@ -2,9 +2,10 @@
 
 `match` takes network-ready images ([B, H, W], [H, W] or the reference's [B, 1, H, W], float32
 in [0, 1], H and W multiples of 16) and returns a `MatchOutput` pytree with a fixed-size
-match buffer. `Matcher` takes any image (numpy/jax, uint8/float, gray/RGB, any size),
-resizes by the preset rule, pads to a size bucket with masks, and returns keypoints in the
-original image coordinates.
+match buffer (the parity tests use it). `Matcher` takes any image (numpy/jax, uint8/float,
+gray/RGB, any size), resizes it by the preset rule, pads it to a size bucket with masks, runs
+`network_fn` (AOT-compiled once per (config, batch, bucket0, bucket1): `compiled_network`), and
+returns keypoints in the original image coordinates. `export.py` serialises the same function.
 """
 
 from __future__ import annotations
