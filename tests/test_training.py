@@ -145,6 +145,7 @@ def test_exact_resume_and_checkpoint_policy(setup, tmp_path):
     # an incompatible model is refused with a clear message
     with pytest.raises(CheckpointError, match="does not fit"):
         ck.restore(create_state(preset("lite"), TC))
+    ck.close()
 
 
 def test_train_py_errors(tmp_path, capsys):
