@@ -64,7 +64,11 @@ def annotate(canvas: np.ndarray, lines: Sequence[str]) -> np.ndarray:
     th = int(round(28 * scale))
     for i, line in enumerate(lines):
         org = (6, th * (i + 1))
-        cv2.putText(canvas, line, org, cv2.FONT_HERSHEY_SIMPLEX, scale * 0.7, (0, 0, 0), 3, cv2.LINE_AA)
+        # Outline by offset copies at the same thickness: OpenCV 5 renders thicker text wider, so a
+        # thick black pass would not line up with the white one.
+        for dx, dy in ((-1, -1), (-1, 1), (1, -1), (1, 1), (0, 2), (2, 0), (0, -2), (-2, 0)):
+            cv2.putText(canvas, line, (org[0] + dx, org[1] + dy), cv2.FONT_HERSHEY_SIMPLEX, scale * 0.7, (0, 0, 0), 1,
+                        cv2.LINE_AA)
         cv2.putText(canvas, line, org, cv2.FONT_HERSHEY_SIMPLEX, scale * 0.7, (255, 255, 255), 1, cv2.LINE_AA)
     return canvas
 
