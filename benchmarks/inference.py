@@ -18,6 +18,11 @@ is the full-buffer cost. Per (size, batch):
     fine (TopicFM.fine on the full buffer);
   - a bare float32 FPN of the same dims on the same 2B images, and the ratio matcher / FPN.
 Runs unchanged on CPU and GPU. Prints tables and writes JSON (--json).
+
+Measured on the 2-core dev CPU (shared, so +-15% between runs), outdoor, float32, 640x480:
+batch 1 8.2-8.8 s/pair, batch 4 8.8-9.6 s/pair (the bare FPN also costs 1.14x more per pair at
+batch 4), compile 4.5-6 s, matcher / FPN 2.2-2.4. Stages per pair (batch 1): backbone 3.79 s
+(bare FPN 3.71), TopicFormer 2.43, dual softmax 0.27, match buffer 0.14, fine (4800 slots) 1.96.
 """
 
 from __future__ import annotations
