@@ -48,6 +48,9 @@ def parse_args(argv=None):
     p.add_argument("--val-every", type=int, default=200)
     p.add_argument("--val-pairs", type=int, default=8, help="held-out pairs for validation (0: none)")
     p.add_argument("--epoch-length", type=int, help="synthetic: pairs per epoch")
+    p.add_argument("--warp-rotation", type=float, help="synthetic: max rotation in degrees (default 25)")
+    p.add_argument("--warp-scale", help="synthetic: zoom range 'low,high' (default 0.8,1.25)")
+    p.add_argument("--warp-perspective", type=float, help="synthetic: max corner shift, fraction of the size (0.1)")
     p.add_argument("--workers", type=int, default=4, help="reader threads")
     p.add_argument("--export", help="also write the final model directory (config.json + variables/) here")
     p.add_argument("--coordinator", help="multi-process runs: HOST:PORT where process 0 listens (default: "
@@ -92,9 +95,21 @@ def main(argv=None) -> int:
         tc_kw["milestones"] = tuple(int(m) for m in args.milestones.split(","))
     tc = TrainConfig(**tc_kw)
 
+    geometry = None
+    if args.warp_rotation is not None or args.warp_scale or args.warp_perspective is not None:
+        from topicfm_jax.data.synthetic import HomographyConfig
+
+        g = {}
+        if args.warp_rotation is not None:
+            g["max_rotation_deg"] = args.warp_rotation
+        if args.warp_scale:
+            g["scale_range"] = tuple(float(x) for x in args.warp_scale.split(","))
+        if args.warp_perspective is not None:
+            g["max_perspective"] = args.warp_perspective
+        geometry = HomographyConfig(**g)
     try:
         source = make_source(args.data, args.data_dir, args.index, (h, w), args.seed, args.intrinsics,
-                             args.epoch_length)
+                             args.epoch_length, geometry)
     except (FileNotFoundError, ValueError) as e:
         print(f"train.py: error: {e}", file=sys.stderr)
         return 2

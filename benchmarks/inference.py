@@ -5,9 +5,10 @@
     python benchmarks/inference.py --preset small --quick           # smoke test
 
 Sizes are network input sizes W x H (multiples of 16), both images of a pair the same size, no
-padding (masks all real). Random weights (timing does not depend on them): the match buffer has
-min(L, S) slots and the fine stage runs on every slot whatever its validity, so the measured cost
-is the full-buffer cost. Per (size, batch):
+padding (masks all real). Random weights (timing does not depend on them). The match buffer has
+min(L, S) slots. Each (size, batch) is timed twice: `fine=valid`, the default, runs the fine stage
+on the leading slots that hold matches (bucketed: 256, 512, ..., M), and `fine=all` runs it on every
+slot (`match.fine_on_valid_only=False`: the cost of a full buffer, the worst case). Per row:
   - compile: seconds to lower + compile the whole matcher (as `Matcher` does per bucket);
   - latency per pair: median and p90 over --runs calls after --warmup calls, divided by the batch;
   - memory: XLA's estimate for the executable (arguments + outputs + temporaries, from
@@ -124,7 +125,7 @@ def images(batch: int, h: int, w: int, seed: int = 0) -> tuple[jax.Array, jax.Ar
 def bench_one(cfg, v, w: int, h: int, batch: int, warmup: int, runs: int, stages: bool) -> dict:
     """All measurements for one (size, batch)."""
     im0, im1, m0, m1 = images(batch, h, w)
-    row: dict = dict(size=f"{w}x{h}", batch=batch)
+    row: dict = dict(size=f"{w}x{h}", batch=batch, fine="valid" if cfg.match.fine_on_valid_only else "all")
 
     exe, row["compile_s"] = compiled_network(cfg, v, batch, (h, w), (h, w), _avals_key(v))
     out = exe(v, im0, im1, m0, m1)
@@ -188,12 +189,12 @@ def _pick(out: dict) -> dict:
 
 
 def fmt_table(rows: list[dict]) -> str:
-    head = (f"{'size':>9} {'B':>2} {'compile s':>9} {'ms/pair med':>11} {'p90':>8} {'FPN ms/pair':>11} "
+    head = (f"{'size':>9} {'B':>2} {'fine':>5} {'compile s':>9} {'ms/pair med':>11} {'p90':>8} {'FPN ms/pair':>11} "
             f"{'ratio':>6} {'XLA MB':>8} {'RSS MB':>8} {'dev MB':>7} {'matches':>7}")
     lines = [head, "-" * len(head)]
     for r in rows:
         dev = "-" if r["device_peak_mb"] is None else f"{r['device_peak_mb']:.0f}"
-        lines.append(f"{r['size']:>9} {r['batch']:>2} {r['compile_s']:>9.1f} {r['median_ms']:>11.1f} "
+        lines.append(f"{r['size']:>9} {r['batch']:>2} {r['fine']:>5} {r['compile_s']:>9.1f} {r['median_ms']:>11.1f} "
                      f"{r['p90_ms']:>8.1f} {r['fpn_median_ms']:>11.1f} {r['ratio_matcher_fpn']:>6.2f} "
                      f"{r['xla_mb']:>8.0f} {r['host_peak_rss_mb']:>8.0f} {dev:>7} {r['valid_matches']:>7}")
     return "\n".join(lines)
@@ -253,22 +254,27 @@ def main(argv=None) -> int:
     print(f"TopicFM inference benchmark: preset {a.preset}, {a.dtype}, {env['device']}, jax {jax.__version__}, "
           f"{os.cpu_count()} CPUs, {a.runs} runs after {a.warmup} warm-up", flush=True)
     rows = []
+    all_slots = dataclasses.replace(cfg, match=dataclasses.replace(cfg.match, fine_on_valid_only=False))
     for w, h in sizes:
         for b in batches:
-            r = bench_one(cfg, v, w, h, b, a.warmup, a.runs, not a.no_stages)
-            rows.append(r)
-            print(f"  {r['size']} batch {b}: {r['median_ms']:.1f} ms/pair (compile {r['compile_s']:.1f} s, "
-                  f"matcher/FPN {r['ratio_matcher_fpn']:.2f})", flush=True)
+            for c in (cfg, all_slots):
+                r = bench_one(c, v, w, h, b, a.warmup, a.runs, not a.no_stages and c is cfg)
+                rows.append(r)
+                print(f"  {r['size']} batch {b} fine={r['fine']}: {r['median_ms']:.1f} ms/pair (compile "
+                      f"{r['compile_s']:.1f} s, matcher/FPN {r['ratio_matcher_fpn']:.2f})", flush=True)
     print()
     print(fmt_table(rows))
     if any("stages" in r for r in rows):
         print()
         print(fmt_stages(rows))
     print()
-    for line in batch_scaling(rows):
-        print(line)
-    worst = max(r["ratio_matcher_fpn"] for r in rows)
-    print(f"matcher / bare FPN: max {worst:.2f} (target <= {FPN_TARGET}; the PyTorch reference ~1.28)")
+    for mode in ("valid", "all"):
+        sub = [r for r in rows if r["fine"] == mode]
+        for line in batch_scaling(sub):
+            print(f"fine={mode}: {line}")
+        worst = max(r["ratio_matcher_fpn"] for r in sub)
+        print(f"fine={mode}: matcher / bare FPN max {worst:.2f} (target <= {FPN_TARGET}; the PyTorch reference ~1.28 "
+              "with zero matches)")
     if a.json:
         Path(a.json).parent.mkdir(parents=True, exist_ok=True)
         Path(a.json).write_text(json.dumps(dict(env=env, results=rows), indent=1))

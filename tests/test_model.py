@@ -125,3 +125,29 @@ def test_zeroed_topic_quirk_and_its_opt_in_fix(small):
     fixed = TopicFormer(dataclasses.replace(c, n_samples=c.n_topics), fix_zeroed_topic_features=True)
     out2 = fixed.apply(p, jnp.asarray(f0[None]), jnp.asarray(f1[None]))
     np.testing.assert_allclose(np.asarray(out2["feat1"][0])[only1], f1[only1], rtol=1e-6)
+
+
+def test_fine_on_valid_slots_equals_the_full_fine_stage(small):
+    """The bucketed fine stage (only the leading valid slots) equals running it on every slot."""
+    from topicfm_jax.models.coarse import CoarseMatches
+    from topicfm_jax.models.topicfm import TopicFM, fine_sizes
+
+    cfg, v = small
+    rng = np.random.default_rng(8)
+    f0 = jnp.asarray(rng.normal(size=(1, 64, 80, 32)).astype(np.float32))
+    f1 = jnp.asarray(rng.normal(size=(1, 64, 80, 32)).astype(np.float32))
+    M = 320
+    assert fine_sizes(M) == [256, 320]
+    i_ids = jnp.asarray(rng.integers(0, 320, (1, M)), jnp.int32)
+    j_ids = jnp.asarray(rng.integers(0, 320, (1, M)), jnp.int32)
+    model = TopicFM(cfg)
+    full = model.apply(v, f0, f1, i_ids, j_ids, (16, 20), (16, 20), method=TopicFM.fine)
+    for n_valid in (100, 300):
+        valid = jnp.arange(M)[None] < n_valid
+        z = jnp.zeros((1, M), jnp.float32)
+        cm = CoarseMatches(i_ids, j_ids, z, valid, z[..., None], z[..., None])
+        got = model.apply(v, f0, f1, cm, (16, 20), (16, 20), method=TopicFM.fine_on_valid)
+        for a, b in zip(got, full, strict=True):
+            np.testing.assert_allclose(np.asarray(a)[:, :n_valid], np.asarray(b)[:, :n_valid], rtol=1e-5, atol=1e-6)
+        if n_valid == 100:  # slots past the executed branch are zero
+            assert np.all(np.asarray(got[-1])[:, 256:] == 0)

@@ -43,6 +43,9 @@ class MatchConfig:
     border_rm: int = 2
     # Size of the static match buffer per pair. None: min(L, S), which holds every mutual NN.
     max_matches: int | None = None
+    # Inference: run the fine stage only on the leading slots that hold matches (in bucket sizes
+    # 256, 512, ..., M; see TopicFM.fine_on_valid). False: always on all M slots (worst case).
+    fine_on_valid_only: bool = True
     # Training only (reference names): share of fine slots filled by predicted matches,
     # and the minimum number of ground-truth pads.
     train_coarse_percent: float = 0.2

@@ -35,12 +35,13 @@ def segmented_linear_attention(q, k, v, slots_q, slots_kv):
     keys in slot t only; a query in no slot gets a zero message.
     """
     Q, K = elu_feature_map(q), elu_feature_map(k)
-    kv = jnp.einsum("bsk,bshd,bshv->bkhdv", slots_kv, K, v)  # per-topic sum phi(K) V^T
-    ksum = jnp.einsum("bsk,bshd->bkhd", slots_kv, K)  # per-topic sum phi(K)
-    qk = Q[:, :, None] * slots_q[..., None, None]  # [B, L, Kco, H, D]: Q routed to its slot
-    num = jnp.einsum("blkhd,bkhdv->blhv", qk, kv)
-    den = jnp.einsum("blkhd,bkhd->blh", qk, ksum)
-    return num / (den + LINEAR_EPS)[..., None]
+    # Heads lead the batch dimensions so that every contraction below is a plain GEMM per (b, h).
+    sk = jnp.einsum("bsk,bshd->bhskd", slots_kv, K)  # phi(K) routed to its topic
+    kv = jnp.einsum("bhskd,bshv->bhkdv", sk, v)  # per-topic sum phi(K) V^T
+    ksum = jnp.einsum("bsk,bshd->bhkd", slots_kv, K)  # per-topic sum phi(K)
+    num = jnp.einsum("blhd,bhkdv->bhlkv", Q, kv)  # every query against every topic's sums
+    den = jnp.einsum("blhd,bhkd->bhlk", Q, ksum)
+    return jnp.einsum("blk,bhlkv->blhv", slots_q, num / (den + LINEAR_EPS)[..., None])  # keep its own topic
 
 
 def topic_restricted_layer(layer: EncoderLayer, x, source, slots_x, slots_src, attention: str):

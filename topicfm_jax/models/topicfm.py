@@ -83,6 +83,28 @@ class TopicFM(nn.Module):
         o0, o1 = o0.reshape(B, M, WW, Cf), o1.reshape(B, M, WW, Cf)
         return win0, win1, o0, o1, fine_expectation(o0, o1)
 
+    def fine_on_valid(self, feat_f0, feat_f1, cm, hw0_c, hw1_c):
+        """The fine stage on the leading slots of the buffer that hold matches.
+
+        Valid slots come first (the buffer is sorted by confidence), so the fine stage runs on the
+        first `size` slots, `size` the smallest of `fine_sizes(M)` that holds the batch's largest
+        match count (`nn.switch`: one compiled branch per size, one executed). A full buffer runs on
+        all M slots. Outputs are padded back to M with zeros.
+        """
+        M = cm.i_ids.shape[1]
+        sizes = fine_sizes(M)
+
+        def branch(size):
+            def run(mdl, f0, f1, i_ids, j_ids):
+                outs = mdl.fine(f0, f1, i_ids[:, :size], j_ids[:, :size], hw0_c, hw1_c)
+                return tuple(jnp.pad(x, [(0, 0), (0, M - size)] + [(0, 0)] * (x.ndim - 2)) for x in outs)
+
+            return run
+
+        n = cm.valid.sum(axis=1).max()
+        idx = jnp.searchsorted(jnp.asarray(sizes), n).astype(jnp.int32)
+        return nn.switch(idx, [branch(sz) for sz in sizes], self, feat_f0, feat_f1, cm.i_ids, cm.j_ids)
+
     # -- training -------------------------------------------------------------------------
     def forward_train(self, image0, image1, mask0, mask1, rng, gt):
         """Training forward (BatchNorm in training mode, Gumbel-top-k covisible topics per pair).
@@ -141,7 +163,10 @@ class TopicFM(nn.Module):
             out["conf_matrix"], hw0_c, hw1_c, scale_c, cfg.match.thr, cfg.match.border_rm,
             max_matches if max_matches is not None else cfg.match.max_matches, mask0, mask1,
         )
-        win0, win1, o0, o1, expec = self.fine(f0, f1, cm.i_ids, cm.j_ids, hw0_c, hw1_c)
+        if cfg.match.fine_on_valid_only:
+            win0, win1, o0, o1, expec = self.fine_on_valid(f0, f1, cm, hw0_c, hw1_c)
+        else:
+            win0, win1, o0, o1, expec = self.fine(f0, f1, cm.i_ids, cm.j_ids, hw0_c, hw1_c)
         scale_f = image0.shape[1] / f0.shape[1]
         out.update(
             feat_c0=c0, feat_c1=c1, feat_f0=f0, feat_f1=f1,
@@ -152,6 +177,15 @@ class TopicFM(nn.Module):
             mkpts1_f=refine_keypoints(cm.mkpts1_c, expec, cfg.fine.window, scale_f),
         )
         return out
+
+
+def fine_sizes(M: int, smallest: int = 256) -> list[int]:
+    """Fine-stage slot counts compiled for a buffer of M slots: 256, 512, ... (< M), then M."""
+    sizes, s = [], smallest
+    while s < M:
+        sizes.append(s)
+        s *= 2
+    return sizes + [M]
 
 
 def num_train_slots(L: int, S: int, cfg: ModelConfig) -> tuple[int, int]:
