@@ -18,9 +18,11 @@ def test_benchmark_quick_runs(tmp_path):
     assert "ms/pair med" in proc.stdout and "backbone" in proc.stdout and "matcher / bare FPN" in proc.stdout
     d = json.loads(out.read_text())
     assert d["env"]["preset"] == "small" and d["env"]["device"].startswith(("cpu", "gpu", "cuda"))
-    (r,) = d["results"]
+    r, r_all = d["results"]
+    assert (r["fine"], r_all["fine"]) == ("valid", "all")  # fine stage on the matches, then on every slot
+    assert "stages" not in r_all and r_all["size"] == r["size"]
     assert r["size"] == "160x128" and r["batch"] == 1
-    assert r["buffer_slots"] == (128 // 8) * (160 // 8)  # full buffer: the fine stage runs on every slot
+    assert r["buffer_slots"] == (128 // 8) * (160 // 8)  # the buffer holds every possible mutual NN
     assert 0 < r["fpn_median_ms"] and 0 < r["median_ms"] <= r["p90_ms"]
     assert r["ratio_matcher_fpn"] == r["median_ms"] / r["fpn_median_ms"]
     s = r["stages"]

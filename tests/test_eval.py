@@ -162,7 +162,7 @@ def test_eval_synthetic_oracle_and_failure(ev, synthetic, tmp_path):
     saved = json.loads((tmp_path / "results.json").read_text())
     rec = {(r["id"], r["method"]): r for r in saved["pairs"]}
     assert rec[("synth/h", "broken")]["corner_error"] is None
-    assert rec[("synth/h", "oracle")]["size0"] == [600, 480]  # shorter side 512 -> 480
+    assert rec[("synth/h", "oracle")]["size0"] == [592, 480]  # shorter side 512 -> 480, 600 floored to 16
     assert rec[("scannet/s", "oracle")]["size0"] == [640, 480]
     assert rec[("synth/p", "oracle")]["size0"] == [320, 240]  # floored to a multiple of 8
     assert rec[("synth/h", "oracle")]["corner_error"] < 1e-3

@@ -3,6 +3,8 @@
 Model directory layout (written by `topicfm-jax convert` and by `train.py --export`):
     DIR/config.json      the ModelConfig as JSON
     DIR/variables/       Orbax PyTree checkpoint of {'params', 'batch_stats'}
+or, compact (the weights shipped in the package, `save_packed`):
+    DIR/variables.npz    the same arrays, float16, keys = flax paths joined by '/'
 A training directory (`train.py --ckpt-dir`) also works: it holds config.json and numbered
 CheckpointManager steps; the latest (or best) step's params and batch_stats are loaded.
 """
@@ -20,6 +22,7 @@ from topicfm_jax.config import ModelConfig
 
 CONFIG_FILE = "config.json"
 VARIABLES_DIR = "variables"
+PACKED_FILE = "variables.npz"  # compact form for shipped weights (float16), see `save_packed`
 WEIGHTS_ROOT = Path(__file__).resolve().parent / "weights"
 DEFAULT_SHIPPED = "lite"
 
@@ -41,6 +44,31 @@ def save_model(path: str | Path, cfg: ModelConfig, variables, extra: dict | None
     return path
 
 
+def save_packed(path: str | Path, cfg: ModelConfig, variables, extra: dict | None = None,
+                dtype=np.float16) -> Path:
+    """Write DIR/config.json and DIR/variables.npz with every array stored as `dtype`.
+
+    The compact form of a model directory, for weights shipped inside the package; `load_model`
+    reads it back as float32. Keys are the flax paths joined by '/'.
+    """
+    from flax import traverse_util
+
+    path = Path(path).resolve()
+    path.mkdir(parents=True, exist_ok=True)
+    (path / CONFIG_FILE).write_text(json.dumps({"model": cfg.to_dict(), **(extra or {})}, indent=1))
+    flat = traverse_util.flatten_dict({k: variables[k] for k in ("params", "batch_stats")})
+    np.savez_compressed(path / PACKED_FILE, **{"/".join(k): np.asarray(v).astype(dtype) for k, v in flat.items()})
+    return path
+
+
+def load_packed(file: str | Path) -> dict:
+    from flax import traverse_util
+
+    with np.load(file) as z:
+        flat = {tuple(k.split("/")): z[k].astype(np.float32) for k in z.files}
+    return traverse_util.unflatten_dict(flat)
+
+
 def load_config(path: str | Path) -> ModelConfig:
     f = Path(path) / CONFIG_FILE
     if not f.exists():
@@ -56,7 +84,9 @@ def load_model(path: str | Path) -> tuple[ModelConfig, dict]:
         raise CheckpointError(f"weights directory not found: {path}")
     cfg = load_config(path)
     var_dir = path / VARIABLES_DIR
-    if var_dir.exists():
+    if (path / PACKED_FILE).exists():
+        tree = load_packed(path / PACKED_FILE)
+    elif var_dir.exists():
         tree = ocp.PyTreeCheckpointer().restore(var_dir)
     else:
         ckpts = TrainCheckpoints(path)

@@ -47,6 +47,36 @@ def cmd_parity(args) -> int:
     return 1 if bad else 0
 
 
+def cmd_pack(args) -> int:
+    """Training run (or model directory) -> compact model directory (config.json + float16 npz)."""
+    import numpy as np
+
+    from topicfm_jax.checkpoint import CheckpointError, TrainCheckpoints, load_config, load_model, save_packed
+
+    src = Path(args.src)
+    try:
+        if args.step is not None or args.latest:
+            cfg = load_config(src)
+            ck = TrainCheckpoints(src)
+            try:
+                step = args.step if args.step is not None else ck.latest_step()
+                variables = ck.restore_variables(step)
+            finally:
+                ck.close()
+        else:
+            cfg, variables = load_model(src)
+            step = None
+    except (CheckpointError, FileNotFoundError) as e:
+        return _fail(str(e))
+    meta = json.loads((src / "config.json").read_text())
+    extra = {k: v for k, v in meta.items() if k != "model"}
+    extra["packed_from"] = {"dir": str(src.resolve()), "step": step, "dtype": args.dtype}
+    out = save_packed(args.out_dir, cfg, variables, extra, dtype=np.dtype(args.dtype))
+    size = (out / "variables.npz").stat().st_size / 2**20
+    print(f"wrote {out} (config.json + variables.npz, {args.dtype}, {size:.1f} MiB)")
+    return 0
+
+
 def cmd_match(args) -> int:
     from topicfm_jax.match_cli import run_match
 
@@ -68,6 +98,14 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("fixture_dir")
     r.add_argument("--weights", help="weights file name inside the folder (default: first found)")
     r.set_defaults(func=cmd_parity)
+
+    k = sub.add_parser("pack", help="training run or model directory -> compact model (float16 npz)")
+    k.add_argument("src", help="train.py --ckpt-dir, or a model directory")
+    k.add_argument("out_dir")
+    k.add_argument("--step", type=int, help="training step to pack (default: best, else latest)")
+    k.add_argument("--latest", action="store_true", help="pack the latest step rather than the best")
+    k.add_argument("--dtype", default="float16", choices=["float16", "float32"])
+    k.set_defaults(func=cmd_pack)
 
     m = sub.add_parser("match", help="match two images and draw the matches")
     m.add_argument("image0")

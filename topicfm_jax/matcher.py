@@ -571,19 +571,8 @@ class Matcher:
 
 
 def random_variables(cfg: ModelConfig, seed: int = 0) -> dict:
-    """`init_variables(cfg, PRNGKey(seed))`, the same values, compiled without XLA optimisations.
-
-    Initialisation runs once, so optimising it is wasted time (11 s -> 4 s for the small preset on a
-    2-core CPU). Falls back to `init_variables` if the backend rejects the option.
-    """
-    x = jax.ShapeDtypeStruct((1, 64, 64, 1), jnp.float32)
-    rng = jax.random.PRNGKey(seed)
-    try:
-        init = jax.jit(TopicFM(cfg).init).lower(rng, x, x).compile({"xla_backend_optimization_level": 0})
-    except Exception:  # noqa: BLE001 - an unknown compiler option on some backend
-        return init_variables(cfg, rng)
-    z = jnp.zeros(x.shape, x.dtype)
-    return init(rng, z, z)
+    """`init_variables(cfg, PRNGKey(seed))` (its compiled initialiser is cached per config)."""
+    return init_variables(cfg, jax.random.PRNGKey(seed))
 
 
 def calibrate_batch_stats(cfg: ModelConfig, variables, images) -> dict:

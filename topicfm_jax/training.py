@@ -115,7 +115,7 @@ def train_step(state: TrainState, batch, cfg: ModelConfig, tc: TrainConfig):
     tx = make_optimizer(tc)
     updates, opt_state = tx.update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
-    metrics = dict(metrics, lr=learning_rate_schedule(tc)(state.step), grad_norm=optax.global_norm(grads))
+    metrics = dict(metrics, lr=learning_rate_schedule(tc)(state.step), grad_norm=optax.tree.norm(grads))
     new = state.replace(step=state.step + 1, params=params, batch_stats=batch_stats, opt_state=opt_state)
     return new, metrics
 

@@ -7,6 +7,7 @@ Images enter as [B, H, W, 1] (NHWC, H and W multiples of 16), padding masks at 1
 
 from __future__ import annotations
 
+import functools
 import math
 
 import flax.linen as nn
@@ -229,9 +230,21 @@ def training_slots(rng, conf, gt, hw0_c, hw1_c, cfg: ModelConfig, mask0=None, ma
     return i_ids, j_ids, mask
 
 
+@functools.lru_cache(maxsize=8)
+def _compiled_init(cfg: ModelConfig, image_hw: tuple[int, int]):
+    x = jax.ShapeDtypeStruct((1, *image_hw, 1), jnp.float32)
+    lowered = jax.jit(TopicFM(cfg).init).lower(jax.ShapeDtypeStruct((2,), jnp.uint32), x, x)
+    try:  # initialisation runs once: XLA optimisations would only cost compile time
+        return lowered.compile({"xla_backend_optimization_level": 0})
+    except Exception:  # noqa: BLE001 - a backend that rejects the option
+        return lowered.compile()
+
+
 def init_variables(cfg: ModelConfig, rng=None, image_hw=(64, 64)):
-    """Random variables {'params', 'batch_stats'} for `cfg` (shapes do not depend on image_hw)."""
+    """Random variables {'params', 'batch_stats'} for `cfg` (shapes do not depend on image_hw).
+
+    The compiled initialiser is cached per (cfg, image_hw), so repeated calls are cheap.
+    """
     rng = jax.random.PRNGKey(0) if rng is None else rng
     x = jnp.zeros((1, *image_hw, 1), jnp.float32)
-    model = TopicFM(cfg)
-    return jax.jit(model.init)(rng, x, x)
+    return _compiled_init(cfg, tuple(image_hw))(rng, x, x)
