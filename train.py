@@ -14,7 +14,7 @@ shared filesystem). A checkpoint resumes on any process count whose devices divi
 
 Reads top to bottom: config -> (distributed init) -> mesh -> data -> state (fresh or restored)
 -> jitted sharded step -> loop with progress bar, JSONL metrics, periodic validation and
-checkpoints -> final checkpoint (also on Ctrl-C).
+checkpoints -> final checkpoint (also on Ctrl-C or SIGTERM).
 """
 
 from __future__ import annotations
@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import signal
 import sys
 import time
 from pathlib import Path
@@ -166,6 +167,11 @@ def main(argv=None) -> int:
         ckpts.save(state, {"loader": loader.state(), "metrics": extra_metrics or {}}, extra_metrics)
 
     t0, n0 = time.time(), step
+
+    def on_term(signum, frame):  # SIGTERM (schedulers, `kill`; background jobs ignore SIGINT) = Ctrl-C
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, on_term)
     try:
         while step < args.steps:
             batch = shard_batch(next(loader), mesh)

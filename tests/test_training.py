@@ -200,3 +200,32 @@ def test_eight_simulated_devices_match_one():
     # tiny fraction agree to 1e-6, and none by more than 2 * lr.
     assert res["frac"] < 1e-3 and res["dp"] <= 2e-3, res
     assert res["db"] < 1e-4, res  # BatchNorm statistics over the global batch
+
+
+def test_train_py_saves_when_stopped(tmp_path):
+    """SIGTERM (as Ctrl-C's SIGINT) stops train.py with a checkpoint at the step reached."""
+    import signal
+    import time
+
+    root = Path(__file__).resolve().parents[1]
+    ck = tmp_path / "run"
+    cmd = [sys.executable, str(root / "train.py"), "--preset", "small", "--size", "64x96", "--steps", "100000",
+           "--batch-size", "2", "--val-pairs", "0", "--save-every", "100000", "--ckpt-dir", str(ck), "--no-progress",
+           "--workers", "1"]
+    p = subprocess.Popen(cmd, cwd=root, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.time() + 300
+        log = ck / "metrics.jsonl"
+        while time.time() < deadline and p.poll() is None and not (log.exists() and log.read_text().strip()):
+            time.sleep(0.5)
+        assert log.exists() and log.read_text().strip(), p.stderr.read() if p.poll() is not None else "no step"
+        time.sleep(1.0)
+        p.send_signal(signal.SIGTERM)
+        out, err = p.communicate(timeout=120)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 130, err[-2000:]
+    assert "saving" in out + err
+    steps = TrainCheckpoints(ck).last.all_steps()
+    assert steps and steps[-1] >= 1
