@@ -8,7 +8,8 @@ import pytest
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 
 
-def require_shared(*parts: str) -> Path:
+def require_shared(*parts) -> Path:
+    """SHARED / parts (or an absolute path under it); fails under CI=true when missing, else skips."""
     p = SHARED.joinpath(*parts)
     if not p.exists():
         msg = f"{p} is missing (the shared data folder beside the checkout)"

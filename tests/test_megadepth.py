@@ -1,6 +1,5 @@
 """MegaDepth reader: tiny generated scenes in the real index format, and the real test index."""
 
-import os
 import pickle
 from pathlib import Path
 
@@ -8,6 +7,7 @@ import cv2
 import h5py
 import numpy as np
 import pytest
+from conftest import require_shared
 
 from topicfm_jax.data import megadepth
 
@@ -17,12 +17,6 @@ MD_INDEX = SHARED / "data" / "indices" / "megadepth_test_1500_scene_info"
 SIZES = [(100, 60), (60, 100), (90, 70)]  # (w, h) of the three images
 
 
-def require_shared(path: Path) -> Path:
-    if not path.exists():
-        if os.environ.get("CI") == "true":
-            pytest.fail(f"{path} is missing, and CI=true requires the shared data")
-        pytest.skip(f"{path} is not present here")
-    return path
 
 
 def rigid(rng) -> np.ndarray:

@@ -7,6 +7,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from conftest import require_shared
 
 from topicfm_jax.data import scannet
 
@@ -17,12 +18,6 @@ SN_DEV = SHARED / "data" / "pose" / "scannet"
 STEMS = (0, 15, 30)
 
 
-def require_shared(path: Path) -> Path:
-    if not path.exists():
-        if os.environ.get("CI") == "true":
-            pytest.fail(f"{path} is missing, and CI=true requires the shared data")
-        pytest.skip(f"{path} is not present here")
-    return path
 
 
 def c2w(rng) -> np.ndarray:
