@@ -100,18 +100,11 @@ def load_model(path: str | Path) -> tuple[ModelConfig, dict]:
 
 
 def _check_fits(cfg: ModelConfig, variables, path: Path) -> None:
-    from flax import traverse_util
+    from topicfm_jax.convert import shape_mismatches
 
-    from topicfm_jax.convert import expected_shapes
-
-    want = expected_shapes(cfg)
-    got = {k: tuple(np.shape(v)) for k, v in traverse_util.flatten_dict(variables).items()}
-    bad = [f"{'/'.join(k)}: file {got.get(k)} vs config {s}" for k, s in want.items() if got.get(k) != s]
-    extra = [("/".join(k)) for k in got if k not in want]
-    if bad or extra:
-        raise CheckpointError(
-            f"{path}: weights do not fit {path / CONFIG_FILE}: " + "; ".join((bad + extra)[:8])
-        )
+    bad = shape_mismatches(cfg, variables, what="file")
+    if bad:
+        raise CheckpointError(f"{path}: weights do not fit {path / CONFIG_FILE}: " + "; ".join(bad[:8]))
 
 
 def shipped_weights_dir(preset_name: str | None = None) -> Path:

@@ -402,24 +402,14 @@ def prepare_image(image, rule: ResizeConfig, name: str = "image") -> tuple[np.nd
     return g, (w / nw, h / nh)
 
 
-@functools.lru_cache(maxsize=16)
-def _expected_shapes(backbone, coarse, fine) -> dict:
-    from topicfm_jax.convert import expected_shapes
-
-    return expected_shapes(ModelConfig(backbone=backbone, coarse=coarse, fine=fine))
-
-
 def prepare_variables(cfg: ModelConfig, variables) -> dict:
     """{'params', 'batch_stats'} as float32 device arrays, checked against cfg (InputError names each misfit)."""
-    from flax import traverse_util
+    from topicfm_jax.convert import shape_mismatches
 
     if not isinstance(variables, Mapping) or "params" not in variables:
         raise InputError(f"variables: expected a dict with 'params' and 'batch_stats', got {type(variables).__name__}")
     v = {k: _plain(variables[k]) for k in ("params", "batch_stats") if k in variables}
-    want = _expected_shapes(cfg.backbone, cfg.coarse, cfg.fine)
-    got = {k: tuple(np.shape(x)) for k, x in traverse_util.flatten_dict(v).items()}
-    bad = [f"{'/'.join(k)}: variables {got.get(k)} vs config {s}" for k, s in want.items() if got.get(k) != s]
-    bad += [f"{'/'.join(k)}: not in the model" for k in got if k not in want]
+    bad = shape_mismatches(cfg, v)
     if bad:
         raise InputError(f"variables do not fit the config ({len(bad)} problems): " + "; ".join(bad[:8]))
     return jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), v)
