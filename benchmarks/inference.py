@@ -14,9 +14,9 @@ slot (`match.fine_on_valid_only=False`: the cost of a full buffer, the worst cas
   - memory: XLA's estimate for the executable (arguments + outputs + temporaries, from
     memory_analysis()), host peak RSS so far (resource), device peak bytes (memory_stats(), GPU);
   - stages, each jitted alone on the previous stage's outputs: backbone (TopicFM.extract, with
-    the padding masks as the matcher runs it), coarse (TopicFM.coarse: TopicFormer + dual
-    softmax; the dual softmax is also timed alone), match_buffer (mutual NN + fixed buffer),
-    fine (TopicFM.fine on the full buffer);
+    the padding masks as the matcher runs it), topicformer (TopicFM.coarse without the
+    confidence matrix), coarse_matching (`coarse_matches`: dual softmax + mutual NN into the
+    fixed buffer, as the matcher runs it), fine (TopicFM.fine on the full buffer);
   - a bare float32 FPN of the same dims on the same 2B images, and the ratio matcher / FPN.
 Runs unchanged on CPU and GPU. Prints tables and writes JSON (--json).
 
@@ -47,7 +47,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from topicfm_jax.config import preset  # noqa: E402
 from topicfm_jax.matcher import _avals_key, compiled_network, prepare_variables, random_variables  # noqa: E402
 from topicfm_jax.models.backbone import FPN  # noqa: E402
-from topicfm_jax.models.coarse import dual_softmax, match_buffer  # noqa: E402
+from topicfm_jax.models.coarse import coarse_matches  # noqa: E402
 from topicfm_jax.models.topicfm import TopicFM  # noqa: E402
 
 FPN_TARGET = 1.15
@@ -167,24 +167,22 @@ def stage_profile(cfg, v, im0, im1, m0, m1, warmup, runs, batch) -> dict:
 
     c0, f0, c1, f1 = run("backbone", lambda v, a, b, p, q: model.apply(v, a, b, False, p, q, method=TopicFM.extract),
                          v, im0[..., None], im1[..., None], vhw, vhw)
-    co = run("coarse", lambda v, a, b, p, q: _pick(model.apply(v, a, b, p, q, method=TopicFM.coarse)),
+    co = run("topicformer", lambda v, a, b, p, q: _pick(model.apply(v, a, b, p, q, conf_matrix=False,
+                                                                    method=TopicFM.coarse)),
              v, c0, c1, m0, m1)
-    run("dual_softmax", lambda a, b, p, q: dual_softmax(a, b, p, q), co["feat0"], co["feat1"],
-        m0.reshape(m0.shape[0], -1), m1.reshape(m1.shape[0], -1))
     hw = (int(h8), int(w8))
-    cm = run("match_buffer", lambda c, p, q: match_buffer(c, hw, hw, 8.0, cfg.match.thr, cfg.match.border_rm,
-                                                            cfg.match.max_matches, p, q),
-             co["conf_matrix"], m0, m1)
+    cm = run("coarse_matching", lambda a, b, p, q: coarse_matches(a, b, hw, hw, 8.0, cfg.match.thr, cfg.match.border_rm,
+                                                                  cfg.match.max_matches, p, q),
+             co["feat0"], co["feat1"], m0, m1)
     run("fine", lambda v, a, b, i, j: model.apply(v, a, b, i, j, hw, hw, method=TopicFM.fine)[-1],
         v, f0, f1, cm.i_ids, cm.j_ids)
-    res["topicformer"] = res["coarse"] - res["dual_softmax"]
-    res["sum"] = res["backbone"] + res["coarse"] + res["match_buffer"] + res["fine"]
+    res["sum"] = res["backbone"] + res["topicformer"] + res["coarse_matching"] + res["fine"]
     return res
 
 
 def _pick(out: dict) -> dict:
     """What the rest of the matcher uses from TopicFM.coarse (so unused outputs are not materialised)."""
-    keep = ("conf_matrix", "feat0", "feat1", "topic_assign0", "topic_assign1", "topk_ids", "topk_probs")
+    keep = ("feat0", "feat1", "topic_assign0", "topic_assign1", "topk_ids", "topk_probs")
     return {k: out[k] for k in keep if k in out}
 
 
@@ -201,7 +199,7 @@ def fmt_table(rows: list[dict]) -> str:
 
 
 def fmt_stages(rows: list[dict]) -> str:
-    names = ("backbone", "topicformer", "dual_softmax", "coarse", "match_buffer", "fine", "sum")
+    names = ("backbone", "topicformer", "coarse_matching", "fine", "sum")
     head = f"{'size':>9} {'B':>2} " + " ".join(f"{n:>12}" for n in names) + f" {'whole':>8}   (ms per pair)"
     lines = [head, "-" * len(head)]
     for r in rows:

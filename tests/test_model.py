@@ -151,3 +151,52 @@ def test_fine_on_valid_slots_equals_the_full_fine_stage(small):
             np.testing.assert_allclose(np.asarray(a)[:, :n_valid], np.asarray(b)[:, :n_valid], rtol=1e-5, atol=1e-6)
         if n_valid == 100:  # slots past the executed branch are zero
             assert np.all(np.asarray(got[-1])[:, 256:] == 0)
+
+
+def test_fine_in_chunks_equals_one_pass(small):
+    """The fine transformer over cache-sized chunks of slots gives the one-pass result (B = 2, M not a multiple)."""
+    from topicfm_jax.models.topicfm import TopicFM
+
+    cfg, v = small
+    rng = np.random.default_rng(9)
+    f0 = jnp.asarray(rng.normal(size=(2, 64, 80, 32)).astype(np.float32))
+    f1 = jnp.asarray(rng.normal(size=(2, 64, 80, 32)).astype(np.float32))
+    i_ids = jnp.asarray(rng.integers(0, 320, (2, 150)), jnp.int32)
+    j_ids = jnp.asarray(rng.integers(0, 320, (2, 150)), jnp.int32)
+
+    def run(chunk):
+        c = dataclasses.replace(cfg, fine=dataclasses.replace(cfg.fine, chunk=chunk))
+        return TopicFM(c).apply(v, f0, f1, i_ids, j_ids, (16, 20), (16, 20), method=TopicFM.fine)
+
+    one, chunked = run(0), run(64)  # 300 rows: 5 chunks, the last one padded
+    for a, b in zip(chunked, one, strict=True):  # GEMM blocking differs: float32 rounding only
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-5)
+
+
+def test_coarse_matches_equal_the_two_softmax_route():
+    """coarse_matches (log domain, no [L, S] confidences) finds the matches of match_buffer(dual_softmax)."""
+    from topicfm_jax.models.coarse import coarse_matches, dual_softmax, match_buffer
+
+    rng = np.random.default_rng(10)
+    h, w, C = 12, 16, 32
+    f0 = rng.normal(size=(2, h * w, C)).astype(np.float32)
+    f1 = np.stack([f0[b, rng.permutation(h * w)] for b in range(2)]) + 0.7 * rng.normal(size=f0.shape)
+    f0, f1 = jnp.asarray(f0 * 2.0), jnp.asarray(f1.astype(np.float32) * 2.0)
+    m0 = np.ones((2, h, w), bool)
+    m0[1, 9:] = False  # padding at the bottom of image 0 of the second pair
+    m1 = np.ones((2, h, w), bool)
+    m1[0, :, 13:] = False  # and at the right of image 1 of the first pair
+    m0, m1 = jnp.asarray(m0), jnp.asarray(m1)
+    conf = dual_softmax(f0, f1, m0.reshape(2, -1), m1.reshape(2, -1))
+    ref = match_buffer(conf, (h, w), (h, w), 8.0, 0.2, 2, None, m0, m1)
+    got = coarse_matches(f0, f1, (h, w), (h, w), 8.0, 0.2, 2, None, m0, m1)
+    assert int(ref.valid.sum()) > 20, "test setup: the planted matches must pass the threshold"
+    for b in range(2):
+        r = {int(i): (int(j), float(c)) for i, j, c, ok in zip(ref.i_ids[b], ref.j_ids[b], ref.confidence[b],
+                                                               ref.valid[b]) if ok}
+        g = {int(i): (int(j), float(c)) for i, j, c, ok in zip(got.i_ids[b], got.j_ids[b], got.confidence[b],
+                                                               got.valid[b]) if ok}
+        assert r.keys() == g.keys()
+        assert all(r[i][0] == g[i][0] for i in r)
+        np.testing.assert_allclose([g[i][1] for i in r], [r[i][1] for i in r], rtol=1e-5)
+    np.testing.assert_array_equal(np.asarray(got.confidence) > 0, np.asarray(got.valid))

@@ -19,6 +19,7 @@ def _check(rows, must_have):
 
 STAGES = ["feat_c0", "feat_c1", "seeds_out", "prob_topics0", "topic_assign0", "topic_assign1", "theta",
           "topk_ids", "topic_feat_c0", "topic_feat_c1", "conf_matrix", "match set", "mkpts1_f",
+          "match set (default route)", "mkpts1_f (default route)",
           "forced_win1_out", "forced_expec_f", "forced_mkpts1_f"]
 
 

@@ -58,6 +58,7 @@ class FineConfig:
     d_model: int = 128
     nhead: int = 4
     attention: Literal["linear", "full"] = "linear"
+    chunk: int = 128  # slots per pass of the fine transformer (cache-sized; 0 = all at once). Speed only.
 
 
 @dataclass(frozen=True)

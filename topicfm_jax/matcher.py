@@ -107,7 +107,7 @@ def _forward(variables, cfg: ModelConfig, image0, image1, mask0, mask1, intermed
     vhw0 = vhw1 = None
     if mask_backbone and mask0 is not None:
         vhw0, vhw1 = _valid_hw(mask0), _valid_hw(mask1)
-    out = TopicFM(cfg).apply(variables, image0, image1, mask0, mask1, None, vhw0, vhw1)
+    out = TopicFM(cfg).apply(variables, image0, image1, mask0, mask1, None, vhw0, vhw1, intermediates)
     h0, w0 = out["feat_c0"].shape[1:3]
     h1, w1 = out["feat_c1"].shape[1:3]
     b = image0.shape[0]

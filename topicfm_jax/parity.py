@@ -122,6 +122,21 @@ def run_parity(folder: str | Path, weights: str | None = None, min_assign: float
     same = ref_set == our_set
     rows.append(Row("coarse", "match set", f"{len(our_set)} vs {len(ref_set)} {'equal' if same else 'DIFFER'}",
                     "equal", same))
+    # the default route (what Matcher and match() without intermediates run): the matches come from
+    # `coarse_matches`, which never forms conf_matrix
+    res = match(variables, cfg, inp["image0"], inp["image1"])
+    v = np.asarray(res.valid)
+    b_v = np.nonzero(v)[0]
+    fast = dict(zip(zip(b_v.tolist(), np.asarray(res.i_ids)[v].tolist(), np.asarray(res.j_ids)[v].tolist()),
+                    np.asarray(res.keypoints1)[v], strict=True))
+    same_fast = set(fast) == ref_set
+    rows.append(Row("coarse", "match set (default route)",
+                    f"{len(fast)} vs {len(ref_set)} {'equal' if same_fast else 'DIFFER'}", "equal", same_fast))
+    if same_fast and len(ref_set):
+        ref_kp = {k: ref["mkpts1_f"][n] for n, k in enumerate(zip(ref["b_ids"].tolist(), ref["i_ids"].tolist(),
+                                                                    ref["j_ids"].tolist(), strict=True))}
+        d = max(float(np.abs(fast[k] - ref_kp[k]).max()) for k in fast)
+        rows.append(Row("fine", "mkpts1_f (default route)", f"{d:.2e} px", f"<= {TOL_PX:.0e} px", d <= TOL_PX))
     if same and len(ref_set):
         close("coarse", "mconf", ours["mconf"], TOL_CONF)
         for k in ("mkpts0_c", "mkpts1_c"):

@@ -22,7 +22,9 @@ LINEAR_EPS = 1e-6
 
 
 def elu_feature_map(x):
-    return jax.nn.elu(x) + 1.0
+    """elu(x) + 1, written as x + 1 (x > 0) or exp(x) (x <= 0): the same values (within an ulp)
+    with exp instead of expm1, which XLA:CPU vectorises better."""
+    return jnp.where(x > 0, x + 1.0, jnp.exp(jnp.minimum(x, 0.0)))
 
 
 def linear_attention(q, k, v, q_mask=None, kv_mask=None):

@@ -20,9 +20,7 @@ def dual_softmax(feat0, feat1, mask0=None, mask1=None, pair_mask=None):
     feat0 [B, L, C], feat1 [B, S, C], masks [B, L] / [B, S] (True = real) -> [B, L, S] float32.
     `pair_mask` [B, L, S] (training: same hard topic) also fills -1e9 where False.
     """
-    c = feat0.shape[-1]
-    sim = jnp.einsum("blc,bsc->bls", feat0, feat1, precision=jax.lax.Precision.HIGHEST).astype(jnp.float32)
-    sim = sim / jnp.sqrt(jnp.float32(c))
+    sim = similarity(feat0, feat1)
     valid = None
     if mask0 is not None and mask1 is not None:
         valid = mask0[:, :, None] & mask1[:, None, :]
@@ -81,12 +79,77 @@ def match_buffer(conf, hw0_c, hw1_c, scale: float, thr, border_rm, max_matches=N
     column max of one row only (ties aside), so M = min(L, S) holds every match.
     `scale` maps coarse cells to input pixels (image0's ratio, used for both images as the reference).
     """
-    B, L, S = conf.shape
-    M = min(L, S) if max_matches is None else int(max_matches)
     m = mutual_nn_mask(conf, hw0_c, hw1_c, thr, border_rm, mask0_c, mask1_c)
     row_valid = m.any(axis=2)
     row_j = jnp.argmax(m, axis=2).astype(jnp.int32)
     row_conf = jnp.take_along_axis(conf, row_j[..., None], axis=2)[..., 0]
+    return rows_to_buffer(row_valid, row_j, row_conf, hw0_c, hw1_c, scale, max_matches)
+
+
+def similarity(feat0, feat1, mask0=None, mask1=None):
+    """sim [B, L, S] = f0 f1^T / sqrt(C) in float32, -1e9 where either cell is padding.
+
+    feat0 is scaled before the product (exact when sqrt(C) is a power of two, as for C = 256).
+    """
+    c = feat0.shape[-1]
+    f0 = feat0 * jnp.asarray(1.0 / c**0.5, feat0.dtype)
+    sim = jnp.einsum("blc,bsc->bls", f0, feat1, precision=jax.lax.Precision.HIGHEST).astype(jnp.float32)
+    if mask0 is not None and mask1 is not None:
+        sim = jnp.where(mask0[:, :, None] & mask1[:, None, :], sim, NEG_INF_FILL)
+    return sim
+
+
+def coarse_matches(feat0, feat1, hw0_c, hw1_c, scale: float, thr, border_rm, max_matches=None, mask0_c=None,
+                   mask1_c=None):
+    """`match_buffer(dual_softmax(feat0, feat1, ...), ...)` without forming the [B, L, S] confidences.
+
+    log conf_ij = 2 sim_ij - r_i - c_j, with r, c the row and column log-sum-exp of sim. So the
+    row maximum of conf is at argmax_j (2 sim_ij - c_j), and (i, j) is the maximum of its column
+    when 2 sim_ij - r_i equals max_i' (2 sim_i'j - r_i'). Only t = 2 sim is stored; the rest are
+    plain max / sum reductions over it (t - r_i is computed the same way on both sides of the
+    equality test, so it is exact). Same matches as the two-softmax route, except for exact ties
+    of conf within a row, where the first maximum is taken.
+    feat0 [B, L, C], feat1 [B, S, C], coarse masks [B, h, w] (True = real).
+    """
+    B, L, C = feat0.shape
+    S = feat1.shape[1]
+    has_mask = mask0_c is not None and mask1_c is not None
+    m0 = mask0_c.reshape(B, L) if has_mask else jnp.ones((B, L), bool)
+    m1 = mask1_c.reshape(B, S) if has_mask else jnp.ones((B, S), bool)
+    # t = 2 sim from one GEMM (2 / sqrt(C) is a power of two for C = 4^k: exact). Padding enters
+    # as -1e9 through two extra feature columns, so every reduction below is over t alone.
+    f0 = (feat0 * jnp.asarray(2.0 / C**0.5, feat0.dtype)).astype(jnp.float32)
+    f1 = feat1.astype(jnp.float32)
+    if has_mask:
+        pad0 = jnp.where(m0, 0.0, 2 * NEG_INF_FILL)[..., None]
+        pad1 = jnp.where(m1, 0.0, 2 * NEG_INF_FILL)[..., None]
+        # [f0, pad0, 1, 0...] . [f1, 1, pad1, 0...]: six zero columns make K = C + 8, a GEMM-friendly width
+        f0 = jnp.concatenate([f0, pad0, jnp.ones_like(pad0), jnp.zeros((B, L, 6), jnp.float32)], axis=-1)
+        f1 = jnp.concatenate([f1, jnp.ones_like(pad1), pad1, jnp.zeros((B, S, 6), jnp.float32)], axis=-1)
+    t = jnp.einsum("blc,bsc->bls", f0, f1, precision=jax.lax.Precision.HIGHEST)  # 2 sim [B, L, S]
+    r = jax.nn.logsumexp(0.5 * t, axis=2)  # [B, L]
+    c = jax.nn.logsumexp(0.5 * t, axis=1)  # [B, S]
+    # padded rows / columns never win a maximum (and never match: row_valid needs m0 and m1)
+    r, c = jnp.where(m0, r, -NEG_INF_FILL), jnp.where(m1, c, -NEG_INF_FILL)
+    row_t = t - c[:, None, :]
+    row_max = row_t.max(axis=2, keepdims=True)
+    # first j at the row maximum, as a float min-reduction (indices < 2^24 are exact): XLA:CPU runs
+    # it far faster than argmax's variadic reduce or an int32 min
+    row_j = jnp.where(row_t == row_max, jnp.arange(S, dtype=jnp.float32), float(S)).min(axis=2).astype(jnp.int32)
+    col_max = (t - r[:, :, None]).max(axis=1)  # [B, S]
+    t_ij = jnp.take_along_axis(t, row_j[..., None], axis=2)[..., 0] - r
+    row_conf = jnp.exp(t_ij - jnp.take_along_axis(c, row_j, axis=1))
+    keep0 = border_keep(hw0_c, border_rm, mask0_c) & m0
+    keep1 = border_keep(hw1_c, border_rm, mask1_c) & m1
+    mutual = t_ij == jnp.take_along_axis(col_max, row_j, axis=1)
+    row_valid = mutual & (row_conf > thr) & keep0 & jnp.take_along_axis(keep1, row_j, axis=1)
+    return rows_to_buffer(row_valid, row_j, row_conf, hw0_c, hw1_c, scale, max_matches)
+
+
+def rows_to_buffer(row_valid, row_j, row_conf, hw0_c, hw1_c, scale: float, max_matches=None):
+    """Per-row matches (valid [B, L], j [B, L], confidence [B, L]) -> CoarseMatches of M slots, sorted."""
+    B, L = row_valid.shape
+    M = min(L, hw1_c[0] * hw1_c[1]) if max_matches is None else int(max_matches)
     score = jnp.where(row_valid, row_conf, -1.0)
     k = min(M, L)
     _, i_ids = jax.lax.top_k(score, k)

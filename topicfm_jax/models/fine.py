@@ -17,17 +17,27 @@ import numpy as np
 from topicfm_jax.models.attention import EncoderLayer
 
 
-def gather_windows(feat_f, ids, w_c: int, stride: int, window: int):
-    """feat_f [B, Hf, Wf, Cf], ids [B, M] (coarse cell) -> [B, M, window*window, Cf]."""
+def pad_for_windows(feat_f, window: int):
+    """[B, Hf, Wf, Cf] -> [B, Hf + 2r, Wf + 2r, Cf], zero border r = window // 2 (for `gather_windows`)."""
     r = window // 2
-    fp = jnp.pad(feat_f, ((0, 0), (r, r), (r, r), (0, 0)))
+    return jnp.pad(feat_f, ((0, 0), (r, r), (r, r), (0, 0)))
+
+
+def gather_windows(feat_f, ids, w_c: int, stride: int, window: int, b_ids=None, padded: bool = False):
+    """feat_f [B, Hf, Wf, Cf], ids [B, M] (coarse cell) -> [B, M, window*window, Cf].
+
+    With `b_ids` (same shape as ids: the image of each id) ids may have any shape [...] and the
+    result is [..., window*window, Cf]. `padded=True`: feat_f is already `pad_for_windows`'d.
+    """
+    fp = feat_f if padded else pad_for_windows(feat_f, window)
     cy = (ids // w_c) * stride  # in padded coordinates this is the window's top-left row
     cx = (ids % w_c) * stride
     d = jnp.arange(window)
-    ys = cy[:, :, None, None] + d[None, None, :, None]
-    xs = cx[:, :, None, None] + d[None, None, None, :]
-    b = jnp.arange(feat_f.shape[0])[:, None, None, None]
-    win = fp[b, ys, xs]  # [B, M, W, W, Cf]
+    ys = cy[..., None, None] + d[:, None]
+    xs = cx[..., None, None] + d[None, :]
+    if b_ids is None:
+        b_ids = jnp.broadcast_to(jnp.arange(feat_f.shape[0])[:, None], ids.shape)
+    win = fp[b_ids[..., None, None], ys, xs]  # [..., W, W, Cf]
     return win.reshape(*ids.shape, window * window, feat_f.shape[-1])
 
 

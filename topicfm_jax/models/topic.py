@@ -34,14 +34,43 @@ def segmented_linear_attention(q, k, v, slots_q, slots_kv):
     or all-zero rows for tokens in no slot) -> [B, L, H, D]. A query in slot t attends to the
     keys in slot t only; a query in no slot gets a zero message.
     """
+    B, L, H, D = q.shape
     Q, K = elu_feature_map(q), elu_feature_map(k)
+    # V gets a ones column so that one contraction yields both sum phi(K) V^T and sum phi(K).
+    v1 = jnp.concatenate([v, jnp.ones((*v.shape[:-1], 1), v.dtype)], axis=-1)  # [B, S, H, D+1]
     # Heads lead the batch dimensions so that every contraction below is a plain GEMM per (b, h).
     sk = jnp.einsum("bsk,bshd->bhskd", slots_kv, K)  # phi(K) routed to its topic
-    kv = jnp.einsum("bhskd,bshv->bhkdv", sk, v)  # per-topic sum phi(K) V^T
-    ksum = jnp.einsum("bsk,bshd->bhkd", slots_kv, K)  # per-topic sum phi(K)
-    num = jnp.einsum("blhd,bhkdv->bhlkv", Q, kv)  # every query against every topic's sums
-    den = jnp.einsum("blhd,bhkd->bhlk", Q, ksum)
-    return jnp.einsum("blk,bhlkv->blhv", slots_q, num / (den + LINEAR_EPS)[..., None])  # keep its own topic
+    kv = jnp.einsum("bhskd,bshv->bhdkv", sk, v1)  # per-topic [sum phi(K) V^T | sum phi(K)]
+    n_slots, e = kv.shape[3], kv.shape[4]
+    # every query against every topic's sums (topics along the GEMM's columns), then its own topic
+    o = jnp.einsum("bhld,bhdm->bhlm", Q.transpose(0, 2, 1, 3), kv.reshape(B, H, D, n_slots * e))
+    o = jnp.einsum("blk,bhlkv->blhv", slots_q, o.reshape(B, H, L, n_slots, e))
+    return o[..., :-1] / (o[..., -1:] + LINEAR_EPS)
+
+
+def seed_layer(layer: EncoderLayer, seeds, feat, mask=None):
+    """`layer(seeds, feat, None, mask)` for linear attention, without projecting V of every token.
+
+    seeds [B, K, C] (few), feat [B, N, C] (many). sum_s phi(K_s) V_s^T = (sum_s phi(K_s) f_s^T) W_v^T
+    per head, so V is never formed: the [H*D, C] sums go through `v_proj` once and the diagonal
+    head blocks are kept. The same sums as the reference, in another order; it saves the
+    [N, C] value projection and its memory traffic.
+    """
+    B, N, C = feat.shape
+    H = layer.nhead
+    D = C // H
+    K = elu_feature_map(layer.heads(layer.k_proj(feat)))  # [B, N, H, D]
+    if mask is not None:
+        K = K * mask[:, :, None, None].astype(K.dtype)
+    # sum_s f_s phi(K_s)^T [B, C, H*D], with feat on the left: XLA transposes the shared feat
+    # (once for all seed layers) rather than each layer's keys
+    mt = jnp.einsum("bnc,bnk->bck", feat.astype(K.dtype), K.reshape(B, N, H * D))
+    vm = layer.v_proj(jnp.swapaxes(mt, 1, 2)).reshape(B, H, D, H, D)
+    kv = jnp.diagonal(vm, axis1=1, axis2=3).transpose(0, 3, 1, 2)  # [B, H, D, D]: own head's block
+    Q = elu_feature_map(layer.project_q(seeds))
+    num = jnp.einsum("blhd,bhdv->blhv", Q, kv)
+    den = jnp.einsum("blhd,bhd->blh", Q, K.sum(axis=1))
+    return layer.finish(seeds, num / (den[..., None] + LINEAR_EPS))
 
 
 def topic_restricted_layer(layer: EncoderLayer, x, source, slots_x, slots_src, attention: str):
@@ -101,7 +130,10 @@ class TopicFormer(nn.Module):
         # Seed (topic) tokens, refined by cross-attention to all backbone features.
         seeds = jnp.broadcast_to(self.seed_tokens.astype(feat.dtype), (B, c.n_topics, C))
         for layer in self.layers:
-            seeds = layer(seeds, feat, None, mask)
+            if c.attention == "linear":
+                seeds = seed_layer(layer, seeds, feat, mask)
+            else:
+                seeds = layer(seeds, feat, None, mask)
 
         # Topic distribution per cell, from the backbone features (no scaling).
         logits = jnp.einsum("bnc,bkc->bnk", feat, seeds, precision=jax.lax.Precision.HIGHEST)
@@ -142,8 +174,13 @@ class TopicFormer(nn.Module):
         f0, f1 = feat0, feat1
         for t in range(c.n_topic_transformers):
             self_layer, cross_layer = self.topic_transformers[2 * t], self.topic_transformers[2 * t + 1]
-            f0 = topic_restricted_layer(self_layer, f0, f0, slots0, slots0, c.attention)
-            f1 = topic_restricted_layer(self_layer, f1, f1, slots1, slots1, c.attention)
+            if L == S:  # one call over both images (the batch doubles), the same math
+                f01 = jnp.concatenate([f0, f1], axis=0)
+                s01 = jnp.concatenate([slots0, slots1], axis=0)
+                f0, f1 = jnp.split(topic_restricted_layer(self_layer, f01, f01, s01, s01, c.attention), 2)
+            else:
+                f0 = topic_restricted_layer(self_layer, f0, f0, slots0, slots0, c.attention)
+                f1 = topic_restricted_layer(self_layer, f1, f1, slots1, slots1, c.attention)
             f0 = topic_restricted_layer(cross_layer, f0, f1, slots0, slots1, c.attention)
             f1 = topic_restricted_layer(cross_layer, f1, f0, slots1, slots0, c.attention)
 

@@ -17,8 +17,14 @@ from einops import rearrange
 
 from topicfm_jax.config import ModelConfig
 from topicfm_jax.models.backbone import FPN
-from topicfm_jax.models.coarse import dual_softmax, match_buffer
-from topicfm_jax.models.fine import FineTransformer, fine_expectation, gather_windows, refine_keypoints
+from topicfm_jax.models.coarse import coarse_matches, dual_softmax, match_buffer
+from topicfm_jax.models.fine import (
+    FineTransformer,
+    fine_expectation,
+    gather_windows,
+    pad_for_windows,
+    refine_keypoints,
+)
 from topicfm_jax.models.topic import TopicFormer
 
 
@@ -53,8 +59,10 @@ class TopicFM(nn.Module):
         c1, f1 = self.backbone(image1, train, valid_hw1)
         return c0, f0, c1, f1
 
-    def coarse(self, feat_c0, feat_c1, mask0=None, mask1=None, rng=None, topic_mask_conf: bool = False):
-        """TopicFormer + dual softmax. Returns the TopicFormer dict plus `conf_matrix` [B, L, S].
+    def coarse(self, feat_c0, feat_c1, mask0=None, mask1=None, rng=None, topic_mask_conf: bool = False,
+               conf_matrix: bool = True):
+        """TopicFormer + dual softmax. Returns the TopicFormer dict plus `conf_matrix` [B, L, S]
+        (left out with conf_matrix=False: `coarse_matches` then finds the matches without it).
 
         `topic_mask_conf` (training): pairs of cells with different hard topics get -1e9 before
         the dual softmax, as the reference's training does.
@@ -67,7 +75,8 @@ class TopicFM(nn.Module):
         pair = None
         if topic_mask_conf:
             pair = out["topic_assign0"][:, :, None] == out["topic_assign1"][:, None, :]
-        out["conf_matrix"] = dual_softmax(out["feat0"], out["feat1"], m0, m1, pair)
+        if conf_matrix:
+            out["conf_matrix"] = dual_softmax(out["feat0"], out["feat1"], m0, m1, pair)
         return out
 
     def fine(self, feat_f0, feat_f1, i_ids, j_ids, hw0_c, hw1_c):
@@ -76,12 +85,19 @@ class TopicFM(nn.Module):
         -> (win0, win1 [B, M, WW, Cf] before, win0_out, win1_out after, expec_f [B, M, 3])
         """
         w = self.cfg.fine.window
-        stride = feat_f0.shape[1] // hw0_c[0]
-        win0 = gather_windows(feat_f0, i_ids, hw0_c[1], stride, w)
-        win1 = gather_windows(feat_f1, j_ids, hw1_c[1], feat_f1.shape[1] // hw1_c[0], w)
-        B, M, WW, Cf = win0.shape
-        o0, o1 = self.loftr_fine(win0.reshape(B * M, WW, Cf), win1.reshape(B * M, WW, Cf))
-        o0, o1 = o0.reshape(B, M, WW, Cf), o1.reshape(B, M, WW, Cf)
+        s0, s1 = feat_f0.shape[1] // hw0_c[0], feat_f1.shape[1] // hw1_c[0]
+
+        def windows(p0, p1, b, i, j):  # from the padded maps
+            return (gather_windows(p0, i, hw0_c[1], s0, w, b, padded=True),
+                    gather_windows(p1, j, hw1_c[1], s1, w, b, padded=True))
+
+        B, M = i_ids.shape
+        b_ids = jnp.broadcast_to(jnp.arange(B, dtype=i_ids.dtype)[:, None], (B, M))
+        maps = (pad_for_windows(feat_f0, w), pad_for_windows(feat_f1, w))
+        win0, win1 = windows(*maps, b_ids, i_ids, j_ids)  # returned; unused ones are dropped by XLA
+        rows = (b_ids.reshape(-1), i_ids.reshape(-1), j_ids.reshape(-1))
+        o0, o1 = in_chunks(self.loftr_fine, windows, maps, rows, self.cfg.fine.chunk)
+        o0, o1 = o0.reshape(win0.shape), o1.reshape(win1.shape)
         return win0, win1, o0, o1, fine_expectation(o0, o1)
 
     def fine_on_valid(self, feat_f0, feat_f1, cm, hw0_c, hw1_c):
@@ -145,7 +161,8 @@ class TopicFM(nn.Module):
         )
 
     # -- inference ------------------------------------------------------------------------
-    def __call__(self, image0, image1, mask0=None, mask1=None, max_matches=None, valid_hw0=None, valid_hw1=None):
+    def __call__(self, image0, image1, mask0=None, mask1=None, max_matches=None, valid_hw0=None, valid_hw1=None,
+                 conf_matrix: bool = True):
         """Inference forward. image0 [B, H0, W0, 1], image1 [B, H1, W1, 1] -> dict of arrays.
 
         mask0/1 [B, H/8, W/8] bool: padding masks as the reference takes them (TopicFormer and
@@ -158,12 +175,15 @@ class TopicFM(nn.Module):
         cfg = self.cfg
         c0, f0, c1, f1 = self.extract(image0, image1, False, valid_hw0, valid_hw1)
         hw0_c, hw1_c = c0.shape[1:3], c1.shape[1:3]
-        out = self.coarse(c0, c1, mask0, mask1)
+        out = self.coarse(c0, c1, mask0, mask1, conf_matrix=conf_matrix)
         scale_c = image0.shape[1] / hw0_c[0]
-        cm = match_buffer(
-            out["conf_matrix"], hw0_c, hw1_c, scale_c, cfg.match.thr, cfg.match.border_rm,
-            max_matches if max_matches is not None else cfg.match.max_matches, mask0, mask1,
-        )
+        mm = max_matches if max_matches is not None else cfg.match.max_matches
+        if conf_matrix:
+            cm = match_buffer(out["conf_matrix"], hw0_c, hw1_c, scale_c, cfg.match.thr, cfg.match.border_rm, mm,
+                              mask0, mask1)
+        else:
+            cm = coarse_matches(out["feat0"], out["feat1"], hw0_c, hw1_c, scale_c, cfg.match.thr,
+                                cfg.match.border_rm, mm, mask0, mask1)
         if cfg.match.fine_on_valid_only:
             win0, win1, o0, o1, expec = self.fine_on_valid(f0, f1, cm, hw0_c, hw1_c)
         else:
@@ -178,6 +198,26 @@ class TopicFM(nn.Module):
             mkpts1_f=refine_keypoints(cm.mkpts1_c, expec, cfg.fine.window, scale_f),
         )
         return out
+
+
+def in_chunks(module, windows, maps, rows, chunk: int):
+    """module(*windows(*maps, *rows)) for rows = (b, i, j) [N], `chunk` rows at a time.
+
+    `windows` gathers the [n, WW, Cf] windows of n rows from the fine maps; `module` is the fine
+    transformer. On a full buffer the fine stage is memory-bound when done at once (every
+    [N, 25, 128] activation is 61 MB at N = 4800), so the rows go through in cache-sized chunks
+    (nn.scan, weights shared, gathering inside each chunk). Rows are independent: the result is
+    the same as one call. N is padded to a multiple of `chunk` with cell 0 (sliced off after).
+    """
+    N = rows[0].shape[0]
+    if chunk <= 0 or N <= chunk:
+        return module(*windows(*maps, *rows))
+    n = -(-N // chunk)
+    split = lambda x: jnp.pad(x, (0, n * chunk - N)).reshape(n, chunk)  # noqa: E731
+    scan = nn.scan(lambda mdl, m, r: (m, mdl(*windows(*m, *r))), variable_broadcast="params",
+                   split_rngs={"params": False})
+    _, (o0, o1) = scan(module, maps, tuple(split(r) for r in rows))
+    return o0.reshape(n * chunk, *o0.shape[2:])[:N], o1.reshape(n * chunk, *o1.shape[2:])[:N]
 
 
 def fine_sizes(M: int, smallest: int = 256) -> list[int]:
