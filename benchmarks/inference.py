@@ -17,7 +17,8 @@ slot (`match.fine_on_valid_only=False`: the cost of a full buffer, the worst cas
     the padding masks as the matcher runs it), topicformer (TopicFM.coarse without the
     confidence matrix), coarse_matching (`coarse_matches`: dual softmax + mutual NN into the
     fixed buffer, as the matcher runs it), fine (TopicFM.fine on the full buffer);
-  - a bare float32 FPN of the same dims on the same 2B images, and the ratio matcher / FPN.
+  - a bare float32 FPN of the same dims on the same 2B images, timed alternately with the matcher
+    (so both see the same machine load), and the ratio matcher / FPN.
 Runs unchanged on CPU and GPU. Prints tables and writes JSON (--json).
 
 Measured on the 2-core dev CPU (shared, so +-15% between runs), outdoor, float32, 640x480:
@@ -74,6 +75,21 @@ def timed(fn, args, warmup: int, runs: int) -> list[float]:
         jax.block_until_ready(fn(*args))
         ts.append(time.perf_counter() - t)
     return ts
+
+
+def timed_pair(fa, a_args, fb, b_args, warmup: int, runs: int) -> tuple[list[float], list[float]]:
+    """Like `timed` for two functions, alternating a and b in each run, so that both see the same
+    machine load (the ratio a / b is then steadier than from two separate loops)."""
+    for _ in range(warmup):
+        jax.block_until_ready(fa(*a_args))
+        jax.block_until_ready(fb(*b_args))
+    ta, tb = [], []
+    for _ in range(runs):
+        for f, args, ts in ((fa, a_args, ta), (fb, b_args, tb)):
+            t = time.perf_counter()
+            jax.block_until_ready(f(*args))
+            ts.append(time.perf_counter() - t)
+    return ta, tb
 
 
 def compile_timed(fn, *args):
@@ -134,15 +150,17 @@ def bench_one(cfg, v, w: int, h: int, batch: int, warmup: int, runs: int, stages
     assert slots == L, f"match buffer has {slots} slots, expected min(L, S) = {L} (full buffer)"
     row["buffer_slots"] = slots
     row["valid_matches"] = int(np.asarray(out.valid).sum())
-    row.update(stats(timed(exe, (v, im0, im1, m0, m1), warmup, runs), batch))
     row["xla_mb"] = (xla_bytes(exe) or 0) / 2**20
 
-    # bare float32 FPN, same dims, the 2B images in one batch (as the matcher's backbone runs them)
+    # bare float32 FPN, same dims, the 2B images in one batch (as the matcher's backbone runs them),
+    # timed alternately with the matcher
     bb = dict(params=v["params"]["backbone"], batch_stats=v["batch_stats"]["backbone"])
     fpn = FPN(cfg.backbone.initial_dim, tuple(cfg.backbone.block_dims))
     x = jnp.concatenate([im0, im1], axis=0)[..., None]
     fexe, _ = compile_timed(lambda p, x: fpn.apply(p, x), bb, x)
-    f = stats(timed(fexe, (bb, x), warmup, runs), batch)
+    tm, tf = timed_pair(exe, (v, im0, im1, m0, m1), fexe, (bb, x), warmup, runs)
+    row.update(stats(tm, batch))
+    f = stats(tf, batch)
     row["fpn_median_ms"], row["fpn_p90_ms"] = f["median_ms"], f["p90_ms"]
     row["ratio_matcher_fpn"] = row["median_ms"] / f["median_ms"]
 

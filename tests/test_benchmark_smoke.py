@@ -26,6 +26,6 @@ def test_benchmark_quick_runs(tmp_path):
     assert 0 < r["fpn_median_ms"] and 0 < r["median_ms"] <= r["p90_ms"]
     assert r["ratio_matcher_fpn"] == r["median_ms"] / r["fpn_median_ms"]
     s = r["stages"]
-    for k in ("backbone", "coarse", "dual_softmax", "match_buffer", "fine"):
+    for k in ("backbone", "topicformer", "coarse_matching", "fine"):
         assert s[k] > 0, k
     assert r["compile_s"] > 0 and r["xla_mb"] > 0 and r["host_peak_rss_mb"] > 0

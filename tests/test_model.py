@@ -39,10 +39,11 @@ def test_upsample_with_real_extent_equals_upsampling_the_crop():
     assert np.all(np.asarray(full)[:, 8:] == 0) and np.all(np.asarray(full)[:, :, 10:] == 0)
 
 
-def test_segmented_attention_equals_gathered_per_topic():
+@pytest.mark.parametrize("L, S", [(40, 33), (1100, 1030)])  # the second: several padded token chunks
+def test_segmented_attention_equals_gathered_per_topic(L, S):
     """One pass with per-topic sums == the reference's loop over gathered topic sets."""
     rng = np.random.default_rng(2)
-    L, S, H, D, K = 40, 33, 2, 4, 3
+    H, D, K = 2, 4, 3
     q = rng.normal(size=(1, L, H, D)).astype(np.float32)
     k = rng.normal(size=(1, S, H, D)).astype(np.float32)
     v = rng.normal(size=(1, S, H, D)).astype(np.float32)

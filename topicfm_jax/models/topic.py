@@ -27,25 +27,61 @@ def l1_normalize(x, axis=-1, eps=1e-12):
     return x / jnp.maximum(jnp.sum(jnp.abs(x), axis=axis, keepdims=True), eps)
 
 
+TOKEN_CHUNK = 512  # tokens per step of the segmented attention (cache-sized intermediates)
+
+
+def _chunked(x, c: int):
+    """[B, N, ...] -> [ceil(N / c), B, c, ...], zero-padded at the end of N."""
+    n = -(-x.shape[1] // c)
+    x = jnp.pad(x, [(0, 0), (0, n * c - x.shape[1])] + [(0, 0)] * (x.ndim - 2))
+    return x.reshape(x.shape[0], n, c, *x.shape[2:]).swapaxes(0, 1)
+
+
+def _chunk_size(n: int, target: int = TOKEN_CHUNK) -> int:
+    """The chunk length for n tokens: equal chunks of at most `target` (4800 -> 10 x 480)."""
+    return -(-n // -(-n // target))
+
+
 def segmented_linear_attention(q, k, v, slots_q, slots_kv):
     """Linear attention restricted to tokens of the same slot (topic).
 
     q [B, L, H, D], k/v [B, S, H, D], slots_q [B, L, Kco], slots_kv [B, S, Kco] (one-hot rows,
     or all-zero rows for tokens in no slot) -> [B, L, H, D]. A query in slot t attends to the
     keys in slot t only; a query in no slot gets a zero message.
+
+    The per-topic sums are one-hot GEMMs; their [tokens, Kco * D] operands are large, so keys and
+    queries go through in chunks of ~512 tokens (lax.scan) to keep them in cache.
     """
     B, L, H, D = q.shape
+    n_slots = slots_kv.shape[-1]
     Q, K = elu_feature_map(q), elu_feature_map(k)
     # V gets a ones column so that one contraction yields both sum phi(K) V^T and sum phi(K).
-    v1 = jnp.concatenate([v, jnp.ones((*v.shape[:-1], 1), v.dtype)], axis=-1)  # [B, S, H, D+1]
-    # Heads lead the batch dimensions so that every contraction below is a plain GEMM per (b, h).
-    sk = jnp.einsum("bsk,bshd->bhskd", slots_kv, K)  # phi(K) routed to its topic
-    kv = jnp.einsum("bhskd,bshv->bhdkv", sk, v1)  # per-topic [sum phi(K) V^T | sum phi(K)]
-    n_slots, e = kv.shape[3], kv.shape[4]
-    # every query against every topic's sums (topics along the GEMM's columns), then its own topic
-    o = jnp.einsum("bhld,bhdm->bhlm", Q.transpose(0, 2, 1, 3), kv.reshape(B, H, D, n_slots * e))
-    o = jnp.einsum("blk,bhlkv->blhv", slots_q, o.reshape(B, H, L, n_slots, e))
-    return o[..., :-1] / (o[..., -1:] + LINEAR_EPS)
+    v1 = jnp.concatenate([v, jnp.ones((*v.shape[:-1], 1), v.dtype)], axis=-1)  # [B, S, H, E = D+1]
+    E = D + 1
+
+    def add_keys(acc, xs):  # acc [B, H, D, Kco, E] += this chunk's per-topic sums
+        s_c, k_c, v_c = xs
+        sk = jnp.einsum("bsk,bshd->bhskd", s_c, k_c)  # phi(K) routed to its topic
+        return acc + jnp.einsum("bhskd,bshv->bhdkv", sk, v_c), None
+
+    cs = _chunk_size(k.shape[1])
+    kv, _ = jax.lax.scan(add_keys, jnp.zeros((B, H, D, n_slots, E), q.dtype),
+                         (_chunked(slots_kv, cs), _chunked(K, cs), _chunked(v1, cs)))
+    kv = kv.reshape(B, H, D, n_slots * E)
+    slot = jnp.argmax(slots_q, axis=-1)  # [B, L] (0 for tokens in no slot: zeroed below)
+    in_slot = slots_q.sum(axis=-1).astype(q.dtype)
+
+    def queries(_, xs):  # every query against every topic's sums, then its own topic's
+        i_c, w_c, q_c = xs
+        c = q_c.shape[1]
+        o = jnp.einsum("bhld,bhdm->bhlm", q_c.transpose(0, 2, 1, 3), kv).reshape(B, H, c, n_slots, E)
+        o = jnp.take_along_axis(o, i_c[:, None, :, None, None], axis=3)[:, :, :, 0]  # [B, H, c, E]
+        o = o.transpose(0, 2, 1, 3) * w_c[:, :, None, None]
+        return None, o[..., :-1] / (o[..., -1:] + LINEAR_EPS)
+
+    cq = _chunk_size(L)
+    _, out = jax.lax.scan(queries, None, (_chunked(slot, cq), _chunked(in_slot, cq), _chunked(Q, cq)))
+    return out.swapaxes(0, 1).reshape(B, -1, H, D)[:, :L]
 
 
 def seed_layer(layer: EncoderLayer, seeds, feat, mask=None):
