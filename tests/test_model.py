@@ -201,3 +201,29 @@ def test_coarse_matches_equal_the_two_softmax_route():
         assert all(r[i][0] == g[i][0] for i in r)
         np.testing.assert_allclose([g[i][1] for i in r], [r[i][1] for i in r], rtol=1e-5)
     np.testing.assert_array_equal(np.asarray(got.confidence) > 0, np.asarray(got.valid))
+
+
+def test_pairs_per_pass_gives_the_one_pass_result(small):
+    """The network over one pair at a time (lax.map, padded for B = 3) equals one pass over the batch."""
+    from skimage import data
+
+    cfg, v = small
+    cam = data.camera().astype(np.float32) / 255
+    im0 = np.stack([cam[100 + 40 * b:164 + 40 * b, 100:180] for b in range(3)])
+    im1 = np.stack([cam[104 + 40 * b:168 + 40 * b, 96:176] for b in range(3)])
+    # thr 0 and no border: every mutual nearest neighbour is a match (random weights are not confident)
+    m = dataclasses.replace(cfg.match, thr=0.0, border_rm=0)
+
+    def run(n):
+        return match(v, dataclasses.replace(cfg, pairs_per_pass=n, match=m), im0, im1)
+
+    one, each = run(0), run(1)
+    assert int(one.valid.sum()) > 5, "test setup: matches expected"
+    ok = np.asarray(one.valid)
+    np.testing.assert_array_equal(np.asarray(each.valid), ok)
+    for k in ("i_ids", "j_ids"):
+        np.testing.assert_array_equal(np.asarray(getattr(each, k))[ok], np.asarray(getattr(one, k))[ok], err_msg=k)
+    for k in ("topic_map0", "topic_map1", "covisible_topics"):
+        np.testing.assert_array_equal(np.asarray(getattr(each, k)), np.asarray(getattr(one, k)), err_msg=k)
+    np.testing.assert_allclose(np.asarray(each.keypoints1)[ok], np.asarray(one.keypoints1)[ok], atol=1e-3)
+    np.testing.assert_allclose(np.asarray(each.confidence), np.asarray(one.confidence), rtol=1e-4, atol=1e-6)

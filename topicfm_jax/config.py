@@ -93,6 +93,10 @@ class ModelConfig:
     # in one image only. False reproduces the reference exactly.
     fix_zeroed_topic_features: bool = False
     compute_dtype: Literal["float32", "bfloat16"] = "float32"
+    # Inference: pairs per pass of the whole network (lax.map over the batch). None = auto: 1 on
+    # CPU, where bigger batches run memory-bound and cost more per pair; the whole batch at once on
+    # other backends. 0 = the whole batch. Speed only: results do not depend on it.
+    pairs_per_pass: int | None = None
 
     def __post_init__(self):
         validate(self)

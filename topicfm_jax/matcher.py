@@ -102,8 +102,9 @@ def _valid_hw(mask_c):
     return jnp.stack([rows, cols], axis=-1).astype(jnp.int32) * COARSE_STRIDE
 
 
-def _forward(variables, cfg: ModelConfig, image0, image1, mask0, mask1, intermediates: bool, mask_backbone: bool):
-    """The whole network, unjitted. image0/1 [B, H, W, 1], masks [B, H/8, W/8] bool or None."""
+def _forward_pass(variables, cfg: ModelConfig, image0, image1, mask0, mask1, intermediates: bool,
+                  mask_backbone: bool):
+    """One pass of the network over a batch, unjitted (see `_forward`)."""
     vhw0 = vhw1 = None
     if mask_backbone and mask0 is not None:
         vhw0, vhw1 = _valid_hw(mask0), _valid_hw(mask1)
@@ -126,6 +127,35 @@ def _forward(variables, cfg: ModelConfig, image0, image1, mask0, mask1, intermed
         covisible_probs=out.get("topk_probs", jnp.zeros((b, k), jnp.float32)),
     )
     return (res, out) if intermediates else (res, None)
+
+
+def pairs_per_pass(cfg: ModelConfig) -> int:
+    """cfg.pairs_per_pass with None resolved for the running backend (1 on CPU, 0 = all elsewhere)."""
+    if cfg.pairs_per_pass is not None:
+        return int(cfg.pairs_per_pass)
+    return 1 if jax.default_backend() == "cpu" else 0
+
+
+def _forward(variables, cfg: ModelConfig, image0, image1, mask0, mask1, intermediates: bool, mask_backbone: bool):
+    """The whole network, unjitted. image0/1 [B, H, W, 1], masks [B, H/8, W/8] bool or None.
+
+    With `pairs_per_pass(cfg)` = n < B the batch goes through n pairs at a time (lax.map; padded
+    with copies of the last pair, sliced off after). Pairs are independent, so the outputs are
+    those of one pass.
+    """
+    n, B = pairs_per_pass(cfg), image0.shape[0]
+    if n <= 0 or B <= n:
+        return _forward_pass(variables, cfg, image0, image1, mask0, mask1, intermediates, mask_backbone)
+    k = -(-B // n)
+
+    def split(a):  # [B, ...] -> [k, n, ...]
+        return jnp.pad(a, [(0, k * n - B)] + [(0, 0)] * (a.ndim - 1), mode="edge").reshape(k, n, *a.shape[1:])
+
+    def one(xs):
+        return _forward_pass(variables, cfg, *xs, intermediates, mask_backbone)
+
+    outs = jax.lax.map(one, jax.tree.map(split, (image0, image1, mask0, mask1)))
+    return jax.tree.map(lambda a: a.reshape(k * n, *a.shape[2:])[:B], outs)
 
 
 _match_core = jax.jit(_forward, static_argnames=("cfg", "intermediates", "mask_backbone"))
