@@ -39,8 +39,9 @@ def test_upsample_with_real_extent_equals_upsampling_the_crop():
     assert np.all(np.asarray(full)[:, 8:] == 0) and np.all(np.asarray(full)[:, :, 10:] == 0)
 
 
+@pytest.mark.parametrize("chunked", [True, False])
 @pytest.mark.parametrize("L, S", [(40, 33), (1100, 1030)])  # the second: several padded token chunks
-def test_segmented_attention_equals_gathered_per_topic(L, S):
+def test_segmented_attention_equals_gathered_per_topic(L, S, chunked):
     """One pass with per-topic sums == the reference's loop over gathered topic sets."""
     rng = np.random.default_rng(2)
     H, D, K = 2, 4, 3
@@ -51,7 +52,7 @@ def test_segmented_attention_equals_gathered_per_topic(L, S):
     tk = rng.integers(0, K + 1, size=S)
     sq = np.eye(K + 1, dtype=np.float32)[tq][:, :K][None]
     sk = np.eye(K + 1, dtype=np.float32)[tk][:, :K][None]
-    ours = np.asarray(segmented_linear_attention(q, k, v, sq, sk))[0]
+    ours = np.asarray(segmented_linear_attention(q, k, v, sq, sk, chunked))[0]
     for t in range(K):
         qi, ki = np.nonzero(tq == t)[0], np.nonzero(tk == t)[0]
         ref = np.asarray(linear_attention(q[:, qi], k[:, ki], v[:, ki]))[0]
