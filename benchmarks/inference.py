@@ -21,10 +21,11 @@ slot (`match.fine_on_valid_only=False`: the cost of a full buffer, the worst cas
     (so both see the same machine load), and the ratio matcher / FPN.
 Runs unchanged on CPU and GPU. Prints tables and writes JSON (--json).
 
-Measured on the 2-core dev CPU (shared, so +-15% between runs), outdoor, float32, 640x480:
-batch 1 8.2-8.8 s/pair, batch 4 8.8-9.6 s/pair (the bare FPN also costs 1.14x more per pair at
-batch 4), compile 4.5-6 s, matcher / FPN 2.2-2.4. Stages per pair (batch 1): backbone 3.79 s
-(bare FPN 3.71), TopicFormer 2.43, dual softmax 0.27, match buffer 0.14, fine (4800 slots) 1.96.
+Measured on the 2-core dev CPU (shared: absolute times drift by ~20% between runs), outdoor,
+float32, 640x480: batch 1 2.4-2.9 s/pair, matcher / FPN 1.18-1.20 (fine=valid) and 1.60-1.61
+(fine=all); batch 4 costs the same per pair as batch 1 when the two are timed alternately.
+Stages per pair (batch 1): backbone 2.0 s, TopicFormer 0.36, coarse matching 0.19, fine (4800
+slots) 0.68-0.81. The table in README.md has one full run.
 """
 
 from __future__ import annotations
