@@ -100,7 +100,7 @@ def similarity(feat0, feat1, mask0=None, mask1=None):
 
 
 def coarse_matches(feat0, feat1, hw0_c, hw1_c, scale: float, thr, border_rm, max_matches=None, mask0_c=None,
-                   mask1_c=None):
+                   mask1_c=None, rows_per_block: int | None = None):
     """`match_buffer(dual_softmax(feat0, feat1, ...), ...)` without forming the [B, L, S] confidences.
 
     log conf_ij = 2 sim_ij - r_i - c_j, with r, c the row and column log-sum-exp of sim. So the
@@ -109,6 +109,9 @@ def coarse_matches(feat0, feat1, hw0_c, hw1_c, scale: float, thr, border_rm, max
     plain max / sum reductions over it (t - r_i is computed the same way on both sides of the
     equality test, so it is exact). Same matches as the two-softmax route, except for exact ties
     of conf within a row, where the first maximum is taken.
+    Rows go in blocks (`rows_per_block`, default: ~1M similarities per block), two
+    passes over the blocks (the column log-sum-exp accumulates online), so that the reductions
+    read cache-resident blocks instead of a [L, S] matrix of up to a gigabyte.
     feat0 [B, L, C], feat1 [B, S, C], coarse masks [B, h, w] (True = real).
     """
     B, L, C = feat0.shape
@@ -126,24 +129,86 @@ def coarse_matches(feat0, feat1, hw0_c, hw1_c, scale: float, thr, border_rm, max
         # [f0, pad0, 1, 0...] . [f1, 1, pad1, 0...]: six zero columns make K = C + 8, a GEMM-friendly width
         f0 = jnp.concatenate([f0, pad0, jnp.ones_like(pad0), jnp.zeros((B, L, 6), jnp.float32)], axis=-1)
         f1 = jnp.concatenate([f1, jnp.ones_like(pad1), pad1, jnp.zeros((B, S, 6), jnp.float32)], axis=-1)
-    t = jnp.einsum("blc,bsc->bls", f0, f1, precision=jax.lax.Precision.HIGHEST)  # 2 sim [B, L, S]
-    r = jax.nn.logsumexp(0.5 * t, axis=2)  # [B, L]
-    c = jax.nn.logsumexp(0.5 * t, axis=1)  # [B, S]
-    # padded rows / columns never win a maximum (and never match: row_valid needs m0 and m1)
-    r, c = jnp.where(m0, r, -NEG_INF_FILL), jnp.where(m1, c, -NEG_INF_FILL)
-    row_t = t - c[:, None, :]
-    row_max = row_t.max(axis=2, keepdims=True)
-    # first j at the row maximum, as a float min-reduction (indices < 2^24 are exact): XLA:CPU runs
-    # it far faster than argmax's variadic reduce or an int32 min
-    row_j = jnp.where(row_t == row_max, jnp.arange(S, dtype=jnp.float32), float(S)).min(axis=2).astype(jnp.int32)
-    col_max = (t - r[:, :, None]).max(axis=1)  # [B, S]
-    t_ij = jnp.take_along_axis(t, row_j[..., None], axis=2)[..., 0] - r
+    if rows_per_block is None:
+        rows_per_block = max(8, BLOCK_ELEMS // S)
+    if rows_per_block >= L:
+        row_j, t_ij, col_max, r, c = _mutual_parts(f0, f1, m0, m1)
+    else:
+        row_j, t_ij, col_max, r, c = _mutual_parts_blocked(f0, f1, m0, m1, rows_per_block)
     row_conf = jnp.exp(t_ij - jnp.take_along_axis(c, row_j, axis=1))
     keep0 = border_keep(hw0_c, border_rm, mask0_c) & m0
     keep1 = border_keep(hw1_c, border_rm, mask1_c) & m1
     mutual = t_ij == jnp.take_along_axis(col_max, row_j, axis=1)
     row_valid = mutual & (row_conf > thr) & keep0 & jnp.take_along_axis(keep1, row_j, axis=1)
     return rows_to_buffer(row_valid, row_j, row_conf, hw0_c, hw1_c, scale, max_matches)
+
+
+BLOCK_ELEMS = 1 << 20  # similarities per row block of `coarse_matches` (4 MB)
+
+
+def _row_parts(t, c, r):
+    """For a block t [B, l, S] of 2 sim: first j at each row's max of t - c_j, t_ij - r_i there,
+    and each column's max of t - r_i over the block's rows."""
+    S = t.shape[2]
+    row_t = t - c[:, None, :]
+    row_max = row_t.max(axis=2, keepdims=True)
+    # first j at the row maximum, as a float min-reduction (indices < 2^24 are exact): XLA:CPU runs
+    # it far faster than argmax's variadic reduce or an int32 min
+    row_j = jnp.where(row_t == row_max, jnp.arange(S, dtype=jnp.float32), float(S)).min(axis=2).astype(jnp.int32)
+    t_ij = jnp.take_along_axis(t, row_j[..., None], axis=2)[..., 0] - r
+    return row_j, t_ij, (t - r[:, :, None]).max(axis=1)
+
+
+def _fix_padding(r, c, m0, m1):
+    # padded rows / columns never win a maximum (and never match: row_valid needs m0 and m1)
+    return jnp.where(m0, r, -NEG_INF_FILL), jnp.where(m1, c, -NEG_INF_FILL)
+
+
+def _mutual_parts(f0, f1, m0, m1):
+    """All rows at once: t = f0 f1^T [B, L, S] is formed once."""
+    t = jnp.einsum("blc,bsc->bls", f0, f1, precision=jax.lax.Precision.HIGHEST)  # 2 sim
+    r = jax.nn.logsumexp(0.5 * t, axis=2)  # [B, L]
+    c = jax.nn.logsumexp(0.5 * t, axis=1)  # [B, S]
+    r, c = _fix_padding(r, c, m0, m1)
+    row_j, t_ij, col_max = _row_parts(t, c, r)
+    return row_j, t_ij, col_max, r, c
+
+
+def _mutual_parts_blocked(f0, f1, m0, m1, n: int):
+    """`_mutual_parts` over blocks of n rows (lax.scan, two passes; the GEMM runs twice)."""
+    B, L, _ = f0.shape
+    S = f1.shape[1]
+    k = -(-L // n)
+    pad = k * n - L
+    blocks = jnp.pad(f0, ((0, 0), (0, pad), (0, 0))).reshape(B, k, n, -1).swapaxes(0, 1)  # [k, B, n, C]
+    real = jnp.broadcast_to(jnp.arange(k * n) < L, (B, k * n)).reshape(B, k, n).swapaxes(0, 1)  # not the extra rows
+
+    def sim(fb, mb):
+        t = jnp.einsum("blc,bsc->bls", fb, f1, precision=jax.lax.Precision.HIGHEST)
+        return jnp.where(mb[:, :, None], t, 4 * NEG_INF_FILL)  # extra rows out of every reduction
+
+    def pass1(carry, xs):  # row log-sum-exp; online column log-sum-exp
+        cm, cs = carry
+        t = 0.5 * sim(*xs)
+        bm = jnp.maximum(cm, t.max(axis=1))
+        cs = cs * jnp.exp(cm - bm) + jnp.exp(t - bm[:, None, :]).sum(axis=1)
+        return (bm, cs), jax.nn.logsumexp(t, axis=2)
+
+    init = (jnp.full((B, S), -jnp.inf, jnp.float32), jnp.zeros((B, S), jnp.float32))
+    (cm, cs), r = jax.lax.scan(pass1, init, (blocks, real))
+    r = r.swapaxes(0, 1).reshape(B, k * n)
+    c = cm + jnp.log(cs)
+    rp, c = _fix_padding(r, c, jnp.pad(m0, ((0, 0), (0, pad))), m1)
+    rb = rp.reshape(B, k, n).swapaxes(0, 1)
+
+    def pass2(col_max, xs):
+        fb, mb, r_b = xs
+        row_j, t_ij, cmax = _row_parts(sim(fb, mb), c, r_b)
+        return jnp.maximum(col_max, cmax), (row_j, t_ij)
+
+    col_max, (row_j, t_ij) = jax.lax.scan(pass2, jnp.full((B, S), -jnp.inf, jnp.float32), (blocks, real, rb))
+    unblock = lambda a: a.swapaxes(0, 1).reshape(B, k * n)[:, :L]  # noqa: E731
+    return unblock(row_j), unblock(t_ij), col_max, rp[:, :L], c
 
 
 def rows_to_buffer(row_valid, row_j, row_conf, hw0_c, hw1_c, scale: float, max_matches=None):
