@@ -229,3 +229,17 @@ def test_pairs_per_pass_gives_the_one_pass_result(small):
         np.testing.assert_array_equal(np.asarray(getattr(each, k)), np.asarray(getattr(one, k)), err_msg=k)
     np.testing.assert_allclose(np.asarray(each.keypoints1)[ok], np.asarray(one.keypoints1)[ok], atol=1e-3)
     np.testing.assert_allclose(np.asarray(each.confidence), np.asarray(one.confidence), rtol=1e-4, atol=1e-6)
+
+
+def test_chunks_round_trip():
+    """to_chunks pads the axis and leads with the chunk index; from_chunks joins and cuts it back."""
+    from topicfm_jax.chunks import even_chunk_size, from_chunks, to_chunks
+
+    x = jnp.arange(2 * 7 * 3).reshape(2, 7, 3)
+    c = to_chunks(x, 3, axis=1)
+    assert c.shape == (3, 2, 3, 3)
+    np.testing.assert_array_equal(c[1], x[:, 3:6])
+    np.testing.assert_array_equal(c[2, :, 1:], 0)  # the padding
+    np.testing.assert_array_equal(to_chunks(x, 3, axis=1, mode="edge")[2, :, 1], x[:, 6])
+    np.testing.assert_array_equal(from_chunks(c, 7, axis=1), x)
+    assert [even_chunk_size(n, 512) for n in (40, 512, 513, 4800)] == [40, 512, 257, 480]

@@ -23,6 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from topicfm_jax.chunks import from_chunks, to_chunks
 from topicfm_jax.config import COARSE_STRIDE, NETWORK_MULTIPLE, LossConfig, ModelConfig, ResizeConfig, preset
 from topicfm_jax.models.coarse import cell_to_pixel
 from topicfm_jax.models.fine import refine_keypoints
@@ -146,16 +147,12 @@ def _forward(variables, cfg: ModelConfig, image0, image1, mask0, mask1, intermed
     n, B = pairs_per_pass(cfg), image0.shape[0]
     if n <= 0 or B <= n:
         return _forward_pass(variables, cfg, image0, image1, mask0, mask1, intermediates, mask_backbone)
-    k = -(-B // n)
-
-    def split(a):  # [B, ...] -> [k, n, ...]
-        return jnp.pad(a, [(0, k * n - B)] + [(0, 0)] * (a.ndim - 1), mode="edge").reshape(k, n, *a.shape[1:])
 
     def one(xs):
         return _forward_pass(variables, cfg, *xs, intermediates, mask_backbone)
 
-    outs = jax.lax.map(one, jax.tree.map(split, (image0, image1, mask0, mask1)))
-    return jax.tree.map(lambda a: a.reshape(k * n, *a.shape[2:])[:B], outs)
+    parts = jax.tree.map(lambda a: to_chunks(a, n, mode="edge"), (image0, image1, mask0, mask1))
+    return jax.tree.map(lambda a: from_chunks(a, B), jax.lax.map(one, parts))
 
 
 _match_core = jax.jit(_forward, static_argnames=("cfg", "intermediates", "mask_backbone"))

@@ -11,6 +11,8 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from topicfm_jax.chunks import from_chunks, to_chunks
+
 NEG_INF_FILL = -1e9
 
 
@@ -86,17 +88,14 @@ def match_buffer(conf, hw0_c, hw1_c, scale: float, thr, border_rm, max_matches=N
     return rows_to_buffer(row_valid, row_j, row_conf, hw0_c, hw1_c, scale, max_matches)
 
 
-def similarity(feat0, feat1, mask0=None, mask1=None):
-    """sim [B, L, S] = f0 f1^T / sqrt(C) in float32, -1e9 where either cell is padding.
+def similarity(feat0, feat1):
+    """sim [B, L, S] = f0 f1^T / sqrt(C) in float32.
 
     feat0 is scaled before the product (exact when sqrt(C) is a power of two, as for C = 256).
     """
     c = feat0.shape[-1]
     f0 = feat0 * jnp.asarray(1.0 / c**0.5, feat0.dtype)
-    sim = jnp.einsum("blc,bsc->bls", f0, feat1, precision=jax.lax.Precision.HIGHEST).astype(jnp.float32)
-    if mask0 is not None and mask1 is not None:
-        sim = jnp.where(mask0[:, :, None] & mask1[:, None, :], sim, NEG_INF_FILL)
-    return sim
+    return jnp.einsum("blc,bsc->bls", f0, feat1, precision=jax.lax.Precision.HIGHEST).astype(jnp.float32)
 
 
 def coarse_matches(feat0, feat1, hw0_c, hw1_c, scale: float, thr, border_rm, max_matches=None, mask0_c=None,
@@ -105,13 +104,13 @@ def coarse_matches(feat0, feat1, hw0_c, hw1_c, scale: float, thr, border_rm, max
 
     log conf_ij = 2 sim_ij - r_i - c_j, with r, c the row and column log-sum-exp of sim. So the
     row maximum of conf is at argmax_j (2 sim_ij - c_j), and (i, j) is the maximum of its column
-    when 2 sim_ij - r_i equals max_i' (2 sim_i'j - r_i'). Only t = 2 sim is stored; the rest are
-    plain max / sum reductions over it (t - r_i is computed the same way on both sides of the
+    when 2 sim_ij - r_i equals max_i' (2 sim_i'j - r_i'). t = 2 sim is the only [L, S] quantity; the
+    rest are plain max / sum reductions over it (t - r_i is computed the same way on both sides of the
     equality test, so it is exact). Same matches as the two-softmax route, except for exact ties
     of conf within a row, where the first maximum is taken.
-    Rows go in blocks (`rows_per_block`, default: ~1M similarities per block), two
-    passes over the blocks (the column log-sum-exp accumulates online), so that the reductions
-    read cache-resident blocks instead of a [L, S] matrix of up to a gigabyte.
+    t is never stored whole: rows go in blocks (`rows_per_block`, default: ~1M similarities per
+    block), two passes over the blocks (the column log-sum-exp accumulates online), so that the
+    reductions read cache-resident blocks instead of a [L, S] matrix of up to a gigabyte.
     feat0 [B, L, C], feat1 [B, S, C], coarse masks [B, h, w] (True = real).
     """
     B, L, C = feat0.shape
@@ -119,7 +118,7 @@ def coarse_matches(feat0, feat1, hw0_c, hw1_c, scale: float, thr, border_rm, max
     has_mask = mask0_c is not None and mask1_c is not None
     m0 = mask0_c.reshape(B, L) if has_mask else jnp.ones((B, L), bool)
     m1 = mask1_c.reshape(B, S) if has_mask else jnp.ones((B, S), bool)
-    # t = 2 sim from one GEMM (2 / sqrt(C) is a power of two for C = 4^k: exact). Padding enters
+    # t = 2 sim from the GEMM (2 / sqrt(C) is a power of two for C = 4^k: exact). Padding enters
     # as -1e9 through two extra feature columns, so every reduction below is over t alone.
     f0 = (feat0 * jnp.asarray(2.0 / C**0.5, feat0.dtype)).astype(jnp.float32)
     f1 = feat1.astype(jnp.float32)
@@ -131,10 +130,7 @@ def coarse_matches(feat0, feat1, hw0_c, hw1_c, scale: float, thr, border_rm, max
         f1 = jnp.concatenate([f1, jnp.ones_like(pad1), pad1, jnp.zeros((B, S, 6), jnp.float32)], axis=-1)
     if rows_per_block is None:
         rows_per_block = max(8, BLOCK_ELEMS // S)
-    if rows_per_block >= L:
-        row_j, t_ij, col_max, r, c = _mutual_parts(f0, f1, m0, m1)
-    else:
-        row_j, t_ij, col_max, r, c = _mutual_parts_blocked(f0, f1, m0, m1, rows_per_block)
+    row_j, t_ij, col_max, c = _mutual_parts(f0, f1, m0, m1, min(rows_per_block, L))
     row_conf = jnp.exp(t_ij - jnp.take_along_axis(c, row_j, axis=1))
     keep0 = border_keep(hw0_c, border_rm, mask0_c) & m0
     keep1 = border_keep(hw1_c, border_rm, mask1_c) & m1
@@ -164,28 +160,21 @@ def _fix_padding(r, c, m0, m1):
     return jnp.where(m0, r, -NEG_INF_FILL), jnp.where(m1, c, -NEG_INF_FILL)
 
 
-def _mutual_parts(f0, f1, m0, m1):
-    """All rows at once: t = f0 f1^T [B, L, S] is formed once."""
-    t = jnp.einsum("blc,bsc->bls", f0, f1, precision=jax.lax.Precision.HIGHEST)  # 2 sim
-    r = jax.nn.logsumexp(0.5 * t, axis=2)  # [B, L]
-    c = jax.nn.logsumexp(0.5 * t, axis=1)  # [B, S]
-    r, c = _fix_padding(r, c, m0, m1)
-    row_j, t_ij, col_max = _row_parts(t, c, r)
-    return row_j, t_ij, col_max, r, c
+def _mutual_parts(f0, f1, m0, m1, n: int):
+    """Row maxima, their t_ij - r_i, column maxima and c, over blocks of n rows of t = f0 f1^T.
 
-
-def _mutual_parts_blocked(f0, f1, m0, m1, n: int):
-    """`_mutual_parts` over blocks of n rows (lax.scan, two passes; the GEMM runs twice)."""
+    Two passes (lax.scan; the GEMM runs in both): the first takes the row log-sum-exp r and the
+    column log-sum-exp c online, the second the maxima, which need c and r. Rows added to fill
+    the last block are left out of every reduction.
+    """
     B, L, _ = f0.shape
     S = f1.shape[1]
-    k = -(-L // n)
-    pad = k * n - L
-    blocks = jnp.pad(f0, ((0, 0), (0, pad), (0, 0))).reshape(B, k, n, -1).swapaxes(0, 1)  # [k, B, n, C]
-    real = jnp.broadcast_to(jnp.arange(k * n) < L, (B, k * n)).reshape(B, k, n).swapaxes(0, 1)  # not the extra rows
+    blocks = to_chunks(f0, n, axis=1)  # [k, B, n, C]
+    real = to_chunks(jnp.ones((B, L), bool), n, axis=1)  # False on the filler rows
 
-    def sim(fb, mb):
+    def sim(fb, rb):
         t = jnp.einsum("blc,bsc->bls", fb, f1, precision=jax.lax.Precision.HIGHEST)
-        return jnp.where(mb[:, :, None], t, 4 * NEG_INF_FILL)  # extra rows out of every reduction
+        return jnp.where(rb[:, :, None], t, 4 * NEG_INF_FILL)
 
     def pass1(carry, xs):  # row log-sum-exp; online column log-sum-exp
         cm, cs = carry
@@ -196,19 +185,16 @@ def _mutual_parts_blocked(f0, f1, m0, m1, n: int):
 
     init = (jnp.full((B, S), -jnp.inf, jnp.float32), jnp.zeros((B, S), jnp.float32))
     (cm, cs), r = jax.lax.scan(pass1, init, (blocks, real))
-    r = r.swapaxes(0, 1).reshape(B, k * n)
-    c = cm + jnp.log(cs)
-    rp, c = _fix_padding(r, c, jnp.pad(m0, ((0, 0), (0, pad))), m1)
-    rb = rp.reshape(B, k, n).swapaxes(0, 1)
+    r, c = _fix_padding(from_chunks(r, L, axis=1), cm + jnp.log(cs), m0, m1)
 
     def pass2(col_max, xs):
-        fb, mb, r_b = xs
-        row_j, t_ij, cmax = _row_parts(sim(fb, mb), c, r_b)
+        fb, rb, r_b = xs
+        row_j, t_ij, cmax = _row_parts(sim(fb, rb), c, r_b)
         return jnp.maximum(col_max, cmax), (row_j, t_ij)
 
-    col_max, (row_j, t_ij) = jax.lax.scan(pass2, jnp.full((B, S), -jnp.inf, jnp.float32), (blocks, real, rb))
-    unblock = lambda a: a.swapaxes(0, 1).reshape(B, k * n)[:, :L]  # noqa: E731
-    return unblock(row_j), unblock(t_ij), col_max, rp[:, :L], c
+    col_max, (row_j, t_ij) = jax.lax.scan(pass2, jnp.full((B, S), -jnp.inf, jnp.float32),
+                                          (blocks, real, to_chunks(r, n, axis=1)))
+    return from_chunks(row_j, L, axis=1), from_chunks(t_ij, L, axis=1), col_max, c
 
 
 def rows_to_buffer(row_valid, row_j, row_conf, hw0_c, hw1_c, scale: float, max_matches=None):

@@ -18,6 +18,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from topicfm_jax.chunks import even_chunk_size, from_chunks, to_chunks
 from topicfm_jax.config import CoarseConfig
 from topicfm_jax.models.attention import LINEAR_EPS, EncoderLayer, elu_feature_map, full_attention
 
@@ -30,16 +31,20 @@ def l1_normalize(x, axis=-1, eps=1e-12):
 TOKEN_CHUNK = 512  # tokens per step of the segmented attention (cache-sized intermediates)
 
 
-def _chunked(x, c: int):
-    """[B, N, ...] -> [ceil(N / c), B, c, ...], zero-padded at the end of N."""
-    n = -(-x.shape[1] // c)
-    x = jnp.pad(x, [(0, 0), (0, n * c - x.shape[1])] + [(0, 0)] * (x.ndim - 2))
-    return x.reshape(x.shape[0], n, c, *x.shape[2:]).swapaxes(0, 1)
+def _topic_sums(slots_kv, K, v1):
+    """Per-topic [sum phi(K) V^T | sum phi(K)]: slots [B, S, Kco], K [B, S, H, D], v1 [B, S, H, E]
+    -> [B, H, D, Kco, E]. Heads lead the batch dimensions so that each contraction is a plain GEMM."""
+    sk = jnp.einsum("bsk,bshd->bhskd", slots_kv, K)  # phi(K) routed to its topic
+    return jnp.einsum("bhskd,bshv->bhdkv", sk, v1)
 
 
-def _chunk_size(n: int, target: int = TOKEN_CHUNK) -> int:
-    """The chunk length for n tokens: equal chunks of at most `target` (4800 -> 10 x 480)."""
-    return -(-n // -(-n // target))
+def _against_topics(Q, kv):
+    """Every query against every topic's sums: Q [B, l, H, D], kv [B, H, D, Kco, E] -> [B, H, l, Kco, E]
+    (topics along the GEMM's columns)."""
+    B, l, H, D = Q.shape
+    n_slots, e = kv.shape[3:]
+    o = jnp.einsum("bhld,bhdm->bhlm", Q.transpose(0, 2, 1, 3), kv.reshape(B, H, D, n_slots * e))
+    return o.reshape(B, H, l, n_slots, e)
 
 
 def segmented_linear_attention(q, k, v, slots_q, slots_kv, chunked: bool = True):
@@ -51,54 +56,36 @@ def segmented_linear_attention(q, k, v, slots_q, slots_kv, chunked: bool = True)
 
     The per-topic sums are one-hot GEMMs; their [tokens, Kco * D] operands are large, so keys and
     queries go through in chunks of ~512 tokens (lax.scan) to keep them in cache (inference:
-    2.3x faster at 4800 tokens). `chunked=False` does it in one pass; training uses that, as at
-    its sizes the scan saves nothing and its backward only adds work.
+    2.3x faster at 4800 tokens), each query reading its own topic by a gather. `chunked=False`
+    does it in one pass; training uses that, as at its sizes the scan saves nothing and its
+    backward only adds work.
     """
-    if not chunked:
-        return _segmented_one_pass(q, k, v, slots_q, slots_kv)
     B, L, H, D = q.shape
-    n_slots = slots_kv.shape[-1]
     Q, K = elu_feature_map(q), elu_feature_map(k)
     # V gets a ones column so that one contraction yields both sum phi(K) V^T and sum phi(K).
     v1 = jnp.concatenate([v, jnp.ones((*v.shape[:-1], 1), v.dtype)], axis=-1)  # [B, S, H, E = D+1]
-    E = D + 1
+    if not chunked:
+        o = jnp.einsum("blk,bhlkv->blhv", slots_q, _against_topics(Q, _topic_sums(slots_kv, K, v1)))
+        return o[..., :-1] / (o[..., -1:] + LINEAR_EPS)
 
     def add_keys(acc, xs):  # acc [B, H, D, Kco, E] += this chunk's per-topic sums
-        s_c, k_c, v_c = xs
-        sk = jnp.einsum("bsk,bshd->bhskd", s_c, k_c)  # phi(K) routed to its topic
-        return acc + jnp.einsum("bhskd,bshv->bhdkv", sk, v_c), None
+        return acc + _topic_sums(*xs), None
 
-    cs = _chunk_size(k.shape[1])
-    kv, _ = jax.lax.scan(add_keys, jnp.zeros((B, H, D, n_slots, E), q.dtype),
-                         (_chunked(slots_kv, cs), _chunked(K, cs), _chunked(v1, cs)))
-    kv = kv.reshape(B, H, D, n_slots * E)
+    cs = even_chunk_size(k.shape[1], TOKEN_CHUNK)
+    kv, _ = jax.lax.scan(add_keys, jnp.zeros((B, H, D, slots_kv.shape[-1], D + 1), q.dtype),
+                         tuple(to_chunks(x, cs, axis=1) for x in (slots_kv, K, v1)))
     slot = jnp.argmax(slots_q, axis=-1)  # [B, L] (0 for tokens in no slot: zeroed below)
     in_slot = slots_q.sum(axis=-1).astype(q.dtype)
 
     def queries(_, xs):  # every query against every topic's sums, then its own topic's
         i_c, w_c, q_c = xs
-        c = q_c.shape[1]
-        o = jnp.einsum("bhld,bhdm->bhlm", q_c.transpose(0, 2, 1, 3), kv).reshape(B, H, c, n_slots, E)
-        o = jnp.take_along_axis(o, i_c[:, None, :, None, None], axis=3)[:, :, :, 0]  # [B, H, c, E]
-        o = o.transpose(0, 2, 1, 3) * w_c[:, :, None, None]
+        o = jnp.take_along_axis(_against_topics(q_c, kv), i_c[:, None, :, None, None], axis=3)[:, :, :, 0]
+        o = o.transpose(0, 2, 1, 3) * w_c[:, :, None, None]  # [B, c, H, E]
         return None, o[..., :-1] / (o[..., -1:] + LINEAR_EPS)
 
-    cq = _chunk_size(L)
-    _, out = jax.lax.scan(queries, None, (_chunked(slot, cq), _chunked(in_slot, cq), _chunked(Q, cq)))
-    return out.swapaxes(0, 1).reshape(B, -1, H, D)[:, :L]
-
-
-def _segmented_one_pass(q, k, v, slots_q, slots_kv):
-    """`segmented_linear_attention` with every token at once (same shapes and math)."""
-    B, L, H, D = q.shape
-    Q, K = elu_feature_map(q), elu_feature_map(k)
-    v1 = jnp.concatenate([v, jnp.ones((*v.shape[:-1], 1), v.dtype)], axis=-1)
-    sk = jnp.einsum("bsk,bshd->bhskd", slots_kv, K)
-    kv = jnp.einsum("bhskd,bshv->bhdkv", sk, v1)
-    n_slots, e = kv.shape[3], kv.shape[4]
-    o = jnp.einsum("bhld,bhdm->bhlm", Q.transpose(0, 2, 1, 3), kv.reshape(B, H, D, n_slots * e))
-    o = jnp.einsum("blk,bhlkv->blhv", slots_q, o.reshape(B, H, L, n_slots, e))
-    return o[..., :-1] / (o[..., -1:] + LINEAR_EPS)
+    cq = even_chunk_size(L, TOKEN_CHUNK)
+    _, out = jax.lax.scan(queries, None, tuple(to_chunks(x, cq, axis=1) for x in (slot, in_slot, Q)))
+    return from_chunks(out, L, axis=1)
 
 
 def seed_layer(layer: EncoderLayer, seeds, feat, mask=None):

@@ -15,6 +15,7 @@ import jax
 import jax.numpy as jnp
 from einops import rearrange
 
+from topicfm_jax.chunks import from_chunks, to_chunks
 from topicfm_jax.config import ModelConfig
 from topicfm_jax.models.backbone import FPN
 from topicfm_jax.models.coarse import coarse_matches, dual_softmax, match_buffer
@@ -212,12 +213,10 @@ def in_chunks(module, windows, maps, rows, chunk: int):
     N = rows[0].shape[0]
     if chunk <= 0 or N <= chunk:
         return module(*windows(*maps, *rows))
-    n = -(-N // chunk)
-    split = lambda x: jnp.pad(x, (0, n * chunk - N)).reshape(n, chunk)  # noqa: E731
     scan = nn.scan(lambda mdl, m, r: (m, mdl(*windows(*m, *r))), variable_broadcast="params",
                    split_rngs={"params": False})
-    _, (o0, o1) = scan(module, maps, tuple(split(r) for r in rows))
-    return o0.reshape(n * chunk, *o0.shape[2:])[:N], o1.reshape(n * chunk, *o1.shape[2:])[:N]
+    _, (o0, o1) = scan(module, maps, tuple(to_chunks(r, chunk) for r in rows))
+    return from_chunks(o0, N), from_chunks(o1, N)
 
 
 def fine_sizes(M: int, smallest: int = 256) -> list[int]:
