@@ -48,6 +48,7 @@ from topicfm_jax.data.manifest import (
     load_manifest,
     pose_pair_from_dict,
 )
+from topicfm_jax.host_memory import keep_freed_memory
 
 # ----------------------------------------------------------------------------- protocol tables
 
@@ -503,6 +504,7 @@ def parse_args(argv=None):
 def main(argv=None, extra_methods: dict | None = None) -> dict:
     """CLI entry; extra_methods ({label: method}) lets tests add methods. Returns the JSON document."""
     args = parse_args(argv)
+    keep_freed_memory()  # before the first JAX computation, see topicfm_jax.host_memory
     pairs = collect_pairs(args)
     methods, about = build_methods(args)
     for label, m in (extra_methods or {}).items():

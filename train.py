@@ -64,6 +64,9 @@ def parse_args(argv=None):
 
 def main(argv=None) -> int:
     args = parse_args(argv)
+    from topicfm_jax.host_memory import keep_freed_memory
+
+    keep_freed_memory()  # before the first JAX computation, see topicfm_jax.host_memory
     import jax
 
     from topicfm_jax.parallel import init_distributed  # touches no device

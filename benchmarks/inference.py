@@ -47,6 +47,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from topicfm_jax.config import preset  # noqa: E402
+from topicfm_jax.host_memory import keep_freed_memory  # noqa: E402
 from topicfm_jax.matcher import _avals_key, compiled_network, prepare_variables, random_variables  # noqa: E402
 from topicfm_jax.models.backbone import FPN  # noqa: E402
 from topicfm_jax.models.coarse import coarse_matches  # noqa: E402
@@ -253,7 +254,10 @@ def main(argv=None) -> int:
     p.add_argument("--no-stages", action="store_true", help="skip the per-stage profile")
     p.add_argument("--json", help="write the results here")
     p.add_argument("--quick", action="store_true", help="smoke test: one small size, batch 1, 2 runs")
+    p.add_argument("--no-keep-memory", action="store_true",
+                   help="leave glibc malloc as it is (see topicfm_jax.host_memory; the CLI keeps freed memory)")
     a = p.parse_args(argv)
+    kept = False if a.no_keep_memory else keep_freed_memory()  # before the first JAX computation
     if a.quick:
         a.sizes, a.runs, a.warmup = "160x128", 2, 1
         if "--batches" not in (argv if argv is not None else sys.argv[1:]):
@@ -267,9 +271,10 @@ def main(argv=None) -> int:
     dev = jax.devices()[0]
     env = dict(preset=a.preset, dtype=a.dtype, device=f"{dev.platform}: {dev.device_kind}", jax=jax.__version__,
                cpu_count=os.cpu_count(), machine=platform.machine(), runs=a.runs, warmup=a.warmup,
-               init_s=time.perf_counter() - t, xla_flags=os.environ.get("XLA_FLAGS", ""))
+               init_s=time.perf_counter() - t, xla_flags=os.environ.get("XLA_FLAGS", ""), keep_host_memory=kept)
     print(f"TopicFM inference benchmark: preset {a.preset}, {a.dtype}, {env['device']}, jax {jax.__version__}, "
-          f"{os.cpu_count()} CPUs, {a.runs} runs after {a.warmup} warm-up", flush=True)
+          f"{os.cpu_count()} CPUs, {a.runs} runs after {a.warmup} warm-up, freed host memory "
+          f"{'kept' if kept else 'returned to the OS'}", flush=True)
     rows = []
     all_slots = dataclasses.replace(cfg, match=dataclasses.replace(cfg.match, fine_on_valid_only=False))
     for w, h in sizes:

@@ -17,6 +17,7 @@ import numpy as np
 
 from topicfm_jax.config import TrainConfig, preset
 from topicfm_jax.data.sources import make_source
+from topicfm_jax.host_memory import keep_freed_memory
 from topicfm_jax.parallel import make_mesh, shard_batch
 from topicfm_jax.training import create_state, jit_train_step, replicate_state
 
@@ -52,6 +53,7 @@ def main(argv=None):
     p.add_argument("--steps", type=int, default=5)
     p.add_argument("--json")
     a = p.parse_args(argv)
+    keep_freed_memory()  # before the first JAX computation, as train.py
     size = tuple(int(x) for x in a.size.lower().split("x"))
     rows = [measure(n, size, a.batch, a.steps) for n in a.presets.split(",")]
     print(f"{'preset':<9} {'size':>9} {'batch':>5} {'compile s':>9} {'step s':>7} {'pairs/s':>8}")

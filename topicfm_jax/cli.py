@@ -125,6 +125,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    from topicfm_jax.host_memory import keep_freed_memory
+
+    keep_freed_memory()  # before the first JAX computation, see host_memory
     return args.func(args)
 
 

@@ -1,0 +1,54 @@
+"""host_memory.keep_freed_memory: after it, large XLA:CPU outputs stop page-faulting on every call."""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+PROBE = textwrap.dedent("""
+    import json, resource, sys
+    from topicfm_jax.host_memory import keep_freed_memory
+    applied = keep_freed_memory()
+    import jax, jax.numpy as jnp
+    f = jax.jit(lambda a: a * 2.0 + 1.0)
+    x = jnp.ones((16 * 2**20,), jnp.float32)  # 64 MiB in, a fresh 64 MiB out per call
+    for _ in range(6):  # the heap grows to its working size over the first calls
+        f(x).block_until_ready()
+    faults = []
+    for _ in range(10):
+        before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+        f(x).block_until_ready()
+        faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+    print(json.dumps({"applied": applied, "faults": faults}))
+""")
+
+
+
+def on_glibc() -> bool:
+    try:
+        return sys.platform.startswith("linux") and os.confstr("CS_GNU_LIBC_VERSION").startswith("glibc")
+    except (AttributeError, ValueError, OSError):
+        return False
+
+
+def probe(**env) -> dict:
+    out = subprocess.run([sys.executable, "-c", PROBE], env={**os.environ, "JAX_PLATFORMS": "cpu", **env},
+                         capture_output=True, text=True, timeout=300, check=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+@pytest.mark.skipif(not on_glibc(), reason="keep_freed_memory tunes glibc malloc (Linux/glibc only)")
+def test_kept_memory_is_not_faulted_in_again():
+    r = probe()
+    assert r["applied"] is True
+    pages = 64 * 2**20 // os.sysconf("SC_PAGE_SIZE")
+    # The freed 64 MiB output block is reused, not mapped and faulted in again. (Without the setting
+    # every call faults all its pages in; with it a call now and then still extends the heap.)
+    assert min(r["faults"]) < pages // 20, r
+
+
+def test_switch_off_by_environment():
+    assert probe(TOPICFM_KEEP_HOST_MEMORY="0")["applied"] is False
