@@ -60,6 +60,25 @@ def test_segmented_attention_equals_gathered_per_topic(L, S, chunked):
     np.testing.assert_array_equal(ours[tq == K], 0.0)
 
 
+@pytest.mark.parametrize("L,S,D", [(25, 25, 32), (7, 9, 32), (60, 80, 8)])
+def test_linear_attention_matches_the_formula(L, S, D):
+    """Both forms (short windows: (Q K^T) V; otherwise Q (K^T V)) equal the float64 formula, masks included."""
+    rng = np.random.default_rng(L)
+    B, H = 2, 3
+    q, k, v = (rng.normal(size=(B, n, H, D)).astype(np.float32) for n in (L, S, S))
+    qm = rng.uniform(size=(B, L)) > 0.2
+    km = rng.uniform(size=(B, S)) > 0.3
+    ours = np.asarray(linear_attention(*map(jnp.asarray, (q, k, v, qm, km))))
+    phi = lambda x: np.where(x > 0, x + 1.0, np.exp(np.minimum(x, 0.0)))  # noqa: E731
+    Q = phi(q.astype(np.float64)) * qm[:, :, None, None]
+    K = phi(k.astype(np.float64)) * km[:, :, None, None]
+    V = v.astype(np.float64) * km[:, :, None, None]
+    num = np.einsum("blhd,bshd,bshv->blhv", Q, K, V)
+    den = np.einsum("blhd,bshd->blh", Q, K) + 1e-6
+    np.testing.assert_allclose(ours, num / den[..., None], rtol=2e-5, atol=1e-6)
+    assert (2 * L * S <= D * (L + S)) == (L * S < 1000)  # the cases cover both forms
+
+
 @pytest.fixture(scope="module")
 def small():
     cfg = preset("small")

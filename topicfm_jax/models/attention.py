@@ -33,6 +33,10 @@ def linear_attention(q, k, v, q_mask=None, kv_mask=None):
     Q = elu(q) + 1, K = elu(k) + 1; out = (Q . sum_s K_s V_s^T) / (Q . sum_s K_s + 1e-6).
     (The reference divides V by the key count and multiplies back: an exact no-op in real
     arithmetic, left out here.)
+
+    For short sequences (the fine stage's 5x5 windows) the same quantity is computed as
+    (Q K^T) V with the normaliser sum_s (Q K^T)_ls: that takes 2 L S D multiply-adds per head
+    instead of D^2 (L + S), and its dots run faster on small windows than the [D, D] route.
     """
     Q, K = elu_feature_map(q), elu_feature_map(k)
     if q_mask is not None:
@@ -40,6 +44,11 @@ def linear_attention(q, k, v, q_mask=None, kv_mask=None):
     if kv_mask is not None:
         K = K * kv_mask[:, :, None, None]
         v = v * kv_mask[:, :, None, None]
+    L, S, D = q.shape[1], k.shape[1], q.shape[-1]
+    if 2 * L * S <= D * (L + S):
+        a = jnp.einsum("blhd,bshd->bhls", Q, K)
+        z = 1.0 / (a.sum(axis=-1) + LINEAR_EPS)
+        return jnp.einsum("bhls,bshv,bhl->blhv", a, v, z)
     kv = jnp.einsum("bshd,bshv->bhdv", K, v)
     z = 1.0 / (jnp.einsum("blhd,bhd->blh", Q, K.sum(axis=1)) + LINEAR_EPS)
     return jnp.einsum("blhd,bhdv,blh->blhv", Q, kv, z)
