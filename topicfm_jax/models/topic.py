@@ -88,28 +88,43 @@ def segmented_linear_attention(q, k, v, slots_q, slots_kv, chunked: bool = True)
     return from_chunks(out, L, axis=1)
 
 
-def seed_layer(layer: EncoderLayer, seeds, feat, mask=None):
-    """`layer(seeds, feat, None, mask)` for linear attention, without projecting V of every token.
+def seed_key_sums(layers, feat, mask=None):
+    """What every seed layer needs from the features, for all layers at once.
 
-    seeds [B, K, C] (few), feat [B, N, C] (many). sum_s phi(K_s) V_s^T = (sum_s phi(K_s) f_s^T) W_v^T
-    per head, so V is never formed: the [H*D, C] sums go through `v_proj` once and the diagonal
-    head blocks are kept. The same sums as the reference, in another order; it saves the
-    [N, C] value projection and its memory traffic.
+    The seed layers' keys come from the backbone features alone (only their queries see the
+    seeds), so the n layers' key projections are one [C, n*C] GEMM and their sums one more:
+    feat [B, N, C] -> (mt [B, n, H*D, C] = sum_s phi(K_s) f_s^T per layer, ksum [B, n, H, D] =
+    sum_s phi(K_s)); padded tokens (mask False) are left out.
     """
     B, N, C = feat.shape
+    n, H = len(layers), layers[0].nhead
+    kernel = jnp.concatenate([layer.k_proj.variables["params"]["kernel"] for layer in layers], axis=1)
+    dt = layers[0].dtype or jnp.result_type(feat, kernel)
+    f = feat.astype(dt)
+    K = elu_feature_map(f @ kernel.astype(dt))  # [B, N, n*C]
+    if mask is not None:
+        K = K * mask[:, :, None].astype(K.dtype)
+    # feat on the left of the token contraction: XLA transposes the shared feat, not the keys
+    mt = jnp.einsum("bnc,bnk->bkc", f, K).reshape(B, n, C, C)
+    return mt, K.sum(axis=1).reshape(B, n, H, C // H)
+
+
+def seed_layer(layer: EncoderLayer, seeds, mt, ksum):
+    """`layer(seeds, feat, None, mask)` for linear attention, from the layer's `seed_key_sums`.
+
+    seeds [B, K, C] (few); mt [B, H*D, C], ksum [B, H, D] this layer's sums over the tokens.
+    sum_s phi(K_s) V_s^T = (sum_s phi(K_s) f_s^T) W_v^T per head, so V is never formed: the
+    [H*D, C] sums go through `v_proj` once and the diagonal head blocks are kept. The same sums
+    as the reference, in another order; it saves the [N, C] value projection of every token.
+    """
+    B, C = mt.shape[0], mt.shape[-1]
     H = layer.nhead
     D = C // H
-    K = elu_feature_map(layer.heads(layer.k_proj(feat)))  # [B, N, H, D]
-    if mask is not None:
-        K = K * mask[:, :, None, None].astype(K.dtype)
-    # sum_s f_s phi(K_s)^T [B, C, H*D], with feat on the left: XLA transposes the shared feat
-    # (once for all seed layers) rather than each layer's keys
-    mt = jnp.einsum("bnc,bnk->bck", feat.astype(K.dtype), K.reshape(B, N, H * D))
-    vm = layer.v_proj(jnp.swapaxes(mt, 1, 2)).reshape(B, H, D, H, D)
+    vm = layer.v_proj(mt).reshape(B, H, D, H, D)
     kv = jnp.diagonal(vm, axis1=1, axis2=3).transpose(0, 3, 1, 2)  # [B, H, D, D]: own head's block
     Q = elu_feature_map(layer.project_q(seeds))
     num = jnp.einsum("blhd,bhdv->blhv", Q, kv)
-    den = jnp.einsum("blhd,bhd->blh", Q, K.sum(axis=1))
+    den = jnp.einsum("blhd,bhd->blh", Q, ksum)
     return layer.finish(seeds, num / (den[..., None] + LINEAR_EPS))
 
 
@@ -170,10 +185,15 @@ class TopicFormer(nn.Module):
 
         # Seed (topic) tokens, refined by cross-attention to all backbone features.
         seeds = jnp.broadcast_to(self.seed_tokens.astype(feat.dtype), (B, c.n_topics, C))
-        for layer in self.layers:
-            if c.attention == "linear":
-                seeds = seed_layer(layer, seeds, feat, mask)
-            else:
+        if c.attention == "linear":
+            if self.is_initializing():  # create the key kernels that seed_key_sums reads
+                for layer in self.layers:
+                    layer.k_proj(feat[:, :1])
+            mt, ksum = seed_key_sums(self.layers, feat, mask)
+            for i, layer in enumerate(self.layers):
+                seeds = seed_layer(layer, seeds, mt[:, i], ksum[:, i])
+        else:
+            for layer in self.layers:
                 seeds = layer(seeds, feat, None, mask)
 
         # Topic distribution per cell, from the backbone features (no scaling).
