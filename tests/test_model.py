@@ -194,8 +194,9 @@ def test_fine_in_chunks_equals_one_pass(small):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-5)
 
 
-@pytest.mark.parametrize("rows_per_block", [None, 50])  # 50: four row blocks, the last one padded
-def test_coarse_matches_equal_the_two_softmax_route(rows_per_block):
+# rows_per_block 50: four row blocks, the last one padded; keep_sim: t kept between the passes or computed twice
+@pytest.mark.parametrize("rows_per_block,keep_sim", [(None, None), (50, True), (50, False)])
+def test_coarse_matches_equal_the_two_softmax_route(rows_per_block, keep_sim):
     """coarse_matches (log domain, no [L, S] confidences) finds the matches of match_buffer(dual_softmax)."""
     from topicfm_jax.models.coarse import coarse_matches, dual_softmax, match_buffer
 
@@ -211,7 +212,7 @@ def test_coarse_matches_equal_the_two_softmax_route(rows_per_block):
     m0, m1 = jnp.asarray(m0), jnp.asarray(m1)
     conf = dual_softmax(f0, f1, m0.reshape(2, -1), m1.reshape(2, -1))
     ref = match_buffer(conf, (h, w), (h, w), 8.0, 0.2, 2, None, m0, m1)
-    got = coarse_matches(f0, f1, (h, w), (h, w), 8.0, 0.2, 2, None, m0, m1, rows_per_block)
+    got = coarse_matches(f0, f1, (h, w), (h, w), 8.0, 0.2, 2, None, m0, m1, rows_per_block, keep_sim)
     assert int(ref.valid.sum()) > 20, "test setup: the planted matches must pass the threshold"
     for b in range(2):
         r = {int(i): (int(j), float(c)) for i, j, c, ok in zip(ref.i_ids[b], ref.j_ids[b], ref.confidence[b],

@@ -99,7 +99,7 @@ def similarity(feat0, feat1):
 
 
 def coarse_matches(feat0, feat1, hw0_c, hw1_c, scale: float, thr, border_rm, max_matches=None, mask0_c=None,
-                   mask1_c=None, rows_per_block: int | None = None):
+                   mask1_c=None, rows_per_block: int | None = None, keep_sim: bool | None = None):
     """`match_buffer(dual_softmax(feat0, feat1, ...), ...)` without forming the [B, L, S] confidences.
 
     log conf_ij = 2 sim_ij - r_i - c_j, with r, c the row and column log-sum-exp of sim. So the
@@ -108,9 +108,11 @@ def coarse_matches(feat0, feat1, hw0_c, hw1_c, scale: float, thr, border_rm, max
     rest are plain max / sum reductions over it (t - r_i is computed the same way on both sides of the
     equality test, so it is exact). Same matches as the two-softmax route, except for exact ties
     of conf within a row, where the first maximum is taken.
-    t is never stored whole: rows go in blocks (`rows_per_block`, default: ~1M similarities per
-    block), two passes over the blocks (the column log-sum-exp accumulates online), so that the
-    reductions read cache-resident blocks instead of a [L, S] matrix of up to a gigabyte.
+    Rows go in blocks (`rows_per_block`, default: ~1M similarities per block), two passes over the
+    blocks (the column log-sum-exp accumulates online), so that the reductions read cache-resident
+    blocks instead of a [L, S] matrix of up to a gigabyte. The first pass keeps its blocks of t for
+    the second when they fit in KEEP_BYTES (`keep_sim`, default: by that size); otherwise the
+    second pass computes them again (the GEMM twice, no [L, S] array).
     feat0 [B, L, C], feat1 [B, S, C], coarse masks [B, h, w] (True = real).
     """
     B, L, C = feat0.shape
@@ -130,7 +132,10 @@ def coarse_matches(feat0, feat1, hw0_c, hw1_c, scale: float, thr, border_rm, max
         f1 = jnp.concatenate([f1, jnp.ones_like(pad1), pad1, jnp.zeros((B, S, 6), jnp.float32)], axis=-1)
     if rows_per_block is None:
         rows_per_block = max(8, BLOCK_ELEMS // S)
-    row_j, t_ij, col_max, c = _mutual_parts(f0, f1, m0, m1, min(rows_per_block, L))
+    n = min(rows_per_block, L)
+    if keep_sim is None:
+        keep_sim = B * -(-L // n) * n * S * 4 <= KEEP_BYTES
+    row_j, t_ij, col_max, c = _mutual_parts(f0, f1, m0, m1, n, keep_sim)
     row_conf = jnp.exp(t_ij - jnp.take_along_axis(c, row_j, axis=1))
     keep0 = border_keep(hw0_c, border_rm, mask0_c) & m0
     keep1 = border_keep(hw1_c, border_rm, mask1_c) & m1
@@ -140,6 +145,7 @@ def coarse_matches(feat0, feat1, hw0_c, hw1_c, scale: float, thr, border_rm, max
 
 
 BLOCK_ELEMS = 1 << 20  # similarities per row block of `coarse_matches` (4 MB)
+KEEP_BYTES = 1 << 28  # up to this size (256 MB) the first pass keeps t for the second, which then skips the GEMM
 
 
 def _row_parts(t, c, r):
@@ -160,12 +166,13 @@ def _fix_padding(r, c, m0, m1):
     return jnp.where(m0, r, -NEG_INF_FILL), jnp.where(m1, c, -NEG_INF_FILL)
 
 
-def _mutual_parts(f0, f1, m0, m1, n: int):
+def _mutual_parts(f0, f1, m0, m1, n: int, keep: bool):
     """Row maxima, their t_ij - r_i, column maxima and c, over blocks of n rows of t = f0 f1^T.
 
-    Two passes (lax.scan; the GEMM runs in both): the first takes the row log-sum-exp r and the
-    column log-sum-exp c online, the second the maxima, which need c and r. Rows added to fill
-    the last block are left out of every reduction.
+    Two passes (lax.scan): the first takes the row log-sum-exp r and the column log-sum-exp c
+    online, the second the maxima, which need c and r. With `keep` the first pass returns its
+    blocks of t for the second; otherwise the GEMM runs in both. Rows added to fill the last block
+    are left out of every reduction.
     """
     B, L, _ = f0.shape
     S = f1.shape[1]
@@ -178,22 +185,23 @@ def _mutual_parts(f0, f1, m0, m1, n: int):
 
     def pass1(carry, xs):  # row log-sum-exp; online column log-sum-exp
         cm, cs = carry
-        t = 0.5 * sim(*xs)
+        t2 = sim(*xs)
+        t = 0.5 * t2
         bm = jnp.maximum(cm, t.max(axis=1))
         cs = cs * jnp.exp(cm - bm) + jnp.exp(t - bm[:, None, :]).sum(axis=1)
-        return (bm, cs), jax.nn.logsumexp(t, axis=2)
+        return (bm, cs), (jax.nn.logsumexp(t, axis=2), t2 if keep else None)
 
     init = (jnp.full((B, S), -jnp.inf, jnp.float32), jnp.zeros((B, S), jnp.float32))
-    (cm, cs), r = jax.lax.scan(pass1, init, (blocks, real))
+    (cm, cs), (r, kept) = jax.lax.scan(pass1, init, (blocks, real))
     r, c = _fix_padding(from_chunks(r, L, axis=1), cm + jnp.log(cs), m0, m1)
 
     def pass2(col_max, xs):
-        fb, rb, r_b = xs
-        row_j, t_ij, cmax = _row_parts(sim(fb, rb), c, r_b)
+        fb, rb, r_b, t2 = xs
+        row_j, t_ij, cmax = _row_parts(sim(fb, rb) if t2 is None else t2, c, r_b)
         return jnp.maximum(col_max, cmax), (row_j, t_ij)
 
     col_max, (row_j, t_ij) = jax.lax.scan(pass2, jnp.full((B, S), -jnp.inf, jnp.float32),
-                                          (blocks, real, to_chunks(r, n, axis=1)))
+                                          (blocks, real, to_chunks(r, n, axis=1), kept))
     return from_chunks(row_j, L, axis=1), from_chunks(t_ij, L, axis=1), col_max, c
 
 
