@@ -30,6 +30,20 @@ def test_upsample_matches_torch_align_corners():
     assert np.abs(other - ref).max() > 1e-2
 
 
+def test_gelu_is_the_exact_erf_form():
+    """backbone.gelu is x/2 (1 + erf(x / sqrt 2)) to float32 accuracy, not the tanh approximation."""
+    import math
+
+    from topicfm_jax.models.backbone import gelu
+
+    x = np.linspace(-10, 10, 4001).astype(np.float32)
+    ref = np.array([0.5 * v * (1 + math.erf(v / math.sqrt(2))) for v in x.astype(np.float64)])
+    got = np.asarray(gelu(jnp.asarray(x))).astype(np.float64)
+    np.testing.assert_allclose(got, ref, rtol=1e-6, atol=2e-6)
+    tanh = np.asarray(jax.nn.gelu(jnp.asarray(x), approximate=True))
+    assert np.abs(tanh - ref).max() > 1e-4  # the tolerance above tells the two apart
+
+
 def test_upsample_with_real_extent_equals_upsampling_the_crop():
     x = np.random.default_rng(1).normal(size=(1, 6, 8, 2)).astype(np.float32)
     crop = x[:, :4, :5]

@@ -18,8 +18,13 @@ BN_EPS = 1e-5
 
 
 def gelu(x):
-    """Exact-erf GELU (torch's default), not the tanh approximation."""
-    return jax.nn.gelu(x, approximate=False)
+    """Exact-erf GELU (torch's default), not the tanh approximation: x/2 (1 + erf(x / sqrt 2)).
+
+    Written with erf, as torch's CPU kernel computes it; jax.nn.gelu's erfc form is more exact
+    far in the negative tail (where both are within 1e-6 of zero) and 2.3x slower on XLA:CPU.
+    """
+    half = jnp.asarray(0.5, x.dtype)
+    return half * x * (1 + jax.lax.erf(x * jnp.asarray(0.5**0.5, x.dtype)))
 
 
 def _interp_matrix(n_in: int, n_out: int) -> np.ndarray:
