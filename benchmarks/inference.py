@@ -21,11 +21,14 @@ slot (`match.fine_on_valid_only=False`: the cost of a full buffer, the worst cas
     (so both see the same machine load), and the ratio matcher / FPN.
 Runs unchanged on CPU and GPU. Prints tables and writes JSON (--json).
 
-Measured on the 2-core dev CPU (shared: absolute times drift by ~20% between runs), outdoor,
-float32, 640x480: batch 1 2.4-2.9 s/pair, matcher / FPN 1.18-1.20 (fine=valid) and 1.60-1.61
-(fine=all); batch 4 costs the same per pair as batch 1 when the two are timed alternately.
-Stages per pair (batch 1): backbone 2.0 s, TopicFormer 0.36, coarse matching 0.19, fine (4800
-slots) 0.68-0.81. The table in README.md has one full run.
+The CLI's host-memory setting (`topicfm_jax.host_memory`) is applied first; --no-keep-memory
+leaves glibc malloc as it is.
+
+Measured on the 2-core dev CPU (shared: absolute times drift by 20% or more between runs),
+outdoor, float32, 640x480: batch 1 2.3-2.6 s/pair, matcher / FPN 1.24-1.30 (fine=valid) and
+~1.5 (fine=all); batch 4 costs the same per pair as batch 1 when the two are timed alternately
+(1.03x / 0.97x). Stages per pair (batch 1): backbone 1.9-2.1 s, TopicFormer 0.28-0.37, coarse
+matching 0.13-0.15, fine (4800 slots) 0.59-0.66. The table in README.md has one full run.
 """
 
 from __future__ import annotations

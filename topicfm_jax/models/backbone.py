@@ -20,8 +20,9 @@ BN_EPS = 1e-5
 def gelu(x):
     """Exact-erf GELU (torch's default), not the tanh approximation: x/2 (1 + erf(x / sqrt 2)).
 
-    Written with erf, as torch's CPU kernel computes it; jax.nn.gelu's erfc form is more exact
-    far in the negative tail (where both are within 1e-6 of zero) and 2.3x slower on XLA:CPU.
+    Written with erf, the form torch's CPU kernel uses. jax.nn.gelu's erfc form keeps more relative
+    accuracy far in the negative tail, where |gelu| < 1e-5 anyway, and is 2.3x slower on XLA:CPU;
+    both are within 1.2e-6 of torch over [-12, 12].
     """
     half = jnp.asarray(0.5, x.dtype)
     return half * x * (1 + jax.lax.erf(x * jnp.asarray(0.5**0.5, x.dtype)))

@@ -96,7 +96,7 @@ def seed_key_sums(layers, feat, mask=None):
     feat [B, N, C] -> (mt [B, n, H*D, C] = sum_s phi(K_s) f_s^T per layer, ksum [B, n, H, D] =
     sum_s phi(K_s)); padded tokens (mask False) are left out.
     """
-    B, N, C = feat.shape
+    B, _, C = feat.shape
     n, H = len(layers), layers[0].nhead
     kernel = jnp.concatenate([layer.k_proj.variables["params"]["kernel"] for layer in layers], axis=1)
     dt = layers[0].dtype or jnp.result_type(feat, kernel)
@@ -104,8 +104,7 @@ def seed_key_sums(layers, feat, mask=None):
     K = elu_feature_map(f @ kernel.astype(dt))  # [B, N, n*C]
     if mask is not None:
         K = K * mask[:, :, None].astype(K.dtype)
-    # feat on the left of the token contraction: XLA transposes the shared feat, not the keys
-    mt = jnp.einsum("bnc,bnk->bkc", f, K).reshape(B, n, C, C)
+    mt = jnp.einsum("bnc,bnk->bkc", f, K).reshape(B, n, C, C)  # one contraction over the tokens
     return mt, K.sum(axis=1).reshape(B, n, H, C // H)
 
 
