@@ -26,7 +26,6 @@ PROBE = textwrap.dedent("""
 """)
 
 
-
 def on_glibc() -> bool:
     try:
         return sys.platform.startswith("linux") and os.confstr("CS_GNU_LIBC_VERSION").startswith("glibc")

@@ -4,7 +4,8 @@ XLA:CPU allocates each call's temporaries and outputs with malloc. glibc hands b
 fresh `mmap`s and gives them back with `munmap` on free, and its per-thread arenas give back whole
 heaps, so every call page-faults its buffers in again: about 120k faults (~470 MB) per 640x480
 pair for the backbone alone, 10% of its time on the dev CPU. `keep_freed_memory()` tells glibc to
-serve every block from one heap that it never trims; after the first call nothing is faulted in.
+serve every block from one heap that it never trims; once the heap has grown to the working size
+(the first few calls), freed blocks are reused and nothing is faulted in.
 The cost is that the process keeps its peak memory (about +0.5 GB resident at 640x480).
 
 It only works before JAX starts its thread pool (the first computation): thread arenas made
