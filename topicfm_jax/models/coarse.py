@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from topicfm_jax.chunks import from_chunks, to_chunks
+from topicfm_jax.chunks import from_chunks, num_chunks, to_chunks
 
 NEG_INF_FILL = -1e9
 
@@ -134,7 +134,7 @@ def coarse_matches(feat0, feat1, hw0_c, hw1_c, scale: float, thr, border_rm, max
         rows_per_block = max(8, BLOCK_ELEMS // S)
     n = min(rows_per_block, L)
     if keep_sim is None:
-        keep_sim = B * -(-L // n) * n * S * 4 <= KEEP_BYTES
+        keep_sim = B * num_chunks(L, n) * n * S * 4 <= KEEP_BYTES  # float32 blocks, padded rows too
     row_j, t_ij, col_max, c = _mutual_parts(f0, f1, m0, m1, n, keep_sim)
     row_conf = jnp.exp(t_ij - jnp.take_along_axis(c, row_j, axis=1))
     keep0 = border_keep(hw0_c, border_rm, mask0_c) & m0
