@@ -72,29 +72,22 @@ def parse_sizes(s: str) -> list[tuple[int, int]]:
 
 def timed(fn, args, warmup: int, runs: int) -> list[float]:
     """Seconds per call of fn(*args), after warmup calls, each blocked until ready."""
-    for _ in range(warmup):
-        jax.block_until_ready(fn(*args))
-    ts = []
-    for _ in range(runs):
-        t = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        ts.append(time.perf_counter() - t)
-    return ts
+    return timed_alternately([(fn, args)], warmup, runs)[0]
 
 
-def timed_pair(fa, a_args, fb, b_args, warmup: int, runs: int) -> tuple[list[float], list[float]]:
-    """Like `timed` for two functions, alternating a and b in each run, so that both see the same
-    machine load (the ratio a / b is then steadier than from two separate loops)."""
+def timed_alternately(calls, warmup: int, runs: int) -> list[list[float]]:
+    """`timed` for several (fn, args), taking turns in each run, so that all see the same machine
+    load (ratios between them are then steadier than from separate loops)."""
     for _ in range(warmup):
-        jax.block_until_ready(fa(*a_args))
-        jax.block_until_ready(fb(*b_args))
-    ta, tb = [], []
+        for fn, args in calls:
+            jax.block_until_ready(fn(*args))
+    out = [[] for _ in calls]
     for _ in range(runs):
-        for f, args, ts in ((fa, a_args, ta), (fb, b_args, tb)):
+        for (fn, args), ts in zip(calls, out):
             t = time.perf_counter()
-            jax.block_until_ready(f(*args))
+            jax.block_until_ready(fn(*args))
             ts.append(time.perf_counter() - t)
-    return ta, tb
+    return out
 
 
 def compile_timed(fn, *args):
@@ -163,7 +156,7 @@ def bench_one(cfg, v, w: int, h: int, batch: int, warmup: int, runs: int, stages
     fpn = FPN(cfg.backbone.initial_dim, tuple(cfg.backbone.block_dims))
     x = jnp.concatenate([im0, im1], axis=0)[..., None]
     fexe, _ = compile_timed(lambda p, x: fpn.apply(p, x), bb, x)
-    tm, tf = timed_pair(exe, (v, im0, im1, m0, m1), fexe, (bb, x), warmup, runs)
+    tm, tf = timed_alternately([(exe, (v, im0, im1, m0, m1)), (fexe, (bb, x))], warmup, runs)
     row.update(stats(tm, batch))
     f = stats(tf, batch)
     row["fpn_median_ms"], row["fpn_p90_ms"] = f["median_ms"], f["p90_ms"]
