@@ -18,7 +18,11 @@ slot (`match.fine_on_valid_only=False`: the cost of a full buffer, the worst cas
     confidence matrix), coarse_matching (`coarse_matches`: dual softmax + mutual NN into the
     fixed buffer, as the matcher runs it), fine (TopicFM.fine on the full buffer);
   - a bare float32 FPN of the same dims on the same 2B images, timed alternately with the matcher
-    (so both see the same machine load), and the ratio matcher / FPN.
+    (so both see the same machine load), and the ratio matcher / FPN;
+  - work: each stage's multiply-adds per pair (XLA's cost analysis of loop-free forms of the same
+    computation, fine stage on the full buffer), the rate each stage reached, and two floors for
+    the full-buffer ratio: the ratio if every stage after the backbone ran at the backbone's rate,
+    and if it ran at this machine's large-GEMM rate (`gemm_rate`, measured at start).
 Runs unchanged on CPU and GPU. Prints tables and writes JSON (--json).
 
 The CLI's host-memory setting (`topicfm_jax.host_memory`) is applied first; --no-keep-memory
@@ -193,7 +197,45 @@ def stage_profile(cfg, v, im0, im1, m0, m1, warmup, runs, batch) -> dict:
     run("fine", lambda v, a, b, i, j: model.apply(v, a, b, i, j, hw, hw, method=TopicFM.fine)[-1],
         v, f0, f1, cm.i_ids, cm.j_ids)
     res["sum"] = res["backbone"] + res["topicformer"] + res["coarse_matching"] + res["fine"]
+    res["work_gmac"] = stage_work(cfg, v, im0, im1, m0, m1, c0, f0, c1, f1, co, cm)
     return res
+
+
+def gmac(fn, *args) -> float:
+    """Multiply-adds of jax.jit(fn)(*args) in billions: XLA's cost analysis (flops / 2; a dot's
+    multiply-add is two flops, elementwise ops add their one flop each). XLA counts a loop's body
+    once, so `fn` must be loop-free (or run its loops once) for this to be the whole work."""
+    cost = jax.jit(fn).lower(*args).compile().cost_analysis()
+    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+    return float(cost["flops"]) / 2e9
+
+
+def stage_work(cfg, v, im0, im1, m0, m1, c0, f0, c1, f1, co, cm) -> dict:
+    """G multiply-adds per pair of each stage, for the full buffer, from loop-free forms of the same
+    computation: the fine stage in one pass (fine.chunk = 0), coarse matching in one row block, the
+    TopicFormer's segmented attention in one pass (the training form; inference runs the same sums
+    in token chunks). The backbone is loop-free as it is. Divided by the batch."""
+    batch = im0.shape[0]
+    model = TopicFM(cfg)
+    one_pass = TopicFM(dataclasses.replace(cfg, fine=dataclasses.replace(cfg.fine, chunk=0)))
+    h8, w8 = m0.shape[1:]
+    hw = (int(h8), int(w8))
+    vhw = jnp.tile(jnp.asarray([[h8 * 8, w8 * 8]], jnp.int32), (batch, 1))
+    key = jax.random.PRNGKey(0)
+    L = hw[0] * hw[1]
+    work = dict(
+        backbone=gmac(lambda v, a, b, p, q: model.apply(v, a, b, False, p, q, method=TopicFM.extract),
+                      v, im0[..., None], im1[..., None], vhw, vhw),
+        topicformer=gmac(lambda v, a, b, p, q: _pick(model.apply(v, a, b, p, q, rng=key, conf_matrix=False,
+                                                                 method=TopicFM.coarse)), v, c0, c1, m0, m1),
+        coarse_matching=gmac(lambda a, b, p, q: coarse_matches(a, b, hw, hw, 8.0, cfg.match.thr, cfg.match.border_rm,
+                                                               cfg.match.max_matches, p, q, rows_per_block=L,
+                                                               keep_sim=True),
+                             co["feat0"], co["feat1"], m0, m1),
+        fine=gmac(lambda v, a, b, i, j: one_pass.apply(v, a, b, i, j, hw, hw, method=TopicFM.fine)[-1],
+                  v, f0, f1, cm.i_ids, cm.j_ids),
+    )
+    return {k: x / batch for k, x in work.items()}
 
 
 def _pick(out: dict) -> dict:
@@ -223,6 +265,39 @@ def fmt_stages(rows: list[dict]) -> str:
             s = r["stages"]
             lines.append(f"{r['size']:>9} {r['batch']:>2} " + " ".join(f"{s[n]:>12.1f}" for n in names)
                          + f" {r['median_ms']:>8.1f}")
+    return "\n".join(lines)
+
+
+def gemm_rate(dtype, warmup: int, runs: int, m: int = 4096, k: int = 512, n: int = 512) -> float:
+    """G multiply-adds per second of one [m, k] x [k, n] GEMM (a shape at which this machine's large
+    GEMMs run at their best), from its fastest of at least 20 runs: the most any stage can hope for."""
+    a = jnp.ones((m, k), dtype)
+    b = jnp.ones((k, n), dtype)
+    exe, _ = compile_timed(lambda a, b: a @ b, a, b)
+    return m * k * n / 1e9 / min(timed(exe, (a, b), max(warmup, 3), max(runs, 20)))
+
+
+def add_work_floors(row: dict, gemm_gmac_s: float) -> None:
+    """The matcher / FPN ratio that the stages' work allows, with the fine stage on the full buffer:
+    `work_floor` if every stage after the backbone ran at the backbone's multiply-add rate,
+    `work_floor_at_gemm_rate` if they all ran at `gemm_rate` (the FPN as measured)."""
+    w = row["stages"]["work_gmac"]
+    after = w["topicformer"] + w["coarse_matching"] + w["fine"]
+    row["work_floor"] = 1.0 + after / w["backbone"]
+    row["work_floor_at_gemm_rate"] = 1.0 + after / (gemm_gmac_s * row["fpn_median_ms"] / 1e3)
+
+
+def fmt_work(rows: list[dict]) -> str:
+    names = ("backbone", "topicformer", "coarse_matching", "fine")
+    head = (f"{'size':>9} {'B':>2} " + " ".join(f"{n:>15}" for n in names)
+            + f" {'floor':>6} {'at GEMM':>7}   (G multiply-adds per pair | G/s in the stage profile)")
+    lines = [head, "-" * len(head)]
+    for r in rows:
+        if "stages" in r:
+            s, w = r["stages"], r["stages"]["work_gmac"]
+            cells = [f"{w[n]:>6.1f} | {w[n] / s[n] * 1e3:>6.0f}" for n in names]
+            lines.append(f"{r['size']:>9} {r['batch']:>2} " + " ".join(f"{c:>15}" for c in cells)
+                         + f" {r['work_floor']:>6.2f} {r['work_floor_at_gemm_rate']:>7.2f}")
     return "\n".join(lines)
 
 
@@ -268,6 +343,7 @@ def main(argv=None) -> int:
     env = dict(preset=a.preset, dtype=a.dtype, device=f"{dev.platform}: {dev.device_kind}", jax=jax.__version__,
                cpu_count=os.cpu_count(), machine=platform.machine(), runs=a.runs, warmup=a.warmup,
                init_s=time.perf_counter() - t, xla_flags=os.environ.get("XLA_FLAGS", ""), keep_host_memory=kept)
+    env["gemm_gmac_s"] = gemm_rate(jnp.dtype(a.dtype), a.warmup, a.runs)
     print(f"TopicFM inference benchmark: preset {a.preset}, {a.dtype}, {env['device']}, jax {jax.__version__}, "
           f"{os.cpu_count()} CPUs, {a.runs} runs after {a.warmup} warm-up, freed host memory "
           f"{'kept' if kept else 'returned to the OS'}", flush=True)
@@ -277,6 +353,8 @@ def main(argv=None) -> int:
         for b in batches:
             for c in (cfg, all_slots):
                 r = bench_one(c, v, w, h, b, a.warmup, a.runs, not a.no_stages and c is cfg)
+                if "stages" in r:
+                    add_work_floors(r, env["gemm_gmac_s"])
                 rows.append(r)
                 print(f"  {r['size']} batch {b} fine={r['fine']}: {r['median_ms']:.1f} ms/pair (compile "
                       f"{r['compile_s']:.1f} s, matcher/FPN {r['ratio_matcher_fpn']:.2f})", flush=True)
@@ -285,6 +363,11 @@ def main(argv=None) -> int:
     if any("stages" in r for r in rows):
         print()
         print(fmt_stages(rows))
+        print()
+        print(fmt_work(rows))
+        print(f"work with the fine stage on the full buffer. floor: the matcher / FPN ratio if every stage after "
+              f"the backbone ran at the backbone's multiply-add rate; at GEMM: if they ran at {env['gemm_gmac_s']:.0f} "
+              f"G/s, this machine's large-GEMM rate in {a.dtype}")
     print()
     for mode in ("valid", "all"):
         sub = [r for r in rows if r["fine"] == mode]

@@ -1,10 +1,13 @@
 """benchmarks/inference.py --quick on the small preset, in a subprocess: it runs, prints the tables and
-writes a JSON whose numbers are sane (full match buffer, positive latencies, stage profile present)."""
+writes a JSON whose numbers are sane (full match buffer, positive latencies, stage profile present), and
+whose work counts agree with the multiply-adds the fine stage and the similarity GEMM must do."""
 
 import json
 import subprocess
 import sys
 from pathlib import Path
+
+from topicfm_jax.config import preset
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -29,3 +32,17 @@ def test_benchmark_quick_runs(tmp_path):
     for k in ("backbone", "topicformer", "coarse_matching", "fine"):
         assert s[k] > 0, k
     assert r["compile_s"] > 0 and r["xla_mb"] > 0 and r["host_peak_rss_mb"] > 0
+
+    # Work per pair (XLA cost analysis of loop-free forms) against a count by hand: each fine window
+    # token goes through two layers of q, merge, 2C->2C and 2C->C MLP on its side and k, v on the
+    # other (20 Cf^2), plus the two 25 x 25 attentions (4 WW Cf); the similarity GEMM is L S (C + 8).
+    # Elementwise flops make XLA's figures a few percent larger. A loop counted once would be 3x off.
+    w, cfg = s["work_gmac"], preset("small")
+    L, ww, cf, c = r["buffer_slots"], cfg.fine.window**2, cfg.fine.d_model, cfg.coarse.d_model
+    fine = L * ww * (20 * cf * cf + 4 * ww * cf) / 1e9
+    assert fine <= w["fine"] <= 1.1 * fine, (w["fine"], fine)
+    sim = L * L * (c + 8) / 1e9
+    assert sim <= w["coarse_matching"] <= 1.15 * sim, (w["coarse_matching"], sim)
+    assert w["backbone"] > 0 and w["topicformer"] > 0
+    assert d["env"]["gemm_gmac_s"] > 0 and "at GEMM" in proc.stdout
+    assert r["work_floor"] > 1 and r["work_floor_at_gemm_rate"] > 1

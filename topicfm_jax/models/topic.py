@@ -102,10 +102,10 @@ def seed_key_sums(layers, feat, mask=None):
     dt = layers[0].dtype or jnp.result_type(feat, kernel)
     f = feat.astype(dt)
     K = elu_feature_map(f @ kernel.astype(dt))  # [B, N, n*C]
-    if mask is not None:
-        K = K * mask[:, :, None].astype(K.dtype)
-    mt = jnp.einsum("bnc,bnk->bkc", f, K).reshape(B, n, C, C)  # one contraction over the tokens
-    return mt, K.sum(axis=1).reshape(B, n, H, C // H)
+    w = jnp.ones(f.shape[:2], dt) if mask is None else mask.astype(dt)
+    # padded tokens are left out through the [N, C] features and a [N] weight, not the [N, n*C] keys
+    mt = jnp.einsum("bnc,bnk->bkc", f * w[:, :, None], K).reshape(B, n, C, C)
+    return mt, jnp.einsum("bn,bnk->bk", w, K).reshape(B, n, H, C // H)
 
 
 def seed_layer(layer: EncoderLayer, seeds, mt, ksum):
