@@ -208,11 +208,18 @@ def test_fine_in_chunks_equals_one_pass(small):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-5)
 
 
-# rows_per_block 50: four row blocks, the last one padded; keep_sim: t kept between the passes or computed twice
-@pytest.mark.parametrize("rows_per_block,keep_sim", [(None, None), (50, True), (50, False)])
-def test_coarse_matches_equal_the_two_softmax_route(rows_per_block, keep_sim):
+# rows_per_block 50: four row blocks, the last one padded; keep_sim: t kept between the passes or computed
+# twice; col_tile 45: the 192 columns in 5 tiles of 39, 3 of them filler; masked: padding in both images or none
+@pytest.mark.parametrize("rows_per_block,keep_sim,col_tile,masked", [
+    (None, None, None, True), (50, True, None, True), (50, False, None, True), (50, True, 45, True),
+    (None, None, 45, False)])
+def test_coarse_matches_equal_the_two_softmax_route(rows_per_block, keep_sim, col_tile, masked, monkeypatch):
     """coarse_matches (log domain, no [L, S] confidences) finds the matches of match_buffer(dual_softmax)."""
+    from topicfm_jax.models import coarse
     from topicfm_jax.models.coarse import coarse_matches, dual_softmax, match_buffer
+
+    if col_tile is not None:
+        monkeypatch.setattr(coarse, "COL_TILE", col_tile)
 
     rng = np.random.default_rng(10)
     h, w, C = 12, 16, 32
@@ -223,8 +230,8 @@ def test_coarse_matches_equal_the_two_softmax_route(rows_per_block, keep_sim):
     m0[1, 9:] = False  # padding at the bottom of image 0 of the second pair
     m1 = np.ones((2, h, w), bool)
     m1[0, :, 13:] = False  # and at the right of image 1 of the first pair
-    m0, m1 = jnp.asarray(m0), jnp.asarray(m1)
-    conf = dual_softmax(f0, f1, m0.reshape(2, -1), m1.reshape(2, -1))
+    m0, m1 = (jnp.asarray(m0), jnp.asarray(m1)) if masked else (None, None)
+    conf = dual_softmax(f0, f1, *((m0.reshape(2, -1), m1.reshape(2, -1)) if masked else (None, None)))
     ref = match_buffer(conf, (h, w), (h, w), 8.0, 0.2, 2, None, m0, m1)
     got = coarse_matches(f0, f1, (h, w), (h, w), 8.0, 0.2, 2, None, m0, m1, rows_per_block, keep_sim)
     assert int(ref.valid.sum()) > 20, "test setup: the planted matches must pass the threshold"

@@ -108,11 +108,12 @@ def coarse_matches(feat0, feat1, hw0_c, hw1_c, scale: float, thr, border_rm, max
     rest are plain max / sum reductions over it (t - r_i is computed the same way on both sides of the
     equality test, so it is exact). Same matches as the two-softmax route, except for exact ties
     of conf within a row, where the first maximum is taken.
-    Rows go in blocks (`rows_per_block`, default: ~1M similarities per block), two passes over the
-    blocks (the column log-sum-exp accumulates online), so that the reductions read cache-resident
-    blocks instead of a [L, S] matrix of up to a gigabyte. The first pass keeps its blocks of t for
-    the second when they fit in KEEP_BYTES (`keep_sim`, default: by that size); otherwise the
-    second pass computes them again (the GEMM twice, no [L, S] array).
+    Rows go in blocks (`rows_per_block`, default ROWS_PER_BLOCK), two passes over the blocks (the
+    column log-sum-exp accumulates online), so that the reductions read cache-resident blocks
+    instead of a [L, S] matrix of up to a gigabyte; each block's columns go in tiles of at most
+    COL_TILE. The first pass keeps its blocks of t for the second when they fit in KEEP_BYTES
+    (`keep_sim`, default: by that size); otherwise the second pass computes them again (the GEMM
+    twice, no [L, S] array).
     feat0 [B, L, C], feat1 [B, S, C], coarse masks [B, h, w] (True = real).
     """
     B, L, C = feat0.shape
@@ -120,22 +121,29 @@ def coarse_matches(feat0, feat1, hw0_c, hw1_c, scale: float, thr, border_rm, max
     has_mask = mask0_c is not None and mask1_c is not None
     m0 = mask0_c.reshape(B, L) if has_mask else jnp.ones((B, L), bool)
     m1 = mask1_c.reshape(B, S) if has_mask else jnp.ones((B, S), bool)
+    # Columns go in k tiles of T <= COL_TILE (XLA:CPU's column reductions slow down 3-10x past 16384
+    # columns); the filler columns that round S up to k T are padding that no reduction sees.
+    k = num_chunks(S, COL_TILE)
+    T = num_chunks(S, k)
+    m1_t = jnp.pad(m1, ((0, 0), (0, k * T - S)))
     # t = 2 sim from the GEMM (2 / sqrt(C) is a power of two for C = 4^k: exact). Padding enters
     # as -1e9 through two extra feature columns, so every reduction below is over t alone.
     f0 = (feat0 * jnp.asarray(2.0 / C**0.5, feat0.dtype)).astype(jnp.float32)
-    f1 = feat1.astype(jnp.float32)
-    if has_mask:
+    f1 = jnp.pad(feat1.astype(jnp.float32), ((0, 0), (0, k * T - S), (0, 0)))
+    if has_mask or k * T > S:
         pad0 = jnp.where(m0, 0.0, 2 * NEG_INF_FILL)[..., None]
-        pad1 = jnp.where(m1, 0.0, 2 * NEG_INF_FILL)[..., None]
+        pad1 = jnp.where(m1_t, 0.0, 2 * NEG_INF_FILL)[..., None]
         # [f0, pad0, 1, 0...] . [f1, 1, pad1, 0...]: six zero columns make K = C + 8, a GEMM-friendly width
         f0 = jnp.concatenate([f0, pad0, jnp.ones_like(pad0), jnp.zeros((B, L, 6), jnp.float32)], axis=-1)
-        f1 = jnp.concatenate([f1, jnp.ones_like(pad1), pad1, jnp.zeros((B, S, 6), jnp.float32)], axis=-1)
+        f1 = jnp.concatenate([f1, jnp.ones_like(pad1), pad1, jnp.zeros((B, k * T, 6), jnp.float32)], axis=-1)
     if rows_per_block is None:
-        rows_per_block = max(8, BLOCK_ELEMS // S)
+        rows_per_block = ROWS_PER_BLOCK
     n = min(rows_per_block, L)
     if keep_sim is None:
-        keep_sim = B * num_chunks(L, n) * n * S * 4 <= KEEP_BYTES  # float32 blocks, padded rows too
-    row_j, t_ij, col_max, c = _mutual_parts(f0, f1, m0, m1, n, keep_sim)
+        keep_sim = B * num_chunks(L, n) * n * k * T * 4 <= KEEP_BYTES  # float32 blocks, padded rows too
+    f1 = f1.reshape(B, k, T, f1.shape[-1])
+    row_j, t_ij, col_max, c = _mutual_parts(f0, f1, m0, m1_t.reshape(B, k, T), n, keep_sim)
+    col_max, c = col_max.reshape(B, k * T)[:, :S], c.reshape(B, k * T)[:, :S]
     row_conf = jnp.exp(t_ij - jnp.take_along_axis(c, row_j, axis=1))
     keep0 = border_keep(hw0_c, border_rm, mask0_c) & m0
     keep1 = border_keep(hw1_c, border_rm, mask1_c) & m1
@@ -144,21 +152,25 @@ def coarse_matches(feat0, feat1, hw0_c, hw1_c, scale: float, thr, border_rm, max
     return rows_to_buffer(row_valid, row_j, row_conf, hw0_c, hw1_c, scale, max_matches)
 
 
-BLOCK_ELEMS = 1 << 20  # similarities per row block of `coarse_matches` (4 MB)
+ROWS_PER_BLOCK = 256  # rows of the similarity per block of `coarse_matches`
+COL_TILE = 8192  # most columns per tile of a block
 KEEP_BYTES = 1 << 28  # up to this size (256 MB) the first pass keeps t for the second, which then skips the GEMM
 
 
 def _row_parts(t, c, r):
-    """For a block t [B, l, S] of 2 sim: first j at each row's max of t - c_j, t_ij - r_i there,
-    and each column's max of t - r_i over the block's rows."""
-    S = t.shape[2]
-    row_t = t - c[:, None, :]
-    row_max = row_t.max(axis=2, keepdims=True)
+    """For a block t [B, k, l, T] of 2 sim (k column tiles of T): first j at each row's max of
+    t - c_j, t_ij - r_i there, and each column's max of t - r_i over the block's rows.
+    c [B, k, T], r [B, l] -> row_j [B, l] (j = tile * T + column), t_ij [B, l], [B, k, T]."""
+    B, k, n, T = t.shape
+    row_t = t - c[:, :, None, :]
+    row_max = row_t.max(axis=3).max(axis=1)
     # first j at the row maximum, as a float min-reduction (indices < 2^24 are exact): XLA:CPU runs
     # it far faster than argmax's variadic reduce or an int32 min
-    row_j = jnp.where(row_t == row_max, jnp.arange(S, dtype=jnp.float32), float(S)).min(axis=2).astype(jnp.int32)
-    t_ij = jnp.take_along_axis(t, row_j[..., None], axis=2)[..., 0] - r
-    return row_j, t_ij, (t - r[:, :, None]).max(axis=1)
+    j = (jnp.arange(k)[:, None] * T + jnp.arange(T)).astype(jnp.float32)[None, :, None, :]
+    row_j = jnp.where(row_t == row_max[:, None, :, None], j, float(k * T)).min(axis=3).min(axis=1).astype(jnp.int32)
+    t_j = jnp.take_along_axis(t, (row_j % T)[:, None, :, None], axis=3)[..., 0]  # [B, k, l]: column j % T of each tile
+    t_ij = jnp.take_along_axis(t_j, (row_j // T)[:, None, :], axis=1)[:, 0] - r
+    return row_j, t_ij, (t - r[:, None, :, None]).max(axis=2)
 
 
 def _fix_padding(r, c, m0, m1):
@@ -169,29 +181,34 @@ def _fix_padding(r, c, m0, m1):
 def _mutual_parts(f0, f1, m0, m1, n: int, keep: bool):
     """Row maxima, their t_ij - r_i, column maxima and c, over blocks of n rows of t = f0 f1^T.
 
-    Two passes (lax.scan): the first takes the row log-sum-exp r and the column log-sum-exp c
-    online, the second the maxima, which need c and r. With `keep` the first pass returns its
-    blocks of t for the second; otherwise the GEMM runs in both. Rows added to fill the last block
-    are left out of every reduction.
+    f0 [B, L, C'], f1 [B, k, T, C'] (k column tiles), m0 [B, L], m1 [B, k, T] -> row_j, t_ij
+    [B, L], col_max, c [B, k, T]. Two passes (lax.scan): the first takes the row log-sum-exp r and
+    the column log-sum-exp c online, the second the maxima, which need c and r. With `keep` the
+    first pass returns its blocks of t for the second; otherwise the GEMM runs in both. Rows added
+    to fill the last block are left out of every reduction.
     """
     B, L, _ = f0.shape
-    S = f1.shape[1]
-    blocks = to_chunks(f0, n, axis=1)  # [k, B, n, C]
+    k, T = f1.shape[1:3]
+    blocks = to_chunks(f0, n, axis=1)  # [nb, B, n, C']
     real = to_chunks(jnp.ones((B, L), bool), n, axis=1)  # False on the filler rows
 
-    def sim(fb, rb):
-        t = jnp.einsum("blc,bsc->bls", fb, f1, precision=jax.lax.Precision.HIGHEST)
-        return jnp.where(rb[:, :, None], t, 4 * NEG_INF_FILL)
+    def sim(fb, rb):  # [B, k, n, T]
+        # the tiles as a GEMM batch dimension (with k as a free dimension XLA:CPU's GEMM is slower)
+        fk = jnp.broadcast_to(fb[:, None], (fb.shape[0], k, *fb.shape[1:]))
+        t = jnp.einsum("bklc,bksc->bkls", fk, f1, precision=jax.lax.Precision.HIGHEST)
+        return jnp.where(rb[:, None, :, None], t, 4 * NEG_INF_FILL)
 
     def pass1(carry, xs):  # row log-sum-exp; online column log-sum-exp
         cm, cs = carry
         t2 = sim(*xs)
         t = 0.5 * t2
-        bm = jnp.maximum(cm, t.max(axis=1))
-        cs = cs * jnp.exp(cm - bm) + jnp.exp(t - bm[:, None, :]).sum(axis=1)
-        return (bm, cs), (jax.nn.logsumexp(t, axis=2), t2 if keep else None)
+        bm = jnp.maximum(cm, t.max(axis=2))
+        cs = cs * jnp.exp(cm - bm) + jnp.exp(t - bm[:, :, None, :]).sum(axis=2)
+        rm = t.max(axis=3).max(axis=1)  # finite: padding is a finite fill
+        r = rm + jnp.log(jnp.exp(t - rm[:, None, :, None]).sum(axis=3).sum(axis=1))
+        return (bm, cs), (r, t2 if keep else None)
 
-    init = (jnp.full((B, S), -jnp.inf, jnp.float32), jnp.zeros((B, S), jnp.float32))
+    init = (jnp.full((B, k, T), -jnp.inf, jnp.float32), jnp.zeros((B, k, T), jnp.float32))
     (cm, cs), (r, kept) = jax.lax.scan(pass1, init, (blocks, real))
     r, c = _fix_padding(from_chunks(r, L, axis=1), cm + jnp.log(cs), m0, m1)
 
@@ -200,7 +217,7 @@ def _mutual_parts(f0, f1, m0, m1, n: int, keep: bool):
         row_j, t_ij, cmax = _row_parts(sim(fb, rb) if t2 is None else t2, c, r_b)
         return jnp.maximum(col_max, cmax), (row_j, t_ij)
 
-    col_max, (row_j, t_ij) = jax.lax.scan(pass2, jnp.full((B, S), -jnp.inf, jnp.float32),
+    col_max, (row_j, t_ij) = jax.lax.scan(pass2, jnp.full((B, k, T), -jnp.inf, jnp.float32),
                                           (blocks, real, to_chunks(r, n, axis=1), kept))
     return from_chunks(row_j, L, axis=1), from_chunks(t_ij, L, axis=1), col_max, c
 
