@@ -29,10 +29,11 @@ The CLI's host-memory setting (`topicfm_jax.host_memory`) is applied first; --no
 leaves glibc malloc as it is.
 
 Measured on the 2-core dev CPU (shared: absolute times drift by 20% or more between runs),
-outdoor, float32, 640x480: batch 1 2.3-2.6 s/pair, matcher / FPN 1.24-1.30 (fine=valid) and
-~1.5 (fine=all); batch 4 costs the same per pair as batch 1 when the two are timed alternately
-(1.03x / 0.97x). Stages per pair (batch 1): backbone 1.9-2.1 s, TopicFormer 0.28-0.37, coarse
-matching 0.13-0.15, fine (4800 slots) 0.59-0.66. The table in README.md has one full run.
+outdoor, float32, 640x480: batch 1 2.3-2.6 s/pair, matcher / FPN 1.25-1.32 (fine=valid) and
+1.53-1.59 (fine=all); batch 4 per pair 0.97-1.06x of batch 1 when the two are timed alternately.
+Stages per pair (batch 1): backbone 1.8-2.0 s, TopicFormer 0.31-0.34, coarse matching 0.13-0.14,
+fine (4800 slots) 0.64-0.72. Work after the backbone with a full buffer: 70.6 G multiply-adds, 36%
+of the backbone's 196.5 (floor 1.36, at GEMM 1.24-1.25). The table in README.md has one full run.
 """
 
 from __future__ import annotations
@@ -212,9 +213,10 @@ def gmac(fn, *args) -> float:
 
 def stage_work(cfg, v, im0, im1, m0, m1, c0, f0, c1, f1, co, cm) -> dict:
     """G multiply-adds per pair of each stage, for the full buffer, from loop-free forms of the same
-    computation: the fine stage in one pass (fine.chunk = 0), coarse matching in one row block, the
-    TopicFormer's segmented attention in one pass (the training form; inference runs the same sums
-    in token chunks). The backbone is loop-free as it is. Divided by the batch."""
+    computation: the fine stage in one pass (fine.chunk = 0), coarse matching in one row block with
+    the similarity GEMM once (above KEEP_BYTES the matcher runs it twice), the TopicFormer's
+    segmented attention in one pass (the training form; inference runs the same sums in token
+    chunks). The backbone is loop-free as it is. Divided by the batch."""
     batch = im0.shape[0]
     model = TopicFM(cfg)
     one_pass = TopicFM(dataclasses.replace(cfg, fine=dataclasses.replace(cfg.fine, chunk=0)))
