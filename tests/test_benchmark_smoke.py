@@ -36,7 +36,8 @@ def test_benchmark_quick_runs(tmp_path):
     # Work per pair (XLA cost analysis of loop-free forms) against a count by hand: each fine window
     # token goes through two layers of q, merge, 2C->2C and 2C->C MLP on its side and k, v on the
     # other (20 Cf^2), plus the two 25 x 25 attentions (4 WW Cf); the similarity GEMM is L S (C + 8).
-    # Elementwise flops make XLA's figures a few percent larger. A loop counted once would be 3x off.
+    # Elementwise flops make XLA's figures a few percent larger. The chunked fine stage, its loop
+    # body counted once, would be 2.5x off (128 of 320 slots).
     w, cfg = s["work_gmac"], preset("small")
     L, ww, cf, c = r["buffer_slots"], cfg.fine.window**2, cfg.fine.d_model, cfg.coarse.d_model
     fine = L * ww * (20 * cf * cf + 4 * ww * cf) / 1e9
