@@ -180,11 +180,12 @@ def stage_profile(cfg, v, im0, im1, m0, m1, warmup, runs, batch) -> dict:
     h8, w8 = m0.shape[1:]
     vhw = jnp.tile(jnp.asarray([[h8 * 8, w8 * 8]], jnp.int32), (im0.shape[0], 1))
     res: dict = {}
+    exes: dict = {}
 
     def run(name, fn, *args):
-        exe, _ = compile_timed(fn, *args)
-        res[name] = stats(timed(exe, args, warmup, runs), batch)["median_ms"]
-        return exe(*args)
+        exes[name], _ = compile_timed(fn, *args)
+        res[name] = stats(timed(exes[name], args, warmup, runs), batch)["median_ms"]
+        return exes[name](*args)
 
     c0, f0, c1, f1 = run("backbone", lambda v, a, b, p, q: model.apply(v, a, b, False, p, q, method=TopicFM.extract),
                          v, im0[..., None], im1[..., None], vhw, vhw)
@@ -198,46 +199,45 @@ def stage_profile(cfg, v, im0, im1, m0, m1, warmup, runs, batch) -> dict:
     run("fine", lambda v, a, b, i, j: model.apply(v, a, b, i, j, hw, hw, method=TopicFM.fine)[-1],
         v, f0, f1, cm.i_ids, cm.j_ids)
     res["sum"] = res["backbone"] + res["topicformer"] + res["coarse_matching"] + res["fine"]
-    res["work_gmac"] = stage_work(cfg, v, im0, im1, m0, m1, c0, f0, c1, f1, co, cm)
+    res["work_gmac"] = stage_work(cfg, v, hw, exes["backbone"], c0, c1, m0, m1, co, f0, f1, cm)
     return res
 
 
-def gmac(fn, *args) -> float:
-    """Multiply-adds of jax.jit(fn)(*args) in billions: XLA's cost analysis (flops / 2; a dot's
+def gmac(exe) -> float:
+    """Multiply-adds of a compiled executable in billions: XLA's cost analysis (flops / 2; a dot's
     multiply-add is two flops, elementwise ops add their one flop each). XLA counts a loop's body
-    once, so `fn` must be loop-free (or run its loops once) for this to be the whole work."""
-    cost = jax.jit(fn).lower(*args).compile().cost_analysis()
+    once, so the computation must be loop-free (or run its loops once) for this to be the whole work."""
+    cost = exe.cost_analysis()
     cost = cost[0] if isinstance(cost, (list, tuple)) else cost
     return float(cost["flops"]) / 2e9
 
 
-def stage_work(cfg, v, im0, im1, m0, m1, c0, f0, c1, f1, co, cm) -> dict:
+def stage_work(cfg, v, hw, backbone_exe, c0, c1, m0, m1, co, f0, f1, cm) -> dict:
     """G multiply-adds per pair of each stage, for the full buffer, from loop-free forms of the same
     computation: the fine stage in one pass (fine.chunk = 0), coarse matching in one row block with
     the similarity GEMM once (above KEEP_BYTES the matcher runs it twice), the TopicFormer's
     segmented attention in one pass (the training form; inference runs the same sums in token
-    chunks). The backbone is loop-free as it is. Divided by the batch."""
-    batch = im0.shape[0]
+    chunks). The backbone is loop-free as it is: its compiled stage is counted. Divided by the batch."""
     model = TopicFM(cfg)
     one_pass = TopicFM(dataclasses.replace(cfg, fine=dataclasses.replace(cfg.fine, chunk=0)))
-    h8, w8 = m0.shape[1:]
-    hw = (int(h8), int(w8))
-    vhw = jnp.tile(jnp.asarray([[h8 * 8, w8 * 8]], jnp.int32), (batch, 1))
     key = jax.random.PRNGKey(0)
     L = hw[0] * hw[1]
+
+    def compiled(fn, *args):
+        return compile_timed(fn, *args)[0]
+
     work = dict(
-        backbone=gmac(lambda v, a, b, p, q: model.apply(v, a, b, False, p, q, method=TopicFM.extract),
-                      v, im0[..., None], im1[..., None], vhw, vhw),
-        topicformer=gmac(lambda v, a, b, p, q: _pick(model.apply(v, a, b, p, q, rng=key, conf_matrix=False,
-                                                                 method=TopicFM.coarse)), v, c0, c1, m0, m1),
-        coarse_matching=gmac(lambda a, b, p, q: coarse_matches(a, b, hw, hw, 8.0, cfg.match.thr, cfg.match.border_rm,
-                                                               cfg.match.max_matches, p, q, rows_per_block=L,
-                                                               keep_sim=True),
-                             co["feat0"], co["feat1"], m0, m1),
-        fine=gmac(lambda v, a, b, i, j: one_pass.apply(v, a, b, i, j, hw, hw, method=TopicFM.fine)[-1],
-                  v, f0, f1, cm.i_ids, cm.j_ids),
+        backbone=gmac(backbone_exe),
+        topicformer=gmac(compiled(lambda v, a, b, p, q: _pick(model.apply(v, a, b, p, q, rng=key, conf_matrix=False,
+                                                                          method=TopicFM.coarse)), v, c0, c1, m0, m1)),
+        coarse_matching=gmac(compiled(lambda a, b, p, q: coarse_matches(a, b, hw, hw, 8.0, cfg.match.thr,
+                                                                        cfg.match.border_rm, cfg.match.max_matches, p,
+                                                                        q, rows_per_block=L, keep_sim=True),
+                                      co["feat0"], co["feat1"], m0, m1)),
+        fine=gmac(compiled(lambda v, a, b, i, j: one_pass.apply(v, a, b, i, j, hw, hw, method=TopicFM.fine)[-1],
+                           v, f0, f1, cm.i_ids, cm.j_ids)),
     )
-    return {k: x / batch for k, x in work.items()}
+    return {k: x / m0.shape[0] for k, x in work.items()}
 
 
 def _pick(out: dict) -> dict:
