@@ -15,6 +15,11 @@ shared filesystem). A checkpoint resumes on any process count whose devices divi
 Reads top to bottom: config -> (distributed init) -> mesh -> data -> state (fresh or restored)
 -> jitted sharded step -> loop with progress bar, JSONL metrics, periodic validation and
 checkpoints -> final checkpoint (also on Ctrl-C or SIGTERM).
+
+Stopping: SIGINT (Ctrl-C) or SIGTERM only asks for a stop. The step in flight finishes, then the
+run saves a checkpoint at the step reached and exits 130; with several processes, all agree at the
+next step boundary on the step to stop at and save together. A second signal aborts at once,
+without saving.
 """
 
 from __future__ import annotations
@@ -22,6 +27,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import signal
 import sys
 import time
@@ -44,6 +50,8 @@ def parse_args(argv=None):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--ckpt-dir", required=True)
     p.add_argument("--resume", action="store_true", help="continue from the latest checkpoint in --ckpt-dir")
+    p.add_argument("--init", help="start from the weights of a model folder (packed, exported or a training run) "
+                   "with a fresh optimiser and schedule (set --warmup-steps for a short warm-up)")
     p.add_argument("--save-every", type=int, default=200)
     p.add_argument("--keep", type=int, default=3, help="keep the last N checkpoints (plus the best)")
     p.add_argument("--val-every", type=int, default=200)
@@ -52,6 +60,8 @@ def parse_args(argv=None):
     p.add_argument("--warp-rotation", type=float, help="synthetic: max rotation in degrees (default 25)")
     p.add_argument("--warp-scale", help="synthetic: zoom range 'low,high' (default 0.8,1.25)")
     p.add_argument("--warp-perspective", type=float, help="synthetic: max corner shift, fraction of the size (0.1)")
+    p.add_argument("--photometric", choices=["default", "strong", "none"], default="default",
+                   help="synthetic: photometric augmentation ranges (topicfm_jax.data.augment)")
     p.add_argument("--workers", type=int, default=4, help="reader threads")
     p.add_argument("--export", help="also write the final model directory (config.json + variables/) here")
     p.add_argument("--coordinator", help="multi-process runs: HOST:PORT where process 0 listens (default: "
@@ -80,7 +90,7 @@ def main(argv=None) -> int:
     import numpy as np
     from tqdm import tqdm
 
-    from topicfm_jax.checkpoint import CheckpointError, TrainCheckpoints, save_model
+    from topicfm_jax.checkpoint import CheckpointError, TrainCheckpoints, load_model, save_model
     from topicfm_jax.config import ModelConfig, TrainConfig, preset
     from topicfm_jax.data.loader import Loader, held_out, training_indices
     from topicfm_jax.data.sources import make_source
@@ -111,9 +121,11 @@ def main(argv=None) -> int:
         if args.warp_perspective is not None:
             g["max_perspective"] = args.warp_perspective
         geometry = HomographyConfig(**g)
+    from topicfm_jax.data.augment import PHOTOMETRIC_PRESETS
+
     try:
         source = make_source(args.data, args.data_dir, args.index, (h, w), args.seed, args.intrinsics,
-                             args.epoch_length, geometry)
+                             args.epoch_length, geometry, PHOTOMETRIC_PRESETS[args.photometric])
     except (FileNotFoundError, ValueError) as e:
         print(f"train.py: error: {e}", file=sys.stderr)
         return 2
@@ -128,8 +140,24 @@ def main(argv=None) -> int:
     ckpts = TrainCheckpoints(args.ckpt_dir, keep=args.keep, best_metric="val_score" if args.val_pairs else None)
     meta = {"model": cfg.to_dict(), "train": dataclasses.asdict(tc), "data": args.data, "processes": n_proc,
             "command": " ".join(["python", "train.py", *(argv if argv is not None else sys.argv[1:])])}
+    init_vars = None
+    if args.init:
+        if args.resume and ckpts.latest_step() is not None:
+            print("train.py: error: --init starts a new run; --resume continues one (drop one of them)",
+                  file=sys.stderr)
+            return 2
+        try:
+            init_cfg, init_vars = load_model(args.init)
+        except (CheckpointError, ValueError) as e:
+            print(f"train.py: error: --init {args.init}: {e}", file=sys.stderr)
+            return 2
+        if init_cfg != cfg:
+            print(f"train.py: error: --init {args.init} holds a model that differs from --preset {args.preset}; "
+                  "use the preset it was trained with", file=sys.stderr)
+            return 2
+        meta["init"] = str(Path(args.init).resolve())
     # the same state on every process, as global arrays replicated over the whole mesh
-    state = replicate(create_state(cfg, tc), mesh)
+    state = replicate(create_state(cfg, tc, init_vars), mesh)
     start = None
     if args.resume and ckpts.latest_step() is not None:
         old = ckpts.read_config()
@@ -170,15 +198,14 @@ def main(argv=None) -> int:
         ckpts.save(state, {"loader": loader.state(), "metrics": extra_metrics or {}}, extra_metrics)
 
     t0, n0 = time.time(), step
-
-    def on_term(signum, frame):  # SIGTERM (schedulers, `kill`; background jobs ignore SIGINT) = Ctrl-C
-        raise KeyboardInterrupt
-
-    signal.signal(signal.SIGTERM, on_term)
+    stop = StopRequest()
+    signal_hook = _test_signal_hook()
     try:
         while step < args.steps:
+            if stop.agreed(n_proc):
+                break
             batch = shard_batch(next(loader), mesh)
-            state, m = step_fn(state, batch)
+            state, m = signal_hook(step, *step_fn(state, batch))
             step += 1
             if step % 10 == 0 or step == args.steps or step == n0 + 1:
                 m = {k: float(v) for k, v in jax.device_get(m).items()}
@@ -203,15 +230,18 @@ def main(argv=None) -> int:
                     bar.write(f"step {step}: " + ", ".join(f"{k} {v:.3f}" for k, v in val.items()))
             if step % args.save_every == 0 or step == args.steps or val is not None:
                 save(val)
-    except KeyboardInterrupt:
-        if n_proc == 1:
-            bar.write(f"interrupted at step {step}: saving")
-            save()
-        else:  # a save needs every process at the same step, which an interrupt does not guarantee
-            print(f"process {jax.process_index()} interrupted at step {step}; not saving (multi-process): "
-                  "resume from the last periodic checkpoint", file=sys.stderr)
+        if stop.requested and step < args.steps:  # (a stop asked after the last step: the run is complete)
+            if lead:
+                bar.write(f"stopped at step {step}: saving")
+            if not ckpts.has_step(step):
+                save()
+            return 130
+    except KeyboardInterrupt:  # the second signal: abort at once
+        print(f"process {jax.process_index()} aborted at step {step} without saving: resume from the last "
+              "checkpoint", file=sys.stderr)
         return 130
     finally:
+        stop.restore()
         bar.close()
         loader.close()
         if log:
@@ -224,6 +254,60 @@ def main(argv=None) -> int:
         print(json.dumps({"step": step, **last_metrics}))
     ckpts.close()
     return 0
+
+
+class StopRequest:
+    """SIGINT/SIGTERM handlers that only record a stop request; the loop stops between steps.
+
+    The first signal sets `requested` (the step in flight then finishes and the run saves); the
+    second raises KeyboardInterrupt, which aborts without saving. `agreed(n_proc)` is the loop's
+    check at a step boundary: with several processes it is true on every process as soon as any
+    process was signalled (one small all-gather per step), so all stop and save at the same step.
+    """
+
+    def __init__(self):
+        self.requested = False
+        self._old = {s: signal.signal(s, self._handle) for s in (signal.SIGINT, signal.SIGTERM)}
+
+    def _handle(self, signum, frame):
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+        print(f"{signal.Signals(signum).name}: stopping after the step in flight, then saving "
+              "(send it again to abort without saving)", file=sys.stderr, flush=True)
+
+    def agreed(self, n_proc: int) -> bool:
+        if n_proc == 1:
+            return self.requested
+        import numpy as np
+        from jax.experimental import multihost_utils
+
+        flags = multihost_utils.process_allgather(np.int32(self.requested))
+        self.requested = bool(np.any(flags))
+        return self.requested
+
+    def restore(self) -> None:
+        for s, h in self._old.items():
+            signal.signal(s, h)
+
+
+def _test_signal_hook():
+    """Test hook: TOPICFM_TEST_SIGNAL_AT="STEP[:SIG],..." (SIG: TERM or INT, default TERM) sends this
+    process the signal right after the step that starts at STEP is dispatched (its state already
+    donated, its results not yet taken): the moment at which raising in the handler used to lose the
+    run. An entry given twice sends the signal twice."""
+    at: dict[int, list[int]] = {}
+    for item in os.environ.get("TOPICFM_TEST_SIGNAL_AT", "").split(","):
+        if item.strip():
+            k, _, name = item.strip().partition(":")
+            at.setdefault(int(k), []).append(getattr(signal, f"SIG{name or 'TERM'}"))
+
+    def hook(step, new_state, metrics):
+        for sig in at.get(step, ()):
+            os.kill(os.getpid(), sig)
+        return new_state, metrics
+
+    return hook
 
 
 if __name__ == "__main__":

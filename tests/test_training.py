@@ -202,30 +202,37 @@ def test_eight_simulated_devices_match_one():
     assert res["db"] < 1e-4, res  # BatchNorm statistics over the global batch
 
 
-def test_train_py_saves_when_stopped(tmp_path):
-    """SIGTERM (as Ctrl-C's SIGINT) stops train.py with a checkpoint at the step reached."""
-    import signal
-    import time
+def _train_small(root, ck, *extra, env=None, steps=100000):
+    cmd = [sys.executable, str(root / "train.py"), "--preset", "small", "--size", "64x96", "--steps", str(steps),
+           "--batch-size", "2", "--val-pairs", "0", "--save-every", "100000", "--ckpt-dir", str(ck), "--no-progress",
+           "--workers", "1", *extra]
+    return subprocess.run(cmd, cwd=root, capture_output=True, text=True, timeout=600,
+                          env={**os.environ, **(env or {})})
 
+
+@pytest.mark.parametrize("at", ["0:TERM", "2:INT"])
+def test_train_py_saves_when_stopped_during_a_step(tmp_path, at):
+    """A signal that lands while a step runs (dispatched, state donated, results not yet taken; at step
+    0 also during its compilation) lets the step finish, then saves at the step reached, exits 130,
+    and the run resumes from there."""
     root = Path(__file__).resolve().parents[1]
     ck = tmp_path / "run"
-    cmd = [sys.executable, str(root / "train.py"), "--preset", "small", "--size", "64x96", "--steps", "100000",
-           "--batch-size", "2", "--val-pairs", "0", "--save-every", "100000", "--ckpt-dir", str(ck), "--no-progress",
-           "--workers", "1"]
-    p = subprocess.Popen(cmd, cwd=root, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        deadline = time.time() + 300
-        log = ck / "metrics.jsonl"
-        while time.time() < deadline and p.poll() is None and not (log.exists() and log.read_text().strip()):
-            time.sleep(0.5)
-        assert log.exists() and log.read_text().strip(), p.stderr.read() if p.poll() is not None else "no step"
-        time.sleep(1.0)
-        p.send_signal(signal.SIGTERM)
-        out, err = p.communicate(timeout=120)
-    finally:
-        if p.poll() is None:
-            p.kill()
-    assert p.returncode == 130, err[-2000:]
-    assert "saving" in out + err
-    steps = TrainCheckpoints(ck).last.all_steps()
-    assert steps and steps[-1] >= 1
+    r = _train_small(root, ck, env={"TOPICFM_TEST_SIGNAL_AT": at})
+    assert r.returncode == 130, r.stderr[-3000:]
+    assert "stopping after the step in flight" in r.stderr and "saving" in r.stdout + r.stderr
+    reached = int(at.split(":")[0]) + 1  # the step in flight finished
+    assert TrainCheckpoints(ck).last.all_steps() == [reached]
+    r = _train_small(root, ck, "--resume", steps=reached + 1)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert f"resumed from step {reached}" in r.stdout
+    assert TrainCheckpoints(ck).last.all_steps() == [reached, reached + 1]
+
+
+def test_train_py_second_signal_aborts(tmp_path):
+    """The second signal aborts at once, without saving."""
+    root = Path(__file__).resolve().parents[1]
+    ck = tmp_path / "run"
+    r = _train_small(root, ck, env={"TOPICFM_TEST_SIGNAL_AT": "1:TERM,1:TERM"})
+    assert r.returncode == 130, r.stderr[-3000:]
+    assert "aborted at step 1 without saving" in r.stderr
+    assert TrainCheckpoints(ck).last.all_steps() == []

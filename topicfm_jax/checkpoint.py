@@ -193,6 +193,9 @@ class TrainCheckpoints:
     def latest_step(self) -> int | None:
         return self.last.latest_step()
 
+    def has_step(self, step: int) -> bool:
+        return step in self.last.all_steps()
+
     def restore(self, state_template, step: int | None = None):
         """-> (state, extra) of `step` (default latest) with the structure of `state_template`.
 

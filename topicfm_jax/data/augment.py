@@ -48,6 +48,12 @@ class PhotometricConfig:
 
 
 NO_AUGMENT = PhotometricConfig(p_blur=0, p_brightness=0, p_contrast=0, p_gamma=0, p_noise=0, p_jpeg=0)
+# Wider ranges, each operation more often: exposure and tone changes like the illumination pairs of
+# the homography benchmarks (a darkened or brightened copy of the same scene), plus more blur and noise.
+STRONG_AUGMENT = PhotometricConfig(p_blur=0.3, blur_sigma=(0.3, 2.0), p_brightness=0.6, brightness=(-0.3, 0.3),
+                                   p_contrast=0.6, contrast=(0.4, 1.6), p_gamma=0.5, gamma=(0.45, 2.2),
+                                   p_noise=0.4, noise_std=(0.0, 0.04), p_jpeg=0.3, jpeg_quality=(30, 95))
+PHOTOMETRIC_PRESETS = {"default": PhotometricConfig(), "strong": STRONG_AUGMENT, "none": NO_AUGMENT}
 
 
 def _uniform(rng: np.random.Generator, r) -> float:

@@ -72,10 +72,11 @@ def photo_sources(data_dir):
 
 def make_source(kind: str, data_dir: str | Path | None = None, index: str | Path | None = None,
                 size: tuple[int, int] = (240, 320), seed: int = 0, intrinsics: str | Path | None = None,
-                length: int | None = None, geometry=None) -> TrainSource:
+                length: int | None = None, geometry=None, photometric=None) -> TrainSource:
     """Build a training source. Errors name the missing directory or file and the expected layout.
 
     geometry: a `synthetic.HomographyConfig` for the synthetic warps (default: its defaults).
+    photometric: a `augment.PhotometricConfig` for the synthetic pairs (default: its defaults).
     """
     if kind == "synthetic":
         from topicfm_jax.data.synthetic import SyntheticPairs
@@ -83,6 +84,8 @@ def make_source(kind: str, data_dir: str | Path | None = None, index: str | Path
         kw = {} if length is None else {"length": length}
         if geometry is not None:
             kw["geometry"] = geometry
+        if photometric is not None:
+            kw["photometric"] = photometric
         return TrainSource(SyntheticPairs(source=photo_sources(data_dir), size=size, seed=seed, **kw), kind)
     if data_dir is None or not Path(data_dir).is_dir():
         raise FileNotFoundError(f"--data {kind} needs --data-dir, the dataset root (got {data_dir!r})")
