@@ -33,7 +33,7 @@ def test_match_writes_pictures_and_matches(images, tmp_path, capsys):
     assert rc == 0, cap.err
     assert RANDOM_WARNING in cap.err
     line = cap.out.strip().splitlines()
-    assert len(line) == 1 and " matches in " in line[0] and str(out) in line[0]
+    assert len(line) == 1 and " F inliers (" in line[0] and " in " in line[0] and str(out) in line[0]
     pic = cv2.imread(str(out))
     assert pic.shape == (128, 160 + 10 + 160, 3)
     topics = cv2.imread(str(tmp_path / "o" / "res_topics.png"))
@@ -45,12 +45,48 @@ def test_match_writes_pictures_and_matches(images, tmp_path, capsys):
     assert d["random_weights"] is True and d["size0"] == [160, 128] and d["threshold"] == 0.0
     assert len(d["covisible_topics"]) == 4 and np.asarray(d["topic_map0"]).shape == (16, 20)
     assert d["confidence"] == sorted(d["confidence"], reverse=True)
+    # the default geometric check: F with USAC_MAGSAC, the mask and both counts
+    assert d["ransac"]["model"] == "F" and d["ransac"]["method"] == "USAC_MAGSAC"
+    assert d["ransac"]["threshold_px"] == 1.0 and d["ransac"]["confidence"] == 0.999
+    k = d["num_inliers"]
+    assert len(d["inliers"]) == n and sum(d["inliers"]) == k and d["num_outliers"] == n - k
+    assert f"{n} matches, {k} F inliers" in line[0]
 
     npz = tmp_path / "m.npz"  # the same matches as arrays (same bucket: no new compilation)
     assert main(["match", *images, *RANDOM, "--out", str(out), "--json", str(npz), "--max-matches", "12"]) == 0
     z = np.load(npz)
     np.testing.assert_allclose(z["keypoints0"], d["keypoints0"], atol=1e-3)
-    assert json.loads(str(z["info"]))["model"] == "random weights, preset small"
+    info = json.loads(str(z["info"]))
+    assert info["model"] == "random weights, preset small"
+    assert z["inliers"].tolist() == d["inliers"] and info["num_inliers"] == k
+
+
+def test_ransac_options(images, tmp_path, capsys):
+    js = tmp_path / "m.json"
+    base = ["match", *images, *RANDOM, "--out", str(tmp_path / "r.png"), "--json", str(js)]
+    assert main([*base, "--ransac", "none"]) == 0
+    d = json.loads(js.read_text())
+    assert d["ransac"] is None and d["inliers"] is None and d["num_inliers"] is None and d["num_outliers"] is None
+    assert " inliers" not in capsys.readouterr().out
+    npz = tmp_path / "m.npz"
+    assert main(["match", *images, *RANDOM, "--out", str(tmp_path / "r.png"), "--json", str(npz), "--ransac",
+                 "none"]) == 0
+    assert "inliers" not in np.load(npz).files
+    assert main([*base, "--ransac", "h", "--ransac-px", "2.5"]) == 0
+    d = json.loads(js.read_text())
+    assert d["ransac"]["model"] == "H" and d["ransac"]["threshold_px"] == 2.5 and d["ransac"]["min_matches"] == 4
+    assert len(d["inliers"]) == d["num_matches"] == d["num_inliers"] + d["num_outliers"]
+    assert " H inliers (" in capsys.readouterr().out
+    # too few matches for F (buffer of 5 < 8): every match an outlier, no model, no crash
+    assert main([*base, "--max-matches", "5"]) == 0
+    d = json.loads(js.read_text())
+    assert d["num_matches"] <= 5 and d["num_inliers"] == 0 and d["num_outliers"] == d["num_matches"]
+    assert d["ransac"]["found_model"] is False and not any(d["inliers"])
+    assert main([*base, "--ransac-px", "0"]) == 2
+    assert "--ransac-px must be > 0" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:  # argparse: not a choice
+        main([*base, "--ransac", "E"])
+    assert e.value.code == 2
 
 
 def test_user_errors_exit_2_with_what_to_do(images, tmp_path, capsys, monkeypatch):

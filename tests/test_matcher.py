@@ -163,3 +163,18 @@ def test_with_dtype_and_resize_keep_weights(m):
     assert b.variables is m.variables and b.cfg.match == m.cfg.match
     r = m.with_resize(dataclasses.replace(m.cfg.resize, size=160))
     assert r.prepare(A0)[0].shape == (96, 160) and m.prepare(A0)[0].shape == (192, 320)
+
+
+def test_ransac_keyword_adds_an_inlier_mask(m):
+    plain = m(A0, A1)
+    assert plain.inliers is None and plain.ransac is None  # default: no check, results unchanged
+    for kind, n_min in (("F", 8), ("H", 4)):
+        r = m(A0, A1, ransac=kind)
+        assert_same(r, plain)
+        assert r.ransac == kind and r.inliers.dtype == bool and r.inliers.shape == (len(r),)
+        np.testing.assert_array_equal(r.inliers, plain.checked(kind).inliers)  # the same check as on the result
+        assert len(r) >= n_min and "ransac_s" in m.last_timing
+    (b,) = m.match_batch([(A0, A1)], ransac="h", ransac_px=5.0)
+    assert b.ransac == "H" and b.ransac_px == 5.0
+    with pytest.raises(InputError, match="ransac must be"):
+        m(A0, A1, ransac="homography")

@@ -71,3 +71,27 @@ def test_match_grid_and_curves(tmp_path):
     assert cv2.imread(str(tmp_path / "c.png")) is not None
     with pytest.raises(ValueError):
         viz.match_grid([[None]])
+
+
+def test_draw_matches_inliers_and_outliers_differ(tmp_path):
+    a = np.zeros((120, 200), np.uint8)
+    k0 = np.array([[20.0, 30.0], [20.0, 90.0]])
+    k1 = np.array([[20.0, 30.0], [20.0, 90.0]])
+    inl = np.array([True, False])
+    out = viz.draw_matches(a, a, k0, k1, np.array([0.2, 0.9]), inliers=inl, line_alpha=1.0, legend=False,
+                           path=tmp_path / "i.png")
+    assert out.shape == (120, 2 * 200 + viz.GAP, 3)
+    inlier_row = out[30, 30:210].astype(int)  # solid green: every pixel along the line
+    assert (inlier_row[:, 1] > 150).all() and (inlier_row[:, 0] < 80).all() and (inlier_row[:, 2] < 80).all()
+    outlier_row = out[90, 30:195].astype(int)  # dashed red, translucent: red where drawn, gaps between dashes
+    drawn = outlier_row[:, 0] > 60
+    assert 0.3 < drawn.mean() < 0.8, "a dashed line"
+    assert (outlier_row[drawn, 1] < 40).all() and outlier_row[:, 0].max() < 230, "red, not opaque"
+    assert (tmp_path / "i.png").is_file()
+    # the legend (bottom-left, on a darkened box) gives both counts; without inliers no legend is drawn
+    img = np.full((120, 200), 200, np.uint8)
+    with_legend = viz.draw_matches(img, img, k0, k1, [0.2, 0.9], inliers=inl)
+    plain = viz.draw_matches(img, img, k0, k1, [0.2, 0.9])
+    assert with_legend[115, 3].max() < 100 and plain[115, 3].tolist() == [200, 200, 200]
+    with pytest.raises(ValueError, match="inlier flags"):
+        viz.draw_matches(a, a, k0, k1, [0.2, 0.9], inliers=[True])

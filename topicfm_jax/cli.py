@@ -119,6 +119,9 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--threshold", type=float, help="coarse confidence threshold (default: the preset's)")
     m.add_argument("--resize", type=int, help="resize size for the preset's rule (e.g. longer side)")
     m.add_argument("--random-weights", action="store_true", help="random weights (plumbing only)")
+    m.add_argument("--ransac", default="F", type=lambda v: "none" if v.lower() == "none" else v.upper(),
+                   choices=["F", "H", "none"], help="geometric check: F (default), H or none (OpenCV USAC_MAGSAC)")
+    m.add_argument("--ransac-px", type=float, help="check threshold in original pixels (default 1.0 for F, 3.0 for H)")
     m.set_defaults(func=cmd_match)
     return p
 

@@ -324,6 +324,58 @@ def estimate_fundamental(
     return F, mask.reshape(-1) > 0
 
 
+# --------------------------------------------------------------------------- geometric check of matches
+
+# The check `Matcher(..., ransac=...)` and `topicfm-jax match --ransac` run after matching (USAC_MAGSAC).
+# Thresholds are in the pixels of the images as given (the keypoints' frame): for F the distance of a
+# point to its epipolar line, for H the transfer error in image1. OpenCV's MAGSAC marks a match an
+# inlier when its residual under the final model is below the threshold.
+CHECK_MODELS = ("F", "H")
+CHECK_PX = {"F": 1.0, "H": 3.0}
+CHECK_CONFIDENCE = 0.999
+CHECK_MAX_ITERS = 10000
+CHECK_MIN_MATCHES = {"F": 8, "H": 4}
+
+
+def check_matches(
+    kpts0: np.ndarray,
+    kpts1: np.ndarray,
+    model: str = "F",
+    ransac_px: float | None = None,
+    conf: float = CHECK_CONFIDENCE,
+    max_iters: int = CHECK_MAX_ITERS,
+    seed: int = 0,
+) -> tuple[np.ndarray | None, np.ndarray]:
+    """Geometric check of matches [N, 2] (x, y): USAC_MAGSAC fundamental matrix ("F") or homography ("H").
+
+    ransac_px: inlier threshold in pixels (default CHECK_PX[model]: 1.0 for F, 3.0 for H).
+    Returns (F or H [3, 3], or None; inlier mask [N] bool). With fewer than 8 (F) / 4 (H) matches,
+    or when OpenCV finds no model, there is no matrix and every match is an outlier.
+    """
+    if model not in CHECK_MODELS:
+        raise ValueError(f"check_matches: model must be 'F' or 'H', got {model!r}")
+    px = CHECK_PX[model] if ransac_px is None else float(ransac_px)
+    if not px > 0:
+        raise ValueError(f"check_matches: ransac_px must be > 0, got {ransac_px}")
+    kpts0, kpts1 = _pts(kpts0, "kpts0"), _pts(kpts1, "kpts1")
+    if len(kpts0) != len(kpts1):
+        raise ValueError(f"check_matches: {len(kpts0)} kpts0 and {len(kpts1)} kpts1 differ")
+    inliers = np.zeros(len(kpts0), dtype=bool)
+    if len(kpts0) < CHECK_MIN_MATCHES[model]:
+        return None, inliers
+    cv2.setRNGSeed(seed)
+    try:
+        if model == "F":
+            M, mask = cv2.findFundamentalMat(kpts0, kpts1, cv2.USAC_MAGSAC, px, conf, max_iters)
+        else:
+            M, mask = cv2.findHomography(kpts0, kpts1, cv2.USAC_MAGSAC, px, confidence=conf, maxIters=max_iters)
+    except cv2.error:
+        return None, inliers
+    if M is None or mask is None or M.shape != (3, 3) or not np.isfinite(M).all():
+        return None, inliers
+    return M, mask.reshape(-1) > 0
+
+
 # --------------------------------------------------------------------------- protocol resizing
 
 

@@ -3,10 +3,16 @@
 Exit codes: 0 ok, 2 user error (missing/unreadable/too small image, bad option, weights that do
 not load or do not fit their config, no weights installed). Every error says what to do.
 
-Outputs: --out PNG (both images side by side, a line per match coloured by confidence);
-with --topics a second picture `<out stem>_topics.png` (the covisible topics, one colour per topic,
-on both images); --json FILE.json or FILE.npz (keypoints in original pixels, confidence, covisible
-topics and probabilities, topic maps at 1/8 of the resized image). One summary line on stdout.
+Geometric check: --ransac F (default: fundamental matrix) | H (homography) | none, with OpenCV's
+USAC_MAGSAC (threshold --ransac-px in original pixels, default 1.0 for F and 3.0 for H; confidence
+0.999, at most 10000 iterations). Fewer than 8 (F) / 4 (H) matches: every match is an outlier.
+
+Outputs: --out PNG (both images side by side; with a check, inliers as solid green lines and
+outliers as thin dashed red ones, a legend with both counts; with --ransac none a line per match
+coloured by confidence); with --topics a second picture `<out stem>_topics.png` (the covisible
+topics, one colour per topic, on both images); --json FILE.json or FILE.npz (keypoints in original
+pixels, confidence, covisible topics and probabilities, topic maps at 1/8 of the resized image; the
+inlier mask, num_inliers and num_outliers, null / absent with --ransac none). One summary line on stdout.
 --random-weights (plumbing only, with a warning): random params, BatchNorm statistics from the pair.
 """
 
@@ -119,20 +125,51 @@ def write_matches(path: Path, result, info: dict) -> None:
         topic_map0=result.topic_map0, topic_map1=result.topic_map1,
         scale0=np.asarray(result.scale0), scale1=np.asarray(result.scale1),
     )
+    if result.inliers is not None:
+        arrays["inliers"] = result.inliers
+    k = result.num_inliers
+    counts = dict(num_matches=len(result), num_inliers=k, num_outliers=None if k is None else len(result) - k)
     path.parent.mkdir(parents=True, exist_ok=True)
     if path.suffix == ".npz":
-        np.savez(path, **arrays, info=np.asarray(json.dumps(info)))
+        np.savez(path, **arrays, info=np.asarray(json.dumps(dict(info, **counts))))
         return
-    d = dict(info, num_matches=len(result))
+    d = dict(info, **counts, inliers=None)
     d.update({k: np.round(v.astype(np.float64), 4).tolist() if v.dtype.kind == "f" else v.tolist()
               for k, v in arrays.items()})
     d["confidence"] = [float(f"{c:.6g}") for c in result.confidence.tolist()]
     path.write_text(json.dumps(d))
 
 
+def _check_name(result) -> str:
+    kind = {"F": "fundamental matrix", "H": "homography"}[result.ransac]
+    return f"{result.ransac} check ({kind}, USAC_MAGSAC, {result.ransac_px:g} px)"
+
+
+def _share(result) -> str:
+    return f"{100.0 * result.num_inliers / len(result):.1f}%" if len(result) else "no matches"
+
+
+def _check_info(result) -> dict | None:
+    """The geometric check's settings for --json (None with --ransac none)."""
+    from topicfm_jax.geometry import CHECK_CONFIDENCE, CHECK_MAX_ITERS, CHECK_MIN_MATCHES
+
+    if result.ransac is None:
+        return None
+    return dict(model=result.ransac, method="USAC_MAGSAC", threshold_px=result.ransac_px,
+                confidence=CHECK_CONFIDENCE, max_iters=CHECK_MAX_ITERS, min_matches=CHECK_MIN_MATCHES[result.ransac],
+                found_model=result.ransac_model is not None)
+
+
 def run_match(args) -> int:
     t0 = time.perf_counter()
     try:
+        ransac = getattr(args, "ransac", "F")
+        ransac = None if ransac in (None, "none") else str(ransac).upper()
+        if ransac not in (None, "F", "H"):
+            raise UserError(f"--ransac must be F, H or none, got {args.ransac}")
+        ransac_px = getattr(args, "ransac_px", None)
+        if ransac_px is not None and not ransac_px > 0:
+            raise UserError(f"--ransac-px must be > 0 (pixels of the original images), got {ransac_px}")
         out = Path(args.out)
         if out.suffix.lower() != ".png":
             raise UserError(f"--out must name a .png file, got {out}")
@@ -153,16 +190,20 @@ def run_match(args) -> int:
             raise UserError(str(e)) from e
         if matcher.random_weights:  # BatchNorm statistics of this pair: lines to look at (still meaningless)
             matcher = matcher.calibrated([gray0, gray1])
-        result = matcher(gray0, gray1)
+        result = matcher(gray0, gray1, ransac=ransac, ransac_px=ransac_px)
         timing = dict(matcher.last_timing)
 
         from topicfm_jax.viz import draw_matches
 
         title = [f"TopicFM ({what}): {len(result)} matches"]
+        if result.ransac is not None:
+            title.append(f"{_check_name(result)}: {result.num_inliers} inliers (green), "
+                         f"{len(result) - result.num_inliers} outliers (red, dashed)")
         if matcher.random_weights:
             title.append("RANDOM WEIGHTS - matches are meaningless")
         try:
-            draw_matches(rgb0, rgb1, result.keypoints0, result.keypoints1, result.confidence, path=out, title=title)
+            draw_matches(rgb0, rgb1, result.keypoints0, result.keypoints1, result.confidence, path=out, title=title,
+                         inliers=result.inliers)
             written = [str(out)]
             if args.topics:
                 written.append(str(draw_topics_panel(rgb0, rgb1, result, out.with_name(f"{out.stem}_topics.png"))))
@@ -172,7 +213,7 @@ def run_match(args) -> int:
                             size1=[int(gray1.shape[1]), int(gray1.shape[0])], model=what,
                             random_weights=matcher.random_weights, threshold=matcher.cfg.match.thr,
                             compute_dtype=matcher.cfg.compute_dtype, resize=dataclasses.asdict(matcher.cfg.resize),
-                            timing=timing)
+                            ransac=_check_info(result), timing=timing)
                 write_matches(js, result, info)
                 written.append(str(js))
         except OSError as e:
@@ -180,6 +221,8 @@ def run_match(args) -> int:
     except UserError as e:
         return _fail(str(e))
     total = time.perf_counter() - t0
-    print(f"{len(result)} matches in {timing['total_s']:.2f} s (compile {timing['compile_s']:.2f} s, run "
+    checked = "" if result.ransac is None else (
+        f", {result.num_inliers} {result.ransac} inliers ({_share(result)})")
+    print(f"{len(result)} matches{checked} in {timing['total_s']:.2f} s (compile {timing['compile_s']:.2f} s, run "
           f"{timing['run_s']:.2f} s; {total:.2f} s in all) -> {', '.join(written)}")
     return 0

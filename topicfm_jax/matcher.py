@@ -25,6 +25,7 @@ from flax import struct
 
 from topicfm_jax.chunks import from_chunks, to_chunks
 from topicfm_jax.config import COARSE_STRIDE, NETWORK_MULTIPLE, LossConfig, ModelConfig, ResizeConfig, preset
+from topicfm_jax.geometry import CHECK_MODELS, CHECK_PX, check_matches
 from topicfm_jax.models.coarse import cell_to_pixel
 from topicfm_jax.models.fine import refine_keypoints
 from topicfm_jax.models.topicfm import TopicFM, init_variables
@@ -339,6 +340,10 @@ class MatchResult:
     int32 (hard topic per 8x8 cell of the RESIZED image, padding cropped: h = H_resized / 8);
     covisible_topics [K_co] int32 and covisible_probs [K_co] (descending); scale0/1 (sx, sy)
     from the resized image to the original (x_orig = x_resized * sx).
+
+    Geometric check (`Matcher(..., ransac="F"|"H")` or `result.checked(...)`; None when none ran):
+    inliers [N] bool; ransac "F" | "H"; ransac_px, the threshold used (original pixels);
+    ransac_model, the [3, 3] F or H found (None when too few matches or no model: all outliers).
     """
 
     keypoints0: np.ndarray
@@ -350,9 +355,43 @@ class MatchResult:
     covisible_probs: np.ndarray
     scale0: tuple[float, float]
     scale1: tuple[float, float]
+    inliers: np.ndarray | None = None
+    ransac: str | None = None
+    ransac_px: float | None = None
+    ransac_model: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.confidence)
+
+    @property
+    def num_inliers(self) -> int | None:
+        """Matches that pass the geometric check (None when no check ran)."""
+        return None if self.inliers is None else int(self.inliers.sum())
+
+    def checked(self, ransac: str | None = "F", ransac_px: float | None = None) -> MatchResult:
+        """This result with a geometric check (see `ransac_check`); ransac None / "none" removes it."""
+        kind = ransac_check(ransac)
+        if kind is None:
+            return dataclasses.replace(self, inliers=None, ransac=None, ransac_px=None, ransac_model=None)
+        if ransac_px is not None and not float(ransac_px) > 0:
+            raise InputError(f"ransac_px must be > 0 (pixels), got {ransac_px}")
+        px = CHECK_PX[kind] if ransac_px is None else float(ransac_px)
+        M, inl = check_matches(self.keypoints0, self.keypoints1, kind, px)
+        return dataclasses.replace(self, inliers=inl, ransac=kind, ransac_px=px, ransac_model=M)
+
+
+def ransac_check(ransac: str | None) -> str | None:
+    """None / "none" -> None (no check); "F" / "f" -> "F"; "H" / "h" -> "H". Raises InputError otherwise.
+
+    F: fundamental matrix (any rigid scene), H: homography (a plane or a pure rotation); both with
+    OpenCV's USAC_MAGSAC, threshold `geometry.CHECK_PX` (F 1.0 px, H 3.0 px in the original images),
+    confidence 0.999, at most 10000 iterations, seed 0. Fewer than 8 (F) / 4 (H) matches: all outliers.
+    """
+    if ransac is None or (isinstance(ransac, str) and ransac.lower() == "none"):
+        return None
+    if isinstance(ransac, str) and ransac.upper() in CHECK_MODELS:
+        return ransac.upper()
+    raise InputError(f"ransac must be 'F', 'H', 'none' or None, got {ransac!r}")
 
 
 def to_gray_float(image, name: str = "image") -> np.ndarray:
@@ -568,23 +607,35 @@ class Matcher:
         self.last_timing = dict(prepare_s=t1 - t0, compile_s=compile_s, run_s=t3 - t2)
         return out, [(g0.shape, g1.shape, s0, s1) for (g0, s0), (g1, s1) in prepped]
 
-    def match_batch(self, pairs) -> list[MatchResult]:
+    def match_batch(self, pairs, *, ransac: str | None = None, ransac_px: float | None = None) -> list[MatchResult]:
         """Match B pairs [(image0, image1), ...] in one call, padded to a common bucket.
 
         Equal, to float tolerance, to matching each pair alone. Times in `self.last_timing`.
+        ransac: None / "none" (default: no check, `inliers` None), "F" or "H": a USAC_MAGSAC check per
+        pair that fills `inliers` (see `ransac_check`); ransac_px: its threshold in original pixels.
         """
         t0 = time.perf_counter()
+        kind = ransac_check(ransac)
+        if ransac_px is not None and not float(ransac_px) > 0:
+            raise InputError(f"ransac_px must be > 0 (pixels), got {ransac_px}")
         pairs = list(pairs)
         if not pairs:
             return []
         out, info = self.match_batch_raw(pairs)
         results = [_result(out, k, *inf) for k, inf in enumerate(info)]
+        if kind is not None:
+            t1 = time.perf_counter()
+            results = [r.checked(kind, ransac_px) for r in results]
+            self.last_timing["ransac_s"] = time.perf_counter() - t1
         self.last_timing["total_s"] = time.perf_counter() - t0
         return results
 
-    def __call__(self, image0, image1) -> MatchResult:
-        """Match one pair: numpy or jax images, uint8 or float, gray or RGB, any size."""
-        return self.match_batch([(image0, image1)])[0]
+    def __call__(self, image0, image1, *, ransac: str | None = None, ransac_px: float | None = None) -> MatchResult:
+        """Match one pair: numpy or jax images, uint8 or float, gray or RGB, any size.
+
+        ransac "F" | "H" adds the geometric check (`result.inliers`); default None: none.
+        """
+        return self.match_batch([(image0, image1)], ransac=ransac, ransac_px=ransac_px)[0]
 
 
 def random_variables(cfg: ModelConfig, seed: int = 0) -> dict:
@@ -654,5 +705,5 @@ __all__ = [
     "MatchOutput", "MatchResult", "Matcher", "match", "fine_at", "reference_intermediates", "InputError",
     "network_fn", "network_specs", "network_config", "compiled_network", "compile_count", "clear_compile_cache",
     "to_gray_float", "prepare_image", "resized_shape", "bucket_shape", "prepare_variables",
-    "random_variables", "calibrate_batch_stats",
+    "random_variables", "calibrate_batch_stats", "ransac_check",
 ]

@@ -82,6 +82,47 @@ def save_png(image_rgb: np.ndarray, path: str | Path) -> Path:
     return path
 
 
+INLIER_RGB = (40, 230, 60)  # geometric-check inliers: green, solid, thick, endpoint dots
+OUTLIER_RGB = (240, 40, 40)  # outliers: red, dashed, thin, translucent, drawn underneath
+
+
+def dashed_line(img: np.ndarray, p0, p1, color, thickness: int = 1, dash: int = 7, gap: int = 5) -> None:
+    """A dashed line p0 -> p1 (integer pixel points) drawn in place: `dash` px on, `gap` px off."""
+    a, b = np.asarray(p0, np.float64), np.asarray(p1, np.float64)
+    length = float(np.hypot(*(b - a)))
+    if length < 1e-9:
+        return
+    u = (b - a) / length
+    for s in np.arange(0.0, length, dash + gap):
+        q0, q1 = a + u * s, a + u * min(s + dash, length)
+        cv2.line(img, (int(round(q0[0])), int(round(q0[1]))), (int(round(q1[0])), int(round(q1[1]))), color,
+                 thickness, cv2.LINE_AA)
+
+
+def draw_legend(canvas: np.ndarray, entries: Sequence[tuple[str, tuple[int, int, int], bool]]) -> np.ndarray:
+    """A legend box in the bottom-left corner, in place: one row per (label, RGB, dashed) with a line sample."""
+    scale = float(np.clip(canvas.shape[1] / 1100, 0.4, 1.2))
+    fs, row = scale * 0.7, int(round(28 * scale))
+    sample = int(round(40 * scale))
+    widths = [cv2.getTextSize(label, cv2.FONT_HERSHEY_SIMPLEX, fs, 1)[0][0] for label, _, _ in entries]
+    w = min(canvas.shape[1], sample + max(widths, default=0) + 24)
+    h = min(canvas.shape[0], row * len(entries) + 10)
+    y0 = canvas.shape[0] - h
+    box = canvas[y0:, :w]
+    box[:] = (box.astype(np.float32) * 0.35).astype(np.uint8)  # darkened background for the text
+    thick = max(2, int(round(3 * scale)))
+    for i, (label, color, dashed) in enumerate(entries):
+        yc = y0 + 5 + row * i + row // 2
+        p0, p1 = (6, yc), (6 + sample, yc)
+        if dashed:
+            dashed_line(canvas, p0, p1, color, max(1, thick - 1), dash=max(3, sample // 5), gap=max(2, sample // 8))
+        else:
+            cv2.line(canvas, p0, p1, color, thick, cv2.LINE_AA)
+        cv2.putText(canvas, label, (12 + sample, yc + int(round(8 * scale))), cv2.FONT_HERSHEY_SIMPLEX, fs,
+                    (255, 255, 255), 1, cv2.LINE_AA)
+    return canvas
+
+
 def draw_matches(
     image0: np.ndarray,
     image1: np.ndarray,
@@ -92,11 +133,17 @@ def draw_matches(
     title: str | Sequence[str] | None = None,
     max_lines: int = 2000,
     line_alpha: float = 0.8,
+    inliers: np.ndarray | None = None,
+    legend: bool = True,
 ) -> np.ndarray:
-    """Side-by-side picture with a line per match, coloured by confidence (jet), blended with line_alpha.
+    """Side-by-side picture with a line per match.
 
     kpts0, kpts1: [N, 2] (x, y) pixels of image0 / image1; confidence [N] (values outside [0, 1]
-    are clipped). At most max_lines matches (highest confidence) are drawn. Returns RGB uint8
+    are clipped). At most max_lines matches (highest confidence) are drawn. Without `inliers` each
+    line is coloured by confidence (jet) and blended with line_alpha. With `inliers` [N] bool (a
+    geometric check), inliers are solid green lines with endpoint dots drawn on top (line_alpha),
+    outliers thin dashed red lines underneath at 3/4 of that opacity, and (legend=True) a legend in the
+    bottom-left corner gives both counts over all N matches. Returns RGB uint8
     [max(H0, H1), W0 + GAP + W1, 3]; writes a PNG when path is given.
     """
     k0 = np.asarray(kpts0, dtype=np.float64).reshape(-1, 2)
@@ -104,19 +151,44 @@ def draw_matches(
     conf = np.asarray(confidence, dtype=np.float64).reshape(-1)
     if not (len(k0) == len(k1) == len(conf)):
         raise ValueError(f"draw_matches: {len(k0)} kpts0, {len(k1)} kpts1 and {len(conf)} confidences differ")
+    inl = None if inliers is None else np.asarray(inliers, dtype=bool).reshape(-1)
+    if inl is not None and len(inl) != len(conf):
+        raise ValueError(f"draw_matches: {len(inl)} inlier flags for {len(conf)} matches")
     canvas, off = side_by_side(image0, image1)
     order = np.argsort(conf, kind="stable")[len(conf) - min(len(conf), max_lines) :]  # low first, high on top
-    colors = confidence_colors(conf[order])
     thick = max(1, int(round(canvas.shape[0] / 600)))
-    lines = canvas.copy()
-    for (x0, y0), (x1, y1), c in zip(k0[order], k1[order], colors):
-        p0 = (int(round(x0)), int(round(y0)))
-        p1 = (int(round(x1)) + off, int(round(y1)))
-        col = tuple(int(v) for v in c)
-        cv2.line(lines, p0, p1, col, thick, cv2.LINE_AA)
-        cv2.circle(lines, p0, thick + 1, col, -1, cv2.LINE_AA)
-        cv2.circle(lines, p1, thick + 1, col, -1, cv2.LINE_AA)
-    canvas = cv2.addWeighted(lines, line_alpha, canvas, 1.0 - line_alpha, 0.0)
+
+    def ends(i):
+        return (int(round(k0[i, 0])), int(round(k0[i, 1]))), (int(round(k1[i, 0])) + off, int(round(k1[i, 1])))
+
+    if inl is None:
+        lines = canvas.copy()
+        for i, c in zip(order, confidence_colors(conf[order])):
+            p0, p1 = ends(i)
+            col = tuple(int(v) for v in c)
+            cv2.line(lines, p0, p1, col, thick, cv2.LINE_AA)
+            cv2.circle(lines, p0, thick + 1, col, -1, cv2.LINE_AA)
+            cv2.circle(lines, p1, thick + 1, col, -1, cv2.LINE_AA)
+        canvas = cv2.addWeighted(lines, line_alpha, canvas, 1.0 - line_alpha, 0.0)
+    else:
+        out_layer = canvas.copy()
+        for i in order[~inl[order]]:
+            p0, p1 = ends(i)
+            dashed_line(out_layer, p0, p1, OUTLIER_RGB, 1, dash=6 * thick + 2, gap=4 * thick + 2)
+        a_out = 0.75 * line_alpha
+        canvas = cv2.addWeighted(out_layer, a_out, canvas, 1.0 - a_out, 0.0)
+        in_layer = canvas.copy()
+        for i in order[inl[order]]:
+            p0, p1 = ends(i)
+            cv2.line(in_layer, p0, p1, INLIER_RGB, thick + 1, cv2.LINE_AA)
+            cv2.circle(in_layer, p0, thick + 2, INLIER_RGB, -1, cv2.LINE_AA)
+            cv2.circle(in_layer, p1, thick + 2, INLIER_RGB, -1, cv2.LINE_AA)
+        canvas = cv2.addWeighted(in_layer, line_alpha, canvas, 1.0 - line_alpha, 0.0)
+        if legend:
+            n, k = len(inl), int(inl.sum())
+            share = f" ({100.0 * k / n:.0f}%)" if n else ""
+            draw_legend(canvas, [(f"{k} inliers{share}", INLIER_RGB, False),
+                                 (f"{n - k} outliers", OUTLIER_RGB, True)])
     if title:
         annotate(canvas, [title] if isinstance(title, str) else list(title))
     if path is not None:
