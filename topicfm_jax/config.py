@@ -24,6 +24,10 @@ class ConfigError(ValueError):
 class BackboneConfig:
     initial_dim: int = 128
     block_dims: tuple[int, int, int, int] = (128, 192, 256, 384)
+    # How the convolutions' kernel gradients are computed in training (topicfm_jax.models.conv):
+    # 'gemm' (one GEMM per kernel tap), 'xla' (XLA's own), None = by backend ('gemm' on CPU, where
+    # XLA's is slow; 'xla' elsewhere). Speed only: the gradients agree to float32 rounding.
+    conv_weight_grad: Literal["xla", "gemm"] | None = None
 
 
 @dataclass(frozen=True)
@@ -194,6 +198,8 @@ def validate(cfg: ModelConfig) -> None:
         raise ConfigError("attention must be 'linear' or 'full'")
     if cfg.resize.mode not in ("none", "longer", "shorter"):
         raise ConfigError(f"resize.mode must be 'none', 'longer' or 'shorter', got {cfg.resize.mode!r}")
+    if b.conv_weight_grad not in (None, "xla", "gemm"):
+        raise ConfigError(f"backbone.conv_weight_grad must be 'xla', 'gemm' or None, got {b.conv_weight_grad!r}")
     if cfg.compute_dtype not in ("float32", "bfloat16"):
         raise ConfigError(f"compute_dtype must be 'float32' or 'bfloat16', got {cfg.compute_dtype!r}")
     if cfg.match.max_matches is not None and cfg.match.max_matches < 1:

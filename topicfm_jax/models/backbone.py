@@ -7,12 +7,15 @@ Reference semantics kept exactly: conv7x7/2 -> BN -> ReLU, four stages of two Co
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from topicfm_jax.models.conv import Conv
 
 BN_EPS = 1e-5
 
@@ -85,29 +88,17 @@ def _level_mask(valid_hw, shape, stride: int, dtype):
     return m[..., None].astype(dtype)
 
 
-def conv(features: int, kernel: int, stride: int = 1, name: str | None = None, dtype: Any = None) -> nn.Conv:
-    pad = kernel // 2
-    return nn.Conv(
-        features,
-        (kernel, kernel),
-        strides=(stride, stride),
-        padding=((pad, pad), (pad, pad)),
-        use_bias=False,
-        name=name,
-        dtype=dtype,
-    )
-
-
 class ConvBlock(nn.Module):
     """conv3x3 -> BatchNorm -> GELU. [B, H, W, Cin] -> [B, H/stride, W/stride, features]."""
 
     features: int
     stride: int = 1
     dtype: Any = None
+    weight_grad: str | None = None
 
     @nn.compact
     def __call__(self, x, train: bool = False):
-        x = conv(self.features, 3, self.stride, name="conv", dtype=self.dtype)(x)
+        x = Conv(self.features, 3, self.stride, name="conv", dtype=self.dtype, weight_grad=self.weight_grad)(x)
         x = nn.BatchNorm(use_running_average=not train, momentum=0.9, epsilon=BN_EPS, name="bn", dtype=self.dtype)(x)
         return gelu(x)
 
@@ -117,13 +108,14 @@ class OutConv2(nn.Module):
 
     features: int
     dtype: Any = None
+    weight_grad: str | None = None
 
     @nn.compact
     def __call__(self, x, train: bool = False, cut=None, stride: int = 1):
-        x = ConvBlock(self.features, name="block", dtype=self.dtype)(x, train)
+        x = ConvBlock(self.features, name="block", dtype=self.dtype, weight_grad=self.weight_grad)(x, train)
         if cut is not None:
             x = cut(x, stride)
-        return conv(self.features, 3, name="conv", dtype=self.dtype)(x)
+        return Conv(self.features, 3, name="conv", dtype=self.dtype, weight_grad=self.weight_grad)(x)
 
 
 class FPN(nn.Module):
@@ -133,16 +125,22 @@ class FPN(nn.Module):
     right): the padded part is zeroed after every block and the upsampling uses the real extent,
     so each image's features equal those of the image alone, whatever the padding. Without it
     the network is the reference's, padding included.
+
+    `weight_grad`: how the convolutions' kernel gradients are computed (`models.conv`; None = by
+    backend). Training speed only.
     """
 
     initial_dim: int
     block_dims: tuple[int, int, int, int]
     dtype: Any = None
+    weight_grad: str | None = None
 
     @nn.compact
     def __call__(self, x, train: bool = False, valid_hw=None):
         d0, d1, d2, d3 = self.block_dims
-        dt = self.dtype
+        dt, wg = self.dtype, self.weight_grad
+        conv = functools.partial(Conv, dtype=dt, weight_grad=wg)
+        outconv2 = functools.partial(OutConv2, dtype=dt, weight_grad=wg)
 
         def cut(h, stride):
             return h if valid_hw is None else h * _level_mask(valid_hw, h.shape[1:3], stride, h.dtype)
@@ -150,25 +148,25 @@ class FPN(nn.Module):
         def up(h, stride):
             return upsample2x_align_corners(h, None if valid_hw is None else valid_hw // stride)
 
-        x = conv(self.initial_dim, 7, 2, name="conv1", dtype=dt)(x)
+        x = conv(self.initial_dim, 7, 2, name="conv1")(x)
         x = nn.BatchNorm(use_running_average=not train, momentum=0.9, epsilon=BN_EPS, name="bn1", dtype=dt)(x)
         x0 = cut(jax.nn.relu(x), 2)
 
         def stage(h, dim, stride, name, out_stride):
-            h = cut(ConvBlock(dim, stride, name=f"{name}_0", dtype=dt)(h, train), out_stride)
-            return cut(ConvBlock(dim, 1, name=f"{name}_1", dtype=dt)(h, train), out_stride)
+            h = cut(ConvBlock(dim, stride, name=f"{name}_0", dtype=dt, weight_grad=wg)(h, train), out_stride)
+            return cut(ConvBlock(dim, 1, name=f"{name}_1", dtype=dt, weight_grad=wg)(h, train), out_stride)
 
         x1 = stage(x0, d0, 1, "layer1", 2)  # 1/2
         x2 = stage(x1, d1, 2, "layer2", 4)  # 1/4
         x3 = stage(x2, d2, 2, "layer3", 8)  # 1/8
         x4 = stage(x3, d3, 2, "layer4", 16)  # 1/16
 
-        x3_out = conv(d3, 1, name="layer3_outconv", dtype=dt)(x3)
-        x3_out = cut(OutConv2(d2, name="layer3_outconv2", dtype=dt)(x3_out + up(x4, 16), train, cut, 8), 8)
+        x3_out = conv(d3, 1, name="layer3_outconv")(x3)
+        x3_out = cut(outconv2(d2, name="layer3_outconv2")(x3_out + up(x4, 16), train, cut, 8), 8)
 
-        x2_out = conv(d2, 1, name="layer2_outconv", dtype=dt)(x2)
-        x2_out = cut(OutConv2(d1, name="layer2_outconv2", dtype=dt)(x2_out + up(x3_out, 8), train, cut, 4), 4)
+        x2_out = conv(d2, 1, name="layer2_outconv")(x2)
+        x2_out = cut(outconv2(d1, name="layer2_outconv2")(x2_out + up(x3_out, 8), train, cut, 4), 4)
 
-        x1_out = conv(d1, 1, name="layer1_outconv", dtype=dt)(x1)
-        x1_out = cut(OutConv2(d0, name="layer1_outconv2", dtype=dt)(x1_out + up(x2_out, 4), train, cut, 2), 2)
+        x1_out = conv(d1, 1, name="layer1_outconv")(x1)
+        x1_out = cut(outconv2(d0, name="layer1_outconv2")(x1_out + up(x2_out, 4), train, cut, 2), 2)
         return x3_out, x1_out

@@ -38,7 +38,8 @@ class TopicFM(nn.Module):
 
     def setup(self):
         cfg, dt = self.cfg, _dtype(self.cfg)
-        self.backbone = FPN(cfg.backbone.initial_dim, tuple(cfg.backbone.block_dims), dtype=dt)
+        self.backbone = FPN(cfg.backbone.initial_dim, tuple(cfg.backbone.block_dims), dtype=dt,
+                            weight_grad=cfg.backbone.conv_weight_grad)
         self.loftr_coarse = TopicFormer(cfg.coarse, cfg.fix_zeroed_topic_features, dtype=dt)
         self.loftr_fine = FineTransformer(cfg.fine.d_model, cfg.fine.nhead, cfg.fine.attention, dtype=dt)
 

@@ -1,0 +1,96 @@
+"""The convolution with GEMM kernel gradients (topicfm_jax.models.conv) against XLA's own."""
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from topicfm_jax.config import preset
+from topicfm_jax.models.conv import Conv, conv2d, conv_shapes, kernel_grad_gemm, resolve_weight_grad
+from topicfm_jax.training import create_state, loss_and_aux
+
+
+def _grads(x, k, g, stride, pad, weight_grad):
+    f = lambda x, k: jnp.vdot(conv2d(x, k, stride, pad, weight_grad), g)
+    return jax.jit(jax.grad(f, argnums=(0, 1)))(x, k)
+
+
+def _rel(a, b):
+    return float(np.abs(np.asarray(a) - np.asarray(b)).max() / np.abs(np.asarray(b)).max())
+
+
+SHAPES = sorted({(hwc, k, s, co) for name in ("lite", "outdoor")
+                 for _, hwc, k, s, co in conv_shapes(preset(name).backbone.initial_dim,
+                                                     preset(name).backbone.block_dims, (64, 96))})
+
+
+@pytest.mark.parametrize("hwc,k,s,co", SHAPES, ids=[f"{h}x{w}x{c}-k{k}s{s}-{co}" for (h, w, c), k, s, co in SHAPES])
+def test_gradients_equal_xla_on_every_backbone_conv(hwc, k, s, co):
+    """Every conv shape of the lite and outdoor backbones (at 64x96, batch 2 x 2 images):
+    value, input gradient and kernel gradient within 1e-5 relative of XLA's."""
+    r = np.random.default_rng(k * 1000 + co)
+    x = jnp.asarray(r.standard_normal((4, *hwc)), jnp.float32)
+    kern = jnp.asarray(r.standard_normal((k, k, hwc[2], co)) / np.sqrt(k * k * hwc[2]), jnp.float32)
+    y = conv2d(x, kern, s, k // 2, "xla")
+    np.testing.assert_array_equal(np.asarray(conv2d(x, kern, s, k // 2, "gemm")), np.asarray(y))
+    g = jnp.asarray(r.standard_normal(y.shape), jnp.float32)
+    dx0, dk0 = _grads(x, kern, g, s, k // 2, "xla")
+    dx1, dk1 = _grads(x, kern, g, s, k // 2, "gemm")
+    assert _rel(dk1, dk0) < 1e-5
+    assert _rel(dx1, dx0) < 1e-5
+
+
+def test_kernel_grad_gemm_is_the_tap_formula():
+    """dK[i, j, c, o] = sum over b, y, x of xpad[b, s*y + i, s*x + j, c] * g[b, y, x, o] (float64)."""
+    r = np.random.default_rng(0)
+    x, g = r.standard_normal((2, 9, 7, 3)), r.standard_normal((2, 5, 4, 2))  # 3x3, stride 2, pad 1
+    xp = np.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)))
+    want = np.zeros((3, 3, 3, 2))
+    for i in range(3):
+        for j in range(3):
+            want[i, j] = np.einsum("byxc,byxo->co", xp[:, i:i + 9:2, j:j + 7:2], g)
+    got = kernel_grad_gemm(jnp.asarray(x, jnp.float32), jnp.asarray(g, jnp.float32), (3, 3), 2, 1)
+    np.testing.assert_allclose(np.asarray(got), want, rtol=1e-5, atol=1e-5)
+
+
+def test_conv_module_has_nn_conv_parameters():
+    """Same parameter name, shape and initial values as nn.Conv (checkpoints unchanged)."""
+    x = jnp.ones((1, 16, 16, 5))
+    key = jax.random.PRNGKey(3)
+    ours = Conv(7, 3, 2).init(key, x)
+    theirs = nn.Conv(7, (3, 3), strides=(2, 2), padding=((1, 1), (1, 1)), use_bias=False).init(key, x)
+    assert jax.tree.structure(ours) == jax.tree.structure(theirs)
+    np.testing.assert_array_equal(np.asarray(ours["params"]["kernel"]), np.asarray(theirs["params"]["kernel"]))
+    np.testing.assert_array_equal(np.asarray(Conv(7, 3, 2).apply(ours, x)),
+                                  np.asarray(nn.Conv(7, (3, 3), strides=(2, 2), padding=((1, 1), (1, 1)),
+                                                     use_bias=False).apply(theirs, x)))
+
+
+def test_weight_grad_by_backend():
+    assert resolve_weight_grad(None) == ("gemm" if jax.default_backend() == "cpu" else "xla")
+    assert resolve_weight_grad("xla") == "xla"
+    with pytest.raises(ValueError, match="weight_grad"):
+        resolve_weight_grad("fft")
+
+
+def test_whole_model_gradients_agree_between_paths():
+    """The small model's loss gradient (training mode, BatchNorm, TopicFormer, fine stage) with the
+    GEMM kernel gradients equals the one with XLA's within float32 noise."""
+    from topicfm_jax.config import TrainConfig
+    from topicfm_jax.data.sources import make_source
+
+    base = preset("small")
+    src = make_source("synthetic", size=(64, 96), seed=0, length=2)
+    batch = {k: jnp.asarray(np.stack([src[i][k] for i in range(2)])) for k in src[0]}
+    grads = {}
+    for wg in ("xla", "gemm"):
+        cfg = base.replace(backbone=base.backbone.__class__(**{**base.backbone.__dict__, "conv_weight_grad": wg}))
+        st = create_state(cfg, TrainConfig(batch_size=2))
+        f = jax.jit(jax.grad(lambda p: loss_and_aux(p, st.batch_stats, batch, jax.random.PRNGKey(0), cfg)[0]))
+        grads[wg] = f(st.params)
+    flat0 = jax.tree_util.tree_flatten_with_path(grads["xla"])[0]
+    flat1 = dict(jax.tree_util.tree_flatten_with_path(grads["gemm"])[0])
+    scale = max(float(np.abs(np.asarray(v)).max()) for _, v in flat0)
+    worst = max(float(np.abs(np.asarray(flat1[k]) - np.asarray(v)).max()) for k, v in flat0)
+    assert worst / scale < 1e-4, worst / scale

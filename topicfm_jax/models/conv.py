@@ -1,0 +1,139 @@
+"""2-D convolution, NHWC x HWIO, with a choice of how the kernel gradient is computed.
+
+The forward pass and the input gradient are XLA's (`lax.conv_general_dilated` and its transpose).
+The kernel gradient has two forms:
+
+- `xla`: XLA's own (a convolution of the input with the output gradient). On XLA:CPU it runs
+  several times slower than the forward for the backbone's shapes;
+- `gemm`: one matrix product per kernel tap, `dK[i, j] = X_ij^T G`, where `X_ij` [B*Ho*Wo, Cin]
+  is the (strided) view of the zero-padded input seen by tap (i, j) and `G` [B*Ho*Wo, Cout] the
+  output gradient. A 1x1 kernel is a single product.
+
+Both give the same gradient up to float32 summation order. `weight_grad=None` picks by backend:
+`gemm` on CPU, `xla` elsewhere (GPU/TPU convolution kernels are fast for the weight gradient).
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Sequence
+from typing import Any, Literal
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+WeightGrad = Literal["xla", "gemm"]
+WEIGHT_GRADS = ("xla", "gemm")
+_DN = ("NHWC", "HWIO", "NHWC")
+
+
+def resolve_weight_grad(weight_grad: str | None) -> str:
+    """None -> 'gemm' on CPU, 'xla' on other backends; an explicit choice is checked and kept."""
+    if weight_grad is None:
+        return "gemm" if jax.default_backend() == "cpu" else "xla"
+    if weight_grad not in WEIGHT_GRADS:
+        raise ValueError(f"conv weight_grad must be one of {WEIGHT_GRADS} or None, got {weight_grad!r}")
+    return weight_grad
+
+
+def _conv(x, kernel, stride: int, pad: int):
+    return lax.conv_general_dilated(x, kernel, (stride, stride), ((pad, pad), (pad, pad)), dimension_numbers=_DN)
+
+
+def kernel_grad_gemm(x, g, kernel_hw: tuple[int, int], stride: int, pad: int):
+    """Kernel gradient of `_conv` as one GEMM per tap.
+
+    x [B, H, W, Cin] (the conv input), g [B, Ho, Wo, Cout] (the output gradient)
+    -> [kh, kw, Cin, Cout].
+    """
+    kh, kw = kernel_hw
+    b, ho, wo, co = g.shape
+    ci = x.shape[-1]
+    gf = g.reshape(-1, co)
+    contract = (((0,), (0,)), ((), ()))
+    if (kh, kw) == (1, 1) and pad == 0:
+        xs = x[:, : stride * (ho - 1) + 1 : stride, : stride * (wo - 1) + 1 : stride]
+        return lax.dot_general(xs.reshape(-1, ci), gf, contract).reshape(1, 1, ci, co)
+    xp = jnp.pad(x, ((0, 0), (pad, pad), (pad, pad), (0, 0)))
+    taps = []
+    for i in range(kh):
+        for j in range(kw):
+            xs = lax.slice(xp, (0, i, j, 0), (b, i + stride * (ho - 1) + 1, j + stride * (wo - 1) + 1, ci),
+                           (1, stride, stride, 1))
+            taps.append(lax.dot_general(xs.reshape(-1, ci), gf, contract))
+    return jnp.stack(taps).reshape(kh, kw, ci, co)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))
+def _conv_gemm_grad(x, kernel, stride: int, pad: int):
+    return _conv(x, kernel, stride, pad)
+
+
+def _fwd(x, kernel, stride, pad):
+    return _conv(x, kernel, stride, pad), (x, kernel)
+
+
+def _bwd(stride, pad, res, g):
+    x, kernel = res
+    (dx,) = jax.linear_transpose(lambda t: _conv(t, kernel, stride, pad), x)(g)
+    dk = kernel_grad_gemm(x, g, kernel.shape[:2], stride, pad).astype(kernel.dtype)
+    return dx, dk
+
+
+_conv_gemm_grad.defvjp(_fwd, _bwd)
+
+
+def conv2d(x, kernel, stride: int = 1, pad: int = 0, weight_grad: str | None = None):
+    """Convolution with symmetric zero padding. x [B, H, W, Cin], kernel [kh, kw, Cin, Cout]
+    -> [B, (H + 2 pad - kh) // stride + 1, (W + 2 pad - kw) // stride + 1, Cout].
+
+    `weight_grad` ('xla', 'gemm', None = by backend) only changes how the kernel gradient is
+    computed (see the module doc); the value and the input gradient are the same.
+    """
+    if resolve_weight_grad(weight_grad) == "gemm":
+        return _conv_gemm_grad(x, kernel, stride, pad)
+    return _conv(x, kernel, stride, pad)
+
+
+class Conv(nn.Module):
+    """Bias-free square convolution with torch-style symmetric padding `kernel // 2`.
+
+    The parameter (`kernel` [k, k, Cin, features], LeCun-normal, float32) is the one `nn.Conv`
+    makes, under the same name and with the same initial values, so checkpoints are unchanged.
+    Inputs and kernel are cast to `dtype` when given (as `nn.Conv` does).
+    """
+
+    features: int
+    kernel: int
+    stride: int = 1
+    dtype: Any = None
+    weight_grad: str | None = None
+
+    @nn.compact
+    def __call__(self, x):
+        k = self.param("kernel", nn.initializers.lecun_normal(),
+                       (self.kernel, self.kernel, x.shape[-1], self.features), jnp.float32)
+        x, k = nn.dtypes.promote_dtype(x, k, dtype=self.dtype)
+        return conv2d(x, k, self.stride, self.kernel // 2, self.weight_grad)
+
+
+def conv_shapes(initial_dim: int, block_dims: Sequence[int], hw: tuple[int, int]) -> list[tuple]:
+    """The backbone's convolutions at input size hw: (name, (H, W, Cin), kernel, stride, Cout), for
+    tests and benchmarks."""
+    d0, d1, d2, d3 = block_dims
+    h, w = hw
+    out = [("conv1", (h, w, 1), 7, 2, initial_dim)]
+    cin, s = initial_dim, 2
+    for name, dim, stride in (("layer1", d0, 1), ("layer2", d1, 2), ("layer3", d2, 2), ("layer4", d3, 2)):
+        out.append((f"{name}_0", (h // s, w // s, cin), 3, stride, dim))
+        s *= stride
+        out.append((f"{name}_1", (h // s, w // s, dim), 3, 1, dim))
+        cin = dim
+    for name, cin_, cmid, s in (("layer3", d2, d3, 8), ("layer2", d1, d2, 4), ("layer1", d0, d1, 2)):
+        cout = {8: d2, 4: d1, 2: d0}[s]
+        out.append((f"{name}_outconv", (h // s, w // s, cin_), 1, 1, cmid))
+        out.append((f"{name}_outconv2.block", (h // s, w // s, cmid), 3, 1, cout))
+        out.append((f"{name}_outconv2.conv", (h // s, w // s, cout), 3, 1, cout))
+    return out
