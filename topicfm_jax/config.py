@@ -62,7 +62,22 @@ class FineConfig:
     d_model: int = 128
     nhead: int = 4
     attention: Literal["linear", "full"] = "linear"
-    chunk: int = 128  # slots per pass of the fine transformer (cache-sized; 0 = all at once). Speed only.
+    # Slots per pass of the fine transformer (0 = all at once). None = by backend: 128 (cache-sized) on
+    # CPU, 0 on GPU/TPU (see `chunks.resolve_execution`). Speed only.
+    chunk: int | None = None
+
+
+@dataclass(frozen=True)
+class ExecutionConfig:
+    """How inference splits the TopicFormer and coarse matching into passes. Speed and memory only:
+    results do not depend on it. None = by the backend the network is lowered for
+    (`chunks.resolve_execution`): the CPU value in parentheses, one pass (0) on GPU/TPU."""
+
+    token_chunk: int | None = None  # tokens per step of the segmented topic attention (512; 0 = one pass)
+    coarse_rows: int | None = None  # similarity rows per block of coarse matching (256; 0 = all rows)
+    coarse_col_tile: int | None = None  # most similarity columns per tile (8192; 0 = all columns)
+    # the first pass keeps the similarity for the second up to this size, else computes it again (256 MB; 0 = always)
+    coarse_keep_bytes: int | None = None
 
 
 @dataclass(frozen=True)
@@ -101,6 +116,13 @@ class ModelConfig:
     # CPU, where bigger batches run memory-bound and cost more per pair; the whole batch at once on
     # other backends. 0 = the whole batch. Speed only: results do not depend on it.
     pairs_per_pass: int | None = None
+    # Work split of the inference passes (speed only; None fields = by backend), see ExecutionConfig.
+    execution: ExecutionConfig = field(default_factory=ExecutionConfig)
+    # 'exact': every dot and convolution at Precision.HIGHEST, the coarse similarity in float32 (what
+    # parity uses, on any backend). 'fast': the backend's default precision (TF32 on recent NVIDIA
+    # GPUs), bf16 products with float32 accumulation where measured safe, the similarity in the compute
+    # dtype. See topicfm_jax/precision.py.
+    precision: Literal["exact", "fast"] = "exact"
 
     def __post_init__(self):
         validate(self)
@@ -123,6 +145,7 @@ class ModelConfig:
             "fine": FineConfig,
             "resize": ResizeConfig,
             "loss": LossConfig,
+            "execution": ExecutionConfig,
         }
         kw = {}
         for k, v in d.items():
@@ -135,6 +158,8 @@ class ModelConfig:
                 v = dict(v)
                 if "block_dims" in v:
                     v["block_dims"] = tuple(v["block_dims"])
+                if k == "fine" and v.get("chunk") == 128:  # the fixed default before it became backend-aware
+                    v["chunk"] = None
                 kw[k] = cls(**v)
             else:
                 kw[k] = v
@@ -202,6 +227,13 @@ def validate(cfg: ModelConfig) -> None:
         raise ConfigError(f"backbone.conv_weight_grad must be 'xla', 'gemm' or None, got {b.conv_weight_grad!r}")
     if cfg.compute_dtype not in ("float32", "bfloat16"):
         raise ConfigError(f"compute_dtype must be 'float32' or 'bfloat16', got {cfg.compute_dtype!r}")
+    if cfg.precision not in ("exact", "fast"):
+        raise ConfigError(f"precision must be 'exact' or 'fast', got {cfg.precision!r}")
+    ex = cfg.execution
+    for name, value in (("fine.chunk", f.chunk), ("pairs_per_pass", cfg.pairs_per_pass),
+                        *((f"execution.{k}", getattr(ex, k)) for k in ExecutionConfig.__dataclass_fields__)):
+        if value is not None and value < 0:
+            raise ConfigError(f"{name} must be >= 0 (0 = one pass) or None (by backend), got {value}")
     if cfg.match.max_matches is not None and cfg.match.max_matches < 1:
         raise ConfigError(f"match.max_matches must be >= 1 or None, got {cfg.match.max_matches}")
 

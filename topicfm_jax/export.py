@@ -12,10 +12,19 @@ the exported shapes, optional padding masks [B, H/8, W/8] bool (True = real cell
 real). Images smaller than the bucket (real H, W multiples of 16) are zero-padded at the
 bottom/right, the mask marking the real cells, as `Matcher` does; the backbone ignores the padding.
 Keypoints come back in the padded network input's pixels (scale them to your original image yourself).
+
+The work split depends on the backend (`chunks.resolve_execution`: cache-sized passes on CPU, one
+pass on GPU/TPU), so it is chosen for the platforms exported for, not the one exporting: an export for
+('cuda',) made on a CPU machine has the GPU's split; one for ('cpu', 'cuda') holds both
+(`lax.platform_dependent`) and each platform runs its own. The file records what it holds: it is a
+one-line JSON header (`ExportedMatcher.metadata`: platforms, the work split per platform, the
+precision policy, compute dtype, shapes, the network config) after a magic line, then the
+`jax.export` bytes. Files without the header (raw `Exported.serialize()` bytes) load too.
 """
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import jax
@@ -28,6 +37,10 @@ OUTPUT_KEYS = (
 )
 
 
+MAGIC = b"TOPICFM-JAX EXPORT\n"
+FORMAT = 1
+
+
 class ExportError(ValueError):
     """A file that is not an exported matcher, or inputs that do not fit it (names expected vs actual)."""
 
@@ -37,21 +50,45 @@ def export_matcher(variables, cfg, shape0: tuple[int, int], shape1: tuple[int, i
     """Serialised `jax.export.Exported` of the matcher for one bucket, weights as constants.
 
     shape0/1: (H, W) multiples of 16; batch: B; platforms: e.g. ('cpu', 'cuda') (default: the
-    current backend). cfg.compute_dtype and cfg.match (threshold, buffer size) are baked in too.
+    current backend). cfg.compute_dtype, cfg.precision and cfg.match (threshold, buffer size) are baked
+    in too; the work split is each platform's (`chunks.resolve_execution`), recorded in the header.
     """
-    from topicfm_jax.matcher import network_fn, network_specs, prepare_variables
+    from topicfm_jax.chunks import execution_settings, platform_kind, resolve_execution
+    from topicfm_jax.matcher import network_config, network_fn, network_specs, prepare_variables
 
+    platforms = tuple(platforms) if platforms else (jax.export.default_export_platform(),)
     v = prepare_variables(cfg, variables)
-    net = network_fn(cfg)
+    kinds = {platform_kind(p) for p in platforms}
+    nets = {kind: network_fn(resolve_execution(cfg, kind)) for kind in kinds}
+
+    def outputs(net):
+        def run(v, image0, image1, mask0, mask1):
+            out = net(v, image0, image1, mask0, mask1)
+            return {k: getattr(out, k) for k in OUTPUT_KEYS}
+
+        return run
 
     def matcher(image0, image1, mask0, mask1):
-        out = net(v, image0, image1, mask0, mask1)
-        return {k: getattr(out, k) for k in OUTPUT_KEYS}
+        args = (v, image0, image1, mask0, mask1)
+        if len(nets) == 1:
+            return outputs(*nets.values())(*args)
+        return jax.lax.platform_dependent(*args, cpu=outputs(nets["cpu"]), default=outputs(nets["accelerator"]))
 
     specs = network_specs(batch, tuple(shape0), tuple(shape1))
     exp = jax.export.export(jax.jit(matcher), platforms=platforms)(*specs)
     _need_flatbuffers()
-    return bytes(exp.serialize())
+    meta = dict(format=FORMAT, platforms=list(platforms), batch=int(batch), shape0=list(shape0), shape1=list(shape1),
+                precision=cfg.precision, compute_dtype=cfg.compute_dtype, jax=jax.__version__,
+                execution={p: execution_settings(cfg, p) for p in platforms}, config=network_config(cfg).to_dict())
+    return MAGIC + json.dumps(meta).encode() + b"\n" + bytes(exp.serialize())
+
+
+def split_header(blob: bytes) -> tuple[dict, bytes]:
+    """An export file's bytes -> (its header, {} for a raw `jax.export` file; the `jax.export` bytes)."""
+    if not blob.startswith(MAGIC):
+        return {}, blob
+    end = blob.index(b"\n", len(MAGIC))
+    return json.loads(blob[len(MAGIC):end]), blob[end + 1:]
 
 
 def _need_flatbuffers() -> None:
@@ -63,13 +100,16 @@ def _need_flatbuffers() -> None:
 
 
 class ExportedMatcher:
-    """A deserialised matcher: `run(image0, image1, mask0=None, mask1=None) -> dict[str, np.ndarray]`."""
+    """A deserialised matcher: `run(image0, image1, mask0=None, mask1=None) -> dict[str, np.ndarray]`.
 
-    def __init__(self, exported: jax.export.Exported, source: str = "exported matcher"):
+    `metadata`: the file's header (see the module docstring; {} for a raw `jax.export` file).
+    """
+
+    def __init__(self, exported: jax.export.Exported, source: str = "exported matcher", metadata: dict | None = None):
         avals = exported.in_avals
         if len(avals) != 4 or len(avals[0].shape) != 3:
             raise ExportError(f"{source}: not an exported TopicFM matcher (inputs {[a.shape for a in avals]})")
-        self.exported, self.source = exported, source
+        self.exported, self.source, self.metadata = exported, source, dict(metadata or {})
         self.batch = int(avals[0].shape[0])
         self.shape0 = tuple(int(x) for x in avals[0].shape[1:])
         self.shape1 = tuple(int(x) for x in avals[1].shape[1:])
@@ -102,10 +142,12 @@ def load_exported(path: str | Path) -> ExportedMatcher:
         raise ExportError(f"exported matcher not found: {path}")
     _need_flatbuffers()
     try:
-        exp = jax.export.deserialize(bytearray(path.read_bytes()))
-    except Exception as e:  # noqa: BLE001 - flatbuffer / version errors come in many types
+        meta, blob = split_header(path.read_bytes())
+        exp = jax.export.deserialize(bytearray(blob))
+    except Exception as e:  # noqa: BLE001 - flatbuffer / version / header errors come in many types
         raise ExportError(f"{path}: cannot deserialise (not a jax.export file, or from another jax): {e}") from e
-    return ExportedMatcher(exp, str(path))
+    return ExportedMatcher(exp, str(path), meta)
 
 
-__all__ = ["export_matcher", "load_exported", "ExportedMatcher", "ExportError", "OUTPUT_KEYS"]
+__all__ = ["export_matcher", "load_exported", "split_header", "ExportedMatcher", "ExportError", "OUTPUT_KEYS",
+           "MAGIC"]

@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from topicfm_jax.chunks import from_chunks, to_chunks
+from topicfm_jax.chunks import execution_settings, from_chunks, to_chunks
 from topicfm_jax.config import COARSE_STRIDE, NETWORK_MULTIPLE, LossConfig, ModelConfig, ResizeConfig, preset
 from topicfm_jax.geometry import CHECK_MODELS, CHECK_PX, check_matches
 from topicfm_jax.models.coarse import cell_to_pixel
@@ -133,9 +133,7 @@ def _forward_pass(variables, cfg: ModelConfig, image0, image1, mask0, mask1, int
 
 def pairs_per_pass(cfg: ModelConfig) -> int:
     """cfg.pairs_per_pass with None resolved for the running backend (1 on CPU, 0 = all elsewhere)."""
-    if cfg.pairs_per_pass is not None:
-        return int(cfg.pairs_per_pass)
-    return 1 if jax.default_backend() == "cpu" else 0
+    return execution_settings(cfg)["pairs_per_pass"]
 
 
 def _forward(variables, cfg: ModelConfig, image0, image1, mask0, mask1, intermediates: bool, mask_backbone: bool):

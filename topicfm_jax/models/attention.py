@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 
 from topicfm_jax.models.backbone import gelu
+from topicfm_jax.precision import dense_kwargs
 
 LN_EPS = 1e-5
 LINEAR_EPS = 1e-6
@@ -79,22 +80,24 @@ def full_attention(q, k, v, q_mask=None, kv_mask=None, pair_mask=None):
 class EncoderLayer(nn.Module):
     """LoFTR encoder layer: bias-free q/k/v/merge, LayerNorm, MLP on concat(x, msg), residual.
 
-    x [B, L, C], source [B, S, C] -> [B, L, C].
+    x [B, L, C], source [B, S, C] -> [B, L, C]. `precision`: the policy of its dense layers
+    (`topicfm_jax.precision.dense_kwargs`).
     """
 
     d_model: int
     nhead: int
     attention: str = "linear"
     dtype: Any = None
+    precision: str = "exact"
 
     def setup(self):
-        c, dt = self.d_model, self.dtype
-        self.q_proj = nn.Dense(c, use_bias=False, dtype=dt)
-        self.k_proj = nn.Dense(c, use_bias=False, dtype=dt)
-        self.v_proj = nn.Dense(c, use_bias=False, dtype=dt)
-        self.merge = nn.Dense(c, use_bias=False, dtype=dt)
-        self.mlp_0 = nn.Dense(2 * c, use_bias=False, dtype=dt)
-        self.mlp_2 = nn.Dense(c, use_bias=False, dtype=dt)
+        c, dt, kw = self.d_model, self.dtype, dense_kwargs(self.precision)
+        self.q_proj = nn.Dense(c, use_bias=False, dtype=dt, **kw)
+        self.k_proj = nn.Dense(c, use_bias=False, dtype=dt, **kw)
+        self.v_proj = nn.Dense(c, use_bias=False, dtype=dt, **kw)
+        self.merge = nn.Dense(c, use_bias=False, dtype=dt, **kw)
+        self.mlp_0 = nn.Dense(2 * c, use_bias=False, dtype=dt, **kw)
+        self.mlp_2 = nn.Dense(c, use_bias=False, dtype=dt, **kw)
         self.norm1 = nn.LayerNorm(epsilon=LN_EPS, dtype=dt)
         self.norm2 = nn.LayerNorm(epsilon=LN_EPS, dtype=dt)
 

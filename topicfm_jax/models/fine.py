@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from topicfm_jax.models.attention import EncoderLayer
+from topicfm_jax.precision import dot_precision
 
 
 def pad_for_windows(feat_f, window: int):
@@ -51,9 +52,11 @@ class FineTransformer(nn.Module):
     nhead: int
     attention: str = "linear"
     dtype: Any = None
+    precision: str = "exact"
 
     def setup(self):
-        self.layers = [EncoderLayer(self.d_model, self.nhead, self.attention, dtype=self.dtype) for _ in range(2)]
+        kw = dict(dtype=self.dtype, precision=self.precision)
+        self.layers = [EncoderLayer(self.d_model, self.nhead, self.attention, **kw) for _ in range(2)]
 
     def __call__(self, f0, f1):
         f0 = self.layers[0](f0, f1)
@@ -68,20 +71,22 @@ def _grid(window: int) -> np.ndarray:
     return np.stack([gx.ravel(), gy.ravel()], axis=-1)
 
 
-def fine_expectation(f0, f1):
+def fine_expectation(f0, f1, policy: str = "exact"):
     """f0, f1 [..., WW, Cf] (after the fine transformer) -> expec_f [..., 3] = (x, y, std).
 
     Heatmap = softmax(f0[centre] . f1 / sqrt(Cf)) over the WW taps; (x, y) its expectation on the
-    align-corners grid; std = sum over x, y of sqrt(clamp(E[g^2] - E[g]^2, 1e-10)).
+    align-corners grid; std = sum over x, y of sqrt(clamp(E[g^2] - E[g]^2, 1e-10)). `policy`: the
+    precision policy of the products (`topicfm_jax.precision`).
     """
     ww, c = f0.shape[-2], f0.shape[-1]
     window = int(round(ww**0.5))
     centre = f0[..., ww // 2, :]
-    sim = jnp.einsum("...c,...rc->...r", centre, f1, precision=jax.lax.Precision.HIGHEST).astype(jnp.float32)
+    hp = dot_precision(policy)
+    sim = jnp.einsum("...c,...rc->...r", centre, f1, precision=hp, preferred_element_type=jnp.float32)
     heat = jax.nn.softmax(sim / jnp.sqrt(jnp.float32(c)), axis=-1)
     g = jnp.asarray(_grid(window))
-    mean = jnp.einsum("...r,rd->...d", heat, g, precision=jax.lax.Precision.HIGHEST)
-    var = jnp.einsum("...r,rd->...d", heat, g**2, precision=jax.lax.Precision.HIGHEST) - mean**2
+    mean = jnp.einsum("...r,rd->...d", heat, g, precision=hp)
+    var = jnp.einsum("...r,rd->...d", heat, g**2, precision=hp) - mean**2
     std = jnp.sqrt(jnp.maximum(var, 1e-10)).sum(-1)
     return jnp.concatenate([mean, std[..., None]], axis=-1)
 

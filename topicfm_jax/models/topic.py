@@ -21,6 +21,7 @@ import jax.numpy as jnp
 from topicfm_jax.chunks import even_chunk_size, from_chunks, to_chunks
 from topicfm_jax.config import CoarseConfig
 from topicfm_jax.models.attention import LINEAR_EPS, EncoderLayer, elu_feature_map, full_attention
+from topicfm_jax.precision import dot_precision, product_operands
 
 
 def l1_normalize(x, axis=-1, eps=1e-12):
@@ -28,7 +29,7 @@ def l1_normalize(x, axis=-1, eps=1e-12):
     return x / jnp.maximum(jnp.sum(jnp.abs(x), axis=axis, keepdims=True), eps)
 
 
-TOKEN_CHUNK = 512  # tokens per step of the segmented attention (cache-sized intermediates)
+TOKEN_CHUNK = 512  # tokens per step of the segmented attention on CPU (cache-sized intermediates)
 
 
 def _topic_sums(slots_kv, K, v1):
@@ -47,7 +48,7 @@ def _against_topics(Q, kv):
     return o.reshape(B, H, l, n_slots, e)
 
 
-def segmented_linear_attention(q, k, v, slots_q, slots_kv, chunked: bool = True):
+def segmented_linear_attention(q, k, v, slots_q, slots_kv, chunked: bool = True, chunk: int = TOKEN_CHUNK):
     """Linear attention restricted to tokens of the same slot (topic).
 
     q [B, L, H, D], k/v [B, S, H, D], slots_q [B, L, Kco], slots_kv [B, S, Kco] (one-hot rows,
@@ -55,23 +56,23 @@ def segmented_linear_attention(q, k, v, slots_q, slots_kv, chunked: bool = True)
     keys in slot t only; a query in no slot gets a zero message.
 
     The per-topic sums are one-hot GEMMs; their [tokens, Kco * D] operands are large, so keys and
-    queries go through in chunks of ~512 tokens (lax.scan) to keep them in cache (inference:
-    2.3x faster at 4800 tokens), each query reading its own topic by a gather. `chunked=False`
-    does it in one pass; training uses that, as at its sizes the scan saves nothing and its
-    backward only adds work.
+    queries go through in chunks of ~`chunk` tokens (lax.scan) to keep them in cache (inference on
+    CPU: 2.3x faster at 4800 tokens), each query reading its own topic by a gather. `chunked=False`
+    (or chunk 0) does it in one pass; training uses that, as at its sizes the scan saves nothing and
+    its backward only adds work, and so do GPUs and TPUs (`ExecutionConfig.token_chunk`).
     """
     B, L, H, D = q.shape
     Q, K = elu_feature_map(q), elu_feature_map(k)
     # V gets a ones column so that one contraction yields both sum phi(K) V^T and sum phi(K).
     v1 = jnp.concatenate([v, jnp.ones((*v.shape[:-1], 1), v.dtype)], axis=-1)  # [B, S, H, E = D+1]
-    if not chunked:
+    if not chunked or chunk <= 0:
         o = jnp.einsum("blk,bhlkv->blhv", slots_q, _against_topics(Q, _topic_sums(slots_kv, K, v1)))
         return o[..., :-1] / (o[..., -1:] + LINEAR_EPS)
 
     def add_keys(acc, xs):  # acc [B, H, D, Kco, E] += this chunk's per-topic sums
         return acc + _topic_sums(*xs), None
 
-    cs = even_chunk_size(k.shape[1], TOKEN_CHUNK)
+    cs = even_chunk_size(k.shape[1], chunk)
     kv, _ = jax.lax.scan(add_keys, jnp.zeros((B, H, D, slots_kv.shape[-1], D + 1), q.dtype),
                          tuple(to_chunks(x, cs, axis=1) for x in (slots_kv, K, v1)))
     slot = jnp.argmax(slots_q, axis=-1)  # [B, L] (0 for tokens in no slot: zeroed below)
@@ -83,7 +84,7 @@ def segmented_linear_attention(q, k, v, slots_q, slots_kv, chunked: bool = True)
         o = o.transpose(0, 2, 1, 3) * w_c[:, :, None, None]  # [B, c, H, E]
         return None, o[..., :-1] / (o[..., -1:] + LINEAR_EPS)
 
-    cq = even_chunk_size(L, TOKEN_CHUNK)
+    cq = even_chunk_size(L, chunk)
     _, out = jax.lax.scan(queries, None, tuple(to_chunks(x, cq, axis=1) for x in (slot, in_slot, Q)))
     return from_chunks(out, L, axis=1)
 
@@ -94,17 +95,20 @@ def seed_key_sums(layers, feat, mask=None):
     The seed layers' keys come from the backbone features alone (only their queries see the
     seeds), so the n layers' key projections are one [C, n*C] GEMM and their sums one more:
     feat [B, N, C] -> (mt [B, n, H*D, C] = sum_s phi(K_s) f_s^T per layer, ksum [B, n, H, D] =
-    sum_s phi(K_s)); padded tokens (mask False) are left out.
+    sum_s phi(K_s)); padded tokens (mask False) are left out. Both GEMMs follow the layers' precision
+    policy (site "seed_keys").
     """
     B, _, C = feat.shape
-    n, H = len(layers), layers[0].nhead
+    n, H, pol = len(layers), layers[0].nhead, layers[0].precision
     kernel = jnp.concatenate([layer.k_proj.variables["params"]["kernel"] for layer in layers], axis=1)
     dt = layers[0].dtype or jnp.result_type(feat, kernel)
     f = feat.astype(dt)
-    K = elu_feature_map(f @ kernel.astype(dt))  # [B, N, n*C]
+    a, b = product_operands(pol, "seed_keys", f, kernel.astype(dt))
+    K = elu_feature_map(jnp.matmul(a, b, preferred_element_type=dt))  # [B, N, n*C]
     w = jnp.ones(f.shape[:2], dt) if mask is None else mask.astype(dt)
     # padded tokens are left out through the [N, C] features and a [N] weight, not the [N, n*C] keys
-    mt = jnp.einsum("bnc,bnk->bkc", f * w[:, :, None], K).reshape(B, n, C, C)
+    a, b = product_operands(pol, "seed_keys", f * w[:, :, None], K)
+    mt = jnp.einsum("bnc,bnk->bkc", a, b, preferred_element_type=dt).reshape(B, n, C, C)
     return mt, jnp.einsum("bn,bnk->bk", w, K).reshape(B, n, H, C // H)
 
 
@@ -128,12 +132,12 @@ def seed_layer(layer: EncoderLayer, seeds, mt, ksum):
 
 
 def topic_restricted_layer(layer: EncoderLayer, x, source, slots_x, slots_src, attention: str,
-                           chunked: bool = True):
+                           chunked: bool = True, chunk: int = TOKEN_CHUNK):
     """Run `layer(x, source)` with each token of x attending only to source tokens of its topic."""
     q = layer.project_q(x)
     k, v = layer.project_kv(source)
     if attention == "linear":
-        msg = segmented_linear_attention(q, k, v, slots_x, slots_src, chunked)
+        msg = segmented_linear_attention(q, k, v, slots_x, slots_src, chunked, chunk)
     else:
         pair = jnp.einsum("blk,bsk->bls", slots_x, slots_src) > 0
         msg = full_attention(q, k, v, pair_mask=pair)
@@ -154,21 +158,22 @@ class TopicFormer(nn.Module):
     Outputs: feat0/feat1 (topic-augmented features), seeds [B, K, C], prob_topics0/1
     [B, L, K] / [B, S, K], topic_assign0/1 [B, L] / [B, S] int32, theta [B, K],
     topk_ids / topk_probs [B, Kco], slots0/slots1 [B, L, Kco] / [B, S, Kco].
+    `precision`: the precision policy; `token_chunk`: tokens per step of the segmented attention at
+    inference (0 = one pass).
     """
 
     cfg: CoarseConfig
     fix_zeroed_topic_features: bool = False
     dtype: Any = None
+    precision: str = "exact"
+    token_chunk: int = TOKEN_CHUNK
 
     def setup(self):
-        c = self.cfg
+        c, kw = self.cfg, dict(dtype=self.dtype, precision=self.precision)
         self.seed_tokens = self.param("seed_tokens", nn.initializers.normal(1.0), (c.n_topics, c.d_model))
-        self.layers = [
-            EncoderLayer(c.d_model, c.nhead, c.attention, dtype=self.dtype) for _ in range(c.n_seed_layers)
-        ]
+        self.layers = [EncoderLayer(c.d_model, c.nhead, c.attention, **kw) for _ in range(c.n_seed_layers)]
         self.topic_transformers = [
-            EncoderLayer(c.d_model, c.nhead, c.attention, dtype=self.dtype)
-            for _ in range(2 * c.n_topic_transformers)
+            EncoderLayer(c.d_model, c.nhead, c.attention, **kw) for _ in range(2 * c.n_topic_transformers)
         ]
 
     def __call__(self, feat0, feat1, mask0=None, mask1=None, rng=None):
@@ -196,7 +201,7 @@ class TopicFormer(nn.Module):
                 seeds = layer(seeds, feat, None, mask)
 
         # Topic distribution per cell, from the backbone features (no scaling).
-        logits = jnp.einsum("bnc,bkc->bnk", feat, seeds, precision=jax.lax.Precision.HIGHEST)
+        logits = jnp.einsum("bnc,bkc->bnk", feat, seeds, precision=dot_precision(self.precision))
         logits = logits.astype(jnp.float32)
         prob = jax.nn.softmax(logits, axis=-1) * mask[..., None]
         assign = jnp.argmax(logits, axis=-1).astype(jnp.int32)
@@ -232,18 +237,19 @@ class TopicFormer(nn.Module):
         present = (slots0.sum(axis=1) > 0) & (slots1.sum(axis=1) > 0)  # [B, Kco]
 
         f0, f1 = feat0, feat1
-        chunked = rng is None  # inference: token chunks; training: one pass (its backward is faster)
+        # inference: token chunks (on CPU); training: one pass (its backward is faster)
+        chunked, tc = rng is None and self.token_chunk > 0, self.token_chunk
         for t in range(c.n_topic_transformers):
             self_layer, cross_layer = self.topic_transformers[2 * t], self.topic_transformers[2 * t + 1]
             if L == S:  # one call over both images (the batch doubles), the same math
                 f01 = jnp.concatenate([f0, f1], axis=0)
                 s01 = jnp.concatenate([slots0, slots1], axis=0)
-                f0, f1 = jnp.split(topic_restricted_layer(self_layer, f01, f01, s01, s01, c.attention, chunked), 2)
+                f0, f1 = jnp.split(topic_restricted_layer(self_layer, f01, f01, s01, s01, c.attention, chunked, tc), 2)
             else:
-                f0 = topic_restricted_layer(self_layer, f0, f0, slots0, slots0, c.attention, chunked)
-                f1 = topic_restricted_layer(self_layer, f1, f1, slots1, slots1, c.attention, chunked)
-            f0 = topic_restricted_layer(cross_layer, f0, f1, slots0, slots1, c.attention, chunked)
-            f1 = topic_restricted_layer(cross_layer, f1, f0, slots1, slots0, c.attention, chunked)
+                f0 = topic_restricted_layer(self_layer, f0, f0, slots0, slots0, c.attention, chunked, tc)
+                f1 = topic_restricted_layer(self_layer, f1, f1, slots1, slots1, c.attention, chunked, tc)
+            f0 = topic_restricted_layer(cross_layer, f0, f1, slots0, slots1, c.attention, chunked, tc)
+            f1 = topic_restricted_layer(cross_layer, f1, f0, slots1, slots0, c.attention, chunked, tc)
 
         p = present.astype(dt)[:, None, :]
         upd0 = (slots0 * p).sum(-1, keepdims=True)  # token's topic is selected and present in both

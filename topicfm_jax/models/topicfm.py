@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 from einops import rearrange
 
-from topicfm_jax.chunks import from_chunks, to_chunks
+from topicfm_jax.chunks import execution_settings, from_chunks, to_chunks
 from topicfm_jax.config import ModelConfig
 from topicfm_jax.models.backbone import FPN
 from topicfm_jax.models.coarse import coarse_matches, dual_softmax, match_buffer
@@ -27,6 +27,7 @@ from topicfm_jax.models.fine import (
     refine_keypoints,
 )
 from topicfm_jax.models.topic import TopicFormer
+from topicfm_jax.precision import policy_method
 
 
 def _dtype(cfg: ModelConfig):
@@ -34,16 +35,24 @@ def _dtype(cfg: ModelConfig):
 
 
 class TopicFM(nn.Module):
+    """The model. Its entry points trace inside the precision policy's scope (`cfg.precision`,
+    `topicfm_jax.precision`); the work split (`cfg.fine.chunk`, `cfg.execution`) left None is resolved
+    for the default backend at trace time (`chunks.execution_settings`)."""
+
     cfg: ModelConfig
 
     def setup(self):
         cfg, dt = self.cfg, _dtype(self.cfg)
+        ex, pol = execution_settings(cfg), cfg.precision
         self.backbone = FPN(cfg.backbone.initial_dim, tuple(cfg.backbone.block_dims), dtype=dt,
                             weight_grad=cfg.backbone.conv_weight_grad)
-        self.loftr_coarse = TopicFormer(cfg.coarse, cfg.fix_zeroed_topic_features, dtype=dt)
-        self.loftr_fine = FineTransformer(cfg.fine.d_model, cfg.fine.nhead, cfg.fine.attention, dtype=dt)
+        self.loftr_coarse = TopicFormer(cfg.coarse, cfg.fix_zeroed_topic_features, dtype=dt, precision=pol,
+                                        token_chunk=ex["token_chunk"])
+        self.loftr_fine = FineTransformer(cfg.fine.d_model, cfg.fine.nhead, cfg.fine.attention, dtype=dt,
+                                          precision=pol)
 
     # -- stages ---------------------------------------------------------------------------
+    @policy_method
     def extract(self, image0, image1, train: bool = False, valid_hw0=None, valid_hw1=None):
         """Backbone on both images (batched together when shapes agree, as the reference).
 
@@ -61,6 +70,7 @@ class TopicFM(nn.Module):
         c1, f1 = self.backbone(image1, train, valid_hw1)
         return c0, f0, c1, f1
 
+    @policy_method
     def coarse(self, feat_c0, feat_c1, mask0=None, mask1=None, rng=None, topic_mask_conf: bool = False,
                conf_matrix: bool = True):
         """TopicFormer + dual softmax. Returns the TopicFormer dict plus `conf_matrix` [B, L, S]
@@ -78,9 +88,10 @@ class TopicFM(nn.Module):
         if topic_mask_conf:
             pair = out["topic_assign0"][:, :, None] == out["topic_assign1"][:, None, :]
         if conf_matrix:
-            out["conf_matrix"] = dual_softmax(out["feat0"], out["feat1"], m0, m1, pair)
+            out["conf_matrix"] = dual_softmax(out["feat0"], out["feat1"], m0, m1, pair, self.cfg.precision)
         return out
 
+    @policy_method
     def fine(self, feat_f0, feat_f1, i_ids, j_ids, hw0_c, hw1_c):
         """Windows at the slots and the fine transformer. i_ids, j_ids [B, M].
 
@@ -98,10 +109,11 @@ class TopicFM(nn.Module):
         maps = (pad_for_windows(feat_f0, w), pad_for_windows(feat_f1, w))
         win0, win1 = windows(*maps, b_ids, i_ids, j_ids)  # returned; unused ones are dropped by XLA
         rows = (b_ids.reshape(-1), i_ids.reshape(-1), j_ids.reshape(-1))
-        o0, o1 = in_chunks(self.loftr_fine, windows, maps, rows, self.cfg.fine.chunk)
+        o0, o1 = in_chunks(self.loftr_fine, windows, maps, rows, execution_settings(self.cfg)["fine_chunk"])
         o0, o1 = o0.reshape(win0.shape), o1.reshape(win1.shape)
-        return win0, win1, o0, o1, fine_expectation(o0, o1)
+        return win0, win1, o0, o1, fine_expectation(o0, o1, self.cfg.precision)
 
+    @policy_method
     def fine_on_valid(self, feat_f0, feat_f1, cm, hw0_c, hw1_c):
         """The fine stage on the leading slots of the buffer that hold matches.
 
@@ -121,10 +133,11 @@ class TopicFM(nn.Module):
             return run
 
         n = cm.valid.sum(axis=1).max()
-        idx = jnp.searchsorted(jnp.asarray(sizes), n).astype(jnp.int32)
+        idx = jnp.searchsorted(jnp.asarray(sizes), n, method="compare_all").astype(jnp.int32)  # loop-free
         return nn.switch(idx, [branch(sz) for sz in sizes], self, feat_f0, feat_f1, cm.i_ids, cm.j_ids)
 
     # -- training -------------------------------------------------------------------------
+    @policy_method
     def forward_train(self, image0, image1, mask0, mask1, rng, gt):
         """Training forward (BatchNorm in training mode, Gumbel-top-k covisible topics per pair).
 
@@ -163,6 +176,7 @@ class TopicFM(nn.Module):
         )
 
     # -- inference ------------------------------------------------------------------------
+    @policy_method
     def __call__(self, image0, image1, mask0=None, mask1=None, max_matches=None, valid_hw0=None, valid_hw1=None,
                  conf_matrix: bool = True):
         """Inference forward. image0 [B, H0, W0, 1], image1 [B, H1, W1, 1] -> dict of arrays.
@@ -184,8 +198,11 @@ class TopicFM(nn.Module):
             cm = match_buffer(out["conf_matrix"], hw0_c, hw1_c, scale_c, cfg.match.thr, cfg.match.border_rm, mm,
                               mask0, mask1)
         else:
+            ex = execution_settings(cfg)
             cm = coarse_matches(out["feat0"], out["feat1"], hw0_c, hw1_c, scale_c, cfg.match.thr,
-                                cfg.match.border_rm, mm, mask0, mask1)
+                                cfg.match.border_rm, mm, mask0, mask1, rows_per_block=ex["coarse_rows"],
+                                col_tile=ex["coarse_col_tile"], keep_bytes=ex["coarse_keep_bytes"],
+                                policy=cfg.precision)
         if cfg.match.fine_on_valid_only:
             win0, win1, o0, o1, expec = self.fine_on_valid(f0, f1, cm, hw0_c, hw1_c)
         else:
@@ -203,12 +220,13 @@ class TopicFM(nn.Module):
 
 
 def in_chunks(module, windows, maps, rows, chunk: int):
-    """module(*windows(*maps, *rows)) for rows = (b, i, j) [N], `chunk` rows at a time.
+    """module(*windows(*maps, *rows)) for rows = (b, i, j) [N], `chunk` rows at a time (0: all at once).
 
     `windows` gathers the [n, WW, Cf] windows of n rows from the fine maps; `module` is the fine
     transformer. On a full buffer the fine stage is memory-bound when done at once (every
     [N, 25, 128] activation is 61 MB at N = 4800), so the rows go through in cache-sized chunks
-    (nn.scan, weights shared, gathering inside each chunk). Rows are independent: the result is
+    (nn.scan, weights shared, gathering inside each chunk; on CPU: `chunks.CPU_EXECUTION`, GPUs and TPUs
+    take them all at once). Rows are independent: the result is
     the same as one call. N is padded to a multiple of `chunk` with cell 0 (sliced off after).
     """
     N = rows[0].shape[0]
