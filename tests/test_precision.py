@@ -77,3 +77,85 @@ def test_bfloat16_really_computes_in_bfloat16(rows):
     # float32 vs float32 would give identical sets and ~1e-7 changes: bf16 must show its 8-bit mantissa
     assert all(r["conf_rel_median"] > 1e-3 for r in rows), rows
     assert any(r["jaccard"] < 1.0 for r in rows), rows
+
+
+# --------------------------------------------------------------------------------------------
+# The precision policy (cfg.precision): 'fast' against 'exact' on the shipped model
+# --------------------------------------------------------------------------------------------
+
+# Measured on this CPU (shipped lite model, protocol resize to 640; 7 dev pairs: graf, boat, bikes,
+# leuven, wormhole 1-2, a ScanNet pair, Middlebury; 92-3335 matches): Jaccard 0.990-1.0 (median
+# 0.994), recall of the top half 1.0, keypoint shift median 0.0017-0.0043 px, max 0.014-0.035 px,
+# hard topics 99.3-99.7% equal, same covisible topics. The two pairs below carry the same bounds
+# with margin. (XLA:CPU computes float32 products exactly at any precision, so on a CPU the only
+# difference is the bfloat16 products; on a GPU TF32 adds its own.)
+FAST_PAIRS = ("oxford/graf/1-2", "oxford/boat/1-2")
+FAST_BOUNDS = dict(jaccard=0.97, recall_top_half=0.99, shift_median_px=0.02, shift_max_px=0.2, topic_agreement=0.98)
+
+
+@pytest.fixture(scope="module")
+def fast_rows():
+    pairs = {p.id: p for p in load_manifest(require_shared("data", "manifest.json"))}
+    ims = [(cv2.imread(str(pairs[i].image0), cv2.IMREAD_GRAYSCALE), cv2.imread(str(pairs[i].image1),
+            cv2.IMREAD_GRAYSCALE)) for i in FAST_PAIRS]
+    m = Matcher.default()
+    assert m.cfg.precision == "exact"  # the default
+    rows = []
+    for pr in ims:  # one pair at a time: each at its own protocol size
+        a, info = m.match_batch_raw([pr])
+        b, _ = m.with_precision("fast").match_batch_raw([pr])
+        rows += compare(a, b, info)
+    return rows
+
+
+def test_fast_policy_agrees_with_exact_on_the_shipped_model(fast_rows):
+    for pid, r in zip(FAST_PAIRS, fast_rows):
+        print(pid, {k: round(v, 4) if isinstance(v, float) else v for k, v in r.items()})
+        assert r["n32"] >= 200 and r["n16"] >= 200, r
+        for k in ("jaccard", "recall_top_half", "topic_agreement"):
+            assert r[k] >= FAST_BOUNDS[k], (k, r)
+        for k in ("shift_median_px", "shift_max_px"):
+            assert r[k] <= FAST_BOUNDS[k], (k, r)
+        assert r["same_covisible"], r
+    # and it is not exact: the bfloat16 products show
+    assert any(r["conf_rel_median"] > 1e-5 for r in fast_rows), fast_rows
+
+
+def _lowered(policy_name, dtype="float32"):
+    import jax
+
+    from topicfm_jax.matcher import network_fn, network_specs
+
+    m = Matcher.random("small").with_precision(policy_name).with_dtype(dtype)
+    return jax.jit(network_fn(m.cfg)).lower(m.variables, *network_specs(1, (64, 96), (64, 96))).as_text()
+
+
+def test_exact_pins_every_product_and_fast_uses_bf16_products():
+    import re
+
+    exact, fast = _lowered("exact"), _lowered("fast")
+    ops = lambda t: re.findall(r"stablehlo\.(?:dot_general|convolution)\b.*", t)  # noqa: E731
+    assert len(ops(exact)) > 40
+    # exact: every dot and convolution (backbone included) at HIGHEST, and no bfloat16 anywhere
+    assert all("HIGHEST" in op for op in ops(exact)), [op[:160] for op in ops(exact) if "HIGHEST" not in op][:3]
+    assert "bf16" not in exact
+    # fast: the backbone's convolutions at the default precision, bfloat16 products in the dense layers
+    convs = [op for op in ops(fast) if op.startswith("stablehlo.convolution")]
+    assert convs and not any("HIGHEST" in op for op in convs)
+    bf16_dots = [op for op in ops(fast) if op.startswith("stablehlo.dot_general") and "bf16>" in op and "f32>" in op]
+    assert len(bf16_dots) >= 30, len(bf16_dots)  # 7 layers x 6 dense layers + seed keys + similarity
+
+
+def test_policy_functions():
+    import jax
+
+    from topicfm_jax import precision
+    from topicfm_jax.config import ConfigError, preset
+
+    cfg = preset("small")
+    assert precision.policy(cfg) == "exact" and precision.conv_precision(cfg) == jax.lax.Precision.HIGHEST
+    assert precision.conv_precision("fast") is None and precision.dense_kwargs("exact") == dict(
+        precision=jax.lax.Precision.HIGHEST)
+    assert precision.dense_kwargs("fast")["dot_general"] is precision.bf16_products
+    with pytest.raises(ConfigError, match="precision must be 'exact' or 'fast'"):
+        cfg.replace(precision="tf32")

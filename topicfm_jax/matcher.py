@@ -571,6 +571,10 @@ class Matcher:
         """The same weights computing in 'float32' or 'bfloat16' (weights stay float32)."""
         return self._with_cfg(dataclasses.replace(self.cfg, compute_dtype=dtype))
 
+    def with_precision(self, policy: str) -> Matcher:
+        """The same weights under the precision policy 'exact' or 'fast' (see topicfm_jax/precision.py)."""
+        return self._with_cfg(dataclasses.replace(self.cfg, precision=policy))
+
     # -- matching -------------------------------------------------------------------------
     def prepare(self, image, name: str = "image") -> tuple[np.ndarray, tuple[float, float]]:
         """Any image -> (gray float32 [H', W'] resized by cfg.resize, (sx, sy) back to the original)."""
