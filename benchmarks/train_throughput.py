@@ -1,48 +1,163 @@
 """Training throughput (pairs/s) of the jitted train step, per preset, on whatever devices JAX sees.
 
     python benchmarks/train_throughput.py --presets small,lite,outdoor --size 240x320 --batch 2 --steps 5
+    python benchmarks/train_throughput.py --presets lite --profile      # + the per-stage table
 
-Prints a table and writes JSON (--json). Compile time is reported separately; the steady-state rate
-is the median over --steps timed steps on a fixed synthetic batch.
+Each preset's step is built twice, with the backbone's kernel gradients as GEMMs (`gemm`, the CPU
+default, `topicfm_jax.models.conv`) and as XLA computes them (`xla`), and the two are timed
+alternately in one process (one step of each in turn, so both see the same machine load). The
+steady-state rate is the median over --steps timed steps on a fixed synthetic batch; compile time
+is reported separately. --profile also times the step's stages alone, forward and forward +
+backward, for both paths. Prints tables and writes JSON (--json).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
+from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
-from topicfm_jax.config import TrainConfig, preset
-from topicfm_jax.data.sources import make_source
-from topicfm_jax.host_memory import keep_freed_memory
-from topicfm_jax.parallel import make_mesh, shard_batch
-from topicfm_jax.training import create_state, jit_train_step, replicate_state
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from inference import timed_alternately  # noqa: E402
+
+from topicfm_jax.config import ModelConfig, TrainConfig, preset  # noqa: E402
+from topicfm_jax.data.sources import make_source  # noqa: E402
+from topicfm_jax.host_memory import keep_freed_memory  # noqa: E402
+from topicfm_jax.models.topicfm import TopicFM  # noqa: E402
+from topicfm_jax.parallel import make_mesh, shard_batch  # noqa: E402
+from topicfm_jax.training import create_state, jit_train_step, loss_and_aux, replicate_state  # noqa: E402
+
+PATHS = ("gemm", "xla")
 
 
-def measure(name: str, size, batch: int, steps: int) -> dict:
-    cfg, tc = preset(name), TrainConfig(batch_size=batch, lr=1e-3, warmup_steps=1)
+def with_weight_grad(cfg: ModelConfig, weight_grad: str) -> ModelConfig:
+    import dataclasses
+
+    return cfg.replace(backbone=dataclasses.replace(cfg.backbone, conv_weight_grad=weight_grad))
+
+
+def host_batch(size, batch: int) -> dict:
     src = make_source("synthetic", size=size, seed=0, length=batch)
-    host = {k: np.stack([src[i][k] for i in range(batch)]) for k in src[0]}
+    return {k: np.stack([src[i][k] for i in range(batch)]) for k in src[0]}
+
+
+def measure(name: str, size, batch: int, steps: int, paths=PATHS) -> dict:
+    """Steps of every path in `paths`, alternated. -> {path: {compile_s, step_s, pairs_per_s}, ...}."""
+    tc = TrainConfig(batch_size=batch, lr=1e-3, warmup_steps=1)
     mesh = make_mesh()
-    step = jit_train_step(cfg, tc, mesh)
-    state = replicate_state(create_state(cfg, tc), mesh)
-    b = shard_batch(host, mesh)
-    t = time.perf_counter()
-    state, m = step(state, b)
-    jax.block_until_ready(m)
-    compile_s = time.perf_counter() - t
-    times = []
-    for _ in range(steps):
+    b = shard_batch(host_batch(size, batch), mesh)
+    runs = {}
+    for p in paths:
+        cfg = with_weight_grad(preset(name), p)
+        step = jit_train_step(cfg, tc, mesh)
+        holder = {"state": replicate_state(create_state(cfg, tc), mesh)}
+
+        def run(step=step, holder=holder):  # the state is donated: keep the new one
+            holder["state"], m = step(holder["state"], b)
+            return m
+
         t = time.perf_counter()
-        state, m = step(state, b)
-        jax.block_until_ready(m)
-        times.append(time.perf_counter() - t)
-    med = float(np.median(times))
-    return {"preset": name, "size": list(size), "batch": batch, "devices": mesh.size, "compile_s": compile_s,
-            "step_s": med, "pairs_per_s": batch / med, "platform": jax.devices()[0].platform}
+        jax.block_until_ready(run())
+        runs[p] = (run, time.perf_counter() - t)
+    times = timed_alternately([(run, ()) for run, _ in runs.values()], warmup=1, runs=steps)
+    out = {"preset": name, "size": list(size), "batch": batch, "devices": mesh.size,
+           "platform": jax.devices()[0].platform}
+    for (p, (_, comp)), ts in zip(runs.items(), times):
+        med = float(np.median(ts))
+        out[p] = {"compile_s": comp, "step_s": med, "pairs_per_s": batch / med}
+    if "gemm" in out and "xla" in out:
+        out["speedup"] = out["xla"]["step_s"] / out["gemm"]["step_s"]
+    return out
+
+
+def stage_fns(cfg: ModelConfig, tc: TrainConfig, batch: dict):
+    """Jitted functions of one stage each (forward, forward + backward) on the given batch, and the
+    arguments to call them with: {stage: (fn, args)}."""
+    model = TopicFM(cfg)
+    st = create_state(cfg, tc)
+    params, bs = st.params, st.batch_stats
+    rng = jax.random.PRNGKey(0)
+    im0, im1 = jnp.asarray(batch["image0"])[..., None], jnp.asarray(batch["image1"])[..., None]
+    b = {k: jnp.asarray(v) for k, v in batch.items()}
+
+    def backbone(p):
+        (c0, f0, c1, f1), _ = model.apply({"params": p, "batch_stats": bs}, im0, im1, True, method=TopicFM.extract,
+                                          mutable=["batch_stats"])
+        return c0, f0, c1, f1
+
+    feats = jax.jit(backbone)(params)
+    cts = [jnp.asarray(np.random.default_rng(i).standard_normal(f.shape), f.dtype) for i, f in enumerate(feats)]
+
+    def backbone_loss(p):
+        return sum(jnp.vdot(f, c) for f, c in zip(backbone(p), cts))
+
+    c0, _, c1, _ = feats
+
+    def topicformer(p, c0, c1):
+        out = model.apply({"params": p, "batch_stats": bs}, c0, c1, None, None, rng, topic_mask_conf=True,
+                          method=TopicFM.coarse)
+        return out["conf_matrix"]
+
+    cm = jax.jit(topicformer)(params, c0, c1)
+    ct_cm = jnp.asarray(np.random.default_rng(9).standard_normal(cm.shape), cm.dtype)
+
+    def topicformer_loss(p, c0, c1):
+        return jnp.vdot(topicformer(p, c0, c1), ct_cm)
+
+    def loss(p):
+        return loss_and_aux(p, bs, b, rng, cfg)[0]
+
+    return {
+        "backbone fwd": (jax.jit(backbone), (params,)),
+        "backbone fwd+bwd": (jax.jit(jax.grad(backbone_loss)), (params,)),
+        "topicformer fwd": (jax.jit(topicformer), (params, c0, c1)),
+        "topicformer fwd+bwd": (jax.jit(jax.grad(topicformer_loss, argnums=(0, 1, 2))), (params, c0, c1)),
+        "whole loss fwd": (jax.jit(loss), (params,)),
+        "whole loss fwd+bwd": (jax.jit(jax.grad(loss)), (params,)),
+    }
+
+
+def profile(name: str, size, batch: int, runs: int, paths=PATHS) -> dict:
+    """Median ms of each stage for each path, alternated; plus the derived rows: the rest of the
+    loss (ground truth, coarse and topic losses, fine stage and loss) and the optimiser update."""
+    tc = TrainConfig(batch_size=batch, lr=1e-3, warmup_steps=1)
+    hb = host_batch(size, batch)
+    fns = {p: stage_fns(with_weight_grad(preset(name), p), tc, hb) for p in paths}
+    whole = measure(name, size, batch, runs, paths)
+    calls = [(p, s, fn, args) for p in paths for s, (fn, args) in fns[p].items()]
+    times = timed_alternately([(fn, args) for *_, fn, args in calls], warmup=1, runs=runs)
+    ms = {p: {} for p in paths}
+    for (p, s, *_), ts in zip(calls, times):
+        ms[p][s] = 1e3 * float(np.median(ts))
+    for p in paths:
+        m = ms[p]
+        m["whole step (loss fwd+bwd + optimiser)"] = 1e3 * whole[p]["step_s"]
+        m["rest fwd (GT, losses, fine)"] = m["whole loss fwd"] - m["backbone fwd"] - m["topicformer fwd"]
+        m["rest bwd"] = (m["whole loss fwd+bwd"] - m["whole loss fwd"]) - (
+            m["backbone fwd+bwd"] - m["backbone fwd"]) - (m["topicformer fwd+bwd"] - m["topicformer fwd"])
+        m["backbone bwd"] = m["backbone fwd+bwd"] - m["backbone fwd"]
+        m["topicformer bwd"] = m["topicformer fwd+bwd"] - m["topicformer fwd"]
+        m["optimiser + step overhead"] = m["whole step (loss fwd+bwd + optimiser)"] - m["whole loss fwd+bwd"]
+    return {"preset": name, "size": list(size), "batch": batch, "ms": ms, "throughput": whole}
+
+
+ROWS = ("backbone fwd", "backbone bwd", "topicformer fwd", "topicformer bwd", "rest fwd (GT, losses, fine)",
+        "rest bwd", "optimiser + step overhead", "whole step (loss fwd+bwd + optimiser)")
+
+
+def fmt_profile(r: dict) -> str:
+    paths = list(r["ms"])
+    lines = [f"{r['preset']} {r['size'][0]}x{r['size'][1]} batch {r['batch']}: ms per step",
+             f"{'stage':<40}" + "".join(f"{p:>9}" for p in paths)]
+    for row in ROWS:
+        lines.append(f"{row:<40}" + "".join(f"{r['ms'][p][row]:>9.0f}" for p in paths))
+    return "\n".join(lines)
 
 
 def main(argv=None):
@@ -51,18 +166,32 @@ def main(argv=None):
     p.add_argument("--size", default="240x320")
     p.add_argument("--batch", type=int, default=2)
     p.add_argument("--steps", type=int, default=5)
+    p.add_argument("--paths", default=",".join(PATHS), help="kernel-gradient paths to time: gemm,xla")
+    p.add_argument("--profile", action="store_true", help="also the per-stage table")
     p.add_argument("--json")
     a = p.parse_args(argv)
     keep_freed_memory()  # before the first JAX computation, as train.py
     size = tuple(int(x) for x in a.size.lower().split("x"))
-    rows = [measure(n, size, a.batch, a.steps) for n in a.presets.split(",")]
-    print(f"{'preset':<9} {'size':>9} {'batch':>5} {'compile s':>9} {'step s':>7} {'pairs/s':>8}")
+    paths = tuple(a.paths.split(","))
+    rows, profiles = [], []
+    for n in a.presets.split(","):
+        if a.profile:
+            profiles.append(profile(n, size, a.batch, a.steps, paths))
+            rows.append(profiles[-1]["throughput"])
+            print(fmt_profile(profiles[-1]), flush=True)
+        else:
+            rows.append(measure(n, size, a.batch, a.steps, paths))
+    print(f"{'preset':<9} {'size':>9} {'batch':>5} {'path':>5} {'compile s':>9} {'step s':>7} {'pairs/s':>8}")
     for r in rows:
-        print(f"{r['preset']:<9} {a.size:>9} {r['batch']:>5} {r['compile_s']:>9.1f} {r['step_s']:>7.2f} "
-              f"{r['pairs_per_s']:>8.2f}")
+        for pth in paths:
+            q = r[pth]
+            print(f"{r['preset']:<9} {a.size:>9} {r['batch']:>5} {pth:>5} {q['compile_s']:>9.1f} {q['step_s']:>7.2f} "
+                  f"{q['pairs_per_s']:>8.2f}")
+        if "speedup" in r:
+            print(f"{r['preset']}: gemm is {r['speedup']:.2f}x the xla path")
     if a.json:
         with open(a.json, "w") as f:
-            json.dump(rows, f, indent=1)
+            json.dump({"throughput": rows, "profiles": profiles}, f, indent=1)
 
 
 if __name__ == "__main__":

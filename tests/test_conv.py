@@ -1,5 +1,7 @@
 """The convolution with GEMM kernel gradients (topicfm_jax.models.conv) against XLA's own."""
 
+import dataclasses
+
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
@@ -67,8 +69,12 @@ def test_conv_module_has_nn_conv_parameters():
                                                      use_bias=False).apply(theirs, x)))
 
 
-def test_weight_grad_by_backend():
-    assert resolve_weight_grad(None) == ("gemm" if jax.default_backend() == "cpu" else "xla")
+def test_weight_grad_by_backend_and_shape():
+    cpu = jax.default_backend() == "cpu"
+    assert resolve_weight_grad(None, 3, 1, 128, 128) == ("gemm" if cpu else "xla")
+    assert resolve_weight_grad(None, 1, 1, 64, 96) == ("gemm" if cpu else "xla")
+    assert resolve_weight_grad(None, 3, 1, 64, 64) == "xla"  # skinny tap products: XLA's is faster
+    assert resolve_weight_grad("gemm", 3, 1, 64, 64) == "gemm"
     assert resolve_weight_grad("xla") == "xla"
     with pytest.raises(ValueError, match="weight_grad"):
         resolve_weight_grad("fft")
@@ -85,9 +91,10 @@ def test_whole_model_gradients_agree_between_paths():
     batch = {k: jnp.asarray(np.stack([src[i][k] for i in range(2)])) for k in src[0]}
     grads = {}
     for wg in ("xla", "gemm"):
-        cfg = base.replace(backbone=base.backbone.__class__(**{**base.backbone.__dict__, "conv_weight_grad": wg}))
+        cfg = base.replace(backbone=dataclasses.replace(base.backbone, conv_weight_grad=wg))
         st = create_state(cfg, TrainConfig(batch_size=2))
-        f = jax.jit(jax.grad(lambda p: loss_and_aux(p, st.batch_stats, batch, jax.random.PRNGKey(0), cfg)[0]))
+        f = jax.jit(jax.grad(lambda p, bs=st.batch_stats, cfg=cfg: loss_and_aux(p, bs, batch, jax.random.PRNGKey(0),
+                                                                                cfg)[0]))
         grads[wg] = f(st.params)
     flat0 = jax.tree_util.tree_flatten_with_path(grads["xla"])[0]
     flat1 = dict(jax.tree_util.tree_flatten_with_path(grads["gemm"])[0])

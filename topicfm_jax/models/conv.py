@@ -7,10 +7,15 @@ The kernel gradient has two forms:
   several times slower than the forward for the backbone's shapes;
 - `gemm`: one matrix product per kernel tap, `dK[i, j] = X_ij^T G`, where `X_ij` [B*Ho*Wo, Cin]
   is the (strided) view of the zero-padded input seen by tap (i, j) and `G` [B*Ho*Wo, Cout] the
-  output gradient. A 1x1 kernel is a single product.
+  output gradient. A 1x1 kernel is a single product; a kernel with few input taps (the 7x7 stem
+  on a gray image: 49) is one product of the stacked views (im2col) instead.
 
-Both give the same gradient up to float32 summation order. `weight_grad=None` picks by backend:
-`gemm` on CPU, `xla` elsewhere (GPU/TPU convolution kernels are fast for the weight gradient).
+Both give the same gradient up to float32 summation order. `weight_grad=None` picks by backend and
+shape: on CPU `gemm` where it measured faster than XLA's (`gemm_pays`), `xla` elsewhere and on
+other backends (GPU/TPU convolution kernels are fast for the weight gradient). Measured on the
+2-core dev CPU, batch 4 images of 240x320 (`benchmarks/train_throughput.py --convs`): the outdoor
+backbone's kernel gradients 8.5 s (xla) -> 3.7 s (gemm); lite's 1.78 -> ~1.4 s, where its
+64-channel full-resolution convs stay with XLA (the per-tap products are too skinny to pay there).
 """
 
 from __future__ import annotations
@@ -27,12 +32,22 @@ from jax import lax
 WeightGrad = Literal["xla", "gemm"]
 WEIGHT_GRADS = ("xla", "gemm")
 _DN = ("NHWC", "HWIO", "NHWC")
+_IM2COL_TAPS = 64  # at most this many input taps (kh * kw * Cin): one product of the stacked views
 
 
-def resolve_weight_grad(weight_grad: str | None) -> str:
-    """None -> 'gemm' on CPU, 'xla' on other backends; an explicit choice is checked and kept."""
+def gemm_pays(kernel: int, stride: int, cin: int, cout: int) -> bool:
+    """Whether the GEMM kernel gradient measured faster than XLA's on CPU for this conv: 1x1 and
+    strided convs, the stem, and 3x3 convs with at least 96 x 96 channels (with 64 channels per side
+    the tap products are too skinny for the CPU's GEMM and XLA's is as fast or faster)."""
+    return kernel == 1 or stride > 1 or cin * kernel * kernel <= _IM2COL_TAPS or cin * cout >= 96 * 96
+
+
+def resolve_weight_grad(weight_grad: str | None, kernel: int = 3, stride: int = 1, cin: int = 96,
+                        cout: int = 96) -> str:
+    """None -> by backend and shape ('gemm' on CPU where `gemm_pays`, else 'xla'); an explicit
+    choice is checked and kept."""
     if weight_grad is None:
-        return "gemm" if jax.default_backend() == "cpu" else "xla"
+        return "gemm" if jax.default_backend() == "cpu" and gemm_pays(kernel, stride, cin, cout) else "xla"
     if weight_grad not in WEIGHT_GRADS:
         raise ValueError(f"conv weight_grad must be one of {WEIGHT_GRADS} or None, got {weight_grad!r}")
     return weight_grad
@@ -57,12 +72,12 @@ def kernel_grad_gemm(x, g, kernel_hw: tuple[int, int], stride: int, pad: int):
         xs = x[:, : stride * (ho - 1) + 1 : stride, : stride * (wo - 1) + 1 : stride]
         return lax.dot_general(xs.reshape(-1, ci), gf, contract).reshape(1, 1, ci, co)
     xp = jnp.pad(x, ((0, 0), (pad, pad), (pad, pad), (0, 0)))
-    taps = []
-    for i in range(kh):
-        for j in range(kw):
-            xs = lax.slice(xp, (0, i, j, 0), (b, i + stride * (ho - 1) + 1, j + stride * (wo - 1) + 1, ci),
-                           (1, stride, stride, 1))
-            taps.append(lax.dot_general(xs.reshape(-1, ci), gf, contract))
+    views = [lax.slice(xp, (0, i, j, 0), (b, i + stride * (ho - 1) + 1, j + stride * (wo - 1) + 1, ci),
+                       (1, stride, stride, 1)) for i in range(kh) for j in range(kw)]
+    if kh * kw * ci <= _IM2COL_TAPS:
+        patches = jnp.stack(views, axis=3).reshape(-1, kh * kw * ci)
+        return lax.dot_general(patches, gf, contract).reshape(kh, kw, ci, co)
+    taps = [lax.dot_general(v.reshape(-1, ci), gf, contract) for v in views]
     return jnp.stack(taps).reshape(kh, kw, ci, co)
 
 
@@ -92,7 +107,8 @@ def conv2d(x, kernel, stride: int = 1, pad: int = 0, weight_grad: str | None = N
     `weight_grad` ('xla', 'gemm', None = by backend) only changes how the kernel gradient is
     computed (see the module doc); the value and the input gradient are the same.
     """
-    if resolve_weight_grad(weight_grad) == "gemm":
+    kh, _, ci, co = kernel.shape
+    if resolve_weight_grad(weight_grad, kh, stride, ci, co) == "gemm":
         return _conv_gemm_grad(x, kernel, stride, pad)
     return _conv(x, kernel, stride, pad)
 
