@@ -1,10 +1,23 @@
-"""TFDS builders: array_record files written and read back without TensorFlow."""
+"""TFDS builders: array_record files written and read back without TensorFlow.
 
+tensorflow-datasets and array-record are the optional `tfds` extra: without them these tests skip,
+except in CI (CI=true), where `.[dev]` installs them and their absence fails the run."""
+
+import os
 import sys
 
 import numpy as np
 import pytest
-import tensorflow_datasets as tfds
+
+try:
+    import array_record  # noqa: F401
+    import tensorflow_datasets as tfds
+except ImportError as e:
+    msg = f"tensorflow-datasets / array-record not installed ({e.name}): pip install -e '.[tfds]'"
+    if os.environ.get("CI", "").lower() == "true":
+        pytest.fail(f"{msg}; CI installs them with .[dev]", pytrace=False)
+    pytest.skip(msg, allow_module_level=True)
+
 from test_megadepth import make_scene as make_megadepth_scene
 from test_scannet import make_scene as make_scannet_scene
 
