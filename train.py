@@ -51,7 +51,8 @@ def parse_args(argv=None):
     p.add_argument("--ckpt-dir", required=True)
     p.add_argument("--resume", action="store_true", help="continue from the latest checkpoint in --ckpt-dir")
     p.add_argument("--init", help="start from the weights of a model folder (packed, exported or a training run) "
-                   "with a fresh optimiser and schedule (set --warmup-steps for a short warm-up)")
+                   "with a fresh optimiser and schedule (set --warmup-steps for a short warm-up); with --resume, "
+                   "used only when --ckpt-dir has no checkpoint yet")
     p.add_argument("--save-every", type=int, default=200)
     p.add_argument("--keep", type=int, default=3, help="keep the last N checkpoints (plus the best)")
     p.add_argument("--val-every", type=int, default=200)
@@ -141,11 +142,10 @@ def main(argv=None) -> int:
     meta = {"model": cfg.to_dict(), "train": dataclasses.asdict(tc), "data": args.data, "processes": n_proc,
             "command": " ".join(["python", "train.py", *(argv if argv is not None else sys.argv[1:])])}
     init_vars = None
-    if args.init:
-        if args.resume and ckpts.latest_step() is not None:
-            print("train.py: error: --init starts a new run; --resume continues one (drop one of them)",
-                  file=sys.stderr)
-            return 2
+    if args.init and args.resume and ckpts.latest_step() is not None:
+        if lead:  # the full state wins: the day's command can always name both
+            print(f"--resume: {args.ckpt_dir} has checkpoints, so --init {args.init} is not used")
+    elif args.init:
         try:
             init_cfg, init_vars = load_model(args.init)
         except (CheckpointError, ValueError) as e:

@@ -1,5 +1,6 @@
 """Training: overfitting, finite gradients, Gumbel sampling, optimiser schedule, checkpoints, resume."""
 
+import json
 import os
 import subprocess
 import sys
@@ -236,3 +237,28 @@ def test_train_py_second_signal_aborts(tmp_path):
     assert r.returncode == 130, r.stderr[-3000:]
     assert "aborted at step 1 without saving" in r.stderr
     assert TrainCheckpoints(ck).last.all_steps() == []
+
+
+def test_train_py_init_starts_from_a_model_folder(tmp_path):
+    """--init DIR: the run starts from DIR's weights with a fresh optimiser (step 0); a model of another
+    preset is refused; with --resume and checkpoints present, the full state wins."""
+    root = Path(__file__).resolve().parents[1]
+    exp = tmp_path / "exported"
+    r = _train_small(root, tmp_path / "a", "--export", str(exp), "--seed", "3", steps=1)
+    assert r.returncode == 0, r.stderr[-3000:]
+    _, want = load_model(exp)
+    ck = tmp_path / "b"
+    r = _train_small(root, ck, "--init", str(exp), "--lr", "1e-12", "--seed", "0", steps=1)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert json.loads((ck / "config.json").read_text())["init"] == str(exp.resolve())
+    got = TrainCheckpoints(ck).restore_variables(1)
+    fresh = create_state(preset("small"), TrainConfig(seed=0)).params
+    leaves = lambda t: [np.asarray(x) for x in jax.tree.leaves(t)]
+    assert all(np.allclose(a, b, atol=1e-5) for a, b in zip(leaves(got["params"]), leaves(want["params"])))
+    assert not all(np.allclose(a, b, atol=1e-3) for a, b in zip(leaves(got["params"]), leaves(fresh)))
+    r = _train_small(root, ck, "--init", str(exp), "--resume", steps=2)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "--init" in r.stdout and "is not used" in r.stdout and "resumed from step 1" in r.stdout
+    r = subprocess.run([sys.executable, str(root / "train.py"), "--preset", "lite", "--init", str(exp), "--steps", "1",
+                        "--ckpt-dir", str(tmp_path / "c")], cwd=root, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 2 and "differs from --preset lite" in r.stderr
