@@ -3,6 +3,7 @@
     python benchmarks/inference.py                                  # outdoor, 3 sizes, batch 1 and 4
     python benchmarks/inference.py --sizes 640x480 --batches 1,4 --runs 5 --json bench.json
     python benchmarks/inference.py --preset small --quick           # smoke test
+    python benchmarks/inference.py --sizes 640x480 --precision fast   # the 'fast' precision policy
 
 Sizes are network input sizes W x H (multiples of 16), both images of a pair the same size, no
 padding (masks all real). Random weights (timing does not depend on them). The match buffer has
@@ -194,7 +195,7 @@ def stage_profile(cfg, v, im0, im1, m0, m1, warmup, runs, batch) -> dict:
              v, c0, c1, m0, m1)
     hw = (int(h8), int(w8))
     cm = run("coarse_matching", lambda a, b, p, q: coarse_matches(a, b, hw, hw, 8.0, cfg.match.thr, cfg.match.border_rm,
-                                                                  cfg.match.max_matches, p, q),
+                                                                  cfg.match.max_matches, p, q, policy=cfg.precision),
              co["feat0"], co["feat1"], m0, m1)
     run("fine", lambda v, a, b, i, j: model.apply(v, a, b, i, j, hw, hw, method=TopicFM.fine)[-1],
         v, f0, f1, cm.i_ids, cm.j_ids)
@@ -232,7 +233,8 @@ def stage_work(cfg, v, hw, backbone_exe, c0, c1, m0, m1, co, f0, f1, cm) -> dict
                                                                           method=TopicFM.coarse)), v, c0, c1, m0, m1)),
         coarse_matching=gmac(compiled(lambda a, b, p, q: coarse_matches(a, b, hw, hw, 8.0, cfg.match.thr,
                                                                         cfg.match.border_rm, cfg.match.max_matches, p,
-                                                                        q, rows_per_block=L, keep_sim=True),
+                                                                        q, rows_per_block=L, keep_sim=True,
+                                                                        policy=cfg.precision),
                                       co["feat0"], co["feat1"], m0, m1)),
         fine=gmac(compiled(lambda v, a, b, i, j: one_pass.apply(v, a, b, i, j, hw, hw, method=TopicFM.fine)[-1],
                            v, f0, f1, cm.i_ids, cm.j_ids)),
@@ -324,6 +326,7 @@ def main(argv=None) -> int:
     p.add_argument("--runs", type=int, default=10)
     p.add_argument("--warmup", type=int, default=2)
     p.add_argument("--dtype", default="float32", choices=("float32", "bfloat16"))
+    p.add_argument("--precision", default="exact", choices=("exact", "fast"), help="precision policy (cfg.precision)")
     p.add_argument("--no-stages", action="store_true", help="skip the per-stage profile")
     p.add_argument("--json", help="write the results here")
     p.add_argument("--quick", action="store_true", help="smoke test: one small size, batch 1, 2 runs")
@@ -338,11 +341,12 @@ def main(argv=None) -> int:
     sizes = parse_sizes(a.sizes)
     batches = [int(b) for b in a.batches.split(",")]
 
-    cfg = dataclasses.replace(preset(a.preset), compute_dtype=a.dtype)
+    cfg = dataclasses.replace(preset(a.preset), compute_dtype=a.dtype, precision=a.precision)
     t = time.perf_counter()
     v = prepare_variables(cfg, random_variables(cfg, 0))
     dev = jax.devices()[0]
-    env = dict(preset=a.preset, dtype=a.dtype, device=f"{dev.platform}: {dev.device_kind}", jax=jax.__version__,
+    env = dict(preset=a.preset, dtype=a.dtype, precision=a.precision,
+               device=f"{dev.platform}: {dev.device_kind}", jax=jax.__version__,
                cpu_count=os.cpu_count(), machine=platform.machine(), runs=a.runs, warmup=a.warmup,
                init_s=time.perf_counter() - t, xla_flags=os.environ.get("XLA_FLAGS", ""), keep_host_memory=kept)
     env["gemm_gmac_s"] = gemm_rate(jnp.dtype(a.dtype), a.warmup, a.runs)
