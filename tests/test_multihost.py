@@ -72,8 +72,10 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def start(tag: str, n_proc: int, devices: int, args: list[str], tmp: Path, procs: list) -> list:
-    """Launch train.py as `n_proc` processes with `devices` CPU devices each; logs to tmp/<tag>.<i>.log."""
+def start(tag: str, n_proc: int, devices: int, args: list[str], tmp: Path, procs: list,
+          env_of: dict[int, dict] | None = None) -> list:
+    """Launch train.py as `n_proc` processes with `devices` CPU devices each; logs to tmp/<tag>.<i>.log.
+    `env_of[i]`: extra environment variables for process i."""
     env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_")}
     env.update(JAX_PLATFORMS="cpu", XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}",
                PYTHONPATH=os.pathsep.join([str(REPO), env.get("PYTHONPATH", "")]),
@@ -85,7 +87,8 @@ def start(tag: str, n_proc: int, devices: int, args: list[str], tmp: Path, procs
         log = open(tmp / f"{tag}.{i}.log", "w")
         cmd = [sys.executable, str(REPO / "train.py"), *COMMON, *args, *dist]
         cmd += ["--process-id", str(i)] if n_proc > 1 else []
-        p = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT, cwd=tmp, start_new_session=True)
+        p = subprocess.Popen(cmd, env={**env, **(env_of or {}).get(i, {})}, stdout=log, stderr=subprocess.STDOUT,
+                             cwd=tmp, start_new_session=True)
         log.close()
         p.tag = f"{tag}.{i}"
         procs.append(p)
@@ -93,14 +96,15 @@ def start(tag: str, n_proc: int, devices: int, args: list[str], tmp: Path, procs
     return group
 
 
-def wait(group: list, tmp: Path, timeout: float) -> None:
-    """All processes of `group` exit 0 within `timeout`, or the test fails (at the first failure) with their logs."""
+def wait(group: list, tmp: Path, timeout: float, rc: int = 0) -> None:
+    """All processes of `group` exit with `rc` within `timeout`, or the test fails (at the first failure) with
+    their logs."""
     deadline = time.monotonic() + timeout
     while any(p.poll() is None for p in group):
-        if any(p.poll() not in (None, 0) for p in group) or time.monotonic() > deadline:
+        if any(p.poll() not in (None, rc) for p in group) or time.monotonic() > deadline:
             break
         time.sleep(0.5)
-    if all(p.poll() == 0 for p in group):
+    if all(p.poll() == rc for p in group):
         return
     logs = "\n".join(f"--- {p.tag} (rc {p.poll()}):\n" + (tmp / f"{p.tag}.log").read_text()[-3000:] for p in group)
     pytest.fail(f"train.py processes failed or timed out after {timeout:.0f} s\n{logs}")
@@ -185,3 +189,21 @@ def test_two_processes_match_one_process_and_resume(tmp_path):
     _, var = load_model(tmp_path / "export")
     exported = np.concatenate([np.ravel(v) for v in jax.tree.leaves(var["params"])])
     np.testing.assert_array_equal(exported, flat(multi, 2)[0])
+
+
+def test_a_stop_on_one_process_stops_all_at_the_same_step(tmp_path):
+    """SIGTERM to process 1 alone, while its step 1 runs: both processes finish that step, agree at the
+    next step boundary, save one checkpoint together at step 2 and exit 130; it resumes on 2 processes."""
+    run = tmp_path / "run"
+    args = ["--steps", "1000", "--save-every", "1000", "--val-pairs", "0", "--ckpt-dir", str(run)]
+    with processes() as procs:
+        g = start("stop", 2, 1, args, tmp_path, procs, env_of={1: {"TOPICFM_TEST_SIGNAL_AT": "1:TERM"}})
+        wait(g, tmp_path, PHASE_TIMEOUT, rc=130)
+        log = {p.tag: (tmp_path / f"{p.tag}.log").read_text() for p in procs}
+        assert "stopping after the step in flight" in log["stop.1"], log["stop.1"][-2000:]
+        assert "stopped at step 2: saving" in log["stop.0"], log["stop.0"][-2000:]
+        assert TrainCheckpoints(run).last.all_steps() == [2]
+        r = start("resume", 2, 1, [*args, "--resume", "--steps", "3"], tmp_path, procs)
+        wait(r, tmp_path, PHASE_TIMEOUT)
+    assert "resumed from step 2" in (tmp_path / "resume.0.log").read_text()
+    assert TrainCheckpoints(run).last.all_steps() == [2, 3]
