@@ -4,8 +4,10 @@ fits, and the `exact` policy's parity on one fixture, in one budgeted run that w
     PYTHONPATH=. python benchmarks/gpu.py --json $OUT/gpu.json            # on the GPU machine (< 8 min)
     PYTHONPATH=. python benchmarks/gpu.py --quick --json /tmp/gpu.json    # CPU smoke test (small preset)
 
-Sections, in priority order (each item checks the time left against --budget before it starts, and
-the JSON is rewritten after every item, so a run cut short keeps what it measured):
+Sections (each item checks the time left against --budget before it starts, and the JSON is
+rewritten after every item, so a run cut short keeps what it measured); they run in priority order:
+environment, parity, inference at the first size, training, inference at the other sizes, the
+`fine=valid` rows:
   1. environment: device kind and memory, jax version, the work split the backend resolves to;
   2. parity: `topicfm_jax.parity.run_parity` on --parity (default ../shared/parity/outdoor_full, or
      outdoor_small) under the default `exact` policy: every stage against its tolerance;
@@ -128,13 +130,16 @@ def inference_row(cfg, v, w: int, h: int, batch: int, warmup: int, runs: int) ->
                 xla_mb=(xla_bytes(exe) or 0) / 2**20)
 
 
-def inference(a, report: Report, budget: Budget) -> None:
+def inference(a, report: Report, budget: Budget, sizes, on_valid_rows: bool = False) -> None:
+    """Rows for `sizes` x batches x policies (full buffer); `on_valid_rows`: instead, the fine stage on
+    the matches only, at the first size and the last batch."""
     base = preset(a.preset)
     v = prepare_variables(base, random_variables(base, 0))
-    sizes, batches = parse_sizes(a.sizes), [int(b) for b in a.batches.split(",")]
-    items = [(pol, s, b, False) for pol in a.policies.split(",") for s in sizes for b in batches]
-    if not a.quick:
-        items += [(pol, sizes[0], batches[-1], True) for pol in a.policies.split(",")]
+    batches, policies = [int(b) for b in a.batches.split(",")], a.policies.split(",")
+    if on_valid_rows:
+        items = [(pol, sizes[0], batches[-1], True) for pol in policies]
+    else:
+        items = [(pol, s, b, False) for s in sizes for pol in policies for b in batches]
     for pol, (w, h), b, on_valid in items:
         tag = f"{pol} {w}x{h} batch {b} fine={'valid' if on_valid else 'all'}"
         if budget.left() < a.min_item_s:
@@ -250,8 +255,9 @@ def main(argv=None) -> int:
                 r = dict(fixture=str(folder), error=f"{type(e).__name__}: {str(e)[:500]}")
                 print(f"parity: ERROR {r['error'][:200]}", flush=True)
             report.put("parity", r)
-    if "inference" in sections:
-        inference(a, report, budget)
+    sizes = parse_sizes(a.sizes)
+    if "inference" in sections:  # the first size first: the target is at 640x480
+        inference(a, report, budget, sizes[:1])
     if "train" in sections:
         size = tuple(int(x) for x in a.train_size.lower().split("x"))
         for name in a.train_presets.split(","):
@@ -261,6 +267,10 @@ def main(argv=None) -> int:
                 continue
             report.add("train", train_search(name, size, a.train_batch, a.train_steps, a.train_tries, budget,
                                              a.min_item_s))
+    if "inference" in sections:
+        inference(a, report, budget, sizes[1:])
+        if not a.quick:
+            inference(a, report, budget, sizes, on_valid_rows=True)
     report.put("elapsed_s", budget.elapsed())
     print(f"done in {budget.elapsed():.0f} s; wrote {a.json}", flush=True)
     return 0
