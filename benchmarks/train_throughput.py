@@ -6,8 +6,9 @@
 Each preset's step is built twice, with the backbone's kernel gradients as GEMMs (`gemm`, the CPU
 default, `topicfm_jax.models.conv`) and as XLA computes them (`xla`), and the two are timed
 alternately in one process (one step of each in turn, so both see the same machine load). The
-steady-state rate is the median over --steps timed steps on a fixed synthetic batch; compile time
-is reported separately. --profile also times the step's stages alone, forward and forward +
+steady-state rate is the median over --steps timed steps on a fixed synthetic batch (the fastest
+step is reported too: on a shared machine it is the steadier figure); compile time is reported
+separately. --profile also times the step's stages alone, forward and forward +
 backward, for both paths. Prints tables and writes JSON (--json).
 """
 
@@ -70,7 +71,8 @@ def measure(name: str, size, batch: int, steps: int, paths=PATHS) -> dict:
            "platform": jax.devices()[0].platform}
     for (p, (_, comp)), ts in zip(runs.items(), times):
         med = float(np.median(ts))
-        out[p] = {"compile_s": comp, "step_s": med, "pairs_per_s": batch / med}
+        out[p] = {"compile_s": comp, "step_s": med, "pairs_per_s": batch / med, "min_step_s": float(min(ts)),
+                  "steps_s": [float(t) for t in ts]}
     if "gemm" in out and "xla" in out:
         out["speedup"] = out["xla"]["step_s"] / out["gemm"]["step_s"]
     return out
@@ -124,7 +126,8 @@ def stage_fns(cfg: ModelConfig, tc: TrainConfig, batch: dict):
 
 
 def profile(name: str, size, batch: int, runs: int, paths=PATHS) -> dict:
-    """Median ms of each stage for each path, alternated; plus the derived rows: the rest of the
+    """Fastest ms of each stage for each path over `runs` alternated calls (the minimum: the
+    differences below are then not swamped by load spikes); plus the derived rows: the rest of the
     loss (ground truth, coarse and topic losses, fine stage and loss) and the optimiser update."""
     tc = TrainConfig(batch_size=batch, lr=1e-3, warmup_steps=1)
     hb = host_batch(size, batch)
@@ -134,10 +137,10 @@ def profile(name: str, size, batch: int, runs: int, paths=PATHS) -> dict:
     times = timed_alternately([(fn, args) for *_, fn, args in calls], warmup=1, runs=runs)
     ms = {p: {} for p in paths}
     for (p, s, *_), ts in zip(calls, times):
-        ms[p][s] = 1e3 * float(np.median(ts))
+        ms[p][s] = 1e3 * float(min(ts))
     for p in paths:
         m = ms[p]
-        m["whole step (loss fwd+bwd + optimiser)"] = 1e3 * whole[p]["step_s"]
+        m["whole step (loss fwd+bwd + optimiser)"] = 1e3 * whole[p]["min_step_s"]
         m["rest fwd (GT, losses, fine)"] = m["whole loss fwd"] - m["backbone fwd"] - m["topicformer fwd"]
         m["rest bwd"] = (m["whole loss fwd+bwd"] - m["whole loss fwd"]) - (
             m["backbone fwd+bwd"] - m["backbone fwd"]) - (m["topicformer fwd+bwd"] - m["topicformer fwd"])
@@ -181,12 +184,13 @@ def main(argv=None):
             print(fmt_profile(profiles[-1]), flush=True)
         else:
             rows.append(measure(n, size, a.batch, a.steps, paths))
-    print(f"{'preset':<9} {'size':>9} {'batch':>5} {'path':>5} {'compile s':>9} {'step s':>7} {'pairs/s':>8}")
+    print(f"{'preset':<9} {'size':>9} {'batch':>5} {'path':>5} {'compile s':>9} {'step s':>7} {'pairs/s':>8} "
+          f"{'fastest s':>9}")
     for r in rows:
         for pth in paths:
             q = r[pth]
             print(f"{r['preset']:<9} {a.size:>9} {r['batch']:>5} {pth:>5} {q['compile_s']:>9.1f} {q['step_s']:>7.2f} "
-                  f"{q['pairs_per_s']:>8.2f}")
+                  f"{q['pairs_per_s']:>8.2f} {q['min_step_s']:>9.2f}")
         if "speedup" in r:
             print(f"{r['preset']}: gemm is {r['speedup']:.2f}x the xla path")
     if a.json:

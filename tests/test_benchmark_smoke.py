@@ -7,6 +7,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from topicfm_jax.config import preset
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -47,3 +49,24 @@ def test_benchmark_quick_runs(tmp_path):
     assert w["backbone"] > 0 and w["topicformer"] > 0
     assert d["env"]["gemm_gmac_s"] > 0 and "at GEMM" in proc.stdout
     assert r["work_floor"] > 1 and r["work_floor_at_gemm_rate"] > 1
+
+
+@pytest.mark.slow  # ~3 min on 2 cores: 16 programs to compile
+def test_train_throughput_profile_runs(tmp_path):
+    """benchmarks/train_throughput.py --profile on the small preset at 64x96: both kernel-gradient paths
+    timed, their ratio printed, every stage row present and the stages inside the whole loss."""
+    out = tmp_path / "train.json"
+    cmd = [sys.executable, str(ROOT / "benchmarks" / "train_throughput.py"), "--presets", "small", "--size", "64x96",
+           "--steps", "2", "--profile", "--json", str(out)]
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "small: gemm is" in proc.stdout and "backbone bwd" in proc.stdout
+    d = json.loads(out.read_text())
+    (r,) = d["throughput"]
+    assert r["gemm"]["pairs_per_s"] > 0 and r["xla"]["pairs_per_s"] > 0
+    assert r["speedup"] == r["xla"]["step_s"] / r["gemm"]["step_s"]
+    (p,) = d["profiles"]
+    for path in ("gemm", "xla"):
+        ms = p["ms"][path]
+        assert ms["backbone fwd+bwd"] > ms["backbone fwd"] > 0 and ms["topicformer fwd"] > 0
+        assert ms["whole loss fwd+bwd"] > ms["whole loss fwd"] > ms["backbone fwd"]
