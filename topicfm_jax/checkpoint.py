@@ -7,11 +7,25 @@ or, compact (the weights shipped in the package, `save_packed`):
     DIR/variables.npz    the same arrays, float16, keys = flax paths joined by '/'
 A training directory (`train.py --ckpt-dir`) also works: it holds config.json and numbered
 CheckpointManager steps; the latest (or best) step's params and batch_stats are loaded.
+
+Writing (`save_model`, `save_packed`): a folder that exists and is not empty is refused
+(`OutputExistsError`) unless `overwrite=True`. The new folder is written complete into a temporary
+sibling (`.NAME.*.partial`) and renamed into place; with `overwrite=True` the old folder is moved
+aside only then and deleted after the rename, so a crash leaves either the old folder or the new
+one, never a mix. Loading never writes. A damaged folder raises `CheckpointError`, one line naming
+the file and what is wrong.
 """
 
 from __future__ import annotations
 
+import contextlib
+import dataclasses
 import json
+import os
+import shutil
+import sys
+import tempfile
+import zipfile
 from pathlib import Path
 
 import jax
@@ -28,53 +42,196 @@ DEFAULT_SHIPPED = "lite"
 
 
 class CheckpointError(FileNotFoundError):
-    pass
+    """A model folder that is missing, incomplete or damaged (one line: the file and what is wrong)."""
 
 
-def save_model(path: str | Path, cfg: ModelConfig, variables, extra: dict | None = None) -> Path:
-    """Write DIR/config.json and DIR/variables (Orbax). Returns the directory."""
+class OutputExistsError(FileExistsError):
+    """The output folder exists and is not empty; pass overwrite=True (CLI: --force) to replace it."""
+
+
+def _quiet_closed_loop(unraisable) -> None:
+    """sys.unraisablehook that drops only Orbax/tensorstore's 'Event loop is closed' after a failed read.
+
+    When one array of an Orbax restore fails, Orbax's event loop closes while tensorstore threads
+    still complete the other reads; each completion then reports RuntimeError('Event loop is closed')
+    as an unraisable exception (a traceback on stderr, after the real error). Everything else goes
+    to the previous hook.
+    """
+    e = unraisable.exc_value
+    if isinstance(e, RuntimeError) and str(e) == "Event loop is closed":
+        return
+    _previous_unraisablehook(unraisable)
+
+
+if getattr(sys.unraisablehook, "__name__", "") != "_quiet_closed_loop":
+    _previous_unraisablehook = sys.unraisablehook
+    sys.unraisablehook = _quiet_closed_loop
+
+
+def check_output_dir(path: str | Path, overwrite: bool = False, how: str = "overwrite=True") -> Path:
+    """The resolved output folder; raises OutputExistsError if it exists and is not empty, unless `overwrite`.
+
+    `how`: what to tell the user to pass to replace it (the CLI says '--force').
+    """
     path = Path(path).resolve()
-    path.mkdir(parents=True, exist_ok=True)
-    meta = {"model": cfg.to_dict(), **(extra or {})}
-    if jax.process_index() == 0:  # in a multi-process run every process calls this (Orbax needs all)
-        (path / CONFIG_FILE).write_text(json.dumps(meta, indent=1))
-    tree = jax.tree.map(lambda x: np.asarray(x), {k: variables[k] for k in ("params", "batch_stats")})
-    ckptr = ocp.PyTreeCheckpointer()
-    ckptr.save(path / VARIABLES_DIR, tree, force=True)
+    if overwrite or not (path.exists() or path.is_symlink()):
+        return path
+    if not path.is_dir():
+        raise OutputExistsError(f"{path} exists and is not a folder: refusing to replace it with a model folder; "
+                                f"choose another path, or pass {how} to replace it")
+    names = sorted(p.name for p in path.iterdir())
+    if names:
+        held = ", ".join(names[:4]) + (f" and {len(names) - 4} more" if len(names) > 4 else "")
+        raise OutputExistsError(f"{path} is not empty (holds {held}): refusing to write a model into it; "
+                                f"choose a new folder, or pass {how} to replace it")
     return path
+
+
+def _sync(name: str) -> None:
+    if jax.process_count() > 1:
+        ocp.multihost.sync_global_processes(name)
+
+
+def _umask() -> int:
+    u = os.umask(0)
+    os.umask(u)
+    return u
+
+
+@contextlib.contextmanager
+def staged_dir(path: str | Path, overwrite: bool = False, how: str = "overwrite=True"):
+    """Context manager: yields a temporary sibling folder to write into; on success it becomes `path`.
+
+    Refuses a non-empty `path` unless `overwrite` (see `check_output_dir`). The old folder, if any,
+    is replaced only after the new one is complete: renamed aside, the new one renamed into place,
+    then the old one deleted. On an exception the temporary folder is removed and `path` is untouched.
+    Multi-process runs (every process calls it, as Orbax needs): the temporary name is the same on
+    every process, process 0 creates, renames and cleans up, with barriers between.
+    """
+    path = check_output_dir(path, overwrite, how)
+    lead = jax.process_index() == 0
+    if lead:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    if jax.process_count() > 1:
+        tmp = path.parent / f".{path.name}.partial"
+        if lead:
+            shutil.rmtree(tmp, ignore_errors=True)
+            tmp.mkdir()
+        _sync(f"topicfm_staged_dir_create:{path}")
+    else:
+        tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent))
+    try:
+        if lead:
+            os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp makes it 0700
+        yield tmp
+        _sync(f"topicfm_staged_dir_written:{path}")
+        if lead:
+            _replace_dir(tmp, path)
+        _sync(f"topicfm_staged_dir_done:{path}")
+    except BaseException:
+        if lead:
+            shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def _replace_dir(new: Path, path: Path) -> None:
+    """Rename the complete folder `new` to `path`, replacing what is there (moved aside, then deleted)."""
+    if not (path.exists() or path.is_symlink()):
+        os.rename(new, path)
+        return
+    old = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".old", dir=path.parent))
+    os.rmdir(old)
+    os.rename(path, old)  # a folder or a file moves the same way
+    try:
+        os.rename(new, path)
+    except BaseException:
+        os.rename(old, path)  # put the old one back
+        raise
+    if old.is_dir() and not old.is_symlink():
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        old.unlink()
+
+
+def save_model(path: str | Path, cfg: ModelConfig, variables, extra: dict | None = None, *,
+               overwrite: bool = False) -> Path:
+    """Write DIR/config.json and DIR/variables (Orbax). Returns the directory.
+
+    A non-empty DIR is refused (OutputExistsError) unless `overwrite`; the folder is written aside
+    and renamed into place (see `staged_dir`), so a crash never leaves a mix of old and new files.
+    """
+    meta = {"model": cfg.to_dict(), **(extra or {})}
+    tree = jax.tree.map(lambda x: np.asarray(x), {k: variables[k] for k in ("params", "batch_stats")})
+    with staged_dir(path, overwrite) as tmp:
+        if jax.process_index() == 0:  # in a multi-process run every process calls this (Orbax needs all)
+            (tmp / CONFIG_FILE).write_text(json.dumps(meta, indent=1))
+        ocp.PyTreeCheckpointer().save(tmp / VARIABLES_DIR, tree, force=True)
+    return Path(path).resolve()
 
 
 def save_packed(path: str | Path, cfg: ModelConfig, variables, extra: dict | None = None,
-                dtype=np.float16) -> Path:
+                dtype=np.float16, *, overwrite: bool = False) -> Path:
     """Write DIR/config.json and DIR/variables.npz with every array stored as `dtype`.
 
     The compact form of a model directory, for weights shipped inside the package; `load_model`
-    reads it back as float32. Keys are the flax paths joined by '/'.
+    reads it back as float32. Keys are the flax paths joined by '/'. A non-empty DIR is refused
+    unless `overwrite`; written aside and renamed into place as `save_model`. Process 0 only.
     """
     from flax import traverse_util
 
-    path = Path(path).resolve()
-    path.mkdir(parents=True, exist_ok=True)
-    (path / CONFIG_FILE).write_text(json.dumps({"model": cfg.to_dict(), **(extra or {})}, indent=1))
+    meta = json.dumps({"model": cfg.to_dict(), **(extra or {})}, indent=1)
     flat = traverse_util.flatten_dict({k: variables[k] for k in ("params", "batch_stats")})
-    np.savez_compressed(path / PACKED_FILE, **{"/".join(k): np.asarray(v).astype(dtype) for k, v in flat.items()})
-    return path
+    arrays = {"/".join(k): np.asarray(v).astype(dtype) for k, v in flat.items()}
+    with staged_dir(path, overwrite) as tmp:
+        (tmp / CONFIG_FILE).write_text(meta)
+        np.savez_compressed(tmp / PACKED_FILE, **arrays)
+    return Path(path).resolve()
+
+
+def _short(e: BaseException, limit: int = 300) -> str:
+    """An exception as one short line (tensorstore appends a long spec; pickle errors span lines)."""
+    msg = str(e).split(" [tensorstore_spec=")[0].strip().splitlines()
+    msg = msg[0] if msg else ""
+    msg = msg if len(msg) <= limit else msg[:limit] + "..."
+    return f"{type(e).__name__}: {msg}" if msg else type(e).__name__
 
 
 def load_packed(file: str | Path) -> dict:
     from flax import traverse_util
 
-    with np.load(file) as z:
-        flat = {tuple(k.split("/")): z[k].astype(np.float32) for k in z.files}
+    try:
+        with np.load(file) as z:
+            if not isinstance(z, np.lib.npyio.NpzFile):
+                raise ValueError("a single .npy array, not an .npz archive")
+            flat = {tuple(k.split("/")): z[k].astype(np.float32) for k in z.files}
+    except (zipfile.BadZipFile, OSError, ValueError, EOFError, KeyError, AttributeError, TypeError) as e:
+        raise CheckpointError(f"{file}: not a readable weights archive (.npz of arrays): {_short(e)}") from e
     return traverse_util.unflatten_dict(flat)
 
 
 def load_config(path: str | Path) -> ModelConfig:
+    """DIR/config.json -> ModelConfig. CheckpointError (naming the file) if missing, not JSON or not a config."""
+    from topicfm_jax.config import ConfigError
+
     f = Path(path) / CONFIG_FILE
     if not f.exists():
         raise CheckpointError(f"{f} not found: a model directory holds {CONFIG_FILE} and {VARIABLES_DIR}/")
-    meta = json.loads(f.read_text())
-    return ModelConfig.from_dict(meta.get("model", meta))
+    try:
+        meta = json.loads(f.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise CheckpointError(f"{f}: not valid JSON ({e})") from e
+    except OSError as e:
+        raise CheckpointError(f"{f}: cannot be read ({_short(e)})") from e
+    d = meta.get("model", meta) if isinstance(meta, dict) else meta
+    if not isinstance(d, dict):
+        raise CheckpointError(f"{f}: expected a JSON object with the model config, got {type(d).__name__}")
+    unknown = sorted(set(d) - {fl.name for fl in dataclasses.fields(ModelConfig)})
+    if unknown:
+        raise CheckpointError(f"{f}: unknown model config keys {unknown} (written by another version, or edited?)")
+    try:
+        return ModelConfig.from_dict(d)
+    except (ConfigError, TypeError, ValueError, AttributeError) as e:
+        raise CheckpointError(f"{f}: not a valid model config: {_short(e)}") from e
 
 
 def load_model(path: str | Path) -> tuple[ModelConfig, dict]:
@@ -86,14 +243,31 @@ def load_model(path: str | Path) -> tuple[ModelConfig, dict]:
     var_dir = path / VARIABLES_DIR
     if (path / PACKED_FILE).exists():
         tree = load_packed(path / PACKED_FILE)
+        where = path / PACKED_FILE
     elif var_dir.exists():
-        tree = ocp.PyTreeCheckpointer().restore(var_dir)
-    else:
+        where = var_dir
+        try:
+            tree = ocp.PyTreeCheckpointer().restore(var_dir)
+        except Exception as e:  # noqa: BLE001 - Orbax / tensorstore raise many types for damaged files
+            raise CheckpointError(f"{var_dir}: cannot read the Orbax checkpoint (damaged or incomplete?): "
+                                  f"{_short(e)}") from e
+    elif (path / "last").is_dir() or (path / "best").is_dir():
+        where = path
         ckpts = TrainCheckpoints(path)
         try:
             tree = ckpts.restore_variables()
+        except CheckpointError:
+            raise
+        except Exception as e:  # noqa: BLE001
+            raise CheckpointError(f"{path}: cannot read the training checkpoint (damaged or incomplete?): "
+                                  f"{_short(e)}") from e
         finally:
             ckpts.close()
+    else:  # no TrainCheckpoints here: it would create last/ (loading never writes)
+        raise CheckpointError(f"{path}: no weights next to {CONFIG_FILE}: expected {PACKED_FILE}, {VARIABLES_DIR}/ "
+                              "or training checkpoints (last/, best/)")
+    if not isinstance(tree, dict) or "params" not in tree:
+        raise CheckpointError(f"{where}: holds no 'params' (not a TopicFM model?)")
     variables = {"params": tree["params"], "batch_stats": tree.get("batch_stats", {})}
     _check_fits(cfg, variables, path)
     return cfg, variables

@@ -14,20 +14,30 @@ def _fail(msg: str, code: int = 2) -> int:
 
 
 def cmd_convert(args) -> int:
-    from topicfm_jax.checkpoint import save_model
+    from topicfm_jax.checkpoint import OutputExistsError, check_output_dir, save_model
     from topicfm_jax.config import ConfigError, from_reference_config, preset
     from topicfm_jax.convert import WeightsError, load_reference_weights
 
     try:
+        check_output_dir(args.out_dir, args.force, "--force")  # before the (slow) read
         if args.reference_config:
-            meta = json.loads(Path(args.reference_config).read_text())
+            f = Path(args.reference_config)
+            try:
+                meta = json.loads(f.read_text())
+            except json.JSONDecodeError as e:
+                raise ConfigError(f"{f}: not valid JSON ({e})") from e
             cfg = from_reference_config(meta)
         else:
             cfg = preset(args.preset)
         variables = load_reference_weights(args.weights, cfg)
+        out = save_model(args.out_dir, cfg, variables, extra={"source": str(Path(args.weights).resolve())},
+                         overwrite=args.force)
+    except OutputExistsError as e:
+        return _fail(str(e))
     except (ConfigError, WeightsError, FileNotFoundError, ImportError) as e:
         return _fail(str(e))
-    out = save_model(args.out_dir, cfg, variables, extra={"source": str(Path(args.weights).resolve())})
+    except OSError as e:
+        return _fail(f"cannot write {args.out_dir}: {e}")
     print(f"wrote {out} (config.json + variables/); load with Matcher.from_checkpoint('{out}')")
     return 0
 
@@ -51,12 +61,23 @@ def cmd_pack(args) -> int:
     """Training run (or model directory) -> compact model directory (config.json + float16 npz)."""
     import numpy as np
 
-    from topicfm_jax.checkpoint import CheckpointError, TrainCheckpoints, load_config, load_model, save_packed
+    from topicfm_jax.checkpoint import (
+        CheckpointError,
+        OutputExistsError,
+        TrainCheckpoints,
+        check_output_dir,
+        load_config,
+        load_model,
+        save_packed,
+    )
 
     src = Path(args.src)
     try:
+        check_output_dir(args.out_dir, args.force, "--force")  # before the read
         if args.step is not None or args.latest:
             cfg = load_config(src)
+            if not (src / "last").is_dir():  # TrainCheckpoints would create it (reading never writes)
+                raise CheckpointError(f"{src}: no training checkpoints (last/) for --step/--latest")
             ck = TrainCheckpoints(src)
             try:
                 step = args.step if args.step is not None else ck.latest_step()
@@ -66,12 +87,21 @@ def cmd_pack(args) -> int:
         else:
             cfg, variables = load_model(src)
             step = None
-    except (CheckpointError, FileNotFoundError) as e:
+    except (CheckpointError, OutputExistsError, FileNotFoundError) as e:
         return _fail(str(e))
+    except Exception as e:  # noqa: BLE001 - Orbax raises many types for a damaged training step
+        from topicfm_jax.checkpoint import _short
+
+        return _fail(f"cannot read the checkpoint in {src}: {_short(e)}")
     meta = json.loads((src / "config.json").read_text())
     extra = {k: v for k, v in meta.items() if k != "model"}
     extra["packed_from"] = {"dir": str(src.resolve()), "step": step, "dtype": args.dtype}
-    out = save_packed(args.out_dir, cfg, variables, extra, dtype=np.dtype(args.dtype))
+    try:
+        out = save_packed(args.out_dir, cfg, variables, extra, dtype=np.dtype(args.dtype), overwrite=args.force)
+    except OutputExistsError as e:
+        return _fail(str(e))
+    except OSError as e:
+        return _fail(f"cannot write {args.out_dir}: {e}")
     size = (out / "variables.npz").stat().st_size / 2**20
     print(f"wrote {out} (config.json + variables.npz, {args.dtype}, {size:.1f} MiB)")
     return 0
@@ -92,6 +122,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("out_dir")
     c.add_argument("--preset", default="outdoor", help="config preset (outdoor, indoor, hpatches, small, lite)")
     c.add_argument("--reference-config", help="JSON with the reference's lowered model config (overrides --preset)")
+    c.add_argument("--force", action="store_true", help="replace a non-empty out_dir (once the new one is complete)")
     c.set_defaults(func=cmd_convert)
 
     r = sub.add_parser("parity", help="compare against a reference fixture folder, stage by stage")
@@ -105,6 +136,7 @@ def build_parser() -> argparse.ArgumentParser:
     k.add_argument("--step", type=int, help="training step to pack (default: best, else latest)")
     k.add_argument("--latest", action="store_true", help="pack the latest step rather than the best")
     k.add_argument("--dtype", default="float16", choices=["float16", "float32"])
+    k.add_argument("--force", action="store_true", help="replace a non-empty out_dir (once the new one is complete)")
     k.set_defaults(func=cmd_pack)
 
     m = sub.add_parser("match", help="match two images and draw the matches")

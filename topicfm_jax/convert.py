@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import functools
 import re
+import zipfile
 from pathlib import Path
 
 import jax
@@ -84,14 +85,37 @@ def _to_flax_layout(arr: np.ndarray, layout: str) -> np.ndarray:
     return arr
 
 
+def _one_line(e: BaseException, limit: int = 300) -> str:
+    lines = str(e).strip().splitlines()
+    msg = lines[0] if lines else ""
+    msg = msg if len(msg) <= limit else msg[:limit] + "..."
+    return f"{type(e).__name__}: {msg}" if msg else type(e).__name__
+
+
+def _head(path: Path) -> bytes:
+    try:
+        with open(path, "rb") as f:
+            return f.read(8)
+    except OSError as e:
+        raise WeightsError(f"{path}: cannot be read ({e})") from e
+
+
 def read_state_dict(path: str | Path) -> dict[str, np.ndarray]:
     """Read reference weights as {name: float32 numpy}, 'matcher.' prefix stripped."""
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"weights file not found: {path}")
+    head = _head(path)
     if path.suffix == ".npz":
-        with np.load(path) as z:
-            sd = {k: z[k] for k in z.files}
+        if not head.startswith(b"PK"):
+            raise WeightsError(f"{path}: not an .npz file (an .npz is a zip archive; it starts with {head[:8]!r})")
+        try:
+            with np.load(path) as z:
+                if not isinstance(z, np.lib.npyio.NpzFile):
+                    raise ValueError("a single .npy array, not an .npz archive")
+                sd = {k: z[k] for k in z.files}
+        except (zipfile.BadZipFile, OSError, ValueError, EOFError, KeyError, AttributeError, TypeError) as e:
+            raise WeightsError(f"{path}: not a readable .npz archive of reference weights: {_one_line(e)}") from e
     elif path.suffix in (".ckpt", ".pth", ".pt"):
         try:
             import torch
@@ -100,7 +124,13 @@ def read_state_dict(path: str | Path) -> dict[str, np.ndarray]:
                 f"reading {path.name} needs torch: pip install 'topicfm-jax[torch]' (or convert it to .npz "
                 "elsewhere with the reference names)"
             ) from None
-        obj = torch.load(str(path), map_location="cpu", weights_only=True)
+        if not (head.startswith(b"PK") or head.startswith(b"\x80")):  # zip (torch >= 1.6) or a pickle
+            raise WeightsError(f"{path}: not a PyTorch checkpoint (neither a zip archive nor a pickle; "
+                               f"it starts with {head[:8]!r})")
+        try:
+            obj = torch.load(str(path), map_location="cpu", weights_only=True)
+        except Exception as e:  # noqa: BLE001 - pickle, zip and torch errors for a damaged or foreign file
+            raise WeightsError(f"{path}: not a readable PyTorch checkpoint (torch.load failed): {_one_line(e)}") from e
         if isinstance(obj, dict) and "state_dict" in obj:
             obj = obj["state_dict"]
         if not isinstance(obj, dict):

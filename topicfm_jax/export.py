@@ -1,7 +1,7 @@
 """Serialise the jitted matcher for one size bucket with `jax.export`; run it with no model code.
 
     blob = export_matcher(variables, cfg, shape0=(480, 640), shape1=(480, 640), batch=1)
-    Path("topicfm_480x640.jaxexp").write_bytes(blob)
+    save_exported("topicfm_480x640.jaxexp", blob)     # refuses an existing file unless overwrite=True
     run = load_exported("topicfm_480x640.jaxexp")     # jax + numpy only, no topicfm_jax.models
     out = run(image0, image1)                          # dict of numpy arrays, see OUTPUT_KEYS
 
@@ -83,6 +83,37 @@ def export_matcher(variables, cfg, shape0: tuple[int, int], shape1: tuple[int, i
     return MAGIC + json.dumps(meta).encode() + b"\n" + bytes(exp.serialize())
 
 
+def save_exported(path: str | Path, blob: bytes, *, overwrite: bool = False) -> Path:
+    """Write `export_matcher`'s bytes to `path` whole or not at all (a temporary sibling, then a rename).
+
+    An existing `path` is refused (FileExistsError) unless `overwrite`; it is replaced only once the
+    new file is complete, so a crash leaves the old file (or none) and no partial one.
+    """
+    import os
+    import tempfile
+
+    path = Path(path).resolve()
+    if path.is_dir():
+        raise ExportError(f"{path} is a folder: give the path of the file to write")
+    if path.exists() and not overwrite:
+        raise FileExistsError(f"{path} exists: refusing to replace it; choose another name, or pass overwrite=True")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(blob)
+            f.flush()
+            os.fsync(f.fileno())
+        u = os.umask(0)
+        os.umask(u)
+        os.chmod(tmp, 0o666 & ~u)  # mkstemp makes it 0600
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
 def split_header(blob: bytes) -> tuple[dict, bytes]:
     """An export file's bytes -> (its header, {} for a raw `jax.export` file; the `jax.export` bytes)."""
     if not blob.startswith(MAGIC):
@@ -149,5 +180,5 @@ def load_exported(path: str | Path) -> ExportedMatcher:
     return ExportedMatcher(exp, str(path), meta)
 
 
-__all__ = ["export_matcher", "load_exported", "split_header", "ExportedMatcher", "ExportError", "OUTPUT_KEYS",
-           "MAGIC"]
+__all__ = ["export_matcher", "save_exported", "load_exported", "split_header", "ExportedMatcher", "ExportError",
+           "OUTPUT_KEYS", "MAGIC"]
