@@ -3,9 +3,11 @@
     python benchmarks/train_throughput.py --presets small,lite,outdoor --size 240x320 --batch 2 --steps 5
     python benchmarks/train_throughput.py --presets lite --profile      # + the per-stage table
 
-Each preset's step is built twice, with the backbone's kernel gradients as GEMMs (`gemm`, the CPU
-default, `topicfm_jax.models.conv`) and as XLA computes them (`xla`), and the two are timed
-alternately in one process (one step of each in turn, so both see the same machine load). The
+Each preset's step is built once per path of the backbone's kernel gradients
+(`topicfm_jax.models.conv`): `auto` (the default: on CPU GEMMs where they measured faster, XLA's
+elsewhere), `xla` (XLA's own everywhere, the plain path) and, with --paths, `gemm` (GEMMs
+everywhere). They are timed alternately in one process (one step of each in turn, so all see the
+same machine load), and the ratio auto / xla is printed. The
 steady-state rate is the median over --steps timed steps on a fixed synthetic batch (the fastest
 step is reported too: on a shared machine it is the steadier figure); compile time is reported
 separately. --profile also times the step's stages alone, forward and forward +
@@ -34,13 +36,15 @@ from topicfm_jax.models.topicfm import TopicFM  # noqa: E402
 from topicfm_jax.parallel import make_mesh, shard_batch  # noqa: E402
 from topicfm_jax.training import create_state, jit_train_step, loss_and_aux, replicate_state  # noqa: E402
 
-PATHS = ("gemm", "xla")
+PATHS = ("auto", "xla")
 
 
-def with_weight_grad(cfg: ModelConfig, weight_grad: str) -> ModelConfig:
+def with_weight_grad(cfg: ModelConfig, path: str) -> ModelConfig:
+    """The preset with the kernel-gradient path `path` (auto = None, the default; xla; gemm)."""
     import dataclasses
 
-    return cfg.replace(backbone=dataclasses.replace(cfg.backbone, conv_weight_grad=weight_grad))
+    wg = None if path == "auto" else path
+    return cfg.replace(backbone=dataclasses.replace(cfg.backbone, conv_weight_grad=wg))
 
 
 def host_batch(size, batch: int) -> dict:
@@ -53,19 +57,7 @@ def measure(name: str, size, batch: int, steps: int, paths=PATHS) -> dict:
     tc = TrainConfig(batch_size=batch, lr=1e-3, warmup_steps=1)
     mesh = make_mesh()
     b = shard_batch(host_batch(size, batch), mesh)
-    runs = {}
-    for p in paths:
-        cfg = with_weight_grad(preset(name), p)
-        step = jit_train_step(cfg, tc, mesh)
-        holder = {"state": replicate_state(create_state(cfg, tc), mesh)}
-
-        def run(step=step, holder=holder):  # the state is donated: keep the new one
-            holder["state"], m = step(holder["state"], b)
-            return m
-
-        t = time.perf_counter()
-        jax.block_until_ready(run())
-        runs[p] = (run, time.perf_counter() - t)
+    runs = {p: step_call(with_weight_grad(preset(name), p), tc, mesh, b) for p in paths}
     times = timed_alternately([(run, ()) for run, _ in runs.values()], warmup=1, runs=steps)
     out = {"preset": name, "size": list(size), "batch": batch, "devices": mesh.size,
            "platform": jax.devices()[0].platform}
@@ -73,8 +65,8 @@ def measure(name: str, size, batch: int, steps: int, paths=PATHS) -> dict:
         med = float(np.median(ts))
         out[p] = {"compile_s": comp, "step_s": med, "pairs_per_s": batch / med, "min_step_s": float(min(ts)),
                   "steps_s": [float(t) for t in ts]}
-    if "gemm" in out and "xla" in out:
-        out["speedup"] = out["xla"]["step_s"] / out["gemm"]["step_s"]
+    if "auto" in out and "xla" in out:
+        out["speedup"] = out["xla"]["step_s"] / out["auto"]["step_s"]
     return out
 
 
@@ -125,33 +117,56 @@ def stage_fns(cfg: ModelConfig, tc: TrainConfig, batch: dict):
     }
 
 
+def step_call(cfg: ModelConfig, tc: TrainConfig, mesh, batch):
+    """(run, compile seconds): `run()` does one donated train step on `batch`, keeping the new state."""
+    step = jit_train_step(cfg, tc, mesh)
+    holder = {"state": replicate_state(create_state(cfg, tc), mesh)}
+
+    def run():
+        holder["state"], m = step(holder["state"], batch)
+        return m
+
+    t = time.perf_counter()
+    jax.block_until_ready(run())
+    return run, time.perf_counter() - t
+
+
 def profile(name: str, size, batch: int, runs: int, paths=PATHS) -> dict:
-    """Fastest ms of each stage for each path over `runs` alternated calls (the minimum: the
-    differences below are then not swamped by load spikes); plus the derived rows: the rest of the
-    loss (ground truth, coarse and topic losses, fine stage and loss) and the optimiser update."""
+    """Fastest ms of each stage and of the whole train step for each path, over `runs` calls taken in
+    turn (the minimum: the differences below are then not swamped by load spikes); plus the derived
+    rows: the rest of the loss (ground truth, coarse and topic losses, fine stage and loss) and the
+    optimiser update with the step's own overhead."""
     tc = TrainConfig(batch_size=batch, lr=1e-3, warmup_steps=1)
     hb = host_batch(size, batch)
-    fns = {p: stage_fns(with_weight_grad(preset(name), p), tc, hb) for p in paths}
-    whole = measure(name, size, batch, runs, paths)
+    mesh = make_mesh()
+    b = shard_batch(hb, mesh)
+    fns = {}
+    for p in paths:
+        cfg = with_weight_grad(preset(name), p)
+        fns[p] = stage_fns(cfg, tc, hb)
+        fns[p]["whole step"] = (step_call(cfg, tc, mesh, b)[0], ())
     calls = [(p, s, fn, args) for p in paths for s, (fn, args) in fns[p].items()]
     times = timed_alternately([(fn, args) for *_, fn, args in calls], warmup=1, runs=runs)
     ms = {p: {} for p in paths}
     for (p, s, *_), ts in zip(calls, times):
         ms[p][s] = 1e3 * float(min(ts))
+    whole = {"preset": name, "size": list(size), "batch": batch}
     for p in paths:
         m = ms[p]
-        m["whole step (loss fwd+bwd + optimiser)"] = 1e3 * whole[p]["min_step_s"]
+        whole[p] = {"step_s": m["whole step"] / 1e3, "pairs_per_s": batch / (m["whole step"] / 1e3)}
         m["rest fwd (GT, losses, fine)"] = m["whole loss fwd"] - m["backbone fwd"] - m["topicformer fwd"]
         m["rest bwd"] = (m["whole loss fwd+bwd"] - m["whole loss fwd"]) - (
             m["backbone fwd+bwd"] - m["backbone fwd"]) - (m["topicformer fwd+bwd"] - m["topicformer fwd"])
         m["backbone bwd"] = m["backbone fwd+bwd"] - m["backbone fwd"]
         m["topicformer bwd"] = m["topicformer fwd+bwd"] - m["topicformer fwd"]
-        m["optimiser + step overhead"] = m["whole step (loss fwd+bwd + optimiser)"] - m["whole loss fwd+bwd"]
-    return {"preset": name, "size": list(size), "batch": batch, "ms": ms, "throughput": whole}
+        m["optimiser + step overhead"] = m["whole step"] - m["whole loss fwd+bwd"]
+    if "auto" in whole and "xla" in whole:
+        whole["speedup"] = whole["xla"]["step_s"] / whole["auto"]["step_s"]
+    return {"preset": name, "size": list(size), "batch": batch, "ms": ms, "fastest": whole}
 
 
 ROWS = ("backbone fwd", "backbone bwd", "topicformer fwd", "topicformer bwd", "rest fwd (GT, losses, fine)",
-        "rest bwd", "optimiser + step overhead", "whole step (loss fwd+bwd + optimiser)")
+        "rest bwd", "optimiser + step overhead", "whole step")
 
 
 def fmt_profile(r: dict) -> str:
@@ -180,19 +195,23 @@ def main(argv=None):
     for n in a.presets.split(","):
         if a.profile:
             profiles.append(profile(n, size, a.batch, a.steps, paths))
-            rows.append(profiles[-1]["throughput"])
             print(fmt_profile(profiles[-1]), flush=True)
+            f = profiles[-1]["fastest"]
+            if "speedup" in f:
+                print(f"{n}: the default (auto) path is {f['speedup']:.2f}x as fast as the plain xla path "
+                      "(fastest steps)")
         else:
             rows.append(measure(n, size, a.batch, a.steps, paths))
-    print(f"{'preset':<9} {'size':>9} {'batch':>5} {'path':>5} {'compile s':>9} {'step s':>7} {'pairs/s':>8} "
-          f"{'fastest s':>9}")
+    if rows:
+        print(f"{'preset':<9} {'size':>9} {'batch':>5} {'path':>5} {'compile s':>9} {'step s':>7} {'pairs/s':>8} "
+              f"{'fastest s':>9}")
     for r in rows:
         for pth in paths:
             q = r[pth]
             print(f"{r['preset']:<9} {a.size:>9} {r['batch']:>5} {pth:>5} {q['compile_s']:>9.1f} {q['step_s']:>7.2f} "
                   f"{q['pairs_per_s']:>8.2f} {q['min_step_s']:>9.2f}")
         if "speedup" in r:
-            print(f"{r['preset']}: gemm is {r['speedup']:.2f}x the xla path")
+            print(f"{r['preset']}: the default (auto) path is {r['speedup']:.2f}x as fast as the plain xla path")
     if a.json:
         with open(a.json, "w") as f:
             json.dump({"throughput": rows, "profiles": profiles}, f, indent=1)

@@ -60,13 +60,28 @@ def test_train_throughput_profile_runs(tmp_path):
            "--steps", "2", "--profile", "--json", str(out)]
     proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    assert "small: gemm is" in proc.stdout and "backbone bwd" in proc.stdout
+    assert "small: the default (auto) path is" in proc.stdout and "backbone bwd" in proc.stdout
     d = json.loads(out.read_text())
-    (r,) = d["throughput"]
-    assert r["gemm"]["pairs_per_s"] > 0 and r["xla"]["pairs_per_s"] > 0
-    assert r["speedup"] == r["xla"]["step_s"] / r["gemm"]["step_s"]
     (p,) = d["profiles"]
-    for path in ("gemm", "xla"):
+    f = p["fastest"]
+    assert f["auto"]["pairs_per_s"] > 0 and f["xla"]["pairs_per_s"] > 0
+    assert f["speedup"] == f["xla"]["step_s"] / f["auto"]["step_s"]
+    for path in ("auto", "xla"):
         ms = p["ms"][path]
         assert ms["backbone fwd+bwd"] > ms["backbone fwd"] > 0 and ms["topicformer fwd"] > 0
         assert ms["whole loss fwd+bwd"] > ms["whole loss fwd"] > ms["backbone fwd"]
+        assert ms["whole step"] == 1e3 * f[path]["step_s"]
+
+
+def test_train_throughput_alternates_paths(tmp_path):
+    """Without --profile: the throughput table with both paths, their ratio, and every timed step."""
+    out = tmp_path / "train.json"
+    cmd = [sys.executable, str(ROOT / "benchmarks" / "train_throughput.py"), "--presets", "small", "--size", "64x96",
+           "--steps", "2", "--json", str(out)]
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "as fast as the plain xla path" in proc.stdout and "pairs/s" in proc.stdout
+    (r,) = json.loads(out.read_text())["throughput"]
+    for path in ("auto", "xla"):
+        assert len(r[path]["steps_s"]) == 2 and r[path]["min_step_s"] <= r[path]["step_s"]
+    assert r["speedup"] == r["xla"]["step_s"] / r["auto"]["step_s"]

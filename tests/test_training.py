@@ -203,62 +203,72 @@ def test_eight_simulated_devices_match_one():
     assert res["db"] < 1e-4, res  # BatchNorm statistics over the global batch
 
 
-def _train_small(root, ck, *extra, env=None, steps=100000):
+@pytest.fixture(scope="module")
+def jax_cache(tmp_path_factory):
+    """One persistent compilation cache for this module's train.py subprocesses: they all compile the
+    same small step, so only the first pays for it."""
+    return tmp_path_factory.mktemp("jax_cache")
+
+
+def _train_small(root, ck, *extra, env=None, steps=100000, cache=None):
     cmd = [sys.executable, str(root / "train.py"), "--preset", "small", "--size", "64x96", "--steps", str(steps),
            "--batch-size", "2", "--val-pairs", "0", "--save-every", "100000", "--ckpt-dir", str(ck), "--no-progress",
            "--workers", "1", *extra]
+    cached = {} if cache is None else {"JAX_COMPILATION_CACHE_DIR": str(cache),
+                                       "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
+                                       "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0"}
     return subprocess.run(cmd, cwd=root, capture_output=True, text=True, timeout=600,
-                          env={**os.environ, **(env or {})})
+                          env={**os.environ, **cached, **(env or {})})
 
 
 @pytest.mark.parametrize("at", ["0:TERM", "2:INT"])
-def test_train_py_saves_when_stopped_during_a_step(tmp_path, at):
+def test_train_py_saves_when_stopped_during_a_step(tmp_path, at, jax_cache):
     """A signal that lands while a step runs (dispatched, state donated, results not yet taken; at step
-    0 also during its compilation) lets the step finish, then saves at the step reached, exits 130,
-    and the run resumes from there."""
+    0 also during its compilation) lets the step finish, then saves at the step reached and exits 130;
+    the run resumes from there (and --resume with checkpoints present does not even read --init)."""
     root = Path(__file__).resolve().parents[1]
     ck = tmp_path / "run"
-    r = _train_small(root, ck, env={"TOPICFM_TEST_SIGNAL_AT": at})
+    r = _train_small(root, ck, env={"TOPICFM_TEST_SIGNAL_AT": at}, cache=jax_cache)
     assert r.returncode == 130, r.stderr[-3000:]
     assert "stopping after the step in flight" in r.stderr and "saving" in r.stdout + r.stderr
     reached = int(at.split(":")[0]) + 1  # the step in flight finished
     assert TrainCheckpoints(ck).last.all_steps() == [reached]
-    r = _train_small(root, ck, "--resume", steps=reached + 1)
-    assert r.returncode == 0, r.stderr[-3000:]
-    assert f"resumed from step {reached}" in r.stdout
-    assert TrainCheckpoints(ck).last.all_steps() == [reached, reached + 1]
+    if at.endswith("TERM"):
+        r = _train_small(root, ck, "--resume", "--init", str(tmp_path / "no_such_model"), steps=reached + 1,
+                         cache=jax_cache)
+        assert r.returncode == 0, r.stderr[-3000:]
+        assert f"resumed from step {reached}" in r.stdout and "is not used" in r.stdout
+        assert TrainCheckpoints(ck).last.all_steps() == [reached, reached + 1]
 
 
-def test_train_py_second_signal_aborts(tmp_path):
+def test_train_py_second_signal_aborts(tmp_path, jax_cache):
     """The second signal aborts at once, without saving."""
     root = Path(__file__).resolve().parents[1]
     ck = tmp_path / "run"
-    r = _train_small(root, ck, env={"TOPICFM_TEST_SIGNAL_AT": "1:TERM,1:TERM"})
+    r = _train_small(root, ck, env={"TOPICFM_TEST_SIGNAL_AT": "1:TERM,1:TERM"}, cache=jax_cache)
     assert r.returncode == 130, r.stderr[-3000:]
     assert "aborted at step 1 without saving" in r.stderr
     assert TrainCheckpoints(ck).last.all_steps() == []
 
 
-def test_train_py_init_starts_from_a_model_folder(tmp_path):
-    """--init DIR: the run starts from DIR's weights with a fresh optimiser (step 0); a model of another
-    preset is refused; with --resume and checkpoints present, the full state wins."""
+def test_train_py_init_starts_from_a_model_folder(tmp_path, jax_cache):
+    """--init DIR: the run starts from DIR's weights with a fresh optimiser (step 0), also with --resume
+    when --ckpt-dir is new; a model of another preset is refused."""
     root = Path(__file__).resolve().parents[1]
     exp = tmp_path / "exported"
-    r = _train_small(root, tmp_path / "a", "--export", str(exp), "--seed", "3", steps=1)
+    r = _train_small(root, tmp_path / "a", "--export", str(exp), "--seed", "3", steps=1, cache=jax_cache)
     assert r.returncode == 0, r.stderr[-3000:]
     _, want = load_model(exp)
     ck = tmp_path / "b"
-    r = _train_small(root, ck, "--init", str(exp), "--lr", "1e-12", "--seed", "0", steps=1)
+    r = _train_small(root, ck, "--init", str(exp), "--resume", "--seed", "0", steps=1, cache=jax_cache)
     assert r.returncode == 0, r.stderr[-3000:]
     assert json.loads((ck / "config.json").read_text())["init"] == str(exp.resolve())
     got = TrainCheckpoints(ck).restore_variables(1)
     fresh = create_state(preset("small"), TrainConfig(seed=0)).params
     leaves = lambda t: [np.asarray(x) for x in jax.tree.leaves(t)]
-    assert all(np.allclose(a, b, atol=1e-5) for a, b in zip(leaves(got["params"]), leaves(want["params"])))
+    # one AdamW step at the warm-up lr (3e-5) moves each weight by about that much
+    assert all(np.allclose(a, b, atol=1e-4) for a, b in zip(leaves(got["params"]), leaves(want["params"])))
     assert not all(np.allclose(a, b, atol=1e-3) for a, b in zip(leaves(got["params"]), leaves(fresh)))
-    r = _train_small(root, ck, "--init", str(exp), "--resume", steps=2)
-    assert r.returncode == 0, r.stderr[-3000:]
-    assert "--init" in r.stdout and "is not used" in r.stdout and "resumed from step 1" in r.stdout
     r = subprocess.run([sys.executable, str(root / "train.py"), "--preset", "lite", "--init", str(exp), "--steps", "1",
                         "--ckpt-dir", str(tmp_path / "c")], cwd=root, capture_output=True, text=True, timeout=300)
     assert r.returncode == 2 and "differs from --preset lite" in r.stderr

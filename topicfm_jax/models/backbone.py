@@ -95,10 +95,12 @@ class ConvBlock(nn.Module):
     stride: int = 1
     dtype: Any = None
     weight_grad: str | None = None
+    precision: Any = None
 
     @nn.compact
     def __call__(self, x, train: bool = False):
-        x = Conv(self.features, 3, self.stride, name="conv", dtype=self.dtype, weight_grad=self.weight_grad)(x)
+        x = Conv(self.features, 3, self.stride, name="conv", dtype=self.dtype, weight_grad=self.weight_grad,
+                 precision=self.precision)(x)
         x = nn.BatchNorm(use_running_average=not train, momentum=0.9, epsilon=BN_EPS, name="bn", dtype=self.dtype)(x)
         return gelu(x)
 
@@ -109,13 +111,15 @@ class OutConv2(nn.Module):
     features: int
     dtype: Any = None
     weight_grad: str | None = None
+    precision: Any = None
 
     @nn.compact
     def __call__(self, x, train: bool = False, cut=None, stride: int = 1):
-        x = ConvBlock(self.features, name="block", dtype=self.dtype, weight_grad=self.weight_grad)(x, train)
+        kw = dict(dtype=self.dtype, weight_grad=self.weight_grad, precision=self.precision)
+        x = ConvBlock(self.features, name="block", **kw)(x, train)
         if cut is not None:
             x = cut(x, stride)
-        return Conv(self.features, 3, name="conv", dtype=self.dtype, weight_grad=self.weight_grad)(x)
+        return Conv(self.features, 3, name="conv", **kw)(x)
 
 
 class FPN(nn.Module):
@@ -127,20 +131,23 @@ class FPN(nn.Module):
     the network is the reference's, padding included.
 
     `weight_grad`: how the convolutions' kernel gradients are computed (`models.conv`; None = by
-    backend). Training speed only.
+    backend). Training speed only. `precision`: the convolutions' `lax.Precision`, forward and
+    backward (`precision.conv_precision`; None = the enclosing scope's).
     """
 
     initial_dim: int
     block_dims: tuple[int, int, int, int]
     dtype: Any = None
     weight_grad: str | None = None
+    precision: Any = None
 
     @nn.compact
     def __call__(self, x, train: bool = False, valid_hw=None):
         d0, d1, d2, d3 = self.block_dims
-        dt, wg = self.dtype, self.weight_grad
-        conv = functools.partial(Conv, dtype=dt, weight_grad=wg)
-        outconv2 = functools.partial(OutConv2, dtype=dt, weight_grad=wg)
+        dt, wg, pr = self.dtype, self.weight_grad, self.precision
+        conv = functools.partial(Conv, dtype=dt, weight_grad=wg, precision=pr)
+        outconv2 = functools.partial(OutConv2, dtype=dt, weight_grad=wg, precision=pr)
+        block = functools.partial(ConvBlock, dtype=dt, weight_grad=wg, precision=pr)
 
         def cut(h, stride):
             return h if valid_hw is None else h * _level_mask(valid_hw, h.shape[1:3], stride, h.dtype)
@@ -153,8 +160,8 @@ class FPN(nn.Module):
         x0 = cut(jax.nn.relu(x), 2)
 
         def stage(h, dim, stride, name, out_stride):
-            h = cut(ConvBlock(dim, stride, name=f"{name}_0", dtype=dt, weight_grad=wg)(h, train), out_stride)
-            return cut(ConvBlock(dim, 1, name=f"{name}_1", dtype=dt, weight_grad=wg)(h, train), out_stride)
+            h = cut(block(dim, stride, name=f"{name}_0")(h, train), out_stride)
+            return cut(block(dim, 1, name=f"{name}_1")(h, train), out_stride)
 
         x1 = stage(x0, d0, 1, "layer1", 2)  # 1/2
         x2 = stage(x1, d1, 2, "layer2", 4)  # 1/4

@@ -53,12 +53,13 @@ def resolve_weight_grad(weight_grad: str | None, kernel: int = 3, stride: int = 
     return weight_grad
 
 
-def _conv(x, kernel, stride: int, pad: int):
-    return lax.conv_general_dilated(x, kernel, (stride, stride), ((pad, pad), (pad, pad)), dimension_numbers=_DN)
+def _conv(x, kernel, stride: int, pad: int, precision=None):
+    return lax.conv_general_dilated(x, kernel, (stride, stride), ((pad, pad), (pad, pad)), dimension_numbers=_DN,
+                                    precision=precision)
 
 
-def kernel_grad_gemm(x, g, kernel_hw: tuple[int, int], stride: int, pad: int):
-    """Kernel gradient of `_conv` as one GEMM per tap.
+def kernel_grad_gemm(x, g, kernel_hw: tuple[int, int], stride: int, pad: int, precision=None):
+    """Kernel gradient of `_conv` as one GEMM per tap (products at `precision`).
 
     x [B, H, W, Cin] (the conv input), g [B, Ho, Wo, Cout] (the output gradient)
     -> [kh, kw, Cin, Cout].
@@ -70,47 +71,49 @@ def kernel_grad_gemm(x, g, kernel_hw: tuple[int, int], stride: int, pad: int):
     contract = (((0,), (0,)), ((), ()))
     if (kh, kw) == (1, 1) and pad == 0:
         xs = x[:, : stride * (ho - 1) + 1 : stride, : stride * (wo - 1) + 1 : stride]
-        return lax.dot_general(xs.reshape(-1, ci), gf, contract).reshape(1, 1, ci, co)
+        return lax.dot_general(xs.reshape(-1, ci), gf, contract, precision=precision).reshape(1, 1, ci, co)
     xp = jnp.pad(x, ((0, 0), (pad, pad), (pad, pad), (0, 0)))
     views = [lax.slice(xp, (0, i, j, 0), (b, i + stride * (ho - 1) + 1, j + stride * (wo - 1) + 1, ci),
                        (1, stride, stride, 1)) for i in range(kh) for j in range(kw)]
     if kh * kw * ci <= _IM2COL_TAPS:
         patches = jnp.stack(views, axis=3).reshape(-1, kh * kw * ci)
-        return lax.dot_general(patches, gf, contract).reshape(kh, kw, ci, co)
-    taps = [lax.dot_general(v.reshape(-1, ci), gf, contract) for v in views]
+        return lax.dot_general(patches, gf, contract, precision=precision).reshape(kh, kw, ci, co)
+    taps = [lax.dot_general(v.reshape(-1, ci), gf, contract, precision=precision) for v in views]
     return jnp.stack(taps).reshape(kh, kw, ci, co)
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))
-def _conv_gemm_grad(x, kernel, stride: int, pad: int):
-    return _conv(x, kernel, stride, pad)
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4))
+def _conv_gemm_grad(x, kernel, stride: int, pad: int, precision):
+    return _conv(x, kernel, stride, pad, precision)
 
 
-def _fwd(x, kernel, stride, pad):
-    return _conv(x, kernel, stride, pad), (x, kernel)
+def _fwd(x, kernel, stride, pad, precision):
+    return _conv(x, kernel, stride, pad, precision), (x, kernel)
 
 
-def _bwd(stride, pad, res, g):
+def _bwd(stride, pad, precision, res, g):
+    # traced outside the caller's precision scope: every product takes `precision` explicitly
     x, kernel = res
-    (dx,) = jax.linear_transpose(lambda t: _conv(t, kernel, stride, pad), x)(g)
-    dk = kernel_grad_gemm(x, g, kernel.shape[:2], stride, pad).astype(kernel.dtype)
+    (dx,) = jax.linear_transpose(lambda t: _conv(t, kernel, stride, pad, precision), x)(g)
+    dk = kernel_grad_gemm(x, g, kernel.shape[:2], stride, pad, precision).astype(kernel.dtype)
     return dx, dk
 
 
 _conv_gemm_grad.defvjp(_fwd, _bwd)
 
 
-def conv2d(x, kernel, stride: int = 1, pad: int = 0, weight_grad: str | None = None):
+def conv2d(x, kernel, stride: int = 1, pad: int = 0, weight_grad: str | None = None, precision=None):
     """Convolution with symmetric zero padding. x [B, H, W, Cin], kernel [kh, kw, Cin, Cout]
     -> [B, (H + 2 pad - kh) // stride + 1, (W + 2 pad - kw) // stride + 1, Cout].
 
     `weight_grad` ('xla', 'gemm', None = by backend) only changes how the kernel gradient is
-    computed (see the module doc); the value and the input gradient are the same.
+    computed (see the module doc); the value and the input gradient are the same. `precision`: a
+    `lax.Precision` for the forward and every backward product (None: the scope's default).
     """
     kh, _, ci, co = kernel.shape
     if resolve_weight_grad(weight_grad, kh, stride, ci, co) == "gemm":
-        return _conv_gemm_grad(x, kernel, stride, pad)
-    return _conv(x, kernel, stride, pad)
+        return _conv_gemm_grad(x, kernel, stride, pad, precision)
+    return _conv(x, kernel, stride, pad, precision)
 
 
 class Conv(nn.Module):
@@ -126,13 +129,14 @@ class Conv(nn.Module):
     stride: int = 1
     dtype: Any = None
     weight_grad: str | None = None
+    precision: Any = None
 
     @nn.compact
     def __call__(self, x):
         k = self.param("kernel", nn.initializers.lecun_normal(),
                        (self.kernel, self.kernel, x.shape[-1], self.features), jnp.float32)
         x, k = nn.dtypes.promote_dtype(x, k, dtype=self.dtype)
-        return conv2d(x, k, self.stride, self.kernel // 2, self.weight_grad)
+        return conv2d(x, k, self.stride, self.kernel // 2, self.weight_grad, self.precision)
 
 
 def conv_shapes(initial_dim: int, block_dims: Sequence[int], hw: tuple[int, int]) -> list[tuple]:

@@ -27,7 +27,7 @@ from topicfm_jax.models.fine import (
     refine_keypoints,
 )
 from topicfm_jax.models.topic import TopicFormer
-from topicfm_jax.precision import policy_method
+from topicfm_jax.precision import conv_precision, policy_method
 
 
 def _dtype(cfg: ModelConfig):
@@ -45,7 +45,7 @@ class TopicFM(nn.Module):
         cfg, dt = self.cfg, _dtype(self.cfg)
         ex, pol = execution_settings(cfg), cfg.precision
         self.backbone = FPN(cfg.backbone.initial_dim, tuple(cfg.backbone.block_dims), dtype=dt,
-                            weight_grad=cfg.backbone.conv_weight_grad)
+                            weight_grad=cfg.backbone.conv_weight_grad, precision=conv_precision(cfg))
         self.loftr_coarse = TopicFormer(cfg.coarse, cfg.fix_zeroed_topic_features, dtype=dt, precision=pol,
                                         token_chunk=ex["token_chunk"])
         self.loftr_fine = FineTransformer(cfg.fine.d_model, cfg.fine.nhead, cfg.fine.attention, dtype=dt,
