@@ -14,6 +14,7 @@ import dataclasses
 import functools
 import math
 import time
+import warnings
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -57,6 +58,62 @@ class MatchOutput:
 
 class InputError(ValueError):
     """An input the matcher cannot use (names the argument, expected and actual shapes)."""
+
+
+class InputWarning(UserWarning):
+    """An input the matcher uses but whose values look wrong for their type (e.g. 8-bit data in uint16)."""
+
+
+FLOAT_TOLERANCE = 1e-3  # floats may exceed [0, 1] / [0, 255] by this much (rounding), then are clipped
+INPUT_RANGES = {  # the one table of accepted image values (README "Errors and limits"); see `input_scale`
+    "uint8": "0..255, divided by 255",
+    "uint16": "0..65535, divided by 65535 (a warning when every value is <= 255: 8-bit data in a 16-bit array)",
+    "other integers": "int8/16/32/64, uint32/64: must hold 0..255 (read as 8-bit, divided by 255); "
+                      "anything else is refused: give 16-bit data as uint16",
+    "floats": "float16/32/64, finite: [0, 1] as they are, or [0, 255] (divided by 255) when the maximum "
+              "exceeds 1; below 0 or above 255 refused",
+    "refused": "bool, complex and non-numeric arrays, NaN/inf, empty arrays",
+}
+
+
+def _range_text(lo: float, hi: float) -> str:
+    return f"{lo:g}..{hi:g}"
+
+
+def input_scale(a: np.ndarray, name: str = "image") -> float:
+    """The divisor that maps image array `a` (any dtype the matcher takes) to [0, 1], by `INPUT_RANGES`.
+
+    Raises InputError (naming `name`, the dtype and the range of values seen) when the values do
+    not fit the dtype's rule; warns (InputWarning) on a uint16 array holding only 0..255.
+    """
+    if a.dtype == bool or not (np.issubdtype(a.dtype, np.integer) or np.issubdtype(a.dtype, np.floating)):
+        raise InputError(f"{name}: expected a numeric image (uint8, uint16, other integers holding 0..255, or "
+                         f"float), got dtype {a.dtype}")
+    if a.size == 0:
+        raise InputError(f"{name}: the image is empty (shape {a.shape})")
+    if a.dtype == np.uint8:
+        return 255.0
+    if np.issubdtype(a.dtype, np.floating):
+        if not np.isfinite(a).all():
+            raise InputError(f"{name}: the image holds NaN or inf values")
+    lo, hi = float(a.min()), float(a.max())
+    if a.dtype == np.uint16:
+        if 0 < hi <= 255:
+            warnings.warn(f"{name}: uint16 image with values {_range_text(lo, hi)}: this looks like 8-bit data in a "
+                          "16-bit array; it is read as 16-bit (divided by 65535, nearly black). Pass "
+                          "image.astype(np.uint8) if it is 8-bit", InputWarning, stacklevel=4)
+        return 65535.0
+    if np.issubdtype(a.dtype, np.integer):
+        if lo < 0 or hi > 255:
+            raise InputError(f"{name}: {a.dtype} image with values {_range_text(lo, hi)}: integer images other than "
+                             "uint8/uint16 must hold 0..255 (read as 8-bit); give 16-bit data as uint16 "
+                             "(image.astype(np.uint16)), or floats in [0, 1]")
+        return 255.0
+    if lo < -FLOAT_TOLERANCE or hi > 255.0 + FLOAT_TOLERANCE:
+        hint = " (for values in [-1, 1] pass (image + 1) / 2)" if lo >= -1 - FLOAT_TOLERANCE and hi <= 1 + 1e-3 else ""
+        raise InputError(f"{name}: float image with values {_range_text(lo, hi)}: float images must lie in [0, 1] "
+                         f"(or [0, 255]){hint}")
+    return 1.0 if hi <= 1.0 + FLOAT_TOLERANCE else 255.0
 
 
 def _as_nhwc(x, name: str) -> jax.Array:
@@ -393,15 +450,23 @@ def ransac_check(ransac: str | None) -> str | None:
 
 
 def to_gray_float(image, name: str = "image") -> np.ndarray:
-    """numpy/jax image, uint8/uint16 or float, [H, W] or [H, W, 1|3|4] -> float32 [H, W] in [0, 1].
+    """numpy/jax image [H, W] or [H, W, 1|3|4] -> float32 [H, W] in [0, 1].
 
-    RGB(A) is converted with the BT.601 weights (cv2 RGB2GRAY). Floats are taken as [0, 1], or
-    as [0, 255] when their maximum exceeds 1.
+    Values are read by the one table `INPUT_RANGES` (`input_scale`): uint8 / 255, uint16 / 65535,
+    other integers holding 0..255 / 255, floats in [0, 1] as they are or in [0, 255] / 255; other
+    values, NaN/inf and empty arrays raise InputError. RGB(A) is converted with the BT.601 weights
+    (cv2 RGB2GRAY; alpha dropped).
     """
     a = np.asarray(image)
     if a.dtype == bool or not (np.issubdtype(a.dtype, np.integer) or np.issubdtype(a.dtype, np.floating)):
-        raise InputError(f"{name}: expected a numeric image (uint8, uint16 or float), got dtype {a.dtype}")
-    if a.ndim == 3 and a.shape[-1] in (1, 3, 4):
+        input_scale(a, name)  # raises: not numeric
+    colour = a.ndim == 3 and a.shape[-1] in (1, 3, 4)
+    if a.ndim != 2 and not colour:
+        raise InputError(f"{name}: expected a gray [H, W] or colour [H, W, 3] image, got shape {a.shape}")
+    if a.size == 0:
+        raise InputError(f"{name}: the image is empty (shape {a.shape})")
+    scale = input_scale(a[..., :3] if colour else a, name)
+    if colour:
         if a.shape[-1] == 1:
             a = a[..., 0]
         else:
@@ -409,17 +474,9 @@ def to_gray_float(image, name: str = "image") -> np.ndarray:
             if a.dtype not in (np.uint8, np.uint16, np.float32):
                 a = a.astype(np.float32)
             a = cv2.cvtColor(a, cv2.COLOR_RGB2GRAY)
-    if a.ndim != 2:
-        raise InputError(f"{name}: expected a gray [H, W] or colour [H, W, 3] image, got shape {a.shape}")
-    if a.dtype == np.uint8:
-        return a.astype(np.float32) / 255.0
-    if a.dtype == np.uint16:
-        return a.astype(np.float32) / 65535.0
     a = a.astype(np.float32)
-    if a.size and not np.isfinite(a).all():
-        raise InputError(f"{name}: the image holds NaN or inf values")
-    if a.size and a.max() > 1.0 + 1e-3:  # 0..255 floats (or integers other than uint8/uint16)
-        a = a / 255.0
+    if scale != 1.0:
+        a = a / scale
     return np.clip(a, 0.0, 1.0)
 
 
@@ -453,8 +510,11 @@ def prepare_image(image, rule: ResizeConfig, name: str = "image") -> tuple[np.nd
     """
     g = to_gray_float(image, name)
     h, w = g.shape
+    if min(h, w) < NETWORK_MULTIPLE:
+        raise InputError(f"{name} is too small: {w}x{h} (WxH); each side of the image must be at least "
+                         f"{NETWORK_MULTIPLE} px (use a larger image)")
     nh, nw = resized_shape(h, w, rule)
-    if min(h, w) < NETWORK_MULTIPLE or min(nh, nw) < MIN_SIZE:
+    if min(nh, nw) < MIN_SIZE:
         how = "no resize" if rule.mode == "none" or rule.size <= 0 else f"{rule.mode} side resized to {rule.size}"
         raise InputError(
             f"{name} is too small: {w}x{h} (WxH) becomes {nw}x{nh} for the network ({how}, floored to "
@@ -705,6 +765,7 @@ def _result(out: MatchOutput, k: int, hw0, hw1, s0, s1) -> MatchResult:
 
 __all__ = [
     "MatchOutput", "MatchResult", "Matcher", "match", "fine_at", "reference_intermediates", "InputError",
+    "InputWarning", "INPUT_RANGES", "input_scale",
     "network_fn", "network_specs", "network_config", "compiled_network", "compile_count", "clear_compile_cache",
     "to_gray_float", "prepare_image", "resized_shape", "bucket_shape", "prepare_variables",
     "random_variables", "calibrate_batch_stats", "ransac_check",
