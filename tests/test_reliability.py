@@ -167,3 +167,241 @@ def test_loading_never_writes(tmp_path):
     with pytest.raises(CheckpointError, match="no weights"):
         Matcher.from_checkpoint(d)
     assert sorted(p.name for p in d.iterdir()) == ["config.json"]
+
+
+# -- item 3: Matcher input ranges ----------------------------------------------------------------
+
+from topicfm_jax.config import ResizeConfig  # noqa: E402
+from topicfm_jax.matcher import INPUT_RANGES, InputError, InputWarning, MatchResult, to_gray_float  # noqa: E402
+
+
+def _photo(h=96, w=128, seed=0):
+    rng = np.random.default_rng(seed)
+    import cv2
+
+    a = cv2.GaussianBlur(rng.uniform(0, 255, (h, w)).astype(np.float32), (0, 0), 2)
+    a = (a - a.min()) / (a.max() - a.min()) * 255
+    return a.astype(np.uint8)
+
+
+def test_uint16_holding_8_bit_data_warns():
+    a = _photo()
+    with pytest.warns(InputWarning, match=r"image0: uint16 image with values 0\.\.255: this looks like 8-bit data"):
+        to_gray_float(a.astype(np.uint16), "image0")
+    np.testing.assert_allclose(to_gray_float(a.astype(np.uint16) * 257), to_gray_float(a), atol=1e-6)  # full range
+
+
+def test_wide_integers_outside_0_255_are_refused():
+    a = _photo()
+    with pytest.raises(InputError, match=r"image1: int64 image with values 0\.\.65535: .*uint16"):
+        to_gray_float(a.astype(np.int64) * 257, "image1")
+    with pytest.raises(InputError, match=r"int8 image with values -3\.\.-3"):
+        to_gray_float(np.full((32, 32), -3, np.int8))
+    np.testing.assert_array_equal(to_gray_float(a.astype(np.int32)), to_gray_float(a))  # 0..255: read as 8-bit
+
+
+def test_floats_outside_0_1_or_0_255_are_refused():
+    a = _photo()
+    with pytest.raises(InputError, match=r"image0: float image with values -1\.\.1: .*\[0, 1\].*\(image \+ 1\) / 2"):
+        to_gray_float(a / 127.5 - 1.0, "image0")
+    with pytest.raises(InputError, match=r"values 0\.\.510"):
+        to_gray_float(a * 2.0)
+    np.testing.assert_allclose(to_gray_float(a / 255.0), to_gray_float(a), atol=1e-6)
+    np.testing.assert_allclose(to_gray_float(a.astype(np.float32)), to_gray_float(a), atol=1e-6)  # [0, 255]
+    assert to_gray_float(np.full((32, 32), 1.0005)).max() == 1.0  # within the tolerance, clipped
+
+
+@pytest.mark.parametrize("shape", [(0, 0), (0, 0, 3), (240, 0, 3), (0, 320)])
+def test_empty_arrays(shape):
+    m = Matcher.random("small")
+    with pytest.raises(InputError, match=r"image0: the image is empty"):
+        m(np.zeros(shape, np.uint8), _photo())
+
+
+def test_too_small_message_is_consistent():
+    m = Matcher.random("small")
+    with pytest.raises(InputError) as e:
+        m.prepare(np.zeros((15, 15), np.uint8), "image0")
+    msg = str(e.value)
+    assert "15x15" in msg and "at least 16 px" in msg and "becomes" not in msg
+
+
+def test_the_table_names_every_rule():
+    assert set(INPUT_RANGES) == {"uint8", "uint16", "other integers", "floats", "refused"}
+
+
+def test_fuzz_matcher_inputs():
+    """Random dtypes, shapes, value ranges, NaN/inf, empty arrays, numpy or jax: a result or InputError."""
+    import jax.numpy as jnp
+
+    m = Matcher.random("small", threshold=0.0, bucket=128).with_resize(ResizeConfig("longer", 128, False))
+    rng = np.random.default_rng(16)
+    dtypes = [np.uint8, np.uint16, np.int8, np.int16, np.int32, np.int64, np.uint32, np.float16, np.float32,
+              np.float64, np.bool_, np.complex64]
+    ranges = [(0, 1), (0, 255), (-1, 1), (0, 65535), (-1e6, 1e6), (0, 0), (250, 260)]
+    outcomes = {"result": 0, "InputError": 0}
+    base = _photo(160, 160, 1).astype(np.float64) / 255
+    for case in range(40):
+        sizes = [0, 1, 15, 16, 40, 80, 96, 130, 160]
+        h, w = (int(x) for x in rng.choice(sizes, 2, p=[.05, .05, .05, .05, .05, .2, .2, .2, .15]))
+        kind = rng.choice(7, p=[.4, .1, .25, .1, .05, .05, .05])
+        shape = [(h, w), (h, w, 1), (h, w, 3), (h, w, 4), (h, w, 2), (h,), (1, h, w)][kind]
+        dt = dtypes[rng.integers(len(dtypes))]
+        lo, hi = ranges[rng.choice(len(ranges), p=[.3, .3, .1, .1, .1, .05, .05])]
+        tex = np.resize(base, shape) if np.prod(shape) else np.zeros(shape)
+        x = lo + (hi - lo) * tex
+        if np.issubdtype(dt, np.floating) and x.size and rng.uniform() < 0.2:
+            x.flat[rng.integers(x.size)] = rng.choice([np.nan, np.inf, -np.inf])
+        with np.errstate(all="ignore"), _any_warnings():
+            x = x.astype(dt)
+        other = _photo(96, 128, case)
+        if rng.uniform() < 0.3:
+            x = jnp.asarray(x) if dt not in (np.int64, np.float64, np.uint32) else x
+        pair = (x, other) if rng.uniform() < 0.5 else (other, x)
+        try:
+            with _any_warnings():
+                r = m(*pair)
+        except InputError as e:
+            assert str(e) and "\n" not in str(e), f"case {case}: {e!r}"
+            outcomes["InputError"] += 1
+            continue
+        assert isinstance(r, MatchResult), f"case {case}: {type(r)}"
+        for kp in (r.keypoints0, r.keypoints1):
+            assert np.isfinite(kp).all()
+        outcomes["result"] += 1
+    assert outcomes["result"] >= 5 and outcomes["InputError"] >= 5, outcomes
+
+
+class _any_warnings:
+    """Record (allow) warnings, e.g. InputWarning or numpy's cast warnings."""
+
+    def __enter__(self):
+        import warnings
+
+        self._cm = warnings.catch_warnings(record=True)
+        self._cm.__enter__()
+        warnings.simplefilter("always")
+
+    def __exit__(self, *exc):
+        return self._cm.__exit__(*exc)
+
+
+# -- item 7: damaged model folders, one line naming the file ---------------------------------------
+
+
+def _one_line_error(capsys, argv) -> str:
+    rc = main(argv)
+    err = capsys.readouterr().err.strip()
+    assert rc == 2, err
+    assert len(err.splitlines()) == 1 and "Traceback" not in err and "Event loop is closed" not in err, err
+    return err
+
+
+@pytest.mark.parametrize("damage", ["not_json", "unknown_key", "not_a_dict", "npz_not_zip", "npz_truncated"])
+def test_damaged_model_folder_api_and_cli(lite_copy, damage, capsys, tmp_path):
+    cfg_file, npz = lite_copy / "config.json", lite_copy / "variables.npz"
+    if damage == "not_json":
+        cfg_file.write_text('{"model": {"backbone": ')
+        bad, what = cfg_file, "not valid JSON"
+    elif damage == "unknown_key":
+        meta = json.loads(cfg_file.read_text())
+        meta["model"]["foo"] = 1
+        cfg_file.write_text(json.dumps(meta))
+        bad, what = cfg_file, "unknown model config keys ['foo']"
+    elif damage == "not_a_dict":
+        cfg_file.write_text("[1, 2]")
+        bad, what = cfg_file, "expected a JSON object"
+    elif damage == "npz_not_zip":
+        npz.write_text("hello")
+        bad, what = npz, "not a readable weights archive"
+    else:
+        npz.write_bytes(npz.read_bytes()[:1000])
+        bad, what = npz, "not a readable weights archive"
+    with pytest.raises(CheckpointError) as e:
+        Matcher.from_checkpoint(lite_copy)
+    assert str(bad) in str(e.value) and what in str(e.value) and "\n" not in str(e.value)
+    a = str(ROOT / "topicfm_jax" / "assets" / "san_marco_0.jpg")
+    err = _one_line_error(capsys, ["match", a, a, "--weights", str(lite_copy), "--out", str(tmp_path / "o.png")])
+    assert str(bad) in err and what in err
+    err = _one_line_error(capsys, ["pack", str(lite_copy), str(tmp_path / "packed")])
+    assert str(bad) in err and what in err
+    assert not (tmp_path / "packed").exists()
+
+
+def test_damaged_orbax_folder(tmp_path, small_vars, capsys):
+    """An Orbax variables/ folder with truncated array files: one line, no 'Event loop is closed' noise."""
+    d = save_model(tmp_path / "m", *small_vars)
+    for f in (d / "variables").rglob("*"):
+        if f.is_file() and f.parent.name == "d":
+            f.write_bytes(f.read_bytes()[:50])
+    with pytest.raises(CheckpointError, match=r"variables: cannot read the Orbax checkpoint"):
+        load_model(d)
+    err = _one_line_error(capsys, ["pack", str(d), str(tmp_path / "packed")])
+    assert str(d / "variables") in err
+
+
+def test_closed_loop_noise_is_dropped_only():
+    import sys
+    import types
+
+    assert sys.unraisablehook is checkpoint._quiet_closed_loop or sys.unraisablehook.__name__ != "_quiet_closed_loop"
+    seen = []
+    prev = checkpoint._previous_unraisablehook
+    checkpoint._previous_unraisablehook = seen.append
+    try:
+        checkpoint._quiet_closed_loop(types.SimpleNamespace(exc_value=RuntimeError("Event loop is closed")))
+        other = types.SimpleNamespace(exc_value=RuntimeError("something else"))
+        checkpoint._quiet_closed_loop(other)
+    finally:
+        checkpoint._previous_unraisablehook = prev
+    assert seen == [other]
+
+
+@pytest.mark.parametrize("content", [b"hello\n", b"PK\x03\x04 truncated zip", b"\x80\x04 broken pickle"])
+@pytest.mark.parametrize("suffix", [".npz", ".pth", ".ckpt"])
+def test_convert_unreadable_weights_file(tmp_path, capsys, content, suffix):
+    if suffix != ".npz":
+        pytest.importorskip("torch")
+    f = tmp_path / f"w{suffix}"
+    f.write_bytes(content)
+    err = _one_line_error(capsys, ["convert", str(f), str(tmp_path / "out"), "--preset", "small"])
+    assert str(f) in err and ("not a" in err or "not an" in err)
+    assert not (tmp_path / "out").exists()
+
+
+def test_convert_reference_config_not_json(tmp_path, capsys, small_vars):
+    c = tmp_path / "ref.json"
+    c.write_text("{oops")
+    err = _one_line_error(capsys, ["convert", str(_small_npz(tmp_path, small_vars)), str(tmp_path / "out"),
+                                   "--reference-config", str(c)])
+    assert str(c) in err and "not valid JSON" in err
+
+
+# -- item 8 (part): match CLI output checks before matching ----------------------------------------
+
+
+def test_match_checks_outputs_before_matching(tmp_path, capsys, monkeypatch):
+    from topicfm_jax import match_cli
+
+    a = str(ROOT / "topicfm_jax" / "assets" / "san_marco_0.jpg")
+    ran = []
+    monkeypatch.setattr(match_cli, "build_matcher", lambda args: ran.append(1) or (_ for _ in ()).throw(AssertionError))
+    blocker = tmp_path / "file.txt"
+    blocker.write_text("x")
+    err = _one_line_error(capsys, ["match", a, a, "--out", str(blocker / "o.png")])
+    assert "--out" in err and "is not a folder" in err
+    (tmp_path / "dir.png").mkdir()
+    assert "is a folder" in _one_line_error(capsys, ["match", a, a, "--out", str(tmp_path / "dir.png")])
+    err = _one_line_error(capsys, ["match", a, a, "--out", str(tmp_path / "o.png"), "--json", str(blocker / "m.json")])
+    assert "--json" in err
+    assert ran == []  # refused before the model was built or anything matched
+
+
+def test_match_json_suffix_any_case(tmp_path, capsys):
+    a = str(ROOT / "topicfm_jax" / "assets" / "san_marco_0.jpg")
+    rnd = ["--random-weights", "--preset", "small", "--threshold", "0", "--resize", "160", "--ransac", "none"]
+    for name in ("a.JSON", "b.NPZ"):
+        rc = main(["match", a, a, *rnd, "--out", str(tmp_path / "X.PNG"), "--json", str(tmp_path / name)])
+        assert rc == 0, capsys.readouterr().err
+    assert json.loads((tmp_path / "a.JSON").read_text())["num_matches"] >= 0
+    assert "keypoints0" in np.load(tmp_path / "b.NPZ").files

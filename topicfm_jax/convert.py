@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import functools
 import re
+import warnings
 import zipfile
 from pathlib import Path
 
@@ -128,8 +129,13 @@ def read_state_dict(path: str | Path) -> dict[str, np.ndarray]:
             raise WeightsError(f"{path}: not a PyTorch checkpoint (neither a zip archive nor a pickle; "
                                f"it starts with {head[:8]!r})")
         try:
-            obj = torch.load(str(path), map_location="cpu", weights_only=True)
+            with warnings.catch_warnings():  # torch warns about the protocol of a pickle it then rejects
+                warnings.filterwarnings("ignore", message="Detected pickle protocol", category=UserWarning)
+                obj = torch.load(str(path), map_location="cpu", weights_only=True)
         except Exception as e:  # noqa: BLE001 - pickle, zip and torch errors for a damaged or foreign file
+            if type(e).__name__ == "UnpicklingError":  # torch's message suggests weights_only=False: not here
+                raise WeightsError(f"{path}: not a readable PyTorch checkpoint: damaged, or it holds objects "
+                                   "other than tensors and plain containers (torch.load, weights_only=True)") from e
             raise WeightsError(f"{path}: not a readable PyTorch checkpoint (torch.load failed): {_one_line(e)}") from e
         if isinstance(obj, dict) and "state_dict" in obj:
             obj = obj["state_dict"]

@@ -56,6 +56,21 @@ def read_image(path: str, name: str) -> tuple[np.ndarray, np.ndarray]:
     return gray, cv2.cvtColor(colour, cv2.COLOR_BGR2RGB)
 
 
+def check_writable(path: Path, option: str) -> None:
+    """UserError unless `path` can be written as a file: not a folder, its nearest existing folder writable."""
+    import os
+
+    if path.is_dir():
+        raise UserError(f"{option}: {path} is a folder; give a file name")
+    up = path.parent
+    while not up.exists() and up != up.parent:
+        up = up.parent
+    if not up.is_dir():
+        raise UserError(f"{option}: cannot write {path}: {up} is not a folder")
+    if not os.access(up, os.W_OK | os.X_OK):
+        raise UserError(f"{option}: cannot write {path}: no write permission in {up}")
+
+
 def build_matcher(args):
     """The Matcher the options ask for, with a description for the summary. Raises UserError."""
     from topicfm_jax.checkpoint import DEFAULT_SHIPPED, CheckpointError
@@ -130,8 +145,9 @@ def write_matches(path: Path, result, info: dict) -> None:
     k = result.num_inliers
     counts = dict(num_matches=len(result), num_inliers=k, num_outliers=None if k is None else len(result) - k)
     path.parent.mkdir(parents=True, exist_ok=True)
-    if path.suffix == ".npz":
-        np.savez(path, **arrays, info=np.asarray(json.dumps(dict(info, **counts))))
+    if path.suffix.lower() == ".npz":
+        with open(path, "wb") as f:  # a file object: np.savez would append .npz to a name ending in .NPZ
+            np.savez(f, **arrays, info=np.asarray(json.dumps(dict(info, **counts))))
         return
     d = dict(info, **counts, inliers=None)
     d.update({k: np.round(v.astype(np.float64), 4).tolist() if v.dtype.kind == "f" else v.tolist()
@@ -174,8 +190,13 @@ def run_match(args) -> int:
         if out.suffix.lower() != ".png":
             raise UserError(f"--out must name a .png file, got {out}")
         js = Path(args.json) if args.json else None
-        if js is not None and js.suffix not in (".json", ".npz"):
+        if js is not None and js.suffix.lower() not in (".json", ".npz"):
             raise UserError(f"--json must end in .json or .npz, got {js}")
+        check_writable(out, "--out")  # before the (slow) matching
+        if args.topics:
+            check_writable(out.with_name(f"{out.stem}_topics.png"), "--topics")
+        if js is not None:
+            check_writable(js, "--json")
         gray0, rgb0 = read_image(args.image0, "image0")
         gray1, rgb1 = read_image(args.image1, "image1")
         matcher, what = build_matcher(args)
