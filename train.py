@@ -34,41 +34,99 @@ import time
 from pathlib import Path
 
 
+def _number(kind, low: float, strict: bool, what: str):
+    """argparse type: a `kind` number >= low (> low when strict), or a one-line error."""
+
+    def parse(text: str):
+        try:
+            v = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not {'an integer' if kind is int else 'a number'}") from None
+        if v < low or (strict and v == low) or v != v:
+            raise argparse.ArgumentTypeError(f"{text} is not {what}")
+        return v
+
+    return parse
+
+
+positive_int = _number(int, 0, True, "a positive integer")
+count = _number(int, 0, False, "an integer >= 0")
+positive_float = _number(float, 0.0, True, "a positive number")
+non_negative = _number(float, 0.0, False, "a number >= 0")
+
+
+def image_size(text: str) -> tuple[int, int]:
+    """'HxW' with H, W positive multiples of 16."""
+    parts = text.lower().split("x")
+    try:
+        h, w = (int(x) for x in parts)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not HxW, e.g. 240x320") from None
+    if h <= 0 or w <= 0 or h % 16 or w % 16:
+        raise argparse.ArgumentTypeError(f"{text}: H and W must be positive multiples of 16, e.g. 240x320")
+    return h, w
+
+
+def scale_range(text: str) -> tuple[float, float]:
+    try:
+        lo, hi = (float(x) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not 'low,high', e.g. 0.8,1.25") from None
+    if not 0 < lo <= hi:
+        raise argparse.ArgumentTypeError(f"{text}: need 0 < low <= high")
+    return lo, hi
+
+
+def milestones(text: str) -> tuple[int, ...]:
+    try:
+        ms = tuple(int(x) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not comma-separated steps, e.g. 30000,45000") from None
+    if any(m <= 0 for m in ms) or list(ms) != sorted(set(ms)):
+        raise argparse.ArgumentTypeError(f"{text}: milestones must be positive and increasing")
+    return ms
+
+
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--preset", default="small", help="model preset: outdoor, indoor, hpatches, small, lite")
     p.add_argument("--data", default="synthetic", choices=["synthetic", "megadepth", "scannet"])
-    p.add_argument("--data-dir", help="photos folder (synthetic; default: scikit-image's photos) or dataset root")
+    p.add_argument("--data-dir", action="append",
+                   help="photos folder (synthetic; default: scikit-image's photos; repeat the flag for several "
+                   "folders, or give one comma-separated list; the word 'skimage' adds scikit-image's photos) "
+                   "or dataset root")
     p.add_argument("--index", help="megadepth/scannet: scene-info npz, index list or folder")
     p.add_argument("--intrinsics", help="scannet: intrinsics npz")
-    p.add_argument("--size", default="240x320", help="synthetic pair size HxW (multiples of 16)")
-    p.add_argument("--steps", type=int, required=True, help="total optimiser steps (a resumed run stops there too)")
-    p.add_argument("--batch-size", type=int, default=2, help="global batch size (all devices, all processes)")
-    p.add_argument("--lr", type=float, help="learning rate (default: 1e-2 * batch / 64)")
-    p.add_argument("--warmup-steps", type=int, help="linear warm-up steps (default 1875)")
-    p.add_argument("--milestones", help="comma-separated steps where the lr halves")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--size", default=(240, 320), type=image_size, help="synthetic pair size HxW (multiples of 16)")
+    p.add_argument("--steps", type=positive_int, required=True,
+                   help="total optimiser steps (a resumed run stops there too)")
+    p.add_argument("--batch-size", type=positive_int, default=2, help="global batch size (all devices, all processes)")
+    p.add_argument("--lr", type=positive_float, help="learning rate (default: 1e-2 * batch / 64)")
+    p.add_argument("--warmup-steps", type=count, help="linear warm-up steps (default 1875)")
+    p.add_argument("--milestones", type=milestones, help="comma-separated steps where the lr halves")
+    p.add_argument("--seed", type=count, default=0)
     p.add_argument("--ckpt-dir", required=True)
     p.add_argument("--resume", action="store_true", help="continue from the latest checkpoint in --ckpt-dir")
     p.add_argument("--init", help="start from the weights of a model folder (packed, exported or a training run) "
                    "with a fresh optimiser and schedule (set --warmup-steps for a short warm-up); with --resume, "
                    "used only when --ckpt-dir has no checkpoint yet")
-    p.add_argument("--save-every", type=int, default=200)
-    p.add_argument("--keep", type=int, default=3, help="keep the last N checkpoints (plus the best)")
-    p.add_argument("--val-every", type=int, default=200)
-    p.add_argument("--val-pairs", type=int, default=8, help="held-out pairs for validation (0: none)")
-    p.add_argument("--epoch-length", type=int, help="synthetic: pairs per epoch")
-    p.add_argument("--warp-rotation", type=float, help="synthetic: max rotation in degrees (default 25)")
-    p.add_argument("--warp-scale", help="synthetic: zoom range 'low,high' (default 0.8,1.25)")
-    p.add_argument("--warp-perspective", type=float, help="synthetic: max corner shift, fraction of the size (0.1)")
+    p.add_argument("--save-every", type=positive_int, default=200)
+    p.add_argument("--keep", type=positive_int, default=3, help="keep the last N checkpoints (plus the best)")
+    p.add_argument("--val-every", type=positive_int, default=200)
+    p.add_argument("--val-pairs", type=count, default=8, help="held-out pairs for validation (0: none)")
+    p.add_argument("--epoch-length", type=positive_int, help="synthetic: pairs per epoch")
+    p.add_argument("--warp-rotation", type=non_negative, help="synthetic: max rotation in degrees (default 25)")
+    p.add_argument("--warp-scale", type=scale_range, help="synthetic: zoom range 'low,high' (default 0.8,1.25)")
+    p.add_argument("--warp-perspective", type=non_negative,
+                   help="synthetic: max corner shift, fraction of the size (default 0.1, below 0.25)")
     p.add_argument("--photometric", choices=["default", "strong", "none"], default="default",
                    help="synthetic: photometric augmentation ranges (topicfm_jax.data.augment)")
-    p.add_argument("--workers", type=int, default=4, help="reader threads")
+    p.add_argument("--workers", type=positive_int, default=4, help="reader threads")
     p.add_argument("--export", help="also write the final model directory (config.json + variables/) here")
     p.add_argument("--coordinator", help="multi-process runs: HOST:PORT where process 0 listens (default: "
                    "$JAX_COORDINATOR_ADDRESS)")
-    p.add_argument("--num-processes", type=int, help="multi-process runs: the number of processes (hosts)")
-    p.add_argument("--process-id", type=int, help="multi-process runs: this process's rank, 0 .. N-1")
+    p.add_argument("--num-processes", type=positive_int, help="multi-process runs: the number of processes (hosts)")
+    p.add_argument("--process-id", type=count, help="multi-process runs: this process's rank, 0 .. N-1")
     p.add_argument("--no-progress", action="store_true")
     return p.parse_args(argv)
 
@@ -101,13 +159,17 @@ def main(argv=None) -> int:
 
     lead = jax.process_index() == 0
     n_proc = jax.process_count()
-    cfg = preset(args.preset)
-    h, w = (int(x) for x in args.size.lower().split("x"))
+    try:
+        cfg = preset(args.preset)
+    except ValueError as e:
+        print(f"train.py: error: --preset: {e}", file=sys.stderr)
+        return 2
+    h, w = args.size
     tc_kw = dict(batch_size=args.batch_size, lr=args.lr, seed=args.seed, image_hw=(h, w))
     if args.warmup_steps is not None:
         tc_kw["warmup_steps"] = args.warmup_steps
     if args.milestones:
-        tc_kw["milestones"] = tuple(int(m) for m in args.milestones.split(","))
+        tc_kw["milestones"] = args.milestones
     tc = TrainConfig(**tc_kw)
 
     geometry = None
@@ -118,14 +180,19 @@ def main(argv=None) -> int:
         if args.warp_rotation is not None:
             g["max_rotation_deg"] = args.warp_rotation
         if args.warp_scale:
-            g["scale_range"] = tuple(float(x) for x in args.warp_scale.split(","))
+            g["scale_range"] = args.warp_scale
         if args.warp_perspective is not None:
             g["max_perspective"] = args.warp_perspective
-        geometry = HomographyConfig(**g)
+        try:
+            geometry = HomographyConfig(**g)
+        except ValueError as e:
+            print(f"train.py: error: --warp-*: {e}", file=sys.stderr)
+            return 2
     from topicfm_jax.data.augment import PHOTOMETRIC_PRESETS
 
     try:
-        source = make_source(args.data, args.data_dir, args.index, (h, w), args.seed, args.intrinsics,
+        data_dir = None if not args.data_dir else args.data_dir[0] if len(args.data_dir) == 1 else args.data_dir
+        source = make_source(args.data, data_dir, args.index, (h, w), args.seed, args.intrinsics,
                              args.epoch_length, geometry, PHOTOMETRIC_PRESETS[args.photometric])
     except (FileNotFoundError, ValueError) as e:
         print(f"train.py: error: {e}", file=sys.stderr)
@@ -170,11 +237,15 @@ def main(argv=None) -> int:
             print(f"train.py: error: {args.ckpt_dir} was trained with --batch-size {old_batch} (global); resume "
                   "with the same global batch size (the data position counts global batches)", file=sys.stderr)
             return 2
-        try:
-            state, extra = ckpts.restore(state)  # every process takes part; arrays come back replicated
+        try:  # every process takes part; arrays come back replicated
+            state, extra, damaged = restore_newest_intact(ckpts, state)
         except CheckpointError as e:
             print(f"train.py: error: {e}", file=sys.stderr)
             return 2
+        for bad_step, why, moved in damaged:
+            if lead:
+                print(f"warning: checkpoint {ckpts.path / 'last' / str(bad_step)} does not restore ({why}); "
+                      f"moved to {moved}, going on from step {int(jax.device_get(state.step))}", file=sys.stderr)
         start = extra["loader"]  # a position in global batches: any process count reads on from there
         if lead:
             was = (old or {}).get("processes", 1)
@@ -199,7 +270,7 @@ def main(argv=None) -> int:
 
     t0, n0 = time.time(), step
     stop = StopRequest()
-    signal_hook = _test_signal_hook()
+    signal_hook, fail_hook = _test_signal_hook(), _test_fail_hook()
     try:
         while step < args.steps:
             if stop.agreed(n_proc):
@@ -207,6 +278,7 @@ def main(argv=None) -> int:
             batch = shard_batch(next(loader), mesh)
             state, m = signal_hook(step, *step_fn(state, batch))
             step += 1
+            fail_hook(step)
             if step % 10 == 0 or step == args.steps or step == n0 + 1:
                 m = {k: float(v) for k, v in jax.device_get(m).items()}
                 rate = (step - n0) * args.batch_size / max(time.time() - t0, 1e-9)
@@ -240,6 +312,22 @@ def main(argv=None) -> int:
         print(f"process {jax.process_index()} aborted at step {step} without saving: resume from the last "
               "checkpoint", file=sys.stderr)
         return 130
+    except Exception:  # noqa: BLE001 - anything else: keep the steps done so far, then report it
+        import traceback
+
+        traceback.print_exc()
+        saved = False
+        if not any(getattr(x, "is_deleted", lambda: False)() for x in jax.tree.leaves(state)):
+            try:
+                if not ckpts.has_step(step):
+                    save()
+                saved = True
+            except Exception as e:  # noqa: BLE001
+                print(f"train.py: could not save after the error: {e}", file=sys.stderr)
+        print(f"train.py: error at step {step}: "
+              + (f"saved a checkpoint at step {step}; fix the cause and continue with --resume" if saved
+                 else "no checkpoint could be written; resume from the last periodic one"), file=sys.stderr)
+        return 1
     finally:
         stop.restore()
         bar.close()
@@ -250,10 +338,68 @@ def main(argv=None) -> int:
         out = save_model(args.export, cfg, jax.device_get(variables_of(state)), extra={"train": meta})
         if lead:
             print(f"exported {out}")
+    failures = getattr(getattr(source, "reader", None), "read_failures", None)
+    if lead and failures:
+        print(f"warning: skipped {len(failures)} photo(s) that failed to decode: {', '.join(sorted(failures))}",
+              file=sys.stderr)
     if lead:
         print(json.dumps({"step": step, **last_metrics}))
     ckpts.close()
     return 0
+
+
+def _test_fail_hook():
+    """Test hook: TOPICFM_TEST_FAIL_AT=STEP raises an unexpected error in the loop once STEP is reached."""
+    at = os.environ.get("TOPICFM_TEST_FAIL_AT")
+
+    def hook(step):
+        if at is not None and step == int(at):
+            raise RuntimeError(f"test failure injected at step {step} (TOPICFM_TEST_FAIL_AT)")
+
+    return hook
+
+
+def restore_newest_intact(ckpts, state):
+    """(state, extra, damaged) from the newest step of `ckpts` that restores. The newer steps that did
+    not are moved out of the way into `<ckpt-dir>/damaged/` (so the run can save those steps again),
+    listed in `damaged` as (step, reason, new place). When none restores (damage everywhere, or a
+    checkpoint of another model), nothing is moved and the CheckpointError gives every step's reason."""
+    import shutil
+
+    import jax
+
+    from topicfm_jax.checkpoint import CheckpointError
+
+    failed = []
+    for step in sorted(ckpts.last.all_steps(), reverse=True):
+        try:
+            state, extra = ckpts.restore(state, step)
+        except Exception as e:  # noqa: BLE001 - a damaged step: missing or truncated files, bad metadata
+            failed.append((step, f"{type(e).__name__}: {str(e).splitlines()[0][:300] if str(e) else ''}"))
+            continue
+        damaged = []
+        if jax.process_index() == 0:
+            for bad, why in failed:
+                dest = ckpts.path / "damaged" / f"last_{bad}_{int(time.time())}"
+                dest.parent.mkdir(parents=True, exist_ok=True)
+                shutil.move(str(ckpts.path / "last" / str(bad)), str(dest))
+                damaged.append((bad, why, dest))
+        if failed:
+            sync_processes("moved damaged checkpoints")
+            ckpts.last.reload()
+        return state, extra, damaged
+    raise CheckpointError(f"no checkpoint in {ckpts.path / 'last'} restores: "
+                          + "; ".join(f"step {k}: {why}" for k, why in failed))
+
+
+def sync_processes(tag: str) -> None:
+    """A barrier across processes (nothing to do with one)."""
+    import jax
+
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        multihost_utils.sync_global_devices(tag)
 
 
 class StopRequest:

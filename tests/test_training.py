@@ -272,3 +272,98 @@ def test_train_py_init_starts_from_a_model_folder(tmp_path, jax_cache):
     r = subprocess.run([sys.executable, str(root / "train.py"), "--preset", "lite", "--init", str(exp), "--steps", "1",
                         "--ckpt-dir", str(tmp_path / "c")], cwd=root, capture_output=True, text=True, timeout=300)
     assert r.returncode == 2 and "differs from --preset lite" in r.stderr
+
+
+@pytest.mark.parametrize("args,message", [
+    (["--lr", "-0.1"], "--lr: -0.1 is not a positive number"),
+    (["--steps", "0"], "--steps: 0 is not a positive integer"),
+    (["--steps", "-5"], "--steps: -5 is not a positive integer"),
+    (["--batch-size", "0"], "--batch-size: 0 is not a positive integer"),
+    (["--size", "abc"], "--size: 'abc' is not HxW"),
+    (["--size", "100x320"], "multiples of 16"),
+    (["--warp-scale", "2,1"], "need 0 < low <= high"),
+    (["--milestones", "500,100"], "positive and increasing"),
+    (["--warp-perspective", "0.3"], "max_perspective must lie in [0, 0.25)"),
+    (["--preset", "huge"], "unknown preset 'huge'"),
+])
+def test_train_py_refuses_invalid_settings(tmp_path, capsys, args, message):
+    """Every invalid setting ends in one line and exit 2, before any training or writing."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    import train
+
+    base = {"--steps": "3", "--ckpt-dir": str(tmp_path / "run")}
+    for k, v in zip(args[::2], args[1::2]):
+        base[k] = v
+    argv = [x for kv in base.items() for x in kv]
+    try:
+        rc = train.main(argv)
+    except SystemExit as e:  # argparse's own exit
+        rc = e.code
+    err = capsys.readouterr().err
+    assert rc == 2 and message in err, err
+    assert "Traceback" not in err and not (tmp_path / "run").exists()
+
+
+def _photo_dir(root: Path, good: int, extra: dict[str, bytes]) -> Path:
+    import cv2
+    from skimage import data
+
+    root.mkdir()
+    for k, name in enumerate(("camera", "coins", "astronaut")[:good]):
+        cv2.imwrite(str(root / f"p{k}.png"), np.asarray(getattr(data, name)()))
+    for name, content in extra.items():
+        (root / name).write_bytes(content)
+    return root
+
+
+def test_train_py_skips_unreadable_photos(tmp_path, jax_cache):
+    """A text file named .jpg is reported at start-up and left out; a file with a JPEG signature that
+    does not decode is skipped (and counted) when first read; training finishes and saves."""
+    root = Path(__file__).resolve().parents[1]
+    photos = _photo_dir(tmp_path / "photos", 1, {"bad.jpg": b"not an image\n",
+                                                 "broken.jpg": b"\xff\xd8\xff\xe0" + bytes(range(256)) * 4})
+    ck = tmp_path / "run"
+    r = _train_small(root, ck, "--data-dir", str(photos), "--epoch-length", "64", steps=6, cache=jax_cache)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "skipping 1 file(s) that are not readable images" in r.stderr and "bad.jpg" in r.stderr
+    assert "failed to decode" in r.stderr and "broken.jpg" in r.stderr, r.stderr[-3000:]
+    assert TrainCheckpoints(ck).last.all_steps()[-1] == 6
+    (tmp_path / "only_bad").mkdir()
+    (tmp_path / "only_bad" / "x.jpg").write_bytes(b"text")
+    r = _train_small(root, tmp_path / "run2", "--data-dir", str(tmp_path / "only_bad"), steps=1)
+    assert r.returncode == 2 and "none of the photo files can be read" in r.stderr, r.stderr[-2000:]
+
+
+def test_train_py_saves_on_an_unexpected_error_and_resumes_past_a_damaged_checkpoint(tmp_path, jax_cache):
+    """An error in the loop saves the step reached (exit 1, the traceback shown); --resume skips a
+    damaged newest checkpoint with a warning naming it and goes on from the newest intact one."""
+    import shutil
+
+    root = Path(__file__).resolve().parents[1]
+    ck = tmp_path / "run"
+    r = _train_small(root, ck, "--save-every", "1", env={"TOPICFM_TEST_FAIL_AT": "3"}, cache=jax_cache)
+    assert r.returncode == 1, r.stderr[-3000:]
+    assert "test failure injected" in r.stderr and "saved a checkpoint at step 3" in r.stderr
+    assert TrainCheckpoints(ck).last.all_steps() == [1, 2, 3]
+    state_dir = ck / "last" / "3" / "state"
+    shutil.rmtree(state_dir)
+    state_dir.mkdir()  # the step's folder is there, its arrays are gone
+    r = _train_small(root, ck, "--resume", "--save-every", "1", steps=4, cache=jax_cache)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert f"checkpoint {ck / 'last' / '3'} does not restore" in r.stderr and "resumed from step 2" in r.stdout
+    assert "going on from step 2" in r.stderr and len(list((ck / "damaged").iterdir())) == 1  # kept, not deleted
+    assert TrainCheckpoints(ck).last.all_steps()[-2:] == [3, 4]
+
+
+def test_data_dir_with_a_comma_in_its_name(tmp_path):
+    """--data-dir repeated: each entry is a path as it is, commas included; one entry that is a folder
+    is taken whole; a comma-separated list still works."""
+    from topicfm_jax.data.sources import photo_sources
+
+    a = _photo_dir(tmp_path / "a,b", 1, {})
+    c = _photo_dir(tmp_path / "c", 2, {})
+    assert len(photo_sources([str(a), str(c)])) == 3
+    assert photo_sources(str(a)) == str(a)
+    assert len(photo_sources(f"{c},skimage")) > 2
+    with pytest.raises(FileNotFoundError, match="is not a directory of photos"):
+        photo_sources([str(tmp_path / "a"), str(c)])

@@ -51,11 +51,17 @@ class TrainSource:
 
 
 def photo_sources(data_dir):
-    """--data-dir for synthetic pairs: None (scikit-image's photos), a folder, or a comma-separated
-    list of folders and the word `skimage` -> the `source` argument of SyntheticPairs."""
+    """--data-dir for synthetic pairs: None (scikit-image's photos), a folder, a comma-separated
+    list of folders and the word `skimage`, or a list of such entries (the flag repeated: each entry
+    is taken whole, commas included) -> the `source` argument of SyntheticPairs."""
     if data_dir is None:
         return None
-    parts = [p.strip() for p in str(data_dir).split(",") if p.strip()]
+    if isinstance(data_dir, list | tuple):
+        parts = [str(p) for p in data_dir]
+    elif Path(data_dir).is_dir():
+        parts = [str(data_dir)]
+    else:
+        parts = [p.strip() for p in str(data_dir).split(",") if p.strip()]
     from topicfm_jax.data.synthetic import available_skimage_photos, list_images, load_skimage_photo
 
     items: list = []
@@ -65,7 +71,7 @@ def photo_sources(data_dir):
         elif Path(p).is_dir():
             items += list_images(p)
         else:
-            raise FileNotFoundError(f"--data-dir entry {p!r} is not a directory of photos (jpg/png, searched "
+            raise FileNotFoundError(f"photo source {p!r} is not a directory of photos (jpg/png, searched "
                                     "recursively) nor 'skimage'")
     return items if len(parts) > 1 or parts == ["skimage"] else str(parts[0])
 
@@ -87,6 +93,8 @@ def make_source(kind: str, data_dir: str | Path | None = None, index: str | Path
         if photometric is not None:
             kw["photometric"] = photometric
         return TrainSource(SyntheticPairs(source=photo_sources(data_dir), size=size, seed=seed, **kw), kind)
+    if isinstance(data_dir, list | tuple):
+        raise ValueError(f"--data {kind} takes one --data-dir, the dataset root (got {len(data_dir)})")
     if data_dir is None or not Path(data_dir).is_dir():
         raise FileNotFoundError(f"--data {kind} needs --data-dir, the dataset root (got {data_dir!r})")
     if index is None:

@@ -20,7 +20,9 @@ Pixel coordinates follow OpenCV: pixel (x, y) has its centre at integer (x, y).
 from __future__ import annotations
 
 import os
-from collections import OrderedDict
+import threading
+import warnings
+from collections import Counter, OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -262,7 +264,25 @@ class SyntheticPairs:
         self.photometric = photometric
         self.cache_size = int(cache_size)
         self._cache: OrderedDict[int, np.ndarray] = OrderedDict()
+        self._lock = threading.Lock()
+        # photo files that failed to decode while reading items (path -> count); they are skipped
+        self.read_failures: Counter[str] = Counter()
         self._src = self._resolve(source)
+        self.skipped_files = self._drop_unreadable(self._src)
+
+    @staticmethod
+    def _drop_unreadable(src: _Source) -> list[Path]:
+        """Check every photo file once (its signature, without decoding it all): unreadable ones are
+        reported and left out; none left is an error."""
+        bad = [f for f in src.files if not cv2.haveImageReader(str(f))]
+        if not bad:
+            return []
+        src.files = [f for f in src.files if f not in set(bad)]
+        names = ", ".join(str(f) for f in bad[:10]) + (f" and {len(bad) - 10} more" if len(bad) > 10 else "")
+        if not len(src):
+            raise FileNotFoundError(f"none of the photo files can be read as an image: {names}")
+        warnings.warn(f"skipping {len(bad)} file(s) that are not readable images: {names}", stacklevel=3)
+        return bad
 
     @staticmethod
     def _resolve(source) -> _Source:
@@ -321,8 +341,31 @@ class SyntheticPairs:
         if not 0 <= index < self.length:
             raise IndexError(f"index {index} out of range for {self.length} pairs")
         rng = np.random.default_rng([self.seed, index])
-        photo = self.photo(int(rng.integers(self.num_photos)))
-        return self.make_pair(photo, rng)
+        return self.make_pair(self._readable_photo(int(rng.integers(self.num_photos))), rng)
+
+    def _readable_photo(self, k: int) -> np.ndarray:
+        """Photo k, or when it fails to decode (counted in `read_failures`, and skipped from then on)
+        the next one that does, so that an item depends only on (seed, index) and the bad files."""
+        n = self.num_photos
+        for j in range(n):
+            kk = (k + j) % n
+            f = self._file_of(kk)
+            if f is not None and f in self.read_failures:
+                continue
+            try:
+                return self.photo(kk)
+            except (OSError, ValueError, cv2.error) as e:
+                if f is None:
+                    raise
+                with self._lock:
+                    if f not in self.read_failures:
+                        warnings.warn(f"skipping photo {f}: {e}", stacklevel=2)
+                    self.read_failures[f] += 1
+        raise OSError(f"none of the {n} photos of this source can be read (failures: {dict(self.read_failures)})")
+
+    def _file_of(self, k: int) -> str | None:
+        i = k - len(self._src.arrays)
+        return str(self._src.files[i]) if 0 <= i < len(self._src.files) else None
 
     def make_pair(self, photo: np.ndarray, rng: np.random.Generator) -> dict[str, np.ndarray]:
         """One pair from a gray float32 photo, drawing from `rng` (see the class doc for the output)."""
