@@ -122,7 +122,9 @@ def parse_args(argv=None):
     p.add_argument("--photometric", choices=["default", "strong", "none"], default="default",
                    help="synthetic: photometric augmentation ranges (topicfm_jax.data.augment)")
     p.add_argument("--workers", type=positive_int, default=4, help="reader threads")
-    p.add_argument("--export", help="also write the final model directory (config.json + variables/) here")
+    p.add_argument("--export", help="also write the final model directory (config.json + variables/) here "
+                   "(a new or empty folder; --force replaces an existing one once the new one is complete)")
+    p.add_argument("--force", action="store_true", help="--export may replace a non-empty folder")
     p.add_argument("--coordinator", help="multi-process runs: HOST:PORT where process 0 listens (default: "
                    "$JAX_COORDINATOR_ADDRESS)")
     p.add_argument("--num-processes", type=positive_int, help="multi-process runs: the number of processes (hosts)")
@@ -164,6 +166,14 @@ def main(argv=None) -> int:
     except ValueError as e:
         print(f"train.py: error: --preset: {e}", file=sys.stderr)
         return 2
+    if args.export:
+        from topicfm_jax.checkpoint import OutputExistsError, check_output_dir
+
+        try:  # before any training: the export at the end must not fail on its folder
+            check_output_dir(args.export, args.force, "--force")
+        except OutputExistsError as e:
+            print(f"train.py: error: --export: {e}", file=sys.stderr)
+            return 2
     h, w = args.size
     tc_kw = dict(batch_size=args.batch_size, lr=args.lr, seed=args.seed, image_hw=(h, w))
     if args.warmup_steps is not None:
@@ -335,7 +345,8 @@ def main(argv=None) -> int:
         if log:
             log.close()
     if args.export:  # every process takes part in the Orbax write; process 0 writes config.json
-        out = save_model(args.export, cfg, jax.device_get(variables_of(state)), extra={"train": meta})
+        out = save_model(args.export, cfg, jax.device_get(variables_of(state)), extra={"train": meta},
+                         overwrite=args.force)
         if lead:
             print(f"exported {out}")
     failures = getattr(getattr(source, "reader", None), "read_failures", None)

@@ -85,3 +85,18 @@ def test_train_throughput_alternates_paths(tmp_path):
     for path in ("auto", "xla"):
         assert len(r[path]["steps_s"]) == 2 and r[path]["min_step_s"] <= r[path]["step_s"]
     assert r["speedup"] == r["xla"]["step_s"] / r["auto"]["step_s"]
+
+
+def test_learning_curve_plots_history_and_validation(tmp_path):
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import learning_curve
+
+    hist = {"sift_auc5": 52.2, "phases": [{"name": "a", "pairs_seen": 2000, "dev_auc5": 45.4},
+                                          {"name": "b", "pairs_seen": 4000, "dev_auc5": 47.0}]}
+    metrics = tmp_path / "metrics.jsonl"
+    metrics.write_text("\n".join(json.dumps(m) for m in (
+        {"step": 10, "loss": 1.0}, {"step": 500, "val_auc5": 0.29}, {"step": 1000, "val_auc5": 0.31})))
+    xs, ys = learning_curve.validation_points(metrics, 2, 2000)
+    assert xs == [3000, 4000] and ys == pytest.approx([29.0, 31.0])
+    out = learning_curve.plot(hist, tmp_path / "curve.png", metrics, 2, 2000)
+    assert out.stat().st_size > 10_000

@@ -285,6 +285,7 @@ def test_train_py_init_starts_from_a_model_folder(tmp_path, jax_cache):
     (["--milestones", "500,100"], "positive and increasing"),
     (["--warp-perspective", "0.3"], "max_perspective must lie in [0, 0.25)"),
     (["--preset", "huge"], "unknown preset 'huge'"),
+    (["--export", str(Path(__file__).resolve().parents[1] / "topicfm_jax" / "weights" / "lite")], "is not empty"),
 ])
 def test_train_py_refuses_invalid_settings(tmp_path, capsys, args, message):
     """Every invalid setting ends in one line and exit 2, before any training or writing."""

@@ -1,0 +1,83 @@
+"""The shipped model's learning curve: dev-set homography AUC@5 against synthetic pairs seen.
+
+    python benchmarks/learning_curve.py topicfm_jax/weights/lite/history.json \
+        --metrics ../runs/lite_v2/metrics.jsonl --out topicfm_jax/weights/lite/learning_curve.png
+
+history.json (kept beside the weights, one entry per shipped phase):
+    {"sift_auc5": 52.2, "orb_auc5": 46.9,
+     "phases": [{"name": "...", "pairs_seen": 2000, "dev_auc5": 45.4, ...}, ...]}
+The left panel plots each phase's dev AUC@5 (all homography pairs) with SIFT's and ORB's as lines;
+the right one, when --metrics is given, the periodic validation AUC@5 of a training run on its own
+held-out synthetic pairs (`val_auc5` in metrics.jsonl; pairs seen = pairs before the run + step x
+batch).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+
+def validation_points(metrics: Path, batch: int, offset: int) -> tuple[list[int], list[float]]:
+    xs, ys = [], []
+    for line in metrics.read_text().splitlines():
+        m = json.loads(line)
+        if "val_auc5" in m:
+            xs.append(offset + m["step"] * batch)
+            ys.append(100 * m["val_auc5"])
+    return xs, ys
+
+
+def plot(history: dict, out: Path, metrics: Path | None = None, batch: int = 2, offset: int = 0) -> Path:
+    phases = history["phases"]
+    fig, axes = plt.subplots(1, 2 if metrics else 1, figsize=(11 if metrics else 6, 4), squeeze=False)
+    ax = axes[0, 0]
+    xs = [p["pairs_seen"] for p in phases]
+    ax.plot(xs, [p["dev_auc5"] for p in phases], "o-", color="tab:blue", label="TopicFM lite (shipped phases)")
+    for x, p in zip(xs, phases):
+        ax.annotate(p["name"], (x, p["dev_auc5"]), textcoords="offset points", xytext=(4, -12), fontsize=8)
+    for key, name, colour in (("sift_auc5", "SIFT", "tab:red"), ("orb_auc5", "ORB", "tab:green")):
+        if key in history:
+            ax.axhline(history[key], color=colour, ls="--", label=f"{name} ({history[key]:.1f})")
+    ax.set_xlabel("synthetic pairs seen")
+    ax.set_ylabel("dev homography AUC@5 px (30 pairs)")
+    ax.set_title("dev set (eval.py)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="lower right")
+    if metrics:
+        vx, vy = validation_points(metrics, batch, offset)
+        ax2 = axes[0, 1]
+        ax2.plot(vx, vy, ".-", color="tab:purple")
+        ax2.set_xlabel("synthetic pairs seen")
+        ax2.set_ylabel("validation AUC@5 px (held-out synthetic)")
+        ax2.set_title(f"training run: {metrics.parent.name}")
+        ax2.grid(alpha=0.3)
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("history")
+    p.add_argument("--metrics", help="a training run's metrics.jsonl for the validation panel")
+    p.add_argument("--batch", type=int, default=2, help="the run's batch size (pairs per step)")
+    p.add_argument("--offset", type=int, default=0, help="pairs seen before the run started")
+    p.add_argument("--out", required=True)
+    a = p.parse_args(argv)
+    out = plot(json.loads(Path(a.history).read_text()), Path(a.out), Path(a.metrics) if a.metrics else None,
+               a.batch, a.offset)
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
