@@ -405,3 +405,28 @@ def test_match_json_suffix_any_case(tmp_path, capsys):
         assert rc == 0, capsys.readouterr().err
     assert json.loads((tmp_path / "a.JSON").read_text())["num_matches"] >= 0
     assert "keypoints0" in np.load(tmp_path / "b.NPZ").files
+
+
+def test_compiled_buckets_are_bounded():
+    """The Matcher's per-bucket executables are an LRU of MAX_COMPILED_BUCKETS entries."""
+    from topicfm_jax import matcher
+
+    assert isinstance(matcher._EXECUTABLES, matcher.BoundedCache)
+    assert matcher._EXECUTABLES.limit == matcher.MAX_COMPILED_BUCKETS
+    c = matcher.BoundedCache(2)
+    c["a"], c["b"] = 1, 2
+    assert c.get("a") == 1  # a is now the most recent
+    c["c"] = 3
+    assert list(c) == ["a", "c"] and c.get("b") is None
+
+
+def test_match_help_names_the_images_and_presets():
+    import subprocess
+    import sys
+
+    from topicfm_jax.config import PRESETS
+
+    out = subprocess.run([sys.executable, "-m", "topicfm_jax.cli", "match", "--help"], capture_output=True,
+                         text=True, timeout=60).stdout
+    assert "first image" in out and "second image" in out
+    assert all(name in out for name in PRESETS)

@@ -7,6 +7,8 @@ import json
 import sys
 from pathlib import Path
 
+from topicfm_jax.config import PRESETS
+
 
 def _fail(msg: str, code: int = 2) -> int:
     print(f"topicfm-jax: error: {msg}", file=sys.stderr)
@@ -140,10 +142,10 @@ def build_parser() -> argparse.ArgumentParser:
     k.set_defaults(func=cmd_pack)
 
     m = sub.add_parser("match", help="match two images and draw the matches")
-    m.add_argument("image0")
-    m.add_argument("image1")
+    m.add_argument("image0", help="first image (any file OpenCV reads: jpg, png, tif, ...; gray or colour)")
+    m.add_argument("image1", help="second image, any size (both are resized by the preset's rule)")
     m.add_argument("--weights", help="model directory (topicfm-jax convert / train.py); default: shipped weights")
-    m.add_argument("--preset", help="preset of the shipped weights or of --random-weights")
+    m.add_argument("--preset", help=f"preset of the shipped weights or of --random-weights: {', '.join(PRESETS)}")
     m.add_argument("--out", default="matches.png", help="match picture (PNG)")
     m.add_argument("--json", help="write matches to .json or .npz")
     m.add_argument("--topics", action="store_true", help="also draw the covisible topics")

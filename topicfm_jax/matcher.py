@@ -13,8 +13,10 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+import os
 import time
 import warnings
+from collections import OrderedDict
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -344,8 +346,31 @@ def _avals_key(variables) -> tuple:
     return tuple((jax.tree_util.keystr(k), tuple(np.shape(v)), str(jnp.result_type(v))) for k, v in leaves)
 
 
-_EXECUTABLES: dict[tuple, jax.stages.Compiled] = {}
-_COMPILE_SECONDS: dict[tuple, float] = {}
+class BoundedCache(OrderedDict):
+    """A dict that keeps its `limit` most recently used entries (get / set mark an entry used)."""
+
+    def __init__(self, limit: int):
+        super().__init__()
+        self.limit = int(limit)
+
+    def get(self, key, default=None):
+        if key in self:
+            self.move_to_end(key)
+            return self[key]
+        return default
+
+    def __setitem__(self, key, value):
+        super().__setitem__(key, value)
+        self.move_to_end(key)
+        while len(self) > self.limit:
+            self.popitem(last=False)
+
+
+# Compiled buckets kept per process (each holds its own XLA program, tens of MB for the large
+# presets): every new aspect ratio compiles one, the least recently used beyond this are dropped.
+MAX_COMPILED_BUCKETS = int(os.environ.get("TOPICFM_MAX_COMPILED_BUCKETS", "16"))
+_EXECUTABLES: BoundedCache = BoundedCache(MAX_COMPILED_BUCKETS)
+_COMPILE_SECONDS: BoundedCache = BoundedCache(MAX_COMPILED_BUCKETS)
 
 
 def network_config(cfg: ModelConfig) -> ModelConfig:
