@@ -21,12 +21,26 @@ Every method sees the same protocol-resized images and goes through the same sol
   GT correspondences; success rate at 1/3/5/10 px (failure = inf).
 Outputs in --out: results.json (per-pair results and summaries), curves_<kind>.png, match_grid.png,
 and the tables on stdout. JSON writes infinite errors as null.
+
+Bad inputs and interrupted runs:
+- Before matching, every pair is checked (topicfm_jax.data.manifest.validate_pairs): entries that do
+  not parse, missing or undecodable images, declared sizes that disagree with the files, a singular
+  or all-zero H_0to1, a K that is not a pinhole matrix with positive focal lengths, a T_0to1 that is
+  not rigid. All problems are printed at once and those pairs are skipped (--strict: refuse, exit 2;
+  exit 2 as well when no pair is left).
+- A pair whose evaluation raises is skipped with one line naming it and the error; the run goes on.
+  Skipped pairs are listed in results.json under "skipped" with the reason.
+- results.json is rewritten (atomically) after every pair, "meta.complete" false until the end. A
+  re-run with the same --out continues: pairs already there are not recomputed when the settings
+  (methods, weights, solver options) match; other settings are refused (exit 2). --restart ignores
+  the old results. Example pictures only show pairs computed in the current run.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import re
 import sys
 import time
@@ -45,8 +59,9 @@ from topicfm_jax.data.manifest import (
     HomographyPair,
     ManifestError,
     PosePair,
-    load_manifest,
     pose_pair_from_dict,
+    read_manifest,
+    validate_pairs,
 )
 from topicfm_jax.host_memory import keep_freed_memory
 
@@ -79,11 +94,20 @@ EXAMPLE_LINES = 300  # match lines drawn per example picture (highest confidence
 # ----------------------------------------------------------------------------- inputs
 
 
-def collect_pairs(args) -> list:
-    """Pairs from the manifest, an HPatches folder and a scene-info index, filtered by --select / --limit."""
-    pairs = []
+def collect_pairs(args) -> tuple[list, list[tuple[str, str]]]:
+    """Pairs from the manifest, an HPatches folder and a scene-info index, filtered by --select / --limit.
+
+    Returns (good pairs, problems): problems are (pair id, message) for the manifest entries that do
+    not parse and the pairs that fail `validate_pairs` (images decoded once here); those pairs are
+    left out of the list. Raises SystemExit when no pair is selected at all.
+    """
+    pairs, bad = [], []  # bad: EntryProblem of entries that do not parse
     if args.manifest:
-        pairs += load_manifest(args.manifest)
+        try:
+            got, bad = read_manifest(args.manifest, check_exists=False)
+        except ManifestError as e:
+            raise SystemExit(f"error: {e}") from None
+        pairs += got
     if args.hpatches:
         from topicfm_jax.data.hpatches import load_hpatches
 
@@ -93,15 +117,21 @@ def collect_pairs(args) -> list:
     if args.kinds:
         kinds = set(args.kinds.split(","))
         pairs = [p for p in pairs if p.kind in kinds]
+        bad = [b for b in bad if b.kind is None or b.kind in kinds]
     if args.select:
         rx = re.compile(args.select)
         pairs = [p for p in pairs if rx.search(p.id)]
+        bad = [b for b in bad if b.id is None or rx.search(b.id)]
     if args.limit is not None:
         pairs = pairs[: args.limit]
-    if not pairs:
+    if not pairs and not bad:
         raise SystemExit("no pairs to evaluate: give --manifest, --hpatches or --scene-info "
                          "(check --select / --kinds)")
-    return pairs
+    problems = [(b.id or "?", b.message) for b in bad]
+    found = validate_pairs(pairs)
+    for p in pairs:
+        problems += [(p.id, msg) for msg in found.get(p.id, [])]
+    return [p for p in pairs if p.id not in found], problems
 
 
 def load_scene_info_pairs(index: str, data_root: str | None, dataset: str) -> list[PosePair]:
@@ -205,43 +235,66 @@ def score(pair, rs0, rs1, proto, m, args) -> dict:
 # ----------------------------------------------------------------------------- the loop
 
 
-def evaluate(pairs: list, methods: dict, args, progress: bool = True):
-    """Run every method on every pair. Returns (records, examples).
+def evaluate(pairs: list, methods: dict, args, progress: bool = True, done: dict | None = None,
+             on_pair=None):
+    """Run every method on every pair. Returns (records, examples, skipped).
 
-    records: one dict per (pair, method). examples: the pairs chosen by `pick_examples`, with their
-    resized images and each method's matches.
+    records: one dict per (pair, method), in pair order. examples: the pairs chosen by `pick_examples`
+    (among those computed now), with their resized images and each method's matches. skipped: one
+    {"id", "stage": "run", "reason"} per pair whose evaluation raised (its records are dropped, so every
+    method is summarized on the same pairs). done: {pair id: records} from an earlier run, reused as
+    they are. on_pair(records, skipped) is called after each pair (eval.py writes results.json there).
     """
-    records, examples = [], []
-    example_ids = pick_examples(pairs, args.n_examples)
+    done = done or {}
+    records, examples, skipped = [], [], []
+    example_ids = pick_examples([p for p in pairs if p.id not in done], args.n_examples)
     bar = tqdm(pairs, desc="pairs", unit="pair", disable=not progress, file=sys.stderr)
     for pair in bar:
         bar.set_postfix_str(pair.id[-40:])
-        img0, img1, rs0, rs1, proto = prepare(pair, args.multiple, args.max_size)
-        keep = pair.id in example_ids
-        ex = {"pair": pair, "images": (img0, img1), "matches": {}, "scores": {}} if keep else None
-        for name, method in methods.items():
-            t0 = time.perf_counter()
-            m = method(img0, img1)
-            dt = time.perf_counter() - t0
-            rec = {
-                "id": pair.id,
-                "dataset": pair.dataset,
-                "category": pair.category,
-                "kind": pair.kind,
-                "method": name,
-                "size0": list(rs0.new),
-                "size1": list(rs1.new),
-                "n_matches": int(len(m["confidence"])),
-                "time_s": dt,
-            }
-            rec.update(score(pair, rs0, rs1, proto, m, args))
-            records.append(rec)
+        if pair.id in done:
+            records += done[pair.id]
+            continue
+        try:
+            recs, ex = evaluate_pair(pair, methods, args, keep=pair.id in example_ids)
+        except Exception as e:  # noqa: BLE001 - one bad pair must not end the run
+            reason = f"{type(e).__name__}: {e}"
+            tqdm.write(f"skip {pair.id}: {reason}", file=sys.stderr)
+            skipped.append({"id": pair.id, "stage": "run", "reason": reason})
+        else:
+            records += recs
             if ex is not None:
-                ex["matches"][name] = m
-                ex["scores"][name] = rec
+                examples.append(ex)
+        if on_pair is not None:
+            on_pair(records, skipped)
+    return records, examples, skipped
+
+
+def evaluate_pair(pair, methods: dict, args, keep: bool):
+    """All methods on one pair -> (records, example or None)."""
+    records = []
+    img0, img1, rs0, rs1, proto = prepare(pair, args.multiple, args.max_size)
+    ex = {"pair": pair, "images": (img0, img1), "matches": {}, "scores": {}} if keep else None
+    for name, method in methods.items():
+        t0 = time.perf_counter()
+        m = method(img0, img1)
+        dt = time.perf_counter() - t0
+        rec = {
+            "id": pair.id,
+            "dataset": pair.dataset,
+            "category": pair.category,
+            "kind": pair.kind,
+            "method": name,
+            "size0": list(rs0.new),
+            "size1": list(rs1.new),
+            "n_matches": int(len(m["confidence"])),
+            "time_s": dt,
+        }
+        rec.update(score(pair, rs0, rs1, proto, m, args))
+        records.append(rec)
         if ex is not None:
-            examples.append(ex)
-    return records, examples
+            ex["matches"][name] = m
+            ex["scores"][name] = rec
+    return records, ex
 
 
 # ----------------------------------------------------------------------------- aggregation
@@ -352,6 +405,53 @@ def _json_safe(x):
     if isinstance(x, float) and not np.isfinite(x):
         return None
     return x
+
+
+ERROR_KEYS = ("corner_error", "R_error", "t_error", "pose_error", "f_error", "f_error_median")
+
+
+def write_json_atomic(path: Path, doc: dict) -> None:
+    """Write doc as JSON through a temporary sibling and os.replace: a reader (or a crash) never sees
+    half a file."""
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(_json_safe(doc), indent=1))
+    os.replace(tmp, path)
+
+
+def run_settings(args, names: list[str]) -> dict:
+    """What must agree for an earlier results.json in --out to be continued."""
+    return {"methods": names, "weights": args.weights, "random_weights": bool(args.random_weights),
+            "preset": args.preset if args.random_weights else None, "seed": args.seed,
+            "f_method": args.f_method, "multiple": args.multiple, "max_size": args.max_size}
+
+
+def load_previous(path: Path, settings: dict) -> dict:
+    """{pair id: records} of an earlier run in the same --out with the same settings. Exit 2 when the
+    file is unreadable or was written with other settings (the caller skips this under --restart)."""
+    if not path.is_file():
+        return {}
+    try:
+        doc = json.loads(path.read_text())
+        old = doc["meta"]["settings"]
+        recs = doc["pairs"]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        print(f"error: cannot continue from {path} ({type(e).__name__}: {e}); "
+              "use --restart to overwrite it or another --out", file=sys.stderr)
+        raise SystemExit(2) from None
+    if old != settings:
+        diff = sorted(k for k in set(old) | set(settings) if old.get(k) != settings.get(k))
+        print(f"error: {path} was written with other settings ({', '.join(diff)} differ); "
+              "use --restart to overwrite it or another --out", file=sys.stderr)
+        raise SystemExit(2)
+    done = defaultdict(list)
+    for r in recs:
+        r = dict(r)
+        for k in ERROR_KEYS:
+            if k in r and r[k] is None:
+                r[k] = float("inf")
+        done[r["id"]].append(r)
+    names = set(settings["methods"])
+    return {pid: rs for pid, rs in done.items() if {r["method"] for r in rs} == names}
 
 
 def write_plots(records: list[dict], out: Path, method_names: list[str]) -> list[Path]:
@@ -498,6 +598,10 @@ def parse_args(argv=None):
     ap.add_argument("--seed", type=int, default=0, help="cv2.setRNGSeed before every solver call")
     ap.add_argument("--n-examples", type=int, default=6, help="example pairs in match_grid.png")
     ap.add_argument("--no-progress", action="store_true")
+    ap.add_argument("--strict", action="store_true",
+                    help="refuse to run (exit 2) when any pair has a problem, instead of skipping it")
+    ap.add_argument("--restart", action="store_true",
+                    help="ignore an earlier results.json in --out (default: continue it, same settings)")
     return ap.parse_args(argv)
 
 
@@ -505,7 +609,17 @@ def main(argv=None, extra_methods: dict | None = None) -> dict:
     """CLI entry; extra_methods ({label: method}) lets tests add methods. Returns the JSON document."""
     args = parse_args(argv)
     keep_freed_memory()  # before the first JAX computation, see topicfm_jax.host_memory
-    pairs = collect_pairs(args)
+    pairs, problems = collect_pairs(args)
+    if problems:
+        print(f"{len(problems)} input problem(s); "
+              f"{'refusing (--strict)' if args.strict else 'these pairs are skipped'}:", file=sys.stderr)
+        for pid, msg in problems:
+            print(f"  skip {pid}: {msg}", file=sys.stderr)
+        if args.strict:
+            raise SystemExit(2)
+    if not pairs:
+        print("error: no valid pair left to evaluate", file=sys.stderr)
+        raise SystemExit(2)
     methods, about = build_methods(args)
     for label, m in (extra_methods or {}).items():
         methods[label] = m
@@ -515,36 +629,49 @@ def main(argv=None, extra_methods: dict | None = None) -> dict:
     names = list(methods)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-
-    records, examples = evaluate(pairs, methods, args, progress=not args.no_progress)
-    summ = summaries(records)
+    settings = run_settings(args, names)
+    results = out / "results.json"
+    done = {} if args.restart else load_previous(results, settings)
+    done = {p.id: done[p.id] for p in pairs if p.id in done}
+    if done:
+        print(f"continuing {results}: {len(done)} of {len(pairs)} pairs already done "
+              "(--restart to recompute)", file=sys.stderr)
+    skipped = [{"id": pid, "stage": "input", "reason": msg} for pid, msg in problems]
 
     notes = []
     if args.random_weights:
         notes.append(f"TopicFM uses RANDOM weights (preset {args.preset}): not a trained model")
     if args.max_size:
         notes.append(f"--max-size {args.max_size}: images capped below the protocol size (not the protocol)")
-    header = "\n".join([f"TopicFM evaluation: {len(pairs)} pairs, methods: {', '.join(names)}"]
-                       + [f"NOTE: {n}" for n in notes])
+    meta = {
+        "argv": sys.argv if argv is None else list(argv),
+        "methods": about,
+        "random_weights": bool(args.random_weights),
+        "notes": notes,
+        "opencv": cv2.__version__,
+        "f_method": args.f_method,
+        "multiple": args.multiple,
+        "max_size": args.max_size,
+        "inf_as": "null (a failed estimate: infinite error)",
+        "settings": settings,
+    }
+
+    def save(records, run_skipped, summ=None):
+        write_json_atomic(results, {"meta": {**meta, "complete": summ is not None}, "summary": summ or {},
+                                    "pairs": records, "skipped": skipped + run_skipped})
+
+    records, examples, run_skipped = evaluate(pairs, methods, args, progress=not args.no_progress,
+                                              done=done, on_pair=save)
+    summ = summaries(records)
+    n_skip = len(skipped) + len(run_skipped)
+    header = "\n".join([f"TopicFM evaluation: {len(pairs) - len(run_skipped)} pairs"
+                        + (f" ({n_skip} skipped, see results.json)" if n_skip else "")
+                        + f", methods: {', '.join(names)}"] + [f"NOTE: {n}" for n in notes])
     table = format_tables(summ, names, header)
     print(table)
-
-    doc = {
-        "meta": {
-            "argv": sys.argv if argv is None else list(argv),
-            "methods": about,
-            "random_weights": bool(args.random_weights),
-            "notes": notes,
-            "opencv": cv2.__version__,
-            "f_method": args.f_method,
-            "multiple": args.multiple,
-            "max_size": args.max_size,
-            "inf_as": "null (a failed estimate: infinite error)",
-        },
-        "summary": summ,
-        "pairs": records,
-    }
-    (out / "results.json").write_text(json.dumps(_json_safe(doc), indent=1))
+    save(records, run_skipped, summ)
+    doc = {"meta": {**meta, "complete": True}, "summary": summ, "pairs": records,
+           "skipped": skipped + run_skipped}
     (out / "tables.txt").write_text(table + "\n")
     write_plots(records, out, names)
     write_examples(examples, out, names)

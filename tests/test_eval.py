@@ -290,7 +290,7 @@ def test_eval_real_pairs_sift_orb(ev, tmp_path, capsys):
         assert (out / name).is_file(), name
     assert len(list((out / "matches").glob("*.png"))) == 6  # 3 example pairs x 2 methods
     saved = json.loads((out / "results.json").read_text())
-    assert set(saved) == {"meta", "summary", "pairs"}
+    assert set(saved) == {"meta", "summary", "pairs", "skipped"} and saved["skipped"] == []
     assert set(saved["meta"]["methods"]) == {"sift", "orb"} and saved["meta"]["max_size"] == 320
     assert len(saved["pairs"]) == 6
     need = {"homography": {"corner_error", "mma", "n_inliers"},

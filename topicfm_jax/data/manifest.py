@@ -7,6 +7,11 @@ T_0to1 = [R | t] with X_cam1 = R X_cam0 + t (metres); corrs files hold 'x0 y0 x1
 
 `load_manifest(path)` returns one frozen dataclass per pair: `HomographyPair`, `PosePair` or
 `CorrespondencePair`. Errors (`ManifestError`) name the file, the pair and the key.
+
+`read_manifest(path)` is the lenient form (pairs and problems of the entries that do not parse), and
+`validate_pairs(pairs)` checks the parsed pairs beyond their shapes: image files exist and decode,
+declared sizes agree with the files, H_0to1 is invertible, K is a pinhole matrix and T_0to1 is rigid.
+eval.py uses both to report every problem at once and skip the bad pairs.
 """
 
 from __future__ import annotations
@@ -137,7 +142,25 @@ def load_manifest(path: str | Path, check_exists: bool = True) -> list[Pair]:
     """Read manifest.json -> list of pair dataclasses (in file order).
 
     check_exists: verify that every image file is present (a missing one raises ManifestError).
+    Raises ManifestError on the first bad entry; `read_manifest` collects them instead.
     """
+    pairs, problems = read_manifest(path, check_exists)
+    if problems:
+        raise ManifestError(problems[0].message)
+    return pairs
+
+
+@dataclass(frozen=True)
+class EntryProblem:
+    """A manifest entry that could not be parsed: its id and kind when known, and the message."""
+    id: str | None
+    kind: str | None
+    message: str
+
+
+def read_manifest(path: str | Path, check_exists: bool = True) -> tuple[list[Pair], list[EntryProblem]]:
+    """Like `load_manifest`, but an entry that does not parse is returned as an `EntryProblem`
+    (one per entry) instead of raising. Errors of the file as a whole still raise ManifestError."""
     path = Path(path)
     try:
         doc = json.loads(path.read_text())
@@ -160,16 +183,120 @@ def load_manifest(path: str | Path, check_exists: bool = True) -> list[Pair]:
     if not isinstance(pairs, list):
         raise ManifestError(f"{path}: missing key 'pairs' (a list)")
     root = path.parent
-    out = []
+    out, problems = [], []
     seen = set()
     for i, entry in enumerate(pairs):
         pid = entry.get("id") if isinstance(entry, dict) else None
+        kind = entry.get("kind") if isinstance(entry, dict) else None
         where = f"{path}: pairs[{i}]" + (f" (id {pid!r})" if pid is not None else "")
-        p = parse_pair(entry, root, where, check_exists)
-        if p.id in seen:
-            raise ManifestError(f"{where}: duplicate id {p.id!r}")
+        try:
+            p = parse_pair(entry, root, where, check_exists)
+            if p.id in seen:
+                raise ManifestError(f"{where}: duplicate id {p.id!r}")
+        except ManifestError as e:
+            problems.append(EntryProblem(None if pid is None else str(pid),
+                                         kind if isinstance(kind, str) else None, str(e)))
+            continue
         seen.add(p.id)
         out.append(p)
+    return out, problems
+
+
+# ----------------------------------------------------------------------------- validation
+
+H_MIN_SINGULAR_RATIO = 1e-8  # smallest / largest singular value of H_0to1 below this: singular
+ROTATION_TOL = 1e-3  # max |R R^T - I| entry and |det R - 1| for T_0to1
+
+
+def _check_image(path: Path, declared, key: str, decoded: dict) -> list[str]:
+    import cv2  # lazily: the reader itself does not need OpenCV
+
+    if not path.is_file():
+        return [f"{key}: file not found: {path}"]
+    if path not in decoded:
+        img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        decoded[path] = None if img is None or img.size == 0 else (img.shape[1], img.shape[0])
+    wh = decoded[path]
+    if wh is None:
+        return [f"{key}: cannot decode image {path}"]
+    if declared and all(declared) and tuple(declared) != wh:
+        size_key = "size0" if key == "image0" else "size1"
+        return [f"{size_key}: declared {declared[0]}x{declared[1]}, but {path} is {wh[0]}x{wh[1]}"]
+    return []
+
+
+def _check_H(H: np.ndarray) -> list[str]:
+    H = np.asarray(H, dtype=np.float64)
+    if H.shape != (3, 3) or not np.isfinite(H).all():
+        return [f"H_0to1: must be a finite 3x3 matrix, got shape {H.shape}"]
+    s = np.linalg.svd(H, compute_uv=False)
+    if s[0] == 0:
+        return ["H_0to1: is all zeros (not a homography)"]
+    if s[-1] / s[0] < H_MIN_SINGULAR_RATIO:
+        rank = int(np.sum(s / s[0] >= H_MIN_SINGULAR_RATIO))
+        return [f"H_0to1: is singular (rank {rank}, singular values {np.array2string(s, precision=3)}); "
+                "a homography must be invertible"]
+    return []
+
+
+def _check_K(K: np.ndarray, key: str) -> list[str]:
+    K = np.asarray(K, dtype=np.float64)
+    if K.shape != (3, 3) or not np.isfinite(K).all():
+        return [f"{key}: must be a finite 3x3 matrix, got shape {K.shape}"]
+    out = []
+    if not (K[0, 0] > 0 and K[1, 1] > 0):
+        out.append(f"{key}: focal lengths fx={K[0, 0]:g}, fy={K[1, 1]:g} must be positive")
+    if not np.allclose(K[2], [0, 0, 1], atol=1e-6) or abs(K[1, 0]) > 1e-6:
+        out.append(f"{key}: not a pinhole matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]]: "
+                   f"rows 2-3 are {K[1:].tolist()}")
+    return out
+
+
+def _check_T(T: np.ndarray) -> list[str]:
+    T = np.asarray(T, dtype=np.float64)
+    if T.shape != (4, 4) or not np.isfinite(T).all():
+        return [f"T_0to1: must be a finite 4x4 matrix, got shape {T.shape}"]
+    out = []
+    if not np.allclose(T[3], [0, 0, 0, 1], atol=1e-6):
+        out.append(f"T_0to1: last row is {T[3].tolist()}, expected [0, 0, 0, 1]")
+    R = T[:3, :3]
+    dev = float(np.abs(R @ R.T - np.eye(3)).max())
+    det = float(np.linalg.det(R))
+    if dev > ROTATION_TOL or abs(det - 1) > ROTATION_TOL:
+        out.append(f"T_0to1: rotation block is not a rotation (|R R^T - I| = {dev:.3g}, det R = {det:.3g})")
+    if np.linalg.norm(T[:3, 3]) == 0:
+        out.append("T_0to1: translation is zero (the translation direction error is undefined)")
+    return out
+
+
+def validate_pair(pair: Pair, decoded: dict | None = None) -> list[str]:
+    """Problems of one parsed pair ('KEY: what is wrong'), empty when it is fine.
+
+    Decodes both images (once per path across calls sharing `decoded`, a {path: (w, h) | None} cache).
+    """
+    decoded = {} if decoded is None else decoded
+    out = []
+    for key, path, declared in (("image0", pair.image0, pair.size0), ("image1", pair.image1, pair.size1)):
+        out += _check_image(Path(path), declared, key, decoded)
+    if isinstance(pair, HomographyPair):
+        out += _check_H(pair.H_0to1)
+    elif isinstance(pair, PosePair):
+        out += _check_K(pair.K0, "K0") + _check_K(pair.K1, "K1") + _check_T(pair.T_0to1)
+    elif isinstance(pair, CorrespondencePair):
+        c = np.asarray(pair.corrs)
+        if c.ndim != 2 or c.shape[1:] != (4,) or not len(c) or not np.isfinite(c).all():
+            out.append(f"corrs: must be a non-empty finite [N, 4] array, got shape {c.shape}")
+    return out
+
+
+def validate_pairs(pairs: list[Pair]) -> dict[str, list[str]]:
+    """{pair id: problems} for the pairs that have any (see `validate_pair`)."""
+    decoded: dict = {}
+    out = {}
+    for p in pairs:
+        problems = validate_pair(p, decoded)
+        if problems:
+            out[p.id] = problems
     return out
 
 
