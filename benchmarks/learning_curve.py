@@ -6,7 +6,8 @@
 history.json (kept beside the weights, one entry per shipped phase):
     {"sift_auc5": 52.2, "orb_auc5": 46.9,
      "phases": [{"name": "...", "pairs_seen": 2000, "dev_auc5": 45.4, ...}, ...]}
-The left panel plots each phase's dev AUC@5 (all homography pairs) with SIFT's and ORB's as lines;
+The left panel plots each phase's dev AUC@5 (all homography pairs; hollow: a phase whose weights
+were not shipped, `"shipped": false`) with SIFT's and ORB's as lines;
 the right one, when --metrics is given, the periodic validation AUC@5 of a training run on its own
 held-out synthetic pairs (`val_auc5` in metrics.jsonl; pairs seen = pairs before the run + step x
 batch).
@@ -39,9 +40,12 @@ def plot(history: dict, out: Path, metrics: Path | None = None, batch: int = 2, 
     fig, axes = plt.subplots(1, 2 if metrics else 1, figsize=(11 if metrics else 6, 4), squeeze=False)
     ax = axes[0, 0]
     xs = [p["pairs_seen"] for p in phases]
-    ax.plot(xs, [p["dev_auc5"] for p in phases], "o-", color="tab:blue", label="TopicFM lite (shipped phases)")
+    ax.plot(xs, [p["dev_auc5"] for p in phases], "-", color="tab:blue", label="TopicFM lite, per phase")
     for x, p in zip(xs, phases):
-        ax.annotate(p["name"], (x, p["dev_auc5"]), textcoords="offset points", xytext=(4, -12), fontsize=8)
+        shipped = p.get("shipped", True)
+        ax.plot([x], [p["dev_auc5"]], "o", color="tab:blue", mfc="tab:blue" if shipped else "white")
+        ax.annotate(p["name"] + ("" if shipped else " (not shipped)") if "not shipped" not in p["name"] else p["name"],
+                    (x, p["dev_auc5"]), textcoords="offset points", xytext=(-10, 8), fontsize=8, ha="right")
     for key, name, colour in (("sift_auc5", "SIFT", "tab:red"), ("orb_auc5", "ORB", "tab:green")):
         if key in history:
             ax.axhline(history[key], color=colour, ls="--", label=f"{name} ({history[key]:.1f})")
@@ -49,7 +53,7 @@ def plot(history: dict, out: Path, metrics: Path | None = None, batch: int = 2, 
     ax.set_ylabel("dev homography AUC@5 px (30 pairs)")
     ax.set_title("dev set (eval.py)")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8, loc="lower right")
+    ax.legend(fontsize=8, loc="center right")
     if metrics:
         vx, vy = validation_points(metrics, batch, offset)
         ax2 = axes[0, 1]
