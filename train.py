@@ -327,7 +327,8 @@ def main(argv=None) -> int:
 
         traceback.print_exc()
         saved = False
-        if not any(getattr(x, "is_deleted", lambda: False)() for x in jax.tree.leaves(state)):
+        # one process alone cannot write a multi-process checkpoint (Orbax waits for all): only with one
+        if n_proc == 1 and not any(getattr(x, "is_deleted", lambda: False)() for x in jax.tree.leaves(state)):
             try:
                 if not ckpts.has_step(step):
                     save()
