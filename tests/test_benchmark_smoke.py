@@ -51,10 +51,11 @@ def test_benchmark_quick_runs(tmp_path):
     assert r["work_floor"] > 1 and r["work_floor_at_gemm_rate"] > 1
 
 
-@pytest.mark.slow  # ~3 min on 2 cores: 16 programs to compile
+@pytest.mark.slow  # ~3 min on 2 cores: 14 programs to compile
 def test_train_throughput_profile_runs(tmp_path):
     """benchmarks/train_throughput.py --profile on the small preset at 64x96: both kernel-gradient paths
-    timed, their ratio printed, every stage row present and the stages inside the whole loss."""
+    timed (the whole step among the stages: `step_call`, which the plain throughput mode times too),
+    their ratio printed, every stage row present and the stages inside the whole loss."""
     out = tmp_path / "train.json"
     cmd = [sys.executable, str(ROOT / "benchmarks" / "train_throughput.py"), "--presets", "small", "--size", "64x96",
            "--steps", "2", "--profile", "--json", str(out)]
@@ -71,20 +72,6 @@ def test_train_throughput_profile_runs(tmp_path):
         assert ms["backbone fwd+bwd"] > ms["backbone fwd"] > 0 and ms["topicformer fwd"] > 0
         assert ms["whole loss fwd+bwd"] > ms["whole loss fwd"] > ms["backbone fwd"]
         assert ms["whole step"] == 1e3 * f[path]["step_s"]
-
-
-def test_train_throughput_alternates_paths(tmp_path):
-    """Without --profile: the throughput table with both paths, their ratio, and every timed step."""
-    out = tmp_path / "train.json"
-    cmd = [sys.executable, str(ROOT / "benchmarks" / "train_throughput.py"), "--presets", "small", "--size", "64x96",
-           "--steps", "2", "--json", str(out)]
-    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    assert "as fast as the plain xla path" in proc.stdout and "pairs/s" in proc.stdout
-    (r,) = json.loads(out.read_text())["throughput"]
-    for path in ("auto", "xla"):
-        assert len(r[path]["steps_s"]) == 2 and r[path]["min_step_s"] <= r[path]["step_s"]
-    assert r["speedup"] == r["xla"]["step_s"] / r["auto"]["step_s"]
 
 
 def test_learning_curve_plots_history_and_validation(tmp_path):

@@ -72,14 +72,22 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    """One compilation cache for the module: its train.py processes compile the same small step."""
+    return tmp_path_factory.mktemp("jax_cache")
+
+
 def start(tag: str, n_proc: int, devices: int, args: list[str], tmp: Path, procs: list,
-          env_of: dict[int, dict] | None = None) -> list:
+          env_of: dict[int, dict] | None = None, cache: Path | None = None) -> list:
     """Launch train.py as `n_proc` processes with `devices` CPU devices each; logs to tmp/<tag>.<i>.log.
-    `env_of[i]`: extra environment variables for process i."""
+    `env_of[i]`: extra environment variables for process i; `cache`: the compilation cache folder
+    (default tmp/jax_cache)."""
     env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_")}
     env.update(JAX_PLATFORMS="cpu", XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}",
                PYTHONPATH=os.pathsep.join([str(REPO), env.get("PYTHONPATH", "")]),
-               JAX_COMPILATION_CACHE_DIR=str(tmp / "jax_cache"), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+               JAX_COMPILATION_CACHE_DIR=str(cache or tmp / "jax_cache"),
+               JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
                JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0", OMP_NUM_THREADS="1")
     dist = ["--coordinator", f"127.0.0.1:{free_port()}", "--num-processes", str(n_proc)] if n_proc > 1 else []
     group = []
@@ -151,20 +159,21 @@ def assert_same_run(a: Path, b: Path, step: int, lr_sum: float) -> None:
     np.testing.assert_allclose(ba, bb, rtol=1e-4, atol=1e-5)  # BatchNorm statistics over the global batch
 
 
-def test_two_processes_match_one_process_and_resume(tmp_path):
+def test_two_processes_match_one_process_and_resume(tmp_path, cache):
     t0 = time.monotonic()
     multi, single, other = tmp_path / "multi", tmp_path / "single", tmp_path / "other"
     with processes() as procs:
         # phase 1: 2 processes x 1 device, one step | 1 process x 2 devices, two steps straight
-        m1 = start("m1", 2, 1, ["--steps", "1", "--ckpt-dir", str(multi)], tmp_path, procs)
-        s = start("s", 1, 2, ["--steps", "2", "--ckpt-dir", str(single), "--no-progress"], tmp_path, procs)
+        m1 = start("m1", 2, 1, ["--steps", "1", "--ckpt-dir", str(multi)], tmp_path, procs, cache=cache)
+        s = start("s", 1, 2, ["--steps", "2", "--ckpt-dir", str(single), "--no-progress"], tmp_path, procs, cache=cache)
         wait(m1 + s, tmp_path, PHASE_TIMEOUT)
         t1 = time.monotonic()
         shutil.copytree(multi, other)
         # phase 2: the 2-process checkpoint resumes on 2 processes, and (a copy) on 1 process x 2 devices
         m2 = start("m2", 2, 1, ["--steps", "2", "--ckpt-dir", str(multi), "--resume", "--export",
-                                str(tmp_path / "export")], tmp_path, procs)
-        x = start("x", 1, 2, ["--steps", "2", "--ckpt-dir", str(other), "--resume", "--no-progress"], tmp_path, procs)
+                                str(tmp_path / "export")], tmp_path, procs, cache=cache)
+        x = start("x", 1, 2, ["--steps", "2", "--ckpt-dir", str(other), "--resume", "--no-progress"], tmp_path, procs,
+                  cache=cache)
         wait(m2 + x, tmp_path, PHASE_TIMEOUT)
     print(f"phase 1 {t1 - t0:.0f} s, phase 2 {time.monotonic() - t1:.0f} s")
 
@@ -191,19 +200,19 @@ def test_two_processes_match_one_process_and_resume(tmp_path):
     np.testing.assert_array_equal(exported, flat(multi, 2)[0])
 
 
-def test_a_stop_on_one_process_stops_all_at_the_same_step(tmp_path):
+def test_a_stop_on_one_process_stops_all_at_the_same_step(tmp_path, cache):
     """SIGTERM to process 1 alone, while its step 1 runs: both processes finish that step, agree at the
     next step boundary, save one checkpoint together at step 2 and exit 130; it resumes on 2 processes."""
     run = tmp_path / "run"
     args = ["--steps", "1000", "--save-every", "1000", "--val-pairs", "0", "--ckpt-dir", str(run)]
     with processes() as procs:
-        g = start("stop", 2, 1, args, tmp_path, procs, env_of={1: {"TOPICFM_TEST_SIGNAL_AT": "1:TERM"}})
+        g = start("stop", 2, 1, args, tmp_path, procs, env_of={1: {"TOPICFM_TEST_SIGNAL_AT": "1:TERM"}}, cache=cache)
         wait(g, tmp_path, PHASE_TIMEOUT, rc=130)
         log = {p.tag: (tmp_path / f"{p.tag}.log").read_text() for p in procs}
         assert "stopping after the step in flight" in log["stop.1"], log["stop.1"][-2000:]
         assert "stopped at step 2: saving" in log["stop.0"], log["stop.0"][-2000:]
         assert TrainCheckpoints(run).last.all_steps() == [2]
-        r = start("resume", 2, 1, [*args, "--resume", "--steps", "3"], tmp_path, procs)
+        r = start("resume", 2, 1, [*args, "--resume", "--steps", "3"], tmp_path, procs, cache=cache)
         wait(r, tmp_path, PHASE_TIMEOUT)
     assert "resumed from step 2" in (tmp_path / "resume.0.log").read_text()
     assert TrainCheckpoints(run).last.all_steps() == [2, 3]
