@@ -380,7 +380,7 @@ def restore_newest_intact(ckpts, state):
 
     import jax
 
-    from topicfm_jax.checkpoint import CheckpointError
+    from topicfm_jax.checkpoint import CheckpointError, sync_processes
 
     failed = []
     for step in sorted(ckpts.last.all_steps(), reverse=True):
@@ -402,16 +402,6 @@ def restore_newest_intact(ckpts, state):
         return state, extra, damaged
     raise CheckpointError(f"no checkpoint in {ckpts.path / 'last'} restores: "
                           + "; ".join(f"step {k}: {why}" for k, why in failed))
-
-
-def sync_processes(tag: str) -> None:
-    """A barrier across processes (nothing to do with one)."""
-    import jax
-
-    if jax.process_count() > 1:
-        from jax.experimental import multihost_utils
-
-        multihost_utils.sync_global_devices(tag)
 
 
 class StopRequest:

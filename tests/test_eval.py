@@ -1,9 +1,7 @@
 """eval.py end to end, and the manifest / HPatches readers it uses."""
 
-import importlib.util
 import json
 import os
-import sys
 from pathlib import Path
 
 import cv2
@@ -32,15 +30,6 @@ def shared_path(*parts) -> Path:
     if not p.exists():
         (pytest.fail if os.environ.get("CI", "").lower() == "true" else pytest.skip)(f"{p} is missing")
     return p
-
-
-@pytest.fixture(scope="module")
-def ev():
-    spec = importlib.util.spec_from_file_location("topicfm_eval_script", ROOT / "eval.py")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod
-    spec.loader.exec_module(mod)
-    return mod
 
 
 # ----------------------------------------------------------------------------- a synthetic dev set

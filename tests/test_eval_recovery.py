@@ -1,9 +1,7 @@
 """eval.py with bad inputs and interrupted runs: problems reported at once, bad pairs skipped with a
 reason, results.json kept as pairs finish, and a re-run continues."""
 
-import importlib.util
 import json
-import sys
 from pathlib import Path
 
 import cv2
@@ -15,15 +13,6 @@ from topicfm_jax.data.manifest import read_manifest, validate_pairs
 ROOT = Path(__file__).resolve().parents[1]
 CONVENTIONS = {k: "relative to the folder holding this manifest" for k in
                ("paths", "size", "pixel_coords", "homography", "pose", "correspondences")}
-
-
-@pytest.fixture(scope="module")
-def ev():
-    spec = importlib.util.spec_from_file_location("topicfm_eval_script_recovery", ROOT / "eval.py")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod
-    spec.loader.exec_module(mod)
-    return mod
 
 
 H_OK = [[1.0, 0.02, 3.0], [-0.01, 1.0, 2.0], [0.0, 0.0, 1.0]]

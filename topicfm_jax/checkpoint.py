@@ -87,7 +87,8 @@ def check_output_dir(path: str | Path, overwrite: bool = False, how: str = "over
     return path
 
 
-def _sync(name: str) -> None:
+def sync_processes(name: str) -> None:
+    """A barrier across the processes of a multi-process run (nothing to do with one)."""
     if jax.process_count() > 1:
         ocp.multihost.sync_global_processes(name)
 
@@ -117,17 +118,17 @@ def staged_dir(path: str | Path, overwrite: bool = False, how: str = "overwrite=
         if lead:
             shutil.rmtree(tmp, ignore_errors=True)
             tmp.mkdir()
-        _sync(f"topicfm_staged_dir_create:{path}")
+        sync_processes(f"topicfm_staged_dir_create:{path}")
     else:
         tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent))
     try:
         if lead:
             os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp makes it 0700
         yield tmp
-        _sync(f"topicfm_staged_dir_written:{path}")
+        sync_processes(f"topicfm_staged_dir_written:{path}")
         if lead:
             _replace_dir(tmp, path)
-        _sync(f"topicfm_staged_dir_done:{path}")
+        sync_processes(f"topicfm_staged_dir_done:{path}")
     except BaseException:
         if lead:
             shutil.rmtree(tmp, ignore_errors=True)
