@@ -52,8 +52,8 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from topicfm_jax import baselines, metrics, viz
 from topicfm_jax import geometry as geo
+from topicfm_jax import viz
 from topicfm_jax.data.manifest import (
     CorrespondencePair,
     HomographyPair,
@@ -63,7 +63,8 @@ from topicfm_jax.data.manifest import (
     read_manifest,
     validate_pairs,
 )
-from topicfm_jax.host_memory import keep_freed_memory
+from topicfm_jax.evaluation import baselines, metrics
+from topicfm_jax.utils.host_memory import keep_freed_memory
 
 # ----------------------------------------------------------------------------- protocol tables
 
@@ -608,7 +609,7 @@ def parse_args(argv=None):
 def main(argv=None, extra_methods: dict | None = None) -> dict:
     """CLI entry; extra_methods ({label: method}) lets tests add methods. Returns the JSON document."""
     args = parse_args(argv)
-    keep_freed_memory()  # before the first JAX computation, see topicfm_jax.host_memory
+    keep_freed_memory()  # before the first JAX computation, see topicfm_jax.utils.host_memory
     pairs, problems = collect_pairs(args)
     if problems:
         print(f"{len(problems)} input problem(s); "

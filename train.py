@@ -135,12 +135,12 @@ def parse_args(argv=None):
 
 def main(argv=None) -> int:
     args = parse_args(argv)
-    from topicfm_jax.host_memory import keep_freed_memory
+    from topicfm_jax.utils.host_memory import keep_freed_memory
 
-    keep_freed_memory()  # before the first JAX computation, see topicfm_jax.host_memory
+    keep_freed_memory()  # before the first JAX computation, see topicfm_jax.utils.host_memory
     import jax
 
-    from topicfm_jax.parallel import init_distributed  # touches no device
+    from topicfm_jax.training.parallel import init_distributed  # touches no device
 
     if args.coordinator or args.num_processes is not None or args.process_id is not None:
         try:
@@ -151,13 +151,13 @@ def main(argv=None) -> int:
     import numpy as np
     from tqdm import tqdm
 
-    from topicfm_jax.checkpoint import CheckpointError, TrainCheckpoints, load_model, save_model
     from topicfm_jax.config import ModelConfig, TrainConfig, preset
     from topicfm_jax.data.loader import Loader, held_out, training_indices
     from topicfm_jax.data.sources import make_source
-    from topicfm_jax.parallel import local_replica, make_mesh, replicate, shard_batch
-    from topicfm_jax.training import create_state, jit_train_step, variables_of
-    from topicfm_jax.validation import validate
+    from topicfm_jax.training.checkpoint import CheckpointError, TrainCheckpoints, load_model, save_model
+    from topicfm_jax.training.parallel import local_replica, make_mesh, replicate, shard_batch
+    from topicfm_jax.training.step import create_state, jit_train_step, variables_of
+    from topicfm_jax.training.validation import validate
 
     lead = jax.process_index() == 0
     n_proc = jax.process_count()
@@ -167,7 +167,7 @@ def main(argv=None) -> int:
         print(f"train.py: error: --preset: {e}", file=sys.stderr)
         return 2
     if args.export:
-        from topicfm_jax.checkpoint import OutputExistsError, check_output_dir
+        from topicfm_jax.training.checkpoint import OutputExistsError, check_output_dir
 
         try:  # before any training: the export at the end must not fail on its folder
             check_output_dir(args.export, args.force, "--force")
@@ -380,7 +380,7 @@ def restore_newest_intact(ckpts, state):
 
     import jax
 
-    from topicfm_jax.checkpoint import CheckpointError, sync_processes
+    from topicfm_jax.training.checkpoint import CheckpointError, sync_processes
 
     failed = []
     for step in sorted(ckpts.last.all_steps(), reverse=True):

@@ -9,7 +9,7 @@ rewritten after every item, so a run cut short keeps what it measured); they run
 environment, parity, inference at the first size, training, inference at the other sizes, the
 `fine=valid` rows:
   1. environment: device kind and memory, jax version, the work split the backend resolves to;
-  2. parity: `topicfm_jax.parity.run_parity` on --parity (default ../shared/parity/outdoor_full, or
+  2. parity: `topicfm_jax.reference.parity.run_parity` on --parity (default ../shared/parity/outdoor_full, or
      outdoor_small) under the default `exact` policy: every stage against its tolerance;
   3. inference: the outdoor matcher (random weights) as `Matcher` compiles it, sizes --sizes (W x H),
      batches --batches, policies --policies; the match buffer full and the fine stage on every slot
@@ -42,7 +42,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 sys.path.insert(0, str(ROOT))
 
-from topicfm_jax.host_memory import keep_freed_memory  # noqa: E402
+from topicfm_jax.utils.host_memory import keep_freed_memory  # noqa: E402
 
 KEPT = keep_freed_memory()  # before the first JAX computation (applies on CPU only)
 # before JAX starts: most of the GPU for the batch search, and compilations kept for a rerun
@@ -53,9 +53,9 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 from inference import images, parse_sizes, stats, timed, xla_bytes  # noqa: E402
 
-from topicfm_jax.chunks import execution_settings  # noqa: E402
 from topicfm_jax.config import preset  # noqa: E402
-from topicfm_jax.matcher import _avals_key, compiled_network, prepare_variables, random_variables  # noqa: E402
+from topicfm_jax.inference.matcher import _avals_key, compiled_network, prepare_variables, random_variables  # noqa: E402
+from topicfm_jax.utils.chunks import execution_settings  # noqa: E402
 
 
 class Budget:
@@ -111,7 +111,7 @@ def default_parity_fixture() -> Path | None:
 
 
 def parity(folder: Path) -> dict:
-    from topicfm_jax.parity import run_parity
+    from topicfm_jax.reference.parity import run_parity
 
     t = time.perf_counter()
     rows = run_parity(folder)

@@ -26,7 +26,7 @@ slot (`match.fine_on_valid_only=False`: the cost of a full buffer, the worst cas
     and if it ran at this machine's large-GEMM rate (`gemm_rate`, measured at start).
 Runs unchanged on CPU and GPU. Prints tables and writes JSON (--json).
 
-The CLI's host-memory setting (`topicfm_jax.host_memory`) is applied first; --no-keep-memory
+The CLI's host-memory setting (`topicfm_jax.utils.host_memory`) is applied first; --no-keep-memory
 leaves glibc malloc as it is.
 
 Measured on the 2-core dev CPU (shared: absolute times drift by 20% or more between runs),
@@ -56,11 +56,11 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from topicfm_jax.config import preset  # noqa: E402
-from topicfm_jax.host_memory import keep_freed_memory  # noqa: E402
-from topicfm_jax.matcher import _avals_key, compiled_network, prepare_variables, random_variables  # noqa: E402
+from topicfm_jax.inference.matcher import _avals_key, compiled_network, prepare_variables, random_variables  # noqa: E402
 from topicfm_jax.models.backbone import FPN  # noqa: E402
 from topicfm_jax.models.coarse import coarse_matches  # noqa: E402
 from topicfm_jax.models.topicfm import TopicFM  # noqa: E402
+from topicfm_jax.utils.host_memory import keep_freed_memory  # noqa: E402
 
 FPN_TARGET = 1.15
 
@@ -331,7 +331,7 @@ def main(argv=None) -> int:
     p.add_argument("--json", help="write the results here")
     p.add_argument("--quick", action="store_true", help="smoke test: one small size, batch 1, 2 runs")
     p.add_argument("--no-keep-memory", action="store_true",
-                   help="leave glibc malloc as it is (see topicfm_jax.host_memory; the CLI keeps freed memory)")
+                   help="leave glibc malloc as it is (see topicfm_jax.utils.host_memory; the CLI keeps freed memory)")
     a = p.parse_args(argv)
     kept = False if a.no_keep_memory else keep_freed_memory()  # before the first JAX computation
     if a.quick:

@@ -31,10 +31,10 @@ from inference import timed_alternately  # noqa: E402
 
 from topicfm_jax.config import ModelConfig, TrainConfig, preset  # noqa: E402
 from topicfm_jax.data.sources import make_source  # noqa: E402
-from topicfm_jax.host_memory import keep_freed_memory  # noqa: E402
 from topicfm_jax.models.topicfm import TopicFM  # noqa: E402
-from topicfm_jax.parallel import make_mesh, shard_batch  # noqa: E402
-from topicfm_jax.training import create_state, jit_train_step, loss_and_aux, replicate_state  # noqa: E402
+from topicfm_jax.training.parallel import make_mesh, shard_batch  # noqa: E402
+from topicfm_jax.training.step import create_state, jit_train_step, loss_and_aux, replicate_state  # noqa: E402
+from topicfm_jax.utils.host_memory import keep_freed_memory  # noqa: E402
 
 PATHS = ("auto", "xla")
 

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 import skimage.data
 
-from topicfm_jax import baselines
 from topicfm_jax import geometry as geo
+from topicfm_jax.evaluation import baselines
 
 H = np.array([[0.95, 0.08, 15.0], [-0.06, 1.0, 10.0], [5e-5, -3e-5, 1.0]])
 

@@ -10,7 +10,7 @@ import pytest
 
 from topicfm_jax.config import preset
 from topicfm_jax.models.conv import Conv, conv2d, conv_shapes, kernel_grad_gemm, resolve_weight_grad
-from topicfm_jax.training import create_state, loss_and_aux
+from topicfm_jax.training.step import create_state, loss_and_aux
 
 
 def _grads(x, k, g, stride, pad, weight_grad):

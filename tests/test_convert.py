@@ -6,14 +6,14 @@ from conftest import require_shared, require_torch
 from flax import traverse_util
 
 from topicfm_jax.config import preset
-from topicfm_jax.convert import (
+from topicfm_jax.models.topicfm import init_variables
+from topicfm_jax.reference.convert import (
     WeightsError,
     convert_state_dict,
     load_reference_weights,
     read_state_dict,
     to_reference_state_dict,
 )
-from topicfm_jax.models.topicfm import init_variables
 
 
 @pytest.fixture(scope="module")

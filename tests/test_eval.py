@@ -308,7 +308,7 @@ def test_eval_real_pairs_sift_orb(ev, tmp_path, capsys):
 
 @pytest.mark.slow
 def test_eval_topicfm_random_weights(ev, synthetic, tmp_path, capsys):
-    pytest.importorskip("topicfm_jax.matcher")
+    pytest.importorskip("topicfm_jax.inference.matcher")
     manifest, _ = synthetic
     doc = ev.main(["--random-weights", "--preset", "small", "--methods", "topicfm,sift", "--manifest",
                    str(manifest), "--select", "^synth/h$", "--max-size", "160", "--out", str(tmp_path),

@@ -10,17 +10,17 @@ import jax
 import numpy as np
 import pytest
 
-from topicfm_jax.chunks import (
+from topicfm_jax.config import ConfigError, ExecutionConfig, ModelConfig, preset
+from topicfm_jax.inference.export import MAGIC, export_matcher, load_exported, split_header
+from topicfm_jax.inference.matcher import Matcher, network_fn, network_specs, pairs_per_pass
+from topicfm_jax.models import coarse
+from topicfm_jax.utils.chunks import (
     ACCELERATOR_EXECUTION,
     CPU_EXECUTION,
     execution_settings,
     platform_kind,
     resolve_execution,
 )
-from topicfm_jax.config import ConfigError, ExecutionConfig, ModelConfig, preset
-from topicfm_jax.export import MAGIC, export_matcher, load_exported, split_header
-from topicfm_jax.matcher import Matcher, network_fn, network_specs, pairs_per_pass
-from topicfm_jax.models import coarse
 
 ASSETS = "topicfm_jax/assets/san_marco_{}.jpg"
 

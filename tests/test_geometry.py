@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 import skimage.data
 
-from topicfm_jax import baselines
 from topicfm_jax import geometry as geo
+from topicfm_jax.evaluation import baselines
 
 
 def _rot(axis, deg):

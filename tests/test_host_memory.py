@@ -10,7 +10,7 @@ import pytest
 
 PROBE = textwrap.dedent("""
     import json, resource, sys
-    from topicfm_jax.host_memory import keep_freed_memory
+    from topicfm_jax.utils.host_memory import keep_freed_memory
     applied = keep_freed_memory()
     import jax, jax.numpy as jnp
     f = jax.jit(lambda a: a * 2.0 + 1.0)
@@ -57,7 +57,7 @@ DECIDE = textwrap.dedent("""
     import json, sys
     if sys.argv[1] == "jax-first":
         import jax  # imported (configured by the environment), no backend started
-    from topicfm_jax.host_memory import expected_platform, keep_freed_memory
+    from topicfm_jax.utils.host_memory import expected_platform, keep_freed_memory
     applied = keep_freed_memory()
     from jax._src import xla_bridge
     print(json.dumps({"applied": applied, "platform": expected_platform(), "started": bool(xla_bridge._backends)}))
@@ -81,7 +81,7 @@ def test_applies_only_on_cpu_without_starting_a_backend(order):
 
 
 def test_expected_platform_rules():
-    from topicfm_jax.host_memory import expected_platform
+    from topicfm_jax.utils.host_memory import expected_platform
 
     none = dict(plugins=[], exists=lambda p: False)
     assert expected_platform({}, **none) == "cpu"

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from topicfm_jax import metrics
+from topicfm_jax.evaluation import metrics
 
 
 def test_error_auc_hand_computed():

@@ -9,7 +9,7 @@ import pytest
 from conftest import require_torch
 
 from topicfm_jax.config import preset
-from topicfm_jax.matcher import compile_count, match
+from topicfm_jax.inference.matcher import compile_count, match
 from topicfm_jax.models.attention import linear_attention
 from topicfm_jax.models.backbone import FPN, upsample2x_align_corners
 from topicfm_jax.models.topic import segmented_linear_attention
@@ -274,7 +274,7 @@ def test_pairs_per_pass_gives_the_one_pass_result(small):
 
 def test_chunks_round_trip():
     """to_chunks pads the axis and leads with the chunk index; from_chunks joins and cuts it back."""
-    from topicfm_jax.chunks import even_chunk_size, from_chunks, to_chunks
+    from topicfm_jax.utils.chunks import even_chunk_size, from_chunks, to_chunks
 
     x = jnp.arange(2 * 7 * 3).reshape(2, 7, 3)
     c = to_chunks(x, 3, axis=1)

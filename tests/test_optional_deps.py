@@ -15,7 +15,8 @@ sys.modules["tensorflow_datasets"] = None  # as if not installed: importing it r
 sys.modules["array_record"] = None
 import topicfm_jax.data.builders as b
 assert b.POSE_PAIR_FEATURES["K0"] == ((3, 3), b.np.float32)  # the plain part works
-import topicfm_jax.matcher, topicfm_jax.training, topicfm_jax.data.loader, topicfm_jax.cli  # nothing else needs it
+import topicfm_jax.inference.matcher, topicfm_jax.training.step  # nothing else needs it
+import topicfm_jax.data.loader, topicfm_jax.cli.main
 try:
     b.MegaDepthPairs
 except ImportError as e:

@@ -5,7 +5,7 @@ import pytest
 from conftest import require_shared, require_torch
 
 from topicfm_jax.models.coarse import match_buffer
-from topicfm_jax.parity import format_table, run_parity
+from topicfm_jax.reference.parity import format_table, run_parity
 
 
 def _check(rows, must_have):

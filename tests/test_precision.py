@@ -19,7 +19,7 @@ import pytest
 from conftest import require_shared
 
 from topicfm_jax.data.manifest import load_manifest
-from topicfm_jax.matcher import Matcher
+from topicfm_jax.inference.matcher import Matcher
 
 PAIRS = ("oxford/graf/1-2", "oxford/boat/1-2")
 BOUNDS = dict(jaccard=0.6, recall_top_half=0.75, shift_median_px=0.15, shift_max_px=1.0, topic_agreement=0.95)
@@ -124,7 +124,7 @@ def test_fast_policy_agrees_with_exact_on_the_shipped_model(fast_rows):
 def _lowered(policy_name, dtype="float32"):
     import jax
 
-    from topicfm_jax.matcher import network_fn, network_specs
+    from topicfm_jax.inference.matcher import network_fn, network_specs
 
     m = Matcher.random("small").with_precision(policy_name).with_dtype(dtype)
     return jax.jit(network_fn(m.cfg)).lower(m.variables, *network_specs(1, (64, 96), (64, 96))).as_text()

@@ -8,8 +8,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from topicfm_jax import checkpoint
-from topicfm_jax.checkpoint import (
+from topicfm_jax.cli.main import main
+from topicfm_jax.config import preset
+from topicfm_jax.inference.matcher import Matcher
+from topicfm_jax.training import checkpoint
+from topicfm_jax.training.checkpoint import (
     CheckpointError,
     OutputExistsError,
     load_model,
@@ -17,9 +20,6 @@ from topicfm_jax.checkpoint import (
     save_packed,
     shipped_weights_dir,
 )
-from topicfm_jax.cli import main
-from topicfm_jax.config import preset
-from topicfm_jax.matcher import Matcher
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -43,7 +43,7 @@ def _siblings(d: Path) -> list[str]:
 
 
 def _small_npz(tmp_path, small_vars) -> Path:
-    from topicfm_jax.convert import to_reference_state_dict
+    from topicfm_jax.reference.convert import to_reference_state_dict
 
     f = tmp_path / "small_ref.npz"
     np.savez(f, **to_reference_state_dict(small_vars[1]))
@@ -141,7 +141,7 @@ def test_a_crash_during_the_swap_keeps_the_old_folder(lite_copy, small_vars, mon
 
 
 def test_save_exported_refuses_and_replaces_whole(tmp_path, monkeypatch):
-    from topicfm_jax import export
+    from topicfm_jax.inference import export
 
     f = tmp_path / "m.jaxexp"
     export.save_exported(f, b"one")
@@ -172,7 +172,7 @@ def test_loading_never_writes(tmp_path):
 # -- item 3: Matcher input ranges ----------------------------------------------------------------
 
 from topicfm_jax.config import ResizeConfig  # noqa: E402
-from topicfm_jax.matcher import INPUT_RANGES, InputError, InputWarning, MatchResult, to_gray_float  # noqa: E402
+from topicfm_jax.inference.matcher import INPUT_RANGES, InputError, InputWarning, MatchResult, to_gray_float  # noqa: E402
 
 
 def _photo(h=96, w=128, seed=0):
@@ -381,7 +381,7 @@ def test_convert_reference_config_not_json(tmp_path, capsys, small_vars):
 
 
 def test_match_checks_outputs_before_matching(tmp_path, capsys, monkeypatch):
-    from topicfm_jax import match_cli
+    from topicfm_jax.cli import match as match_cli
 
     a = str(ROOT / "topicfm_jax" / "assets" / "san_marco_0.jpg")
     ran = []
@@ -409,7 +409,7 @@ def test_match_json_suffix_any_case(tmp_path, capsys):
 
 def test_compiled_buckets_are_bounded():
     """The Matcher's per-bucket executables are an LRU of MAX_COMPILED_BUCKETS entries."""
-    from topicfm_jax import matcher
+    from topicfm_jax.inference import matcher
 
     assert isinstance(matcher._EXECUTABLES, matcher.BoundedCache)
     assert matcher._EXECUTABLES.limit == matcher.MAX_COMPILED_BUCKETS

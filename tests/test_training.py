@@ -12,14 +12,14 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from topicfm_jax.checkpoint import CheckpointError, TrainCheckpoints, load_model
 from topicfm_jax.config import TrainConfig, preset
 from topicfm_jax.data.loader import Loader
 from topicfm_jax.data.sources import make_source
 from topicfm_jax.models.topic import gumbel_top_k
-from topicfm_jax.parallel import make_mesh, shard_batch
-from topicfm_jax.training import create_state, jit_train_step, learning_rate_schedule, replicate_state
-from topicfm_jax.validation import validate
+from topicfm_jax.training.checkpoint import CheckpointError, TrainCheckpoints, load_model
+from topicfm_jax.training.parallel import make_mesh, shard_batch
+from topicfm_jax.training.step import create_state, jit_train_step, learning_rate_schedule, replicate_state
+from topicfm_jax.training.validation import validate
 
 SIZE = (96, 128)
 CFG = preset("small")
@@ -164,8 +164,8 @@ MULTI = textwrap.dedent("""
     import jax, numpy as np
     from topicfm_jax.config import TrainConfig, preset
     from topicfm_jax.data.sources import make_source
-    from topicfm_jax.parallel import make_mesh, shard_batch
-    from topicfm_jax.training import create_state, jit_train_step, replicate_state
+    from topicfm_jax.training.parallel import make_mesh, shard_batch
+    from topicfm_jax.training.step import create_state, jit_train_step, replicate_state
     cfg, tc = preset("small"), TrainConfig(batch_size=8, lr=1e-3, warmup_steps=1)
     src = make_source("synthetic", size=(64, 96), seed=2, length=8)
     batch = {k: np.stack([src[i][k] for i in range(8)]) for k in src[0]}

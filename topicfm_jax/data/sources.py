@@ -1,4 +1,4 @@
-"""Training sources: the readers adapted to the training batch layout of `topicfm_jax.training`.
+"""Training sources: the readers adapted to the training batch layout of `topicfm_jax.training.step`.
 
 - synthetic: `SyntheticPairs` over a folder of photos (default: the photos bundled with
   scikit-image). Its cell masks say which image1 cells came from inside the source photo: they

@@ -23,8 +23,9 @@ from collections.abc import Mapping
 import jax
 import jax.numpy as jnp
 
+from topicfm_jax.training.supervision import CoarseGT, fine_targets
+
 from ..config import FineConfig, LossConfig
-from ..supervision import CoarseGT, fine_targets
 from .coarse import coarse_loss, elbo_coarse_loss, gather_gt_conf, safe_mean
 from .fine import fine_loss
 from .topic import elbo_topic_loss, negative_offsets, sample_topics, topic_loss, topic_terms

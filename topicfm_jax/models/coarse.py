@@ -11,8 +11,8 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from topicfm_jax.chunks import from_chunks, num_chunks, to_chunks
 from topicfm_jax.precision import dot_precision, product_operands
+from topicfm_jax.utils.chunks import from_chunks, num_chunks, to_chunks
 
 NEG_INF_FILL = -1e9
 

@@ -18,10 +18,10 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from topicfm_jax.chunks import even_chunk_size, from_chunks, to_chunks
 from topicfm_jax.config import CoarseConfig
 from topicfm_jax.models.attention import LINEAR_EPS, EncoderLayer, elu_feature_map, full_attention
 from topicfm_jax.precision import dot_precision, product_operands
+from topicfm_jax.utils.chunks import even_chunk_size, from_chunks, to_chunks
 
 
 def l1_normalize(x, axis=-1, eps=1e-12):

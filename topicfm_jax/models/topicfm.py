@@ -15,7 +15,6 @@ import jax
 import jax.numpy as jnp
 from einops import rearrange
 
-from topicfm_jax.chunks import execution_settings, from_chunks, to_chunks
 from topicfm_jax.config import ModelConfig
 from topicfm_jax.models.backbone import FPN
 from topicfm_jax.models.coarse import coarse_matches, dual_softmax, match_buffer
@@ -28,6 +27,7 @@ from topicfm_jax.models.fine import (
 )
 from topicfm_jax.models.topic import TopicFormer
 from topicfm_jax.precision import conv_precision, policy_method
+from topicfm_jax.utils.chunks import execution_settings, from_chunks, to_chunks
 
 
 def _dtype(cfg: ModelConfig):

@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from .config import COARSE_STRIDE, FINE_STRIDE
+from topicfm_jax.config import COARSE_STRIDE, FINE_STRIDE
 
 # Depth-consistency rule of LoFTR: |d_computed - d_sampled| / d_sampled < DEPTH_REL_THR.
 DEPTH_REL_THR = 0.2

@@ -3,7 +3,7 @@
 A fixture folder holds:
     config.json   {"model_config_lowered": <the reference's lowered yacs model dict>, ...}
     inputs.npz    image0, image1: float32 [1, 1, H, W] in [0, 1]
-    outputs.npz   the reference's intermediates (keys as in `topicfm_jax.matcher.reference_intermediates`,
+    outputs.npz   the reference's intermediates (keys as in `topicfm_jax.inference.matcher.reference_intermediates`,
                   plus optional forced_* fine-stage arrays)
     weights       weights_fp16.npz / weights.npz (reference names) or model.ckpt / *.pth
 `run_parity(folder)` returns rows (stage, quantity, max_abs, rel, tol, ok).
@@ -66,8 +66,8 @@ def run_parity(folder: str | Path, weights: str | None = None, min_assign: float
     import jax
     import jax.numpy as jnp
 
-    from topicfm_jax.convert import load_reference_weights
-    from topicfm_jax.matcher import fine_at, match
+    from topicfm_jax.inference.matcher import fine_at, match
+    from topicfm_jax.reference.convert import load_reference_weights
 
     folder = Path(folder)
     meta = json.loads((folder / "config.json").read_text())

@@ -37,7 +37,7 @@ from topicfm_jax.config import ModelConfig
 CONFIG_FILE = "config.json"
 VARIABLES_DIR = "variables"
 PACKED_FILE = "variables.npz"  # compact form for shipped weights (float16), see `save_packed`
-WEIGHTS_ROOT = Path(__file__).resolve().parent / "weights"
+WEIGHTS_ROOT = Path(__file__).resolve().parents[1] / "weights"
 DEFAULT_SHIPPED = "lite"
 
 
@@ -275,7 +275,7 @@ def load_model(path: str | Path) -> tuple[ModelConfig, dict]:
 
 
 def _check_fits(cfg: ModelConfig, variables, path: Path) -> None:
-    from topicfm_jax.convert import shape_mismatches
+    from topicfm_jax.reference.convert import shape_mismatches
 
     bad = shape_mismatches(cfg, variables, what="file")
     if bad:

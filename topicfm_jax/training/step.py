@@ -28,8 +28,8 @@ from flax import struct
 from topicfm_jax.config import COARSE_STRIDE, ModelConfig, TrainConfig
 from topicfm_jax.losses import total_loss
 from topicfm_jax.models.topicfm import TopicFM, init_variables
-from topicfm_jax.parallel import batch_sharding, replicated
-from topicfm_jax.supervision import CoarseGT, depth_pose_gt, homography_gt
+from topicfm_jax.training.parallel import batch_sharding, replicated
+from topicfm_jax.training.supervision import CoarseGT, depth_pose_gt, homography_gt
 
 
 @struct.dataclass

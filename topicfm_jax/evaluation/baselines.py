@@ -109,7 +109,7 @@ def orb_method(n_features: int = ORB_FEATURES) -> Method:
 
 
 def topicfm_method(matcher) -> Method:
-    """Wrap a `topicfm_jax.matcher.Matcher` as a method (the caller sets its resize rule).
+    """Wrap a `topicfm_jax.inference.matcher.Matcher` as a method (the caller sets its resize rule).
 
     Besides the three arrays the dict carries topic_map0/1 [h, w] and covisible_topics [K_co] when
     the matcher returns them (for `viz.draw_topics`)."""
@@ -135,10 +135,10 @@ def topicfm_method(matcher) -> Method:
 
 
 def load_topicfm(weights: str | None = None, random_preset: str | None = None, seed: int = 0):
-    """Build a Matcher (lazy import of topicfm_jax.matcher) with resize 'none': the evaluation applies
+    """Build a Matcher (lazy import of topicfm_jax.inference.matcher) with resize 'none': the evaluation applies
     the protocol resize itself and the matcher only pads to its network multiple."""
     from topicfm_jax.config import ResizeConfig
-    from topicfm_jax.matcher import Matcher
+    from topicfm_jax.inference.matcher import Matcher
 
     if random_preset is not None:
         m = Matcher.random(random_preset, seed=seed)

@@ -12,10 +12,10 @@ from collections.abc import Sequence
 import numpy as np
 
 from topicfm_jax.config import COARSE_STRIDE, ModelConfig
+from topicfm_jax.evaluation.metrics import error_auc
 from topicfm_jax.geometry import estimate_homography, homography_corner_error
-from topicfm_jax.matcher import match
-from topicfm_jax.metrics import error_auc
-from topicfm_jax.training import ground_truth
+from topicfm_jax.inference.matcher import match
+from topicfm_jax.training.step import ground_truth
 
 AUC_PX = (3, 5, 10)
 

@@ -26,12 +26,12 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from topicfm_jax.chunks import execution_settings, from_chunks, to_chunks
 from topicfm_jax.config import COARSE_STRIDE, NETWORK_MULTIPLE, LossConfig, ModelConfig, ResizeConfig, preset
 from topicfm_jax.geometry import CHECK_MODELS, CHECK_PX, check_matches
 from topicfm_jax.models.coarse import cell_to_pixel
 from topicfm_jax.models.fine import refine_keypoints
 from topicfm_jax.models.topicfm import TopicFM, init_variables
+from topicfm_jax.utils.chunks import execution_settings, from_chunks, to_chunks
 
 MIN_SIZE = 64  # smallest side (after resize) that leaves cells inside the border removal
 
@@ -553,7 +553,7 @@ def prepare_image(image, rule: ResizeConfig, name: str = "image") -> tuple[np.nd
 
 def prepare_variables(cfg: ModelConfig, variables) -> dict:
     """{'params', 'batch_stats'} as float32 device arrays, checked against cfg (InputError names each misfit)."""
-    from topicfm_jax.convert import shape_mismatches
+    from topicfm_jax.reference.convert import shape_mismatches
 
     if not isinstance(variables, Mapping) or "params" not in variables:
         raise InputError(f"variables: expected a dict with 'params' and 'batch_stats', got {type(variables).__name__}")
@@ -606,7 +606,7 @@ class Matcher:
     @classmethod
     def from_checkpoint(cls, path: str | Path, **kw) -> Matcher:
         """A model directory (config.json + variables/) as `topicfm-jax convert` or train.py write it."""
-        from topicfm_jax.checkpoint import load_model
+        from topicfm_jax.training.checkpoint import load_model
 
         cfg, variables = load_model(path)
         return cls(cfg, variables, **kw)
@@ -632,7 +632,7 @@ class Matcher:
 
         Raises checkpoint.CheckpointError (saying how to convert or train weights) when none are installed.
         """
-        from topicfm_jax.checkpoint import shipped_weights_dir
+        from topicfm_jax.training.checkpoint import shipped_weights_dir
 
         return cls.from_checkpoint(shipped_weights_dir(preset_name), **kw)
 

@@ -1,0 +1,3 @@
+from topicfm_jax.cli.main import main
+
+raise SystemExit(main())
