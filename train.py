@@ -151,10 +151,10 @@ def main(argv=None) -> int:
     import numpy as np
     from tqdm import tqdm
 
+    from topicfm_jax.checkpoint import CheckpointError, TrainCheckpoints, load_model, save_model
     from topicfm_jax.config import ModelConfig, TrainConfig, preset
     from topicfm_jax.data.loader import Loader, held_out, training_indices
     from topicfm_jax.data.sources import make_source
-    from topicfm_jax.training.checkpoint import CheckpointError, TrainCheckpoints, load_model, save_model
     from topicfm_jax.training.parallel import local_replica, make_mesh, replicate, shard_batch
     from topicfm_jax.training.step import create_state, jit_train_step, variables_of
     from topicfm_jax.training.validation import validate
@@ -167,7 +167,7 @@ def main(argv=None) -> int:
         print(f"train.py: error: --preset: {e}", file=sys.stderr)
         return 2
     if args.export:
-        from topicfm_jax.training.checkpoint import OutputExistsError, check_output_dir
+        from topicfm_jax.checkpoint import OutputExistsError, check_output_dir
 
         try:  # before any training: the export at the end must not fail on its folder
             check_output_dir(args.export, args.force, "--force")
@@ -380,7 +380,7 @@ def restore_newest_intact(ckpts, state):
 
     import jax
 
-    from topicfm_jax.training.checkpoint import CheckpointError, sync_processes
+    from topicfm_jax.checkpoint import CheckpointError, sync_processes
 
     failed = []
     for step in sorted(ckpts.last.all_steps(), reverse=True):

@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 from test_matcher import scene
 
+from topicfm_jax import checkpoint
+from topicfm_jax.checkpoint import save_model
 from topicfm_jax.cli.main import main
 from topicfm_jax.cli.match import RANDOM_WARNING
 from topicfm_jax.inference.matcher import Matcher
-from topicfm_jax.training import checkpoint
-from topicfm_jax.training.checkpoint import save_model
 
 # --resize 160 keeps the 128x160 images at their size: one small bucket
 RANDOM = ["--random-weights", "--preset", "small", "--threshold", "0", "--resize", "160"]

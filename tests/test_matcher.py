@@ -12,10 +12,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from topicfm_jax import checkpoint
+from topicfm_jax.checkpoint import CheckpointError, save_model
 from topicfm_jax.config import preset
 from topicfm_jax.inference.matcher import InputError, Matcher, compile_count, resized_shape
-from topicfm_jax.training import checkpoint
-from topicfm_jax.training.checkpoint import CheckpointError, save_model
 
 
 def scene(h, w, seed):

@@ -21,8 +21,8 @@ import jax
 import numpy as np
 import pytest
 
+from topicfm_jax.checkpoint import TrainCheckpoints, load_model
 from topicfm_jax.data.loader import Loader
-from topicfm_jax.training.checkpoint import TrainCheckpoints, load_model
 
 REPO = Path(__file__).resolve().parents[1]
 COMMON = ["--preset", "small", "--size", "64x96", "--batch-size", "4", "--epoch-length", "16", "--workers", "1",

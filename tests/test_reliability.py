@@ -8,11 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from topicfm_jax.cli.main import main
-from topicfm_jax.config import preset
-from topicfm_jax.inference.matcher import Matcher
-from topicfm_jax.training import checkpoint
-from topicfm_jax.training.checkpoint import (
+from topicfm_jax import checkpoint
+from topicfm_jax.checkpoint import (
     CheckpointError,
     OutputExistsError,
     load_model,
@@ -20,6 +17,9 @@ from topicfm_jax.training.checkpoint import (
     save_packed,
     shipped_weights_dir,
 )
+from topicfm_jax.cli.main import main
+from topicfm_jax.config import preset
+from topicfm_jax.inference.matcher import Matcher
 
 ROOT = Path(__file__).resolve().parents[1]
 

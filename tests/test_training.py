@@ -12,11 +12,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from topicfm_jax.checkpoint import CheckpointError, TrainCheckpoints, load_model
 from topicfm_jax.config import TrainConfig, preset
 from topicfm_jax.data.loader import Loader
 from topicfm_jax.data.sources import make_source
 from topicfm_jax.models.topic import gumbel_top_k
-from topicfm_jax.training.checkpoint import CheckpointError, TrainCheckpoints, load_model
 from topicfm_jax.training.parallel import make_mesh, shard_batch
 from topicfm_jax.training.step import create_state, jit_train_step, learning_rate_schedule, replicate_state
 from topicfm_jax.training.validation import validate

@@ -16,9 +16,9 @@ def _fail(msg: str, code: int = 2) -> int:
 
 
 def cmd_convert(args) -> int:
+    from topicfm_jax.checkpoint import OutputExistsError, check_output_dir, save_model
     from topicfm_jax.config import ConfigError, from_reference_config, preset
     from topicfm_jax.reference.convert import WeightsError, load_reference_weights
-    from topicfm_jax.training.checkpoint import OutputExistsError, check_output_dir, save_model
 
     try:
         check_output_dir(args.out_dir, args.force, "--force")  # before the (slow) read
@@ -63,7 +63,7 @@ def cmd_pack(args) -> int:
     """Training run (or model directory) -> compact model directory (config.json + float16 npz)."""
     import numpy as np
 
-    from topicfm_jax.training.checkpoint import (
+    from topicfm_jax.checkpoint import (
         CheckpointError,
         OutputExistsError,
         TrainCheckpoints,
@@ -92,7 +92,7 @@ def cmd_pack(args) -> int:
     except (CheckpointError, OutputExistsError, FileNotFoundError) as e:
         return _fail(str(e))
     except Exception as e:  # noqa: BLE001 - Orbax raises many types for a damaged training step
-        from topicfm_jax.training.checkpoint import _short
+        from topicfm_jax.checkpoint import _short
 
         return _fail(f"cannot read the checkpoint in {src}: {_short(e)}")
     meta = json.loads((src / "config.json").read_text())

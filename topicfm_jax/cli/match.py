@@ -73,9 +73,9 @@ def check_writable(path: Path, option: str) -> None:
 
 def build_matcher(args):
     """The Matcher the options ask for, with a description for the summary. Raises UserError."""
+    from topicfm_jax.checkpoint import DEFAULT_SHIPPED, CheckpointError
     from topicfm_jax.config import ConfigError, ResizeConfig
     from topicfm_jax.inference.matcher import InputError, Matcher
-    from topicfm_jax.training.checkpoint import DEFAULT_SHIPPED, CheckpointError
 
     if args.threshold is not None and not 0.0 <= args.threshold < 1.0:
         raise UserError(f"--threshold must be in [0, 1), got {args.threshold}")

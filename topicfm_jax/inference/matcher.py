@@ -606,7 +606,7 @@ class Matcher:
     @classmethod
     def from_checkpoint(cls, path: str | Path, **kw) -> Matcher:
         """A model directory (config.json + variables/) as `topicfm-jax convert` or train.py write it."""
-        from topicfm_jax.training.checkpoint import load_model
+        from topicfm_jax.checkpoint import load_model
 
         cfg, variables = load_model(path)
         return cls(cfg, variables, **kw)
@@ -632,7 +632,7 @@ class Matcher:
 
         Raises checkpoint.CheckpointError (saying how to convert or train weights) when none are installed.
         """
-        from topicfm_jax.training.checkpoint import shipped_weights_dir
+        from topicfm_jax.checkpoint import shipped_weights_dir
 
         return cls.from_checkpoint(shipped_weights_dir(preset_name), **kw)
 

@@ -37,7 +37,7 @@ from topicfm_jax.config import ModelConfig
 CONFIG_FILE = "config.json"
 VARIABLES_DIR = "variables"
 PACKED_FILE = "variables.npz"  # compact form for shipped weights (float16), see `save_packed`
-WEIGHTS_ROOT = Path(__file__).resolve().parents[1] / "weights"
+WEIGHTS_ROOT = Path(__file__).resolve().parent / "weights"
 DEFAULT_SHIPPED = "lite"
 
 
