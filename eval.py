@@ -63,7 +63,8 @@ from topicfm_jax.data.manifest import (
     read_manifest,
     validate_pairs,
 )
-from topicfm_jax.evaluation import baselines, metrics
+from topicfm_jax.evaluation import methods as methods_mod
+from topicfm_jax.evaluation import metrics
 from topicfm_jax.utils.host_memory import keep_freed_memory
 
 # ----------------------------------------------------------------------------- protocol tables
@@ -549,31 +550,8 @@ def pick_examples(pairs: list, n: int) -> set[str]:
 
 def build_methods(args) -> tuple[dict, dict]:
     """{label: method} and {label: description}, in the order of --methods."""
-    methods, about = {}, {}
-    for name in [m.strip() for m in args.methods.split(",") if m.strip()]:
-        if name == "sift":
-            methods["sift"] = baselines.sift_method()
-            about["sift"] = f"OpenCV SIFT, Lowe ratio {baselines.SIFT_RATIO}, confidence 1 - d1/d2"
-        elif name == "orb":
-            methods["orb"] = baselines.orb_method()
-            about["orb"] = (f"OpenCV ORB ({baselines.ORB_FEATURES} kpts), mutual NN Hamming, "
-                            "confidence 1 - d/256")
-        elif name == "topicfm":
-            if args.random_weights:
-                label = f"topicfm[RANDOM-{args.preset}]"
-                matcher = baselines.load_topicfm(random_preset=args.preset, seed=args.seed)
-                about[label] = (f"TopicFM with RANDOM weights (preset {args.preset}, seed {args.seed}): "
-                                "NOT a trained model, numbers are meaningless except as a smoke test")
-            else:
-                if not args.weights:
-                    raise SystemExit("method topicfm needs --weights DIR (or --random-weights --preset NAME)")
-                label = "topicfm"
-                matcher = baselines.load_topicfm(weights=args.weights)
-                about[label] = f"TopicFM, weights {args.weights}"
-            methods[label] = baselines.topicfm_method(matcher)
-        else:
-            raise SystemExit(f"unknown method {name!r}; choose from topicfm, sift, orb")
-    return methods, about
+    return methods_mod.build_methods(args.methods, weights=args.weights,
+                                     random_preset=args.preset if args.random_weights else None, seed=args.seed)
 
 
 def parse_args(argv=None):

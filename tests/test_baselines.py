@@ -1,4 +1,5 @@
-"""SIFT / ORB methods and the TopicFM wrapper on synthetic warps of a scikit-image photo."""
+"""SIFT / ORB methods (evaluation.baselines) and the TopicFM wrapper (evaluation.methods) on synthetic
+warps of a scikit-image photo."""
 
 from types import SimpleNamespace
 
@@ -8,7 +9,7 @@ import pytest
 import skimage.data
 
 from topicfm_jax import geometry as geo
-from topicfm_jax.evaluation import baselines
+from topicfm_jax.evaluation import baselines, methods
 
 H = np.array([[0.95, 0.08, 15.0], [-0.06, 1.0, 10.0], [5e-5, -3e-5, 1.0]])
 
@@ -86,11 +87,11 @@ def test_topicfm_wrapper_sorts_and_checks():
         topic_map1=np.ones((2, 2), int),
         covisible_topics=np.array([0, 1]),
     )
-    m = baselines.topicfm_method(lambda a, b: res)(None, None)
+    m = methods.topicfm_method(lambda a, b: res)(None, None)
     _check_format(m)
     np.testing.assert_array_equal(m["keypoints0"], [[3, 4], [5, 6], [1, 2]])
     np.testing.assert_array_equal(m["keypoints1"], [[9, 10], [11, 12], [7, 8]])
     assert m["topic_map1"].shape == (2, 2)
     bad = SimpleNamespace(keypoints0=np.zeros((3, 2)), keypoints1=np.zeros((2, 2)), confidence=np.zeros(3))
     with pytest.raises(ValueError, match="keypoints1"):
-        baselines.topicfm_method(lambda a, b: bad)(None, None)
+        methods.topicfm_method(lambda a, b: bad)(None, None)

@@ -1,4 +1,4 @@
-"""Classical baselines as evaluation "methods", and the TopicFM wrapper with the same signature.
+"""Classical baselines as evaluation "methods" (TopicFM's wrapper is in `evaluation.methods`).
 
 A method is a callable `method(image0, image1) -> dict` on numpy images (uint8 or float, gray
 [H, W] or RGB [H, W, 3], any size) returning
@@ -106,44 +106,3 @@ def orb_method(n_features: int = ORB_FEATURES) -> Method:
 
     match.__name__ = "orb"
     return match
-
-
-def topicfm_method(matcher) -> Method:
-    """Wrap a `topicfm_jax.inference.matcher.Matcher` as a method (the caller sets its resize rule).
-
-    Besides the three arrays the dict carries topic_map0/1 [h, w] and covisible_topics [K_co] when
-    the matcher returns them (for `viz.draw_topics`)."""
-
-    def match(image0: np.ndarray, image1: np.ndarray) -> dict:
-        res = matcher(image0, image1)
-        conf = np.asarray(res.confidence, dtype=np.float32).reshape(-1)
-        k0 = np.asarray(res.keypoints0, dtype=np.float32).reshape(-1, 2)
-        k1 = np.asarray(res.keypoints1, dtype=np.float32).reshape(-1, 2)
-        if not (len(k0) == len(k1) == len(conf)):
-            raise ValueError(
-                f"matcher returned {len(k0)} keypoints0, {len(k1)} keypoints1 and {len(conf)} confidences"
-            )
-        order = np.argsort(-conf, kind="stable")
-        out = {"keypoints0": k0[order], "keypoints1": k1[order], "confidence": conf[order]}
-        for key in ("topic_map0", "topic_map1", "covisible_topics"):  # for the topic pictures
-            if getattr(res, key, None) is not None:
-                out[key] = np.asarray(getattr(res, key))
-        return out
-
-    match.__name__ = "topicfm"
-    return match
-
-
-def load_topicfm(weights: str | None = None, random_preset: str | None = None, seed: int = 0):
-    """Build a Matcher (lazy import of topicfm_jax.inference.matcher) with resize 'none': the evaluation applies
-    the protocol resize itself and the matcher only pads to its network multiple."""
-    from topicfm_jax.config import ResizeConfig
-    from topicfm_jax.inference.matcher import Matcher
-
-    if random_preset is not None:
-        m = Matcher.random(random_preset, seed=seed)
-    elif weights is not None:
-        m = Matcher.from_checkpoint(weights)
-    else:
-        raise ValueError("load_topicfm: give a weights directory or a random preset")
-    return m.with_resize(ResizeConfig("none", 0))

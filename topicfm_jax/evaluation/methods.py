@@ -1,0 +1,88 @@
+"""Evaluation methods: the TopicFM wrapper, its loader, and building the methods named by --methods.
+
+A method is a callable `method(image0, image1) -> dict` (see `evaluation.baselines`): keypoints0/1
+[N, 2] float32 in the pixels of the images passed in and confidence [N] float32 sorted descending.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from topicfm_jax.evaluation import baselines
+from topicfm_jax.evaluation.baselines import Method
+
+METHOD_NAMES = ("topicfm", "sift", "orb")
+
+
+def topicfm_method(matcher) -> Method:
+    """Wrap a `topicfm_jax.inference.matcher.Matcher` as a method (the caller sets its resize rule).
+
+    Besides the three arrays the dict carries topic_map0/1 [h, w] and covisible_topics [K_co] when
+    the matcher returns them (for `viz.draw_topics`)."""
+
+    def match(image0: np.ndarray, image1: np.ndarray) -> dict:
+        res = matcher(image0, image1)
+        conf = np.asarray(res.confidence, dtype=np.float32).reshape(-1)
+        k0 = np.asarray(res.keypoints0, dtype=np.float32).reshape(-1, 2)
+        k1 = np.asarray(res.keypoints1, dtype=np.float32).reshape(-1, 2)
+        if not (len(k0) == len(k1) == len(conf)):
+            raise ValueError(
+                f"matcher returned {len(k0)} keypoints0, {len(k1)} keypoints1 and {len(conf)} confidences"
+            )
+        order = np.argsort(-conf, kind="stable")
+        out = {"keypoints0": k0[order], "keypoints1": k1[order], "confidence": conf[order]}
+        for key in ("topic_map0", "topic_map1", "covisible_topics"):  # for the topic pictures
+            if getattr(res, key, None) is not None:
+                out[key] = np.asarray(getattr(res, key))
+        return out
+
+    match.__name__ = "topicfm"
+    return match
+
+
+def load_topicfm(weights: str | None = None, random_preset: str | None = None, seed: int = 0):
+    """Build a Matcher (lazy import of topicfm_jax.inference.matcher) with resize 'none': the evaluation applies
+    the protocol resize itself and the matcher only pads to its network multiple."""
+    from topicfm_jax.config import ResizeConfig
+    from topicfm_jax.inference.matcher import Matcher
+
+    if random_preset is not None:
+        m = Matcher.random(random_preset, seed=seed)
+    elif weights is not None:
+        m = Matcher.from_checkpoint(weights)
+    else:
+        raise ValueError("load_topicfm: give a weights directory or a random preset")
+    return m.with_resize(ResizeConfig("none", 0))
+
+
+def build_methods(names: str, weights: str | None = None, random_preset: str | None = None,
+                  seed: int = 0) -> tuple[dict[str, Method], dict[str, str]]:
+    """{label: method} and {label: description} for a comma list of method names, in its order.
+
+    topicfm needs `weights` (a checkpoint folder) unless `random_preset` names a preset for random
+    weights (label topicfm[RANDOM-<preset>], a smoke test only). Unknown names -> SystemExit."""
+    methods, about = {}, {}
+    for name in [m.strip() for m in names.split(",") if m.strip()]:
+        if name == "sift":
+            methods["sift"] = baselines.sift_method()
+            about["sift"] = f"OpenCV SIFT, Lowe ratio {baselines.SIFT_RATIO}, confidence 1 - d1/d2"
+        elif name == "orb":
+            methods["orb"] = baselines.orb_method()
+            about["orb"] = (f"OpenCV ORB ({baselines.ORB_FEATURES} kpts), mutual NN Hamming, "
+                            "confidence 1 - d/256")
+        elif name == "topicfm":
+            if random_preset is not None:
+                label = f"topicfm[RANDOM-{random_preset}]"
+                matcher = load_topicfm(random_preset=random_preset, seed=seed)
+                about[label] = (f"TopicFM with RANDOM weights (preset {random_preset}, seed {seed}): "
+                                "NOT a trained model, numbers are meaningless except as a smoke test")
+            else:
+                if not weights:
+                    raise SystemExit("method topicfm needs --weights DIR (or --random-weights --preset NAME)")
+                label = "topicfm"
+                matcher = load_topicfm(weights=weights)
+                about[label] = f"TopicFM, weights {weights}"
+            methods[label] = topicfm_method(matcher)
+        else:
+            raise SystemExit(f"unknown method {name!r}; choose from {', '.join(METHOD_NAMES)}")
+    return methods, about
