@@ -27,8 +27,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
-import signal
 import sys
 import time
 from pathlib import Path
@@ -156,7 +154,9 @@ def main(argv=None) -> int:
     from topicfm_jax.data.loader import Loader, held_out, training_indices
     from topicfm_jax.data.sources import make_source
     from topicfm_jax.training.parallel import local_replica, make_mesh, replicate, shard_batch
+    from topicfm_jax.training.resume import restore_newest_intact
     from topicfm_jax.training.step import create_state, jit_train_step, variables_of
+    from topicfm_jax.training.stop import StopRequest, test_fail_hook, test_signal_hook
     from topicfm_jax.training.validation import validate
 
     lead = jax.process_index() == 0
@@ -280,7 +280,7 @@ def main(argv=None) -> int:
 
     t0, n0 = time.time(), step
     stop = StopRequest()
-    signal_hook, fail_hook = _test_signal_hook(), _test_fail_hook()
+    signal_hook, fail_hook = test_signal_hook(), test_fail_hook()
     try:
         while step < args.steps:
             if stop.agreed(n_proc):
@@ -358,104 +358,6 @@ def main(argv=None) -> int:
         print(json.dumps({"step": step, **last_metrics}))
     ckpts.close()
     return 0
-
-
-def _test_fail_hook():
-    """Test hook: TOPICFM_TEST_FAIL_AT=STEP raises an unexpected error in the loop once STEP is reached."""
-    at = os.environ.get("TOPICFM_TEST_FAIL_AT")
-
-    def hook(step):
-        if at is not None and step == int(at):
-            raise RuntimeError(f"test failure injected at step {step} (TOPICFM_TEST_FAIL_AT)")
-
-    return hook
-
-
-def restore_newest_intact(ckpts, state):
-    """(state, extra, damaged) from the newest step of `ckpts` that restores. The newer steps that did
-    not are moved out of the way into `<ckpt-dir>/damaged/` (so the run can save those steps again),
-    listed in `damaged` as (step, reason, new place). When none restores (damage everywhere, or a
-    checkpoint of another model), nothing is moved and the CheckpointError gives every step's reason."""
-    import shutil
-
-    import jax
-
-    from topicfm_jax.checkpoint import CheckpointError, sync_processes
-
-    failed = []
-    for step in sorted(ckpts.last.all_steps(), reverse=True):
-        try:
-            state, extra = ckpts.restore(state, step)
-        except Exception as e:  # noqa: BLE001 - a damaged step: missing or truncated files, bad metadata
-            failed.append((step, f"{type(e).__name__}: {str(e).splitlines()[0][:300] if str(e) else ''}"))
-            continue
-        damaged = []
-        if jax.process_index() == 0:
-            for bad, why in failed:
-                dest = ckpts.path / "damaged" / f"last_{bad}_{int(time.time())}"
-                dest.parent.mkdir(parents=True, exist_ok=True)
-                shutil.move(str(ckpts.path / "last" / str(bad)), str(dest))
-                damaged.append((bad, why, dest))
-        if failed:
-            sync_processes("moved damaged checkpoints")
-            ckpts.last.reload()
-        return state, extra, damaged
-    raise CheckpointError(f"no checkpoint in {ckpts.path / 'last'} restores: "
-                          + "; ".join(f"step {k}: {why}" for k, why in failed))
-
-
-class StopRequest:
-    """SIGINT/SIGTERM handlers that only record a stop request; the loop stops between steps.
-
-    The first signal sets `requested` (the step in flight then finishes and the run saves); the
-    second raises KeyboardInterrupt, which aborts without saving. `agreed(n_proc)` is the loop's
-    check at a step boundary: with several processes it is true on every process as soon as any
-    process was signalled (one small all-gather per step), so all stop and save at the same step.
-    """
-
-    def __init__(self):
-        self.requested = False
-        self._old = {s: signal.signal(s, self._handle) for s in (signal.SIGINT, signal.SIGTERM)}
-
-    def _handle(self, signum, frame):
-        if self.requested:
-            raise KeyboardInterrupt
-        self.requested = True
-        print(f"{signal.Signals(signum).name}: stopping after the step in flight, then saving "
-              "(send it again to abort without saving)", file=sys.stderr, flush=True)
-
-    def agreed(self, n_proc: int) -> bool:
-        if n_proc == 1:
-            return self.requested
-        import numpy as np
-        from jax.experimental import multihost_utils
-
-        flags = multihost_utils.process_allgather(np.int32(self.requested))
-        self.requested = bool(np.any(flags))
-        return self.requested
-
-    def restore(self) -> None:
-        for s, h in self._old.items():
-            signal.signal(s, h)
-
-
-def _test_signal_hook():
-    """Test hook: TOPICFM_TEST_SIGNAL_AT="STEP[:SIG],..." (SIG: TERM or INT, default TERM) sends this
-    process the signal right after the step that starts at STEP is dispatched (its state already
-    donated, its results not yet taken): the moment at which raising in the handler used to lose the
-    run. An entry given twice sends the signal twice."""
-    at: dict[int, list[int]] = {}
-    for item in os.environ.get("TOPICFM_TEST_SIGNAL_AT", "").split(","):
-        if item.strip():
-            k, _, name = item.strip().partition(":")
-            at.setdefault(int(k), []).append(getattr(signal, f"SIG{name or 'TERM'}"))
-
-    def hook(step, new_state, metrics):
-        for sig in at.get(step, ()):
-            os.kill(os.getpid(), sig)
-        return new_state, metrics
-
-    return hook
 
 
 if __name__ == "__main__":
