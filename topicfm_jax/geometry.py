@@ -12,6 +12,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from topicfm_jax.utils import images
+
 HOMOGRAPHY_RANSAC_PX = 3.0
 HOMOGRAPHY_CONFIDENCE = 0.99999
 HOMOGRAPHY_TOP_K = 1088
@@ -381,7 +383,10 @@ def check_matches(
 
 @dataclass(frozen=True)
 class Resize:
-    """A protocol resize of one image: native (w, h) -> new (w, h), with per-axis scales new/native."""
+    """A protocol resize of one image: native (w, h) -> new (w, h), with per-axis scales new/native.
+
+    Sizes are (w, h) here, as OpenCV's dsize and `image_corners`; they pair with (x, y) keypoints.
+    """
 
     native: tuple[int, int]
     new: tuple[int, int]
@@ -406,37 +411,29 @@ class Resize:
 def resize_shape(
     w: int, h: int, rule: str, size: int = 0, multiple: int = 8, max_size: int | None = None
 ) -> tuple[int, int]:
-    """New (w, h) for a protocol resize rule, floored to a multiple of `multiple`.
+    """Adapter in (w, h) order for eval.py: `utils.images.resize_shape(h, w, ...)` with (w, h) in and out.
 
-    rule: 'shorter_down' (shorter side to `size` only when larger: HPatches), 'longer' (longer side to
-    `size`, up or down: MegaDepth), 'fixed' (exactly size x size*3/4 landscape, i.e. ScanNet 640x480
-    for size 640), 'none' (native size). max_size (optional, not part of any protocol) then caps the
-    longer side for quick runs.
+    Rules as there: 'shorter_down' (HPatches), 'longer' (MegaDepth), 'fixed' (ScanNet 640x480 for size
+    640), 'none'; max_size caps the longer side; both sides floored to `multiple`. Prefer
+    `protocol_resize(image, ...)`, which returns the resized image and its `Resize`.
     """
-    if rule == "shorter_down":
-        s = size / min(w, h) if min(w, h) > size else 1.0
-    elif rule == "longer":
-        s = size / max(w, h)
-    elif rule == "none":
-        s = 1.0
-    elif rule == "fixed":
-        nw, nh = size, size * 3 // 4
-        s = None
-    else:
-        raise ValueError(f"resize_shape: unknown rule {rule!r}; expected shorter_down, longer, fixed or none")
-    if s is not None:
-        nw, nh = int(round(w * s)), int(round(h * s))
-    if max_size is not None and max(nw, nh) > max_size:
-        c = max_size / max(nw, nh)
-        nw, nh = int(round(nw * c)), int(round(nh * c))
-    nw, nh = max(multiple, nw // multiple * multiple), max(multiple, nh // multiple * multiple)
+    nh, nw = images.resize_shape(h, w, rule, size, multiple, max_size=max_size)
     return nw, nh
 
 
 def resize_image(image: np.ndarray, new: tuple[int, int]) -> np.ndarray:
-    """cv2.resize to (w, h), INTER_AREA when shrinking, INTER_LINEAR when enlarging."""
+    """cv2.resize to new = (w, h) (a `Resize.new`), INTER_AREA when shrinking, INTER_LINEAR when enlarging."""
+    return images.resize_image(image, (new[1], new[0]), "auto")
+
+
+def protocol_resize(
+    image: np.ndarray, rule: str, size: int = 0, multiple: int = 8, max_size: int | None = None
+) -> tuple[np.ndarray, Resize]:
+    """An evaluation protocol's resize of one image [H, W(, C)] -> (resized image, its `Resize`).
+
+    The rule is `utils.images.resize_shape` (rules 'shorter_down', 'longer', 'fixed', 'none'; sides
+    floored to `multiple`, longer side capped at max_size); INTER_AREA when shrinking, else INTER_LINEAR.
+    """
     h, w = image.shape[:2]
-    if (w, h) == tuple(new):
-        return image
-    interp = cv2.INTER_AREA if new[0] * new[1] < w * h else cv2.INTER_LINEAR
-    return cv2.resize(image, tuple(int(v) for v in new), interpolation=interp)
+    nh, nw = images.resize_shape(h, w, rule, size, multiple, max_size=max_size)
+    return images.resize_image(image, (nh, nw), "auto"), Resize((w, h), (nw, nh))

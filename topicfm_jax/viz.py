@@ -16,27 +16,10 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from topicfm_jax.utils.images import to_rgb_uint8  # noqa: E402
+
 COARSE_STRIDE = 8
 GAP = 10  # pixels between the two images of a pair picture
-
-
-def to_rgb_uint8(image: np.ndarray) -> np.ndarray:
-    """[H, W] / [H, W, 1|3|4], uint8 or float ([0, 1] or [0, 255]) -> [H, W, 3] uint8."""
-    img = np.asarray(image)
-    if img.dtype != np.uint8:
-        f = img.astype(np.float32)
-        if f.size and f.max() <= 1.0:
-            f = f * 255.0
-        img = np.clip(np.round(f), 0, 255).astype(np.uint8)
-    if img.ndim == 2:
-        img = np.repeat(img[..., None], 3, axis=2)
-    elif img.ndim == 3 and img.shape[2] == 1:
-        img = np.repeat(img, 3, axis=2)
-    elif img.ndim == 3 and img.shape[2] == 4:
-        img = img[..., :3]
-    elif not (img.ndim == 3 and img.shape[2] == 3):
-        raise ValueError(f"image: expected [H, W] or [H, W, 1|3|4], got shape {img.shape}")
-    return np.ascontiguousarray(img)
 
 
 def side_by_side(image0: np.ndarray, image1: np.ndarray, gap: int = GAP) -> tuple[np.ndarray, int]:

@@ -41,19 +41,13 @@ def _fail(msg: str) -> int:
 
 def read_image(path: str, name: str) -> tuple[np.ndarray, np.ndarray]:
     """-> (gray uint8 [H, W] for matching, as the reference reads images; RGB uint8 [H, W, 3] for drawing)."""
-    import cv2
+    from topicfm_jax.utils.images import ImageReadError
+    from topicfm_jax.utils.images import read_image as read
 
-    p = Path(path)
-    if not p.exists():
-        raise UserError(f"{name}: file not found: {p}")
-    if not p.is_file():
-        raise UserError(f"{name}: {p} is not a file")
-    gray = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
-    colour = cv2.imread(str(p), cv2.IMREAD_COLOR)
-    if gray is None or colour is None:
-        raise UserError(f"{name}: cannot read {p} as an image (OpenCV could not decode it); use a PNG, JPEG, "
-                        "BMP, TIFF or WebP file")
-    return gray, cv2.cvtColor(colour, cv2.COLOR_BGR2RGB)
+    try:
+        return read(path, name, gray=True), read(path, name)
+    except ImageReadError as e:
+        raise UserError(str(e)) from e
 
 
 def check_writable(path: Path, option: str) -> None:

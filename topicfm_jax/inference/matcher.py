@@ -15,12 +15,10 @@ import functools
 import math
 import os
 import time
-import warnings
 from collections import OrderedDict
 from collections.abc import Mapping
 from pathlib import Path
 
-import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -32,6 +30,15 @@ from topicfm_jax.models.coarse import cell_to_pixel
 from topicfm_jax.models.fine import refine_keypoints
 from topicfm_jax.models.topicfm import TopicFM, init_variables
 from topicfm_jax.utils.chunks import execution_settings, from_chunks, to_chunks
+from topicfm_jax.utils.images import (
+    INPUT_RANGES,
+    InputError,
+    InputWarning,
+    input_scale,
+    resize_image,
+    resize_shape,
+    to_gray_float,
+)
 
 MIN_SIZE = 64  # smallest side (after resize) that leaves cells inside the border removal
 
@@ -56,66 +63,6 @@ class MatchOutput:
     topic_map1: jax.Array
     covisible_topics: jax.Array
     covisible_probs: jax.Array
-
-
-class InputError(ValueError):
-    """An input the matcher cannot use (names the argument, expected and actual shapes)."""
-
-
-class InputWarning(UserWarning):
-    """An input the matcher uses but whose values look wrong for their type (e.g. 8-bit data in uint16)."""
-
-
-FLOAT_TOLERANCE = 1e-3  # floats may exceed [0, 1] / [0, 255] by this much (rounding), then are clipped
-INPUT_RANGES = {  # the one table of accepted image values (README "Errors and limits"); see `input_scale`
-    "uint8": "0..255, divided by 255",
-    "uint16": "0..65535, divided by 65535 (a warning when every value is <= 255: 8-bit data in a 16-bit array)",
-    "other integers": "int8/16/32/64, uint32/64: must hold 0..255 (read as 8-bit, divided by 255); "
-                      "anything else is refused: give 16-bit data as uint16",
-    "floats": "float16/32/64, finite: [0, 1] as they are, or [0, 255] (divided by 255) when the maximum "
-              "exceeds 1; below 0 or above 255 refused",
-    "refused": "bool, complex and non-numeric arrays, NaN/inf, empty arrays",
-}
-
-
-def _range_text(lo: float, hi: float) -> str:
-    return f"{lo:g}..{hi:g}"
-
-
-def input_scale(a: np.ndarray, name: str = "image") -> float:
-    """The divisor that maps image array `a` (any dtype the matcher takes) to [0, 1], by `INPUT_RANGES`.
-
-    Raises InputError (naming `name`, the dtype and the range of values seen) when the values do
-    not fit the dtype's rule; warns (InputWarning) on a uint16 array holding only 0..255.
-    """
-    if a.dtype == bool or not (np.issubdtype(a.dtype, np.integer) or np.issubdtype(a.dtype, np.floating)):
-        raise InputError(f"{name}: expected a numeric image (uint8, uint16, other integers holding 0..255, or "
-                         f"float), got dtype {a.dtype}")
-    if a.size == 0:
-        raise InputError(f"{name}: the image is empty (shape {a.shape})")
-    if a.dtype == np.uint8:
-        return 255.0
-    if np.issubdtype(a.dtype, np.floating):
-        if not np.isfinite(a).all():
-            raise InputError(f"{name}: the image holds NaN or inf values")
-    lo, hi = float(a.min()), float(a.max())
-    if a.dtype == np.uint16:
-        if 0 < hi <= 255:
-            warnings.warn(f"{name}: uint16 image with values {_range_text(lo, hi)}: this looks like 8-bit data in a "
-                          "16-bit array; it is read as 16-bit (divided by 65535, nearly black). Pass "
-                          "image.astype(np.uint8) if it is 8-bit", InputWarning, stacklevel=4)
-        return 65535.0
-    if np.issubdtype(a.dtype, np.integer):
-        if lo < 0 or hi > 255:
-            raise InputError(f"{name}: {a.dtype} image with values {_range_text(lo, hi)}: integer images other than "
-                             "uint8/uint16 must hold 0..255 (read as 8-bit); give 16-bit data as uint16 "
-                             "(image.astype(np.uint16)), or floats in [0, 1]")
-        return 255.0
-    if lo < -FLOAT_TOLERANCE or hi > 255.0 + FLOAT_TOLERANCE:
-        hint = " (for values in [-1, 1] pass (image + 1) / 2)" if lo >= -1 - FLOAT_TOLERANCE and hi <= 1 + 1e-3 else ""
-        raise InputError(f"{name}: float image with values {_range_text(lo, hi)}: float images must lie in [0, 1] "
-                         f"(or [0, 255]){hint}")
-    return 1.0 if hi <= 1.0 + FLOAT_TOLERANCE else 255.0
 
 
 def _as_nhwc(x, name: str) -> jax.Array:
@@ -474,53 +421,13 @@ def ransac_check(ransac: str | None) -> str | None:
     raise InputError(f"ransac must be 'F', 'H', 'none' or None, got {ransac!r}")
 
 
-def to_gray_float(image, name: str = "image") -> np.ndarray:
-    """numpy/jax image [H, W] or [H, W, 1|3|4] -> float32 [H, W] in [0, 1].
-
-    Values are read by the one table `INPUT_RANGES` (`input_scale`): uint8 / 255, uint16 / 65535,
-    other integers holding 0..255 / 255, floats in [0, 1] as they are or in [0, 255] / 255; other
-    values, NaN/inf and empty arrays raise InputError. RGB(A) is converted with the BT.601 weights
-    (cv2 RGB2GRAY; alpha dropped).
-    """
-    a = np.asarray(image)
-    if a.dtype == bool or not (np.issubdtype(a.dtype, np.integer) or np.issubdtype(a.dtype, np.floating)):
-        input_scale(a, name)  # raises: not numeric
-    colour = a.ndim == 3 and a.shape[-1] in (1, 3, 4)
-    if a.ndim != 2 and not colour:
-        raise InputError(f"{name}: expected a gray [H, W] or colour [H, W, 3] image, got shape {a.shape}")
-    if a.size == 0:
-        raise InputError(f"{name}: the image is empty (shape {a.shape})")
-    scale = input_scale(a[..., :3] if colour else a, name)
-    if colour:
-        if a.shape[-1] == 1:
-            a = a[..., 0]
-        else:
-            a = np.ascontiguousarray(a[..., :3])
-            if a.dtype not in (np.uint8, np.uint16, np.float32):
-                a = a.astype(np.float32)
-            a = cv2.cvtColor(a, cv2.COLOR_RGB2GRAY)
-    a = a.astype(np.float32)
-    if scale != 1.0:
-        a = a / scale
-    return np.clip(a, 0.0, 1.0)
-
-
 def resized_shape(h: int, w: int, rule: ResizeConfig) -> tuple[int, int]:
     """(H, W) after the resize rule, floored to the network multiple (16).
 
     mode 'longer'/'shorter': that side becomes `size` (never larger with only_downscale); 'none'
     keeps the size. The other side keeps the aspect ratio (rounded), then both are floored to 16.
     """
-    if rule.mode == "none" or rule.size <= 0:
-        s = 1.0
-    else:
-        ref = max(h, w) if rule.mode == "longer" else min(h, w)
-        s = rule.size / ref
-        if rule.only_downscale:
-            s = min(s, 1.0)
-    nh = int(round(h * s)) // NETWORK_MULTIPLE * NETWORK_MULTIPLE
-    nw = int(round(w * s)) // NETWORK_MULTIPLE * NETWORK_MULTIPLE
-    return nh, nw
+    return resize_shape(h, w, rule.mode, rule.size, NETWORK_MULTIPLE, rule.only_downscale)
 
 
 def bucket_shape(h: int, w: int, bucket: int) -> tuple[int, int]:
@@ -546,9 +453,7 @@ def prepare_image(image, rule: ResizeConfig, name: str = "image") -> tuple[np.nd
             f"multiples of {NETWORK_MULTIPLE}); each side must be at least {MIN_SIZE} px there "
             "(use a larger image, or a larger resize size)"
         )
-    if (nh, nw) != (h, w):
-        g = cv2.resize(g, (nw, nh), interpolation=cv2.INTER_LINEAR)
-    return g, (w / nw, h / nh)
+    return resize_image(g, (nh, nw), "linear"), (w / nw, h / nh)
 
 
 def prepare_variables(cfg: ModelConfig, variables) -> dict:
