@@ -178,3 +178,22 @@ def test_ransac_keyword_adds_an_inlier_mask(m):
     assert b.ransac == "H" and b.ransac_px == 5.0
     with pytest.raises(InputError, match="ransac must be"):
         m(A0, A1, ransac="homography")
+
+
+def test_match_returns_the_reference_intermediates(m):
+    """`match(..., return_intermediates=True)`: the parity route, NCHW features, compacted matches; the fine
+    stage alone (`fine_at`) at those pairs gives the same fine keypoints."""
+    from topicfm_jax.inference.matcher import match
+    from topicfm_jax.reference.intermediates import fine_at
+
+    g0, g1 = m.prepare(A0)[0], m.prepare(A1)[0]  # 192x320: coarse 24x40
+    res, inter = match(m.variables, m.cfg, g0, g1, return_intermediates=True)
+    n = int(np.asarray(res.valid).sum())
+    assert n >= 20 and len(inter["mconf"]) == n and inter["b_ids"].dtype == np.int32
+    c = inter["feat_c0"].shape[1]
+    assert inter["feat_c0"].shape == (1, c, 24, 40) and inter["conf_matrix"].shape == (1, 24 * 40, 24 * 40)
+    assert np.all(np.diff(inter["i_ids"]) >= 0), "matches ordered as the reference: i ascending"
+    f0, f1 = (inter[k].transpose(0, 2, 3, 1) for k in ("feat_f0", "feat_f1"))
+    fo = fine_at(m.variables, m.cfg, f0, f1, inter["b_ids"], inter["i_ids"], inter["j_ids"], (24, 40), (24, 40), 192)
+    np.testing.assert_allclose(fo["mkpts0_f"], inter["mkpts0_f"], atol=1e-4)
+    np.testing.assert_allclose(fo["mkpts1_f"], inter["mkpts1_f"], atol=1e-3)

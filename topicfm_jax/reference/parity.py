@@ -66,8 +66,9 @@ def run_parity(folder: str | Path, weights: str | None = None, min_assign: float
     import jax
     import jax.numpy as jnp
 
-    from topicfm_jax.inference.matcher import fine_at, match
+    from topicfm_jax.inference.matcher import match
     from topicfm_jax.reference.convert import load_reference_weights
+    from topicfm_jax.reference.intermediates import fine_at
 
     folder = Path(folder)
     meta = json.loads((folder / "config.json").read_text())
