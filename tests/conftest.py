@@ -1,8 +1,6 @@
 """Shared test fixtures. Tests that read ../shared fail (not skip) under CI=true when it is missing."""
 
-import importlib.util
 import os
-import sys
 from pathlib import Path
 
 import pytest
@@ -34,13 +32,3 @@ def require_torch():
 def shared_parity():
     return require_shared("parity")
 
-
-@pytest.fixture(scope="session")
-def ev():
-    """The top-level eval.py script as a module (it is not part of the package)."""
-    script = Path(__file__).resolve().parents[1] / "eval.py"
-    spec = importlib.util.spec_from_file_location("topicfm_eval_script", script)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod
-    spec.loader.exec_module(mod)
-    return mod

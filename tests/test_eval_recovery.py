@@ -1,5 +1,6 @@
-"""eval.py with bad inputs and interrupted runs: problems reported at once, bad pairs skipped with a
-reason, results.json kept as pairs finish, and a re-run continues."""
+"""The evaluation (evaluation.runner.main, what eval.py runs) with bad inputs and interrupted runs:
+problems reported at once, bad pairs skipped with a reason, results.json kept as pairs finish, and a
+re-run continues."""
 
 import json
 from pathlib import Path
@@ -9,6 +10,7 @@ import numpy as np
 import pytest
 
 from topicfm_jax.data.manifest import read_manifest, validate_pairs
+from topicfm_jax.evaluation import runner
 
 ROOT = Path(__file__).resolve().parents[1]
 CONVENTIONS = {k: "relative to the folder holding this manifest" for k in
@@ -89,10 +91,10 @@ def test_validate_pairs_finds_every_problem(tmp_path):
         assert any(EXPECT[pid] in m for m in msgs), (pid, msgs)
 
 
-def test_eval_reports_all_problems_and_skips_bad_pairs(ev, tmp_path, capsys):
+def test_eval_reports_all_problems_and_skips_bad_pairs(tmp_path, capsys):
     manifest = _write_manifest(tmp_path, [_h("good"), *BAD.values(), _pose("goodpose"),
                                           _h("wide", image0="wide.png", size0=[112, 80])])
-    doc = ev.main(_argv(manifest, tmp_path / "o"), extra_methods={"m": Counting()})
+    doc = runner.main(_argv(manifest, tmp_path / "o"), extra_methods={"m": Counting()})
     err = capsys.readouterr().err
     assert f"{len(BAD)} input problem(s)" in err
     for pid, text in EXPECT.items():
@@ -109,22 +111,22 @@ def test_eval_reports_all_problems_and_skips_bad_pairs(ev, tmp_path, capsys):
     assert doc["summary"]["homography/syn/c"]["m"]["pairs"] == 1
 
 
-def test_eval_strict_and_nothing_left_exit_2(ev, tmp_path, capsys):
+def test_eval_strict_and_nothing_left_exit_2(tmp_path, capsys):
     manifest = _write_manifest(tmp_path, [_h("good"), BAD["zero-H"]])
     with pytest.raises(SystemExit) as e:
-        ev.main(_argv(manifest, tmp_path / "o", "--strict"), extra_methods={"m": Counting()})
+        runner.main(_argv(manifest, tmp_path / "o", "--strict"), extra_methods={"m": Counting()})
     assert e.value.code == 2 and "refusing (--strict)" in capsys.readouterr().err
     manifest = _write_manifest(tmp_path, [BAD["zero-H"], BAD["text"]])
     with pytest.raises(SystemExit) as e:
-        ev.main(_argv(manifest, tmp_path / "o"), extra_methods={"m": Counting()})
+        runner.main(_argv(manifest, tmp_path / "o"), extra_methods={"m": Counting()})
     assert e.value.code == 2 and "no valid pair left" in capsys.readouterr().err
 
 
-def test_eval_interrupted_run_keeps_results_and_continues(ev, tmp_path, capsys):
+def test_eval_interrupted_run_keeps_results_and_continues(tmp_path, capsys):
     manifest = _write_manifest(tmp_path, [_h("p1"), _h("p2", H_0to1=np.eye(3).tolist()), _pose("p3")])
     out = tmp_path / "o"
     with pytest.raises(KeyboardInterrupt):
-        ev.main(_argv(manifest, out), extra_methods={"m": Counting(fail_on_call=2)})
+        runner.main(_argv(manifest, out), extra_methods={"m": Counting(fail_on_call=2)})
     saved = json.loads((out / "results.json").read_text())
     assert saved["meta"]["complete"] is False
     assert [r["id"] for r in saved["pairs"]] == ["p1"]
@@ -132,7 +134,7 @@ def test_eval_interrupted_run_keeps_results_and_continues(ev, tmp_path, capsys):
     first = saved["pairs"][0]
     # the re-run computes only p2 and p3 and keeps p1 as it was
     again = Counting()
-    doc = ev.main(_argv(manifest, out), extra_methods={"m": again})
+    doc = runner.main(_argv(manifest, out), extra_methods={"m": again})
     assert again.calls == 2 and "1 of 3 pairs already done" in capsys.readouterr().err
     saved = json.loads((out / "results.json").read_text())
     assert saved["meta"]["complete"] is True
@@ -141,8 +143,8 @@ def test_eval_interrupted_run_keeps_results_and_continues(ev, tmp_path, capsys):
     assert doc["summary"]["homography/syn/c"]["m"]["pairs"] == 2
     # other settings are refused; --restart recomputes everything
     with pytest.raises(SystemExit) as e:
-        ev.main(_argv(manifest, out, "--seed", "1"), extra_methods={"m": Counting()})
+        runner.main(_argv(manifest, out, "--seed", "1"), extra_methods={"m": Counting()})
     assert e.value.code == 2 and "seed" in capsys.readouterr().err
     fresh = Counting()
-    ev.main(_argv(manifest, out, "--restart"), extra_methods={"m": fresh})
+    runner.main(_argv(manifest, out, "--restart"), extra_methods={"m": fresh})
     assert fresh.calls == 3

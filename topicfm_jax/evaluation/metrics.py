@@ -79,7 +79,3 @@ def success_rate(errors: Iterable[float], thresholds: Sequence[float]) -> dict[s
     err = np.asarray(list(errors), dtype=np.float64).reshape(-1)
     return {f"success@{t}": float(np.mean(err < t)) if len(err) else 0.0 for t in thresholds}
 
-
-def pose_error_max(R_err_deg: float, t_err_deg: float) -> float:
-    """The pose error used for the pose AUC: max(rotation error, translation angle error)."""
-    return float(max(R_err_deg, t_err_deg))
