@@ -32,8 +32,8 @@ from inference import timed_alternately  # noqa: E402
 from topicfm_jax.config import ModelConfig, TrainConfig, preset  # noqa: E402
 from topicfm_jax.data.sources import make_source  # noqa: E402
 from topicfm_jax.models.topicfm import TopicFM  # noqa: E402
-from topicfm_jax.training.parallel import make_mesh, shard_batch  # noqa: E402
-from topicfm_jax.training.step import create_state, jit_train_step, loss_and_aux, replicate_state  # noqa: E402
+from topicfm_jax.training.parallel import make_mesh, replicate, shard_batch  # noqa: E402
+from topicfm_jax.training.step import create_state, jit_train_step, loss_and_aux  # noqa: E402
 from topicfm_jax.utils.host_memory import keep_freed_memory  # noqa: E402
 
 PATHS = ("auto", "xla")
@@ -120,7 +120,7 @@ def stage_fns(cfg: ModelConfig, tc: TrainConfig, batch: dict):
 def step_call(cfg: ModelConfig, tc: TrainConfig, mesh, batch):
     """(run, compile seconds): `run()` does one donated train step on `batch`, keeping the new state."""
     step = jit_train_step(cfg, tc, mesh)
-    holder = {"state": replicate_state(create_state(cfg, tc), mesh)}
+    holder = {"state": replicate(create_state(cfg, tc), mesh)}
 
     def run():
         holder["state"], m = step(holder["state"], batch)

@@ -17,9 +17,9 @@ from topicfm_jax.config import TrainConfig, preset
 from topicfm_jax.data.loader import Loader
 from topicfm_jax.data.sources import make_source
 from topicfm_jax.models.topic import gumbel_top_k
-from topicfm_jax.training.parallel import make_mesh, shard_batch
-from topicfm_jax.training.step import create_state, jit_train_step, learning_rate_schedule, replicate_state
-from topicfm_jax.training.validation import validate
+from topicfm_jax.training.parallel import make_mesh, replicate, shard_batch
+from topicfm_jax.training.step import create_state, jit_train_step, learning_rate_schedule
+from topicfm_jax.training.validation import held_out_scores
 
 SIZE = (96, 128)
 CFG = preset("small")
@@ -34,7 +34,7 @@ def setup():
 
 
 def fresh(mesh):
-    return replicate_state(create_state(CFG, TC), mesh)
+    return replicate(create_state(CFG, TC), mesh)
 
 
 def test_small_overfits_two_pairs(setup):
@@ -48,7 +48,7 @@ def test_small_overfits_two_pairs(setup):
         losses.append(float(m["loss"]))
     assert losses[-1] < losses[0] / 5, f"loss {losses[0]:.3f} -> {losses[-1]:.3f}"
     # its coarse matches on those pairs are mostly correct by the GT
-    v = validate({"params": state.params, "batch_stats": state.batch_stats}, CFG.replace(
+    v = held_out_scores({"params": state.params, "batch_stats": state.batch_stats}, CFG.replace(
         match=CFG.match.__class__(**{**CFG.match.__dict__, "thr": 0.05})), src, [0, 1])
     assert v["n_matches"] >= 10 and v["precision"] > 0.7, v
 
@@ -118,7 +118,7 @@ def test_exact_resume_and_checkpoint_policy(setup, tmp_path):
     restored, extra = ck.restore(create_state(CFG, TC))
     assert int(restored.step) == 2 and extra["loader"] == {"epoch": 0, "step_in_epoch": 2}
     with Loader(src, 2, seed=3, start=extra["loader"]) as ld:
-        resumed = run(replicate_state(restored, mesh), ld, 2)
+        resumed = run(replicate(restored, mesh), ld, 2)
     for a, b in zip(_params(straight), _params(resumed), strict=True):
         np.testing.assert_array_equal(a, b)
 
@@ -164,15 +164,15 @@ MULTI = textwrap.dedent("""
     import jax, numpy as np
     from topicfm_jax.config import TrainConfig, preset
     from topicfm_jax.data.sources import make_source
-    from topicfm_jax.training.parallel import make_mesh, shard_batch
-    from topicfm_jax.training.step import create_state, jit_train_step, replicate_state
+    from topicfm_jax.training.parallel import make_mesh, replicate, shard_batch
+    from topicfm_jax.training.step import create_state, jit_train_step
     cfg, tc = preset("small"), TrainConfig(batch_size=8, lr=1e-3, warmup_steps=1)
     src = make_source("synthetic", size=(64, 96), seed=2, length=8)
     batch = {k: np.stack([src[i][k] for i in range(8)]) for k in src[0]}
     out = {}
     for n in (1, 8):
         mesh = make_mesh(n)
-        state, m = jit_train_step(cfg, tc, mesh)(replicate_state(create_state(cfg, tc), mesh), shard_batch(batch, mesh))
+        state, m = jit_train_step(cfg, tc, mesh)(replicate(create_state(cfg, tc), mesh), shard_batch(batch, mesh))
         if n == 8:
             assert len(state.params["backbone"]["conv1"]["kernel"].sharding.device_set) == 8
         leaves = [np.asarray(x).ravel() for x in jax.tree.leaves(jax.device_get(state.params))]

@@ -131,9 +131,5 @@ def jit_train_step(cfg: ModelConfig, tc: TrainConfig, mesh):
     )
 
 
-def replicate_state(state: TrainState, mesh) -> TrainState:
-    return jax.device_put(state, replicated(mesh))
-
-
 def variables_of(state: TrainState) -> dict:
     return {"params": state.params, "batch_stats": state.batch_stats}

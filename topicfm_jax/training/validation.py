@@ -1,4 +1,4 @@
-"""Validation during training: coarse match precision and, for homography pairs, corner-error AUC.
+"""Held-out validation during training: coarse match precision and, for homography pairs, corner-error AUC.
 
 Runs the inference `match` (BatchNorm in eval mode) on a fixed held-out set of the training
 source. A predicted coarse match (i, j) is correct when image0 cell i warps (GT) to within one
@@ -12,16 +12,18 @@ from collections.abc import Sequence
 import numpy as np
 
 from topicfm_jax.config import COARSE_STRIDE, ModelConfig
-from topicfm_jax.evaluation.metrics import error_auc
+from topicfm_jax.evaluation.metrics import HOMOGRAPHY_AUC_THRESHOLDS_PX, error_auc
 from topicfm_jax.geometry import estimate_homography, homography_corner_error
-from topicfm_jax.inference.matcher import match
+from topicfm_jax.inference.network import match
 from topicfm_jax.training.step import ground_truth
 
-AUC_PX = (3, 5, 10)
 
+def held_out_scores(variables, cfg: ModelConfig, source, indices: Sequence[int]) -> dict[str, float]:
+    """-> {precision, n_matches (mean), auc3/auc5/auc10 (homography pairs only)}.
 
-def validate(variables, cfg: ModelConfig, source, indices: Sequence[int]) -> dict[str, float]:
-    """-> {precision, n_matches (mean), auc@3/5/10 (homography pairs only)}."""
+    The AUCs are `evaluation.metrics.error_auc` of the corner errors at HOMOGRAPHY_AUC_THRESHOLDS_PX
+    (its `auc@5` is `auc5` here: the training log and the best checkpoint's score keep that name).
+    """
     n_correct = n_pred = 0
     errors, counts = [], []
     for i in indices:
@@ -49,5 +51,5 @@ def validate(variables, cfg: ModelConfig, source, indices: Sequence[int]) -> dic
             errors.append(homography_corner_error(s["H_0to1"], H, (im0.shape[2], im0.shape[1])))
     res = {"precision": n_correct / max(n_pred, 1), "n_matches": float(np.mean(counts)) if counts else 0.0}
     if errors:
-        res.update({k.replace("auc@", "auc"): v for k, v in error_auc(errors, AUC_PX).items()})
+        res.update({k.replace("auc@", "auc"): v for k, v in error_auc(errors, HOMOGRAPHY_AUC_THRESHOLDS_PX).items()})
     return res
