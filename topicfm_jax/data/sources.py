@@ -51,9 +51,9 @@ class TrainSource:
 
 
 def photo_sources(data_dir):
-    """--data-dir for synthetic pairs: None (scikit-image's photos), a folder, a comma-separated
-    list of folders and the word `skimage`, or a list of such entries (the flag repeated: each entry
-    is taken whole, commas included) -> the `source` argument of SyntheticPairs."""
+    """Photo folders for synthetic pairs: None (scikit-image's photos), a folder, a comma-separated
+    list of folders and the word `skimage`, or a list of such entries (each entry is taken whole,
+    commas included) -> the `source` argument of SyntheticPairs."""
     if data_dir is None:
         return None
     if isinstance(data_dir, list | tuple):
@@ -94,11 +94,13 @@ def make_source(kind: str, data_dir: str | Path | None = None, index: str | Path
             kw["photometric"] = photometric
         return TrainSource(SyntheticPairs(source=photo_sources(data_dir), size=size, seed=seed, **kw), kind)
     if isinstance(data_dir, list | tuple):
-        raise ValueError(f"--data {kind} takes one --data-dir, the dataset root (got {len(data_dir)})")
-    if data_dir is None or not Path(data_dir).is_dir():
-        raise FileNotFoundError(f"--data {kind} needs --data-dir, the dataset root (got {data_dir!r})")
+        raise ValueError(f"{kind} data takes one data_dir, the dataset root (got {len(data_dir)})")
+    if data_dir is None:
+        raise FileNotFoundError(f"{kind} data needs data_dir, the dataset root")
+    if not Path(data_dir).is_dir():
+        raise FileNotFoundError(f"{kind} data: the dataset root {str(data_dir)!r} (data_dir) is not a folder")
     if index is None:
-        raise FileNotFoundError(f"--data {kind} needs --index: the scene-info npz / index list of the split")
+        raise FileNotFoundError(f"{kind} data needs an index: the scene-info npz / index list of the split")
     if kind == "megadepth":
         from topicfm_jax.data.megadepth import MegaDepthDataset
 

@@ -36,3 +36,19 @@ def restore_newest_intact(ckpts, state):
         return state, extra, damaged
     raise CheckpointError(f"no checkpoint in {ckpts.path / 'last'} restores: "
                           + "; ".join(f"step {k}: {why}" for k, why in failed))
+
+
+def check_resumable(old_meta: dict | None, model_cfg, train_cfg, run, workdir) -> None:
+    """SetupError unless a run folder whose config.json is `old_meta` (None: none written) can go on
+    with these settings: the same model config, and the same global batch (the data position counts
+    global batches). Anything else may change between sessions."""
+    from topicfm_jax.config import ModelConfig
+    from topicfm_jax.training.run_config import SetupError
+
+    if old_meta is not None and ModelConfig.from_dict(old_meta["model"]) != model_cfg:
+        raise SetupError(f"{workdir} holds a different model config than --preset {run.preset}; "
+                         "use another --ckpt-dir or the same preset")
+    old_batch = (old_meta or {}).get("train", {}).get("batch_size", train_cfg.batch_size)
+    if old_batch != train_cfg.batch_size:
+        raise SetupError(f"{workdir} was trained with --batch-size {old_batch} (global); resume "
+                         "with the same global batch size (the data position counts global batches)")
