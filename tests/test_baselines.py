@@ -10,6 +10,7 @@ import skimage.data
 
 from topicfm_jax import geometry as geo
 from topicfm_jax.evaluation import baselines, methods
+from topicfm_jax.utils import images
 
 H = np.array([[0.95, 0.08, 15.0], [-0.06, 1.0, 10.0], [5e-5, -3e-5, 1.0]])
 
@@ -73,9 +74,13 @@ def test_flat_images_give_empty_result(make):
     assert len(m["confidence"]) == 0
 
 
-def test_gray_conversion_errors():
+@pytest.mark.parametrize("make", [baselines.sift_method, baselines.orb_method])
+def test_gray_conversion_errors(make):
+    bad = np.zeros((4, 4, 2), np.uint8)
     with pytest.raises(ValueError, match="shape"):
-        baselines.to_gray_uint8(np.zeros((4, 4, 2), np.uint8))
+        images.to_gray_uint8(bad)  # the conversion the baselines use
+    with pytest.raises(ValueError, match="shape"):
+        make()(bad, bad)
 
 
 def test_topicfm_wrapper_sorts_and_checks():

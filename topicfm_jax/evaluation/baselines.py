@@ -1,7 +1,7 @@
 """Classical baselines as evaluation "methods" (TopicFM's wrapper is in `evaluation.methods`).
 
 A method is a callable `method(image0, image1) -> dict` on numpy images (uint8 or float, gray
-[H, W] or RGB [H, W, 3], any size) returning
+[H, W] or RGB [H, W, 3], any size; made gray by `utils.images.to_gray_uint8`) returning
     keypoints0 [N, 2] float32, keypoints1 [N, 2] float32  (x, y) pixels of the images passed in,
     confidence [N] float32, sorted descending.
 
@@ -18,32 +18,13 @@ from collections.abc import Callable
 import cv2
 import numpy as np
 
+from topicfm_jax.utils.images import to_gray_uint8
+
 Method = Callable[[np.ndarray, np.ndarray], dict]
 
 SIFT_RATIO = 0.8
 ORB_FEATURES = 5000
 ORB_BITS = 256
-
-
-def to_gray_uint8(image: np.ndarray) -> np.ndarray:
-    """[H, W] or [H, W, 3|4] uint8/float (float in [0, 1] or [0, 255]) -> [H, W] uint8 gray."""
-    img = np.asarray(image)
-    if img.ndim == 3 and img.shape[2] == 1:
-        img = img[..., 0]
-    if img.ndim == 3:
-        if img.shape[2] not in (3, 4):
-            raise ValueError(f"image: expected [H, W], [H, W, 3] or [H, W, 4], got shape {img.shape}")
-        img = img[..., :3]
-    elif img.ndim != 2:
-        raise ValueError(f"image: expected [H, W], [H, W, 3] or [H, W, 4], got shape {img.shape}")
-    if img.dtype != np.uint8:
-        f = img.astype(np.float32)
-        if f.size and f.max() <= 1.0:
-            f = f * 255.0
-        img = np.clip(np.round(f), 0, 255).astype(np.uint8)
-    if img.ndim == 3:
-        img = cv2.cvtColor(np.ascontiguousarray(img), cv2.COLOR_RGB2GRAY)
-    return np.ascontiguousarray(img)
 
 
 def empty_result() -> dict:

@@ -30,6 +30,7 @@ from topicfm_jax.data.manifest import (
 from topicfm_jax.evaluation import registry, report
 from topicfm_jax.evaluation.base import EvalOptions
 from topicfm_jax.evaluation.methods import build_methods
+from topicfm_jax.utils import images
 from topicfm_jax.utils.host_memory import keep_freed_memory
 
 USAGE = """\
@@ -124,28 +125,24 @@ def load_scene_info_pairs(index: str, data_root: str | None, dataset: str) -> li
 
 
 def read_pair_image(path: Path, declared: tuple[int, int] | None, where: str) -> np.ndarray:
-    """Image file -> RGB uint8 [H, W, 3]; checks the declared (w, h) when given (and non-zero)."""
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if img is None:
-        raise ManifestError(f"{where}: cannot read image {path}")
+    """Image file -> RGB uint8 [H, W, 3] (`utils.images.read_image`); ManifestError when the declared
+    (w, h) is given (and non-zero) and differs from the file's."""
+    img = images.read_image(path, where)
     h, w = img.shape[:2]
     if declared and all(declared) and tuple(declared) != (w, h):
         raise ManifestError(f"{where}: image {path} is {w}x{h}, the pair says {declared[0]}x{declared[1]}")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    return img
 
 
 def prepare(pair, opts: EvalOptions):
-    """Load both images and apply the protocol resize of the pair's kind.
+    """Load both images and apply the protocol resize of the pair's kind (`geometry.protocol_resize`).
 
     Returns (img0, img1, Resize0, Resize1, Protocol)."""
     proto = registry.get(pair.kind).protocol(pair)
-    out = []
-    for path, declared in ((pair.image0, pair.size0), (pair.image1, pair.size1)):
-        img = read_pair_image(path, declared, pair.id)
-        w, h = img.shape[1], img.shape[0]
-        new = geo.resize_shape(w, h, proto.rule, proto.size, opts.multiple, opts.max_size)
-        out.append((geo.resize_image(img, new), geo.Resize((w, h), new)))
-    (img0, rs0), (img1, rs1) = out
+    (img0, rs0), (img1, rs1) = (
+        geo.protocol_resize(read_pair_image(path, declared, pair.id), proto.rule, proto.size, opts.multiple,
+                            opts.max_size)
+        for path, declared in ((pair.image0, pair.size0), (pair.image1, pair.size1)))
     return img0, img1, rs0, rs1, proto
 
 
