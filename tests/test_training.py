@@ -1,5 +1,7 @@
-"""Training: overfitting, finite gradients, Gumbel sampling, optimiser schedule, checkpoints, resume."""
+"""Training: overfitting, finite gradients, Gumbel sampling, optimiser schedule, checkpoints, resume,
+run settings (RunConfig), the loop in-process and train.py."""
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -368,3 +370,125 @@ def test_data_dir_with_a_comma_in_its_name(tmp_path):
     assert len(photo_sources(f"{c},skimage")) > 2
     with pytest.raises(FileNotFoundError, match="is not a directory of photos"):
         photo_sources([str(tmp_path / "a"), str(c)])
+
+
+# --- run settings (RunConfig) and the loop in-process ------------------------------------------------
+
+
+def test_flag_defaults_come_from_the_configs():
+    """train.py's flags default to the dataclasses' defaults, and every RunConfig field has its flag."""
+    from topicfm_jax.training import flags
+    from topicfm_jax.training.run_config import RunConfig
+
+    args = flags.parse_args(["--steps", "3", "--ckpt-dir", "x"])
+    model, train_cfg, run = flags.configs(args)
+    assert model == preset("small") and train_cfg == TrainConfig() and run == RunConfig(steps=3)
+    dests = {a.dest for a in flags.build_parser()._actions}
+    for f in dataclasses.fields(RunConfig):
+        assert (f.name if f.name != "progress" else "no_progress") in dests, f.name
+    args = flags.parse_args(["--steps", "3", "--ckpt-dir", "x", "--data-dir", "a,b", "--data-dir", "c",
+                             "--warp-scale", "0.5,2", "--photometric", "strong", "--no-progress", "--keep", "1"])
+    _, _, run = flags.configs(args)
+    assert run.data_dir == ("a,b", "c") and run.warp_scale == (0.5, 2.0) and run.photometric == "strong"
+    assert not run.progress and run.keep == 1 and run.source_dir() == ["a,b", "c"]
+
+
+def test_run_config_round_trip_and_checks():
+    from topicfm_jax.training.run_config import RUN_KEY, RunConfig, RunConfigError, recorded_run_config
+
+    run = RunConfig(steps=7, data_dir=("p", "q"), warp_scale=(0.5, 2.0), warp_rotation=60, val_pairs=0,
+                    init="w", export="e", force=True, progress=False)
+    back = RunConfig.from_dict(json.loads(json.dumps(run.to_dict())))
+    assert back == run and back.geometry() == run.geometry() and back.geometry().max_rotation_deg == 60
+    assert recorded_run_config({RUN_KEY: run.to_dict()}) == run
+    assert RunConfig.from_dict({"steps": 5}) == RunConfig(steps=5)  # a record that lacks later fields
+    assert recorded_run_config({"model": {}, "train": {}}) is None  # a run written before RUN_KEY
+    with pytest.raises(RunConfigError, match="unknown run setting"):
+        RunConfig.from_dict({"steps": 5, "nope": 1})
+    for kw, field in [({"save_every": 0}, "save_every"), ({"val_pairs": -1}, "val_pairs"), ({"data": "x"}, "data"),
+                      ({"warp_perspective": 0.3}, "warp_*"), ({"photometric": "loud"}, "photometric")]:
+        with pytest.raises(RunConfigError) as e:
+            RunConfig(steps=1, **kw)
+        assert e.value.field == field, (kw, e.value)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        run.steps = 3
+
+
+def test_old_run_folder_config_resumes_and_compatibility_rules(tmp_path):
+    """A config.json without the RunConfig (e.g. /work/runs/lite_v2's) passes the resume checks; another
+    model or global batch is refused."""
+    from topicfm_jax.training.resume import check_resumable
+    from topicfm_jax.training.run_config import RunConfig, SetupError
+
+    old = {"model": CFG.to_dict(), "train": {"batch_size": 2, "seed": 1}, "data": "synthetic", "processes": 1,
+           "command": "python train.py ..."}
+    run = RunConfig(steps=9, resume=True)
+    check_resumable(old, CFG, TrainConfig(batch_size=2), run, tmp_path)
+    check_resumable(None, CFG, TrainConfig(batch_size=2), run, tmp_path)
+    with pytest.raises(SetupError, match="--batch-size 2 \\(global\\)"):
+        check_resumable(old, CFG, TrainConfig(batch_size=4), run, tmp_path)
+    with pytest.raises(SetupError, match="different model config than --preset lite"):
+        check_resumable(old, preset("lite"), TrainConfig(batch_size=2), run.replace(preset="lite"), tmp_path)
+
+
+def test_loop_schedule_of_logs_validation_and_saves():
+    from topicfm_jax.training import loop
+    from topicfm_jax.training.run_config import RunConfig
+
+    run = RunConfig(steps=25, val_every=10, save_every=4, val_pairs=2)
+    assert [s for s in range(1, 26) if loop.should_log(s, 0, run)] == [1, 10, 20, 25]
+    assert [s for s in range(6, 26) if loop.should_log(s, 5, run)] == [6, 10, 20, 25]  # resumed at 5
+    assert [s for s in range(1, 26) if loop.should_validate(s, run)] == [10, 20, 25]
+    assert not any(loop.should_validate(s, run.replace(val_pairs=0)) for s in range(1, 26))
+    assert [s for s in range(1, 26) if loop.should_save(s, run, loop.should_validate(s, run))] == \
+        [4, 8, 10, 12, 16, 20, 24, 25]
+
+
+def test_data_layer_errors_name_its_parameters(tmp_path):
+    for kw, message in [({}, "megadepth data needs data_dir"),
+                        ({"data_dir": [str(tmp_path), str(tmp_path)]}, "takes one data_dir"),
+                        ({"data_dir": str(tmp_path / "nope")}, r"\(data_dir\) is not a folder"),
+                        ({"data_dir": str(tmp_path)}, "needs an index")]:
+        with pytest.raises((FileNotFoundError, ValueError), match=message) as e:
+            make_source("megadepth", **kw)
+        assert "--" not in str(e.value)
+
+
+@pytest.mark.slow
+def test_loop_trains_saves_records_and_resumes_in_process(tmp_path, monkeypatch, capsys):
+    """loop.train in this process: two steps with validation and saves, the RunConfig in config.json;
+    then a folder whose config.json predates the RunConfig resumes, and a stop signal lands during a
+    step (the test hook): the step finishes, the run saves there and returns 130."""
+    from topicfm_jax.training.loop import train
+    from topicfm_jax.training.run_config import RUN_KEY, RunConfig, SetupError, recorded_run_config
+
+    tc = TrainConfig(batch_size=2, lr=1e-3, warmup_steps=1, image_hw=(64, 96))
+    run = RunConfig(steps=2, epoch_length=16, workers=1, val_pairs=1, val_every=2, save_every=1, progress=False)
+    ck = tmp_path / "run"
+    assert train(CFG, tc, run, ck) == 0
+    out = capsys.readouterr().out
+    assert json.loads(out.strip().splitlines()[-1])["step"] == 2
+    ckpts = TrainCheckpoints(ck)
+    assert ckpts.last.all_steps() == [1, 2] and (ck / "best").is_dir()
+    ckpts.close()
+    lines = [json.loads(x) for x in (ck / "metrics.jsonl").read_text().splitlines()]
+    assert [m["step"] for m in lines if "loss" in m] == [1, 2]
+    assert [m["step"] for m in lines if "val_score" in m] == [2]
+    assert {"val_precision", "val_n_matches", "val_auc5"} <= set(lines[-1])
+    meta = json.loads((ck / "config.json").read_text())
+    assert recorded_run_config(meta) == run and meta["train"]["image_hw"] == [64, 96] and "command" not in meta
+    with pytest.raises(SetupError, match="already has checkpoints; pass --resume"):
+        train(CFG, tc, run.replace(steps=3), ck)
+
+    del meta[RUN_KEY]  # as a run folder written before the RunConfig was recorded
+    (ck / "config.json").write_text(json.dumps(meta))
+    monkeypatch.setenv("TOPICFM_TEST_SIGNAL_AT", "2:TERM")
+    more = run.replace(steps=6, resume=True, val_pairs=0)
+    assert train(CFG, tc, more, ck, command="test") == 130
+    cap = capsys.readouterr()
+    assert "resumed from step 2" in cap.out and "stopping after the step in flight" in cap.err
+    ckpts = TrainCheckpoints(ck)
+    assert ckpts.last.all_steps()[-1] == 3  # the step in flight finished, then the run saved
+    ckpts.close()
+    meta = json.loads((ck / "config.json").read_text())
+    assert recorded_run_config(meta) == more and meta["command"] == "test"

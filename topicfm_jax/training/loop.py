@@ -23,6 +23,7 @@ restore and export; a stop signalled to any process stops all at the same step.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import sys
 import time
@@ -61,6 +62,13 @@ class Progress:
     state: Any
     step: int
     metrics: dict = dataclasses.field(default_factory=dict)  # the last logged training metrics
+
+
+@functools.lru_cache(maxsize=4)
+def compiled_step(model_cfg: ModelConfig, train_cfg: TrainConfig, mesh):
+    """`step.jit_train_step`, one per (configs, mesh) in this process: a second run in the same
+    process (a test, a notebook) reuses the compiled step."""
+    return jit_train_step(model_cfg, train_cfg, mesh)
 
 
 def check_export_target(run: RunConfig) -> None:
@@ -321,7 +329,7 @@ def train(model_cfg: ModelConfig, train_cfg: TrainConfig, run: RunConfig, workdi
     state, start = start_state(model_cfg, train_cfg, run, mesh, ckpts, workdir, init_vars)
     ckpts.write_config(meta)  # process 0 only
 
-    step_fn = jit_train_step(model_cfg, train_cfg, mesh)
+    step_fn = compiled_step(model_cfg, train_cfg, mesh)
     loader = Loader(data.source, train_cfg.batch_size, train_cfg.seed, mesh=None, start=start,
                     indices=data.train_idx, num_workers=run.workers)
     progress = Progress(state, int(jax.device_get(state.step)))
