@@ -100,3 +100,17 @@ def test_topicfm_wrapper_sorts_and_checks():
     bad = SimpleNamespace(keypoints0=np.zeros((3, 2)), keypoints1=np.zeros((2, 2)), confidence=np.zeros(3))
     with pytest.raises(ValueError, match="keypoints1"):
         methods.topicfm_method(lambda a, b: bad)(None, None)
+
+
+def test_build_methods_order_labels_and_errors():
+    built, about = methods.build_methods(" orb, sift ")
+    assert list(built) == ["orb", "sift"] and list(about) == ["orb", "sift"]
+    assert "Lowe ratio 0.8" in about["sift"] and "5000 kpts" in about["orb"]
+    assert built["sift"].__name__ == "sift" and built["orb"].__name__ == "orb"
+    assert methods.build_methods("") == ({}, {})
+    with pytest.raises(SystemExit, match="needs --weights"):
+        methods.build_methods("topicfm")
+    with pytest.raises(SystemExit, match="unknown method 'surf'; choose from topicfm, sift, orb"):
+        methods.build_methods("sift,surf")
+    with pytest.raises(ValueError, match="weights directory or a random preset"):
+        methods.load_topicfm()
