@@ -1,7 +1,16 @@
 """Configuration: frozen dataclasses and named presets.
 
 Every default lives here, once. `preset(name)` returns a `ModelConfig`; `dataclasses.replace`
-makes variants. `from_reference_config(d)` reads the reference's lowered yacs `model` dict.
+makes variants. `from_reference_config(d)` reads the reference's lowered yacs `model` dict, of
+either generation.
+
+Two generations of the architecture share the modules (`ModelConfig.generation`):
+- 'aaai23': TopicFM (AAAI-23, the reference's `aaai23_ver` branch);
+- 'plus': TopicFM+ (the reference's `main` branch, models `fast` and `plus`): BatchNorm eps 1e-6,
+  a GELU stem, LayerNorms on the backbone outputs, topic logits scaled by 1/sqrt(C), the seeds
+  augmenting the features (`feat_aug`) when no topic is sampled, no topic mask in the coarse
+  matching, an MLP-mixer fine network with a detector on window 0, both keypoints refined and the
+  final confidence = fine x coarse (see shared/parity/v2/README.md).
 """
 
 from __future__ import annotations
@@ -14,6 +23,13 @@ from typing import Any, Literal
 COARSE_STRIDE = 8  # coarse map is 1/8 of the input
 FINE_STRIDE = 2  # fine map is 1/2 of the input
 NETWORK_MULTIPLE = 16  # the FPN needs H and W divisible by 16 (1/16 stage upsampled onto 1/8)
+
+
+GENERATIONS = ("aaai23", "plus")
+# TopicFM+ training-only regularisation (the fixtures run in eval mode and do not pin these): whole seed
+# tokens dropped with this rate, and the full-attention weights.
+PLUS_SEED_DROPOUT = 0.1
+PLUS_ATTENTION_DROPOUT = 0.1
 
 
 class ConfigError(ValueError):
@@ -39,6 +55,10 @@ class CoarseConfig:
     n_samples: int = 10  # K_co, covisible topics used at inference
     n_topic_transformers: int = 1
     attention: Literal["linear", "full"] = "linear"
+    # Training only (TopicFM+; 0 = none): rate of whole seed tokens dropped before the seed layers,
+    # and of dropout on the full-attention weights (linear attention has no weights to drop).
+    seed_dropout: float = 0.0
+    attention_dropout: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -60,8 +80,9 @@ class MatchConfig:
 class FineConfig:
     window: int = 5
     d_model: int = 128
-    nhead: int = 4
-    attention: Literal["linear", "full"] = "linear"
+    nhead: int = 4  # aaai23 only (the fine transformer); TopicFM+'s MLP-mixer has no heads
+    attention: Literal["linear", "full"] = "linear"  # aaai23 only
+    n_mixer_blocks: int = 2  # plus only: MLP-mixer blocks over the two concatenated windows
     # Slots per pass of the fine transformer (0 = all at once). None = by backend: 128 (cache-sized) on
     # CPU, 0 on GPU/TPU (see `chunks.resolve_execution`). Speed only.
     chunk: int | None = None
@@ -102,6 +123,8 @@ class LossConfig:
 
 @dataclass(frozen=True)
 class ModelConfig:
+    # 'aaai23' (TopicFM) or 'plus' (TopicFM+: the `fast` and `plus` models), see the module doc
+    generation: Literal["aaai23", "plus"] = "aaai23"
     backbone: BackboneConfig = field(default_factory=BackboneConfig)
     coarse: CoarseConfig = field(default_factory=CoarseConfig)
     match: MatchConfig = field(default_factory=MatchConfig)
@@ -129,6 +152,11 @@ class ModelConfig:
 
     def replace(self, **kw) -> ModelConfig:
         return dataclasses.replace(self, **kw)
+
+    @property
+    def plus(self) -> bool:
+        """Whether this is the TopicFM+ architecture (generation 'plus')."""
+        return self.generation == "plus"
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -199,6 +227,8 @@ class TrainConfig:
 
 def validate(cfg: ModelConfig) -> None:
     b, c, f = cfg.backbone, cfg.coarse, cfg.fine
+    if cfg.generation not in GENERATIONS:
+        raise ConfigError(f"generation must be one of {GENERATIONS}, got {cfg.generation!r}")
     if len(b.block_dims) != 4:
         raise ConfigError(f"backbone.block_dims must have 4 entries, got {b.block_dims}")
     if c.d_model != b.block_dims[2]:
@@ -236,6 +266,14 @@ def validate(cfg: ModelConfig) -> None:
             raise ConfigError(f"{name} must be >= 0 (0 = one pass) or None (by backend), got {value}")
     if cfg.match.max_matches is not None and cfg.match.max_matches < 1:
         raise ConfigError(f"match.max_matches must be >= 1 or None, got {cfg.match.max_matches}")
+    for name in ("seed_dropout", "attention_dropout"):
+        rate = getattr(c, name)
+        if not 0.0 <= rate < 1.0:
+            raise ConfigError(f"coarse.{name} must lie in [0, 1), got {rate}")
+        if rate and not cfg.plus:
+            raise ConfigError(f"coarse.{name} is a TopicFM+ setting (generation 'plus'); the aaai23 model has none")
+    if f.n_mixer_blocks < 1:
+        raise ConfigError(f"fine.n_mixer_blocks must be >= 1, got {f.n_mixer_blocks}")
 
 
 def _outdoor() -> ModelConfig:
@@ -280,28 +318,100 @@ def _lite() -> ModelConfig:
     )
 
 
+def _fast() -> ModelConfig:
+    """TopicFM-fast (TopicFM+ repo, `megadepth_test_topicfmfast.py`): full attention with 2 heads, no
+    topic sampling (the features cross-attend to the seeds), MegaDepth test settings."""
+    return ModelConfig(
+        generation="plus",
+        coarse=CoarseConfig(nhead=2, attention="full", n_samples=0, n_topic_transformers=1,
+                            seed_dropout=PLUS_SEED_DROPOUT, attention_dropout=PLUS_ATTENTION_DROPOUT),
+        match=MatchConfig(thr=0.2),
+        resize=ResizeConfig("longer", 1200),
+    )
+
+
+def _plus() -> ModelConfig:
+    """TopicFM+ (linear attention, 8 heads, 8 sampled topics, 2 topic transformers), MegaDepth test settings."""
+    return ModelConfig(
+        generation="plus",
+        coarse=CoarseConfig(nhead=8, attention="linear", n_samples=8, n_topic_transformers=2,
+                            seed_dropout=PLUS_SEED_DROPOUT, attention_dropout=PLUS_ATTENTION_DROPOUT),
+        match=MatchConfig(thr=0.2),
+        resize=ResizeConfig("longer", 1200),
+    )
+
+
+def _indoor_of(cfg: ModelConfig, n_samples: int | None = None) -> ModelConfig:
+    """ScanNet test settings of a MegaDepth preset: 640 px longer side, thr 0.3 (as `indoor`), and
+    `n_samples` covisible topics when given."""
+    coarse = cfg.coarse if n_samples is None else dataclasses.replace(cfg.coarse, n_samples=n_samples)
+    return cfg.replace(coarse=coarse, match=dataclasses.replace(cfg.match, thr=0.3), resize=ResizeConfig("longer", 640))
+
+
+def _plus_small() -> ModelConfig:
+    """Tiny TopicFM+ for fast tests (the parity fixture `v2/plus_small` dims)."""
+    return ModelConfig(
+        generation="plus",
+        backbone=BackboneConfig(initial_dim=32, block_dims=(32, 48, 64, 96)),
+        coarse=CoarseConfig(d_model=64, nhead=4, n_topics=16, n_samples=4, n_topic_transformers=2,
+                            seed_dropout=PLUS_SEED_DROPOUT, attention_dropout=PLUS_ATTENTION_DROPOUT),
+        match=MatchConfig(thr=0.2, train_pad_num_gt_min=32),
+        fine=FineConfig(d_model=32, nhead=2),
+        resize=ResizeConfig("longer", 320),
+    )
+
+
 PRESETS = {
     "outdoor": _outdoor,
     "indoor": _indoor,
     "hpatches": _hpatches,
     "small": _small,
     "lite": _lite,
+    "fast": _fast,
+    "fast_indoor": lambda: _indoor_of(_fast()),
+    "plus": _plus,
+    "plus_indoor": lambda: _indoor_of(_plus(), n_samples=5),
+    "plus_small": _plus_small,
 }
 
 
 def preset(name: str) -> ModelConfig:
-    """Named preset: one of outdoor, indoor, hpatches, small, lite."""
+    """Named preset: TopicFM (AAAI-23) outdoor, indoor, hpatches, small, lite; TopicFM+ fast, fast_indoor,
+    plus, plus_indoor (MegaDepth / ScanNet test settings), plus_small (tests)."""
     try:
         return PRESETS[name]()
     except KeyError:
         raise ConfigError(f"unknown preset {name!r}; choose one of {sorted(PRESETS)}") from None
 
 
-def from_reference_config(d: dict[str, Any]) -> ModelConfig:
-    """Build a ModelConfig from the reference's lowered yacs `model` dict.
+def _reference_generation(d: dict[str, Any]) -> str:
+    """'plus' for a lowered config of the TopicFM+ branch, else 'aaai23'.
 
-    Keys the reference ignores in eval (resolution, d_ffn, dsmax_temperature, fine.layer_names,
-    ...) are accepted and ignored. Unsupported values raise a ConfigError naming the key.
+    TopicFM+ configs carry `fine.n_mlp_mixer_blocks` / `fine.n_feats`, and their `loss.fine_type`
+    'sym_epi' is what makes the reference build the fine detector; the AAAI-23 branch trains the fine
+    stage with 'l2_with_std' (or 'l2').
+    """
+    fi, loss = d.get("fine", {}), d.get("loss", {})
+    mixer = "n_mlp_mixer_blocks" in fi or "n_feats" in fi
+    fine_type = loss.get("fine_type")
+    if mixer or fine_type == "sym_epi":
+        if fine_type is not None and fine_type != "sym_epi":
+            raise ConfigError(f"loss.fine_type {fine_type!r} is not supported for a TopicFM+ config (fine.n_mlp_mixer_"
+                              "blocks given): only 'sym_epi', with which the reference builds the fine detector "
+                              "that its DynamicFineMatching needs")
+        return "plus"
+    return "aaai23"
+
+
+def from_reference_config(d: dict[str, Any]) -> ModelConfig:
+    """Build a ModelConfig from the reference's lowered yacs `model` dict, of either generation.
+
+    The generation (see the module doc) comes from the config's keys: `fine.n_mlp_mixer_blocks` /
+    `fine.n_feats` or `loss.fine_type` 'sym_epi' -> TopicFM+ ('plus'), else AAAI-23. Keys the reference
+    ignores in eval (resolution, d_ffn, dsmax_temperature, fine.layer_names, the TopicFM+ fine.nhead and
+    fine.attention, the unused `convnext` section, ...) are accepted and ignored. Unsupported values raise
+    a ConfigError naming the key. TopicFM+ configs get the training-only dropouts PLUS_SEED_DROPOUT and
+    PLUS_ATTENTION_DROPOUT, which the lowered config does not hold.
     """
     if "model_config_lowered" in d:
         d = d["model_config_lowered"]
@@ -309,17 +419,33 @@ def from_reference_config(d: dict[str, Any]) -> ModelConfig:
         fpn, co, mc, fi = d["fpn"], d["coarse"], d["match_coarse"], d["fine"]
     except KeyError as e:
         raise ConfigError(f"reference config lacks section {e}; expected fpn, coarse, match_coarse, fine") from None
-    if d.get("backbone_type", "FPN") != "FPN":
+    gen = _reference_generation(d)
+    plus = gen == "plus"
+    if str(d.get("backbone_type", "FPN")).lower() != "fpn":
         raise ConfigError(f"backbone_type {d['backbone_type']!r} is not supported (only 'FPN')")
     if mc.get("match_type", "dual_softmax") != "dual_softmax":
         raise ConfigError(f"match_coarse.match_type {mc['match_type']!r} is not supported (only 'dual_softmax')")
+    if mc.get("num_coarse_matches") is not None:
+        raise ConfigError(f"match_coarse.num_coarse_matches={mc['num_coarse_matches']!r} is not supported (only null: "
+                          "every mutual nearest neighbour above thr); cap the matches with match.max_matches")
     if d.get("fine_concat_coarse_feat", False):
         raise ConfigError("fine_concat_coarse_feat=True is not supported (the reference default is False)")
     names = list(co.get("layer_names", ["seed"] * 5))
     if any(n != "seed" for n in names):
         raise ConfigError(f"coarse.layer_names must all be 'seed' (got {names}); 'feat' layers are not supported")
+    for key, sect in (("coarse.attention", co), ("fine.attention", fi)):
+        att = sect.get("attention", "linear")
+        if att not in ("linear", "full"):
+            raise ConfigError(f"{key} {att!r} is not supported (only 'linear' or 'full')")
+    window = int(d.get("fine_window_size", 5))
+    if plus and int(fi.get("n_feats", window * window)) != window * window:
+        raise ConfigError(f"fine.n_feats ({fi['n_feats']}) must equal fine_window_size**2 ({window * window}): "
+                          "the tokens of one window")
     loss = d.get("loss", {})
+    dropout = dict(seed_dropout=PLUS_SEED_DROPOUT, attention_dropout=PLUS_ATTENTION_DROPOUT) if plus else {}
+    fine_extra = dict(n_mixer_blocks=int(fi.get("n_mlp_mixer_blocks", FineConfig.n_mixer_blocks))) if plus else {}
     return ModelConfig(
+        generation=gen,
         backbone=BackboneConfig(
             initial_dim=int(fpn["initial_dim"]), block_dims=tuple(int(x) for x in fpn["block_dims"])
         ),
@@ -331,6 +457,7 @@ def from_reference_config(d: dict[str, Any]) -> ModelConfig:
             n_samples=int(co["n_samples"]),
             n_topic_transformers=int(co.get("n_topic_transformers", 1)),
             attention=co.get("attention", "linear"),
+            **dropout,
         ),
         match=MatchConfig(
             thr=float(mc["thr"]),
@@ -339,10 +466,11 @@ def from_reference_config(d: dict[str, Any]) -> ModelConfig:
             train_pad_num_gt_min=int(mc.get("train_pad_num_gt_min", 200)),
         ),
         fine=FineConfig(
-            window=int(d.get("fine_window_size", 5)),
+            window=window,
             d_model=int(fi["d_model"]),
             nhead=int(fi["nhead"]),
             attention=fi.get("attention", "linear"),
+            **fine_extra,
         ),
         loss=LossConfig(
             coarse_weight=float(loss.get("coarse_weight", 1.0)),
