@@ -3,6 +3,10 @@
 Reference semantics kept exactly: conv7x7/2 -> BN -> ReLU, four stages of two ConvBlocks
 (conv3x3 -> BN -> exact-erf GELU), a top-down path with bilinear x2 upsampling in the
 `align_corners=True` convention, BN eps 1e-5, symmetric (torch-style) conv padding.
+
+TopicFM+ (`plus=True`) changes three things and the names: every BatchNorm has eps 1e-6 and is named
+`norm`; the stem is a ConvBlock `layer0` (conv7x7/2 -> BN -> GELU); the 1/8 and 1/2 outputs each pass
+a LayerNorm over channels (eps 1e-6; `norm_outlayer3`, `norm_outlayer1`), after the top-down path.
 """
 
 from __future__ import annotations
@@ -18,6 +22,7 @@ import numpy as np
 from topicfm_jax.models.conv import Conv
 
 BN_EPS = 1e-5
+PLUS_NORM_EPS = 1e-6  # TopicFM+: every BatchNorm and the output LayerNorms
 
 
 def gelu(x):
@@ -89,19 +94,25 @@ def _level_mask(valid_hw, shape, stride: int, dtype):
 
 
 class ConvBlock(nn.Module):
-    """conv3x3 -> BatchNorm -> GELU. [B, H, W, Cin] -> [B, H/stride, W/stride, features]."""
+    """conv (kernel x kernel) -> BatchNorm -> GELU. [B, H, W, Cin] -> [B, H/stride, W/stride, features].
+
+    `plus`: the TopicFM+ block (BatchNorm eps 1e-6, named `norm` instead of `bn`).
+    """
 
     features: int
     stride: int = 1
     dtype: Any = None
     weight_grad: str | None = None
     precision: Any = None
+    plus: bool = False
+    kernel: int = 3
 
     @nn.compact
     def __call__(self, x, train: bool = False):
-        x = Conv(self.features, 3, self.stride, name="conv", dtype=self.dtype, weight_grad=self.weight_grad,
+        x = Conv(self.features, self.kernel, self.stride, name="conv", dtype=self.dtype, weight_grad=self.weight_grad,
                  precision=self.precision)(x)
-        x = nn.BatchNorm(use_running_average=not train, momentum=0.9, epsilon=BN_EPS, name="bn", dtype=self.dtype)(x)
+        x = nn.BatchNorm(use_running_average=not train, momentum=0.9, epsilon=PLUS_NORM_EPS if self.plus else BN_EPS,
+                         name="norm" if self.plus else "bn", dtype=self.dtype)(x)
         return gelu(x)
 
 
@@ -112,11 +123,12 @@ class OutConv2(nn.Module):
     dtype: Any = None
     weight_grad: str | None = None
     precision: Any = None
+    plus: bool = False
 
     @nn.compact
     def __call__(self, x, train: bool = False, cut=None, stride: int = 1):
         kw = dict(dtype=self.dtype, weight_grad=self.weight_grad, precision=self.precision)
-        x = ConvBlock(self.features, name="block", **kw)(x, train)
+        x = ConvBlock(self.features, name="block", plus=self.plus, **kw)(x, train)
         if cut is not None:
             x = cut(x, stride)
         return Conv(self.features, 3, name="conv", **kw)(x)
@@ -133,6 +145,10 @@ class FPN(nn.Module):
     `weight_grad`: how the convolutions' kernel gradients are computed (`models.conv`; None = by
     backend). Training speed only. `precision`: the convolutions' `lax.Precision`, forward and
     backward (`precision.conv_precision`; None = the enclosing scope's).
+
+    `plus`: the TopicFM+ backbone (see the module doc). With `valid_hw` its padding is zeroed after the
+    output LayerNorms too (a LayerNorm of zeros is its bias), so the fine windows at the image border
+    read zeros there, as the unfold of the image alone does.
     """
 
     initial_dim: int
@@ -140,14 +156,15 @@ class FPN(nn.Module):
     dtype: Any = None
     weight_grad: str | None = None
     precision: Any = None
+    plus: bool = False
 
     @nn.compact
     def __call__(self, x, train: bool = False, valid_hw=None):
         d0, d1, d2, d3 = self.block_dims
         dt, wg, pr = self.dtype, self.weight_grad, self.precision
         conv = functools.partial(Conv, dtype=dt, weight_grad=wg, precision=pr)
-        outconv2 = functools.partial(OutConv2, dtype=dt, weight_grad=wg, precision=pr)
-        block = functools.partial(ConvBlock, dtype=dt, weight_grad=wg, precision=pr)
+        outconv2 = functools.partial(OutConv2, dtype=dt, weight_grad=wg, precision=pr, plus=self.plus)
+        block = functools.partial(ConvBlock, dtype=dt, weight_grad=wg, precision=pr, plus=self.plus)
 
         def cut(h, stride):
             return h if valid_hw is None else h * _level_mask(valid_hw, h.shape[1:3], stride, h.dtype)
@@ -155,9 +172,12 @@ class FPN(nn.Module):
         def up(h, stride):
             return upsample2x_align_corners(h, None if valid_hw is None else valid_hw // stride)
 
-        x = conv(self.initial_dim, 7, 2, name="conv1")(x)
-        x = nn.BatchNorm(use_running_average=not train, momentum=0.9, epsilon=BN_EPS, name="bn1", dtype=dt)(x)
-        x0 = cut(jax.nn.relu(x), 2)
+        if self.plus:  # ConvBlock stem: conv7x7/2 -> BN -> GELU
+            x0 = cut(block(self.initial_dim, 2, kernel=7, name="layer0")(x, train), 2)
+        else:
+            x = conv(self.initial_dim, 7, 2, name="conv1")(x)
+            x = nn.BatchNorm(use_running_average=not train, momentum=0.9, epsilon=BN_EPS, name="bn1", dtype=dt)(x)
+            x0 = cut(jax.nn.relu(x), 2)
 
         def stage(h, dim, stride, name, out_stride):
             h = cut(block(dim, stride, name=f"{name}_0")(h, train), out_stride)
@@ -176,4 +196,13 @@ class FPN(nn.Module):
 
         x1_out = conv(d1, 1, name="layer1_outconv")(x1)
         x1_out = cut(outconv2(d0, name="layer1_outconv2")(x1_out + up(x2_out, 4), train, cut, 2), 2)
+        if self.plus:  # per-position LayerNorms over channels on the two outputs
+            x3_out = cut(channel_norm(x3_out, "norm_outlayer3", dt), 8)
+            x1_out = cut(channel_norm(x1_out, "norm_outlayer1", dt), 2)
         return x3_out, x1_out
+
+
+def channel_norm(x, name: str, dtype=None):
+    """TopicFM+'s channels-first LayerNorm in NHWC: per position, over channels, eps 1e-6, then
+    weight[c] * x + bias[c]. x [B, H, W, C] -> same. (Inside a compact module: `name` is the submodule.)"""
+    return nn.LayerNorm(epsilon=PLUS_NORM_EPS, dtype=dtype, use_fast_variance=False, name=name)(x)
