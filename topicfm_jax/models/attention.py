@@ -55,11 +55,16 @@ def linear_attention(q, k, v, q_mask=None, kv_mask=None):
     return jnp.einsum("blhd,bhdv,blh->blhv", Q, kv, z)
 
 
-def full_attention(q, k, v, q_mask=None, kv_mask=None, pair_mask=None):
-    """Softmax attention with temperature 1/sqrt(D). q [B, L, H, D], k/v [B, S, H, D].
+def full_attention(q, k, v, q_mask=None, kv_mask=None, pair_mask=None, fill=None, dropout_rate: float = 0.0,
+                   dropout_rng=None):
+    """Softmax attention with temperature 1/sqrt(D). q [B, L, H, D], k/v [B, S, H, D] -> [B, L, H, D].
 
-    `pair_mask` [B, L, S] restricts which keys each query sees. Queries with no visible key
-    get a zero message (the reference would produce NaN there).
+    `pair_mask` [B, L, S] restricts which keys each query sees. `fill` None: masked pairs are left out
+    and queries with no visible key get a zero message (the AAAI-23 reference would produce NaN there).
+    `fill` a float (TopicFM+: -1e9): masked logits are set to it before the softmax, as the reference's
+    `masked_fill`, so a query with no visible key (a padded one) gets the uniform average of all values;
+    for every other query the two agree exactly. `dropout_rate` with a `dropout_rng` (training): dropout
+    on the attention weights, kept ones scaled by 1 / (1 - rate).
     """
     d = q.shape[-1]
     logits = jnp.einsum("blhd,bshd->blsh", q, k) / jnp.sqrt(jnp.asarray(d, q.dtype))
@@ -70,10 +75,16 @@ def full_attention(q, k, v, q_mask=None, kv_mask=None, pair_mask=None):
         m = m & q_mask[:, :, None].astype(bool)
     if pair_mask is not None:
         m = m & pair_mask
-    logits = jnp.where(m[..., None], logits, -jnp.inf)
-    any_key = m.any(axis=2)[:, :, None, None]
-    a = jax.nn.softmax(jnp.where(any_key, logits, 0.0), axis=2)
-    a = jnp.where(m[..., None], a, 0.0)
+    if fill is None:
+        logits = jnp.where(m[..., None], logits, -jnp.inf)
+        any_key = m.any(axis=2)[:, :, None, None]
+        a = jax.nn.softmax(jnp.where(any_key, logits, 0.0), axis=2)
+        a = jnp.where(m[..., None], a, 0.0)
+    else:
+        a = jax.nn.softmax(jnp.where(m[..., None], logits, jnp.asarray(fill, logits.dtype)), axis=2)
+    if dropout_rate > 0.0 and dropout_rng is not None:
+        keep = jax.random.bernoulli(dropout_rng, 1.0 - dropout_rate, a.shape)
+        a = jnp.where(keep, a / jnp.asarray(1.0 - dropout_rate, a.dtype), 0.0)
     return jnp.einsum("blsh,bshd->blhd", a, v)
 
 
@@ -81,7 +92,9 @@ class EncoderLayer(nn.Module):
     """LoFTR encoder layer: bias-free q/k/v/merge, LayerNorm, MLP on concat(x, msg), residual.
 
     x [B, L, C], source [B, S, C] -> [B, L, C]. `precision`: the policy of its dense layers
-    (`topicfm_jax.precision.dense_kwargs`).
+    (`topicfm_jax.precision.dense_kwargs`). `fill` and `dropout_rate`: how full attention masks and
+    drops its weights (see `full_attention`; TopicFM+: -1e9 and its attention dropout, in training only:
+    when the call gets a `dropout_rng`).
     """
 
     d_model: int
@@ -89,6 +102,8 @@ class EncoderLayer(nn.Module):
     attention: str = "linear"
     dtype: Any = None
     precision: str = "exact"
+    fill: float | None = None
+    dropout_rate: float = 0.0
 
     def setup(self):
         c, dt, kw = self.d_model, self.dtype, dense_kwargs(self.precision)
@@ -118,11 +133,15 @@ class EncoderLayer(nn.Module):
         m = self.norm2(m)
         return x + m
 
-    def __call__(self, x, source, x_mask=None, source_mask=None):
+    def full(self, q, k, v, q_mask=None, kv_mask=None, pair_mask=None, dropout_rng=None):
+        """This layer's full attention (its masking and, with a `dropout_rng`, its dropout)."""
+        return full_attention(q, k, v, q_mask, kv_mask, pair_mask, self.fill, self.dropout_rate, dropout_rng)
+
+    def __call__(self, x, source, x_mask=None, source_mask=None, dropout_rng=None):
         q = self.project_q(x)
         k, v = self.project_kv(source)
         if self.attention == "linear":
             msg = linear_attention(q, k, v, x_mask, source_mask)
         else:
-            msg = full_attention(q, k, v, x_mask, source_mask)
+            msg = self.full(q, k, v, x_mask, source_mask, dropout_rng=dropout_rng)
         return self.finish(x, msg)

@@ -8,6 +8,11 @@ handled in ONE pass over the full token set: each token belongs to at most one s
 topic (a one-hot "slot" matrix A [B, N, Kco]), and linear attention needs only per-topic
 sums (sum phi(K) V^T and sum phi(K)), which are segment sums `A^T (phi(K) V)`. LayerNorm and
 the MLP act per token, so this is algebraically the reference's gathered computation.
+
+TopicFM+ (`plus`) uses the same modules: the topic logits are scaled by 1/sqrt(C); the augmenting
+layers are named `feat_aug` (AAAI-23: `topic_transformers`); with n_samples = 0 the features
+cross-attend to the seeds through them (`feat = feat_aug[t](feat, seeds)`); full attention masks
+with -1e9 as the reference; in training, whole seed tokens and full-attention weights are dropped.
 """
 
 from __future__ import annotations
@@ -19,7 +24,7 @@ import jax
 import jax.numpy as jnp
 
 from topicfm_jax.config import CoarseConfig
-from topicfm_jax.models.attention import LINEAR_EPS, EncoderLayer, elu_feature_map, full_attention
+from topicfm_jax.models.attention import LINEAR_EPS, EncoderLayer, elu_feature_map
 from topicfm_jax.precision import dot_precision, product_operands
 from topicfm_jax.utils.chunks import even_chunk_size, from_chunks, to_chunks
 
@@ -132,16 +137,28 @@ def seed_layer(layer: EncoderLayer, seeds, mt, ksum):
 
 
 def topic_restricted_layer(layer: EncoderLayer, x, source, slots_x, slots_src, attention: str,
-                           chunked: bool = True, chunk: int = TOKEN_CHUNK):
-    """Run `layer(x, source)` with each token of x attending only to source tokens of its topic."""
+                           chunked: bool = True, chunk: int = TOKEN_CHUNK, dropout_rng=None):
+    """Run `layer(x, source)` with each token of x attending only to source tokens of its topic.
+
+    (Full attention: a query in no slot sees no key; its result is never used.)"""
     q = layer.project_q(x)
     k, v = layer.project_kv(source)
     if attention == "linear":
         msg = segmented_linear_attention(q, k, v, slots_x, slots_src, chunked, chunk)
     else:
         pair = jnp.einsum("blk,bsk->bls", slots_x, slots_src) > 0
-        msg = full_attention(q, k, v, pair_mask=pair)
+        msg = layer.full(q, k, v, pair_mask=pair, dropout_rng=dropout_rng)
     return layer.finish(x, msg)
+
+
+NEG_FILL = -1e9  # TopicFM+'s full attention: masked logits before the softmax
+
+
+def drop_tokens(rng, x, rate: float):
+    """Dropout of whole tokens (torch's Dropout1d on [B, K, C]): x [B, K, C], each [B, K] token zeroed
+    with probability `rate`, the others scaled by 1 / (1 - rate)."""
+    keep = jax.random.bernoulli(rng, 1.0 - rate, x.shape[:2])[..., None]
+    return jnp.where(keep, x / jnp.asarray(1.0 - rate, x.dtype), jnp.zeros((), x.dtype))
 
 
 def gumbel_top_k(rng, theta, k):
@@ -157,9 +174,13 @@ class TopicFormer(nn.Module):
 
     Outputs: feat0/feat1 (topic-augmented features), seeds [B, K, C], prob_topics0/1
     [B, L, K] / [B, S, K], topic_assign0/1 [B, L] / [B, S] int32, theta [B, K],
-    topk_ids / topk_probs [B, Kco], slots0/slots1 [B, L, Kco] / [B, S, Kco].
+    topk_ids / topk_probs [B, Kco], slots0/slots1 [B, L, Kco] / [B, S, Kco] (the last four only
+    with n_samples > 0).
     `precision`: the precision policy; `token_chunk`: tokens per step of the segmented attention at
-    inference (0 = one pass).
+    inference (0 = one pass). `plus`: TopicFM+ (see the module doc).
+
+    `rng` (training): the covisible topics are sampled (Gumbel-top-k) instead of the top-k, and with
+    `plus` the seed and attention dropouts act (`cfg.seed_dropout`, `cfg.attention_dropout`).
     """
 
     cfg: CoarseConfig
@@ -167,14 +188,24 @@ class TopicFormer(nn.Module):
     dtype: Any = None
     precision: str = "exact"
     token_chunk: int = TOKEN_CHUNK
+    plus: bool = False
 
     def setup(self):
-        c, kw = self.cfg, dict(dtype=self.dtype, precision=self.precision)
+        c = self.cfg
+        kw = dict(dtype=self.dtype, precision=self.precision)
+        if self.plus:
+            kw.update(fill=NEG_FILL, dropout_rate=c.attention_dropout)
         self.seed_tokens = self.param("seed_tokens", nn.initializers.normal(1.0), (c.n_topics, c.d_model))
         self.layers = [EncoderLayer(c.d_model, c.nhead, c.attention, **kw) for _ in range(c.n_seed_layers)]
-        self.topic_transformers = [
-            EncoderLayer(c.d_model, c.nhead, c.attention, **kw) for _ in range(2 * c.n_topic_transformers)
-        ]
+        aug = [EncoderLayer(c.d_model, c.nhead, c.attention, **kw) for _ in range(2 * c.n_topic_transformers)]
+        if self.plus:  # the reference's names: TopicFM+ `feat_aug`, AAAI-23 `topic_transformers`
+            self.feat_aug = aug
+        else:
+            self.topic_transformers = aug
+
+    def augmenting_layers(self) -> list[EncoderLayer]:
+        """The 2 * n_topic_transformers layers after the seed layers (self, cross, self, cross, ...)."""
+        return self.feat_aug if self.plus else self.topic_transformers
 
     def __call__(self, feat0, feat1, mask0=None, mask1=None, rng=None):
         c = self.cfg
@@ -186,9 +217,16 @@ class TopicFormer(nn.Module):
             mask1 = jnp.ones((B, S), bool)
         feat = jnp.concatenate([feat0, feat1], axis=1)
         mask = jnp.concatenate([mask0, mask1], axis=1)
+        # training regularisation of TopicFM+ (its own keys: the AAAI-23 topic sampling keeps `rng`)
+        r_seeds = r_attn = None
+        if self.plus and rng is not None:
+            rng, r_seeds, r_attn = jax.random.split(rng, 3)
+        drop_key = (lambda i: None) if r_attn is None else (lambda i: jax.random.fold_in(r_attn, i))  # noqa: E731
 
         # Seed (topic) tokens, refined by cross-attention to all backbone features.
         seeds = jnp.broadcast_to(self.seed_tokens.astype(feat.dtype), (B, c.n_topics, C))
+        if r_seeds is not None and c.seed_dropout > 0:
+            seeds = drop_tokens(r_seeds, seeds, c.seed_dropout)
         if c.attention == "linear":
             if self.is_initializing():  # create the key kernels that seed_key_sums reads
                 for layer in self.layers:
@@ -197,12 +235,14 @@ class TopicFormer(nn.Module):
             for i, layer in enumerate(self.layers):
                 seeds = seed_layer(layer, seeds, mt[:, i], ksum[:, i])
         else:
-            for layer in self.layers:
-                seeds = layer(seeds, feat, None, mask)
+            for i, layer in enumerate(self.layers):
+                seeds = layer(seeds, feat, None, mask, dropout_rng=drop_key(i))
 
-        # Topic distribution per cell, from the backbone features (no scaling).
+        # Topic distribution per cell, from the backbone features (TopicFM+: scaled by 1/sqrt(C)).
         logits = jnp.einsum("bnc,bkc->bnk", feat, seeds, precision=dot_precision(self.precision))
         logits = logits.astype(jnp.float32)
+        if self.plus:
+            logits = logits / jnp.sqrt(jnp.float32(C))
         prob = jax.nn.softmax(logits, axis=-1) * mask[..., None]
         assign = jnp.argmax(logits, axis=-1).astype(jnp.int32)
         prob0, prob1 = prob[:, :L], prob[:, L:]
@@ -219,7 +259,11 @@ class TopicFormer(nn.Module):
             theta=theta,
         )
         if c.n_samples == 0:
-            out.update(feat0=feat0, feat1=feat1)
+            if self.plus:  # the features cross-attend to the seeds
+                f0, f1 = self.seed_augment(feat0, feat1, seeds, mask0, mask1, drop_key)
+                out.update(feat0=f0, feat1=f1)
+            else:
+                out.update(feat0=feat0, feat1=feat1)
             return out
 
         # Covisible topics: top-k at inference, Gumbel-top-k sampling (per pair) in training.
@@ -239,17 +283,22 @@ class TopicFormer(nn.Module):
         f0, f1 = feat0, feat1
         # inference: token chunks (on CPU); training: one pass (its backward is faster)
         chunked, tc = rng is None and self.token_chunk > 0, self.token_chunk
+        aug = self.augmenting_layers()
+        n = len(self.layers)  # dropout keys: one per layer call
         for t in range(c.n_topic_transformers):
-            self_layer, cross_layer = self.topic_transformers[2 * t], self.topic_transformers[2 * t + 1]
+            self_layer, cross_layer = aug[2 * t], aug[2 * t + 1]
+            k = n + 4 * t
             if L == S:  # one call over both images (the batch doubles), the same math
                 f01 = jnp.concatenate([f0, f1], axis=0)
                 s01 = jnp.concatenate([slots0, slots1], axis=0)
-                f0, f1 = jnp.split(topic_restricted_layer(self_layer, f01, f01, s01, s01, c.attention, chunked, tc), 2)
+                f0, f1 = jnp.split(topic_restricted_layer(self_layer, f01, f01, s01, s01, c.attention, chunked, tc,
+                                                          drop_key(k)), 2)
             else:
-                f0 = topic_restricted_layer(self_layer, f0, f0, slots0, slots0, c.attention, chunked, tc)
-                f1 = topic_restricted_layer(self_layer, f1, f1, slots1, slots1, c.attention, chunked, tc)
-            f0 = topic_restricted_layer(cross_layer, f0, f1, slots0, slots1, c.attention, chunked, tc)
-            f1 = topic_restricted_layer(cross_layer, f1, f0, slots1, slots0, c.attention, chunked, tc)
+                f0 = topic_restricted_layer(self_layer, f0, f0, slots0, slots0, c.attention, chunked, tc, drop_key(k))
+                f1 = topic_restricted_layer(self_layer, f1, f1, slots1, slots1, c.attention, chunked, tc,
+                                            drop_key(k + 1))
+            f0 = topic_restricted_layer(cross_layer, f0, f1, slots0, slots1, c.attention, chunked, tc, drop_key(k + 2))
+            f1 = topic_restricted_layer(cross_layer, f1, f0, slots1, slots0, c.attention, chunked, tc, drop_key(k + 3))
 
         p = present.astype(dt)[:, None, :]
         upd0 = (slots0 * p).sum(-1, keepdims=True)  # token's topic is selected and present in both
@@ -268,3 +317,20 @@ class TopicFormer(nn.Module):
             slots1=slots1,
         )
         return out
+
+    def seed_augment(self, feat0, feat1, seeds, mask0, mask1, drop_key):
+        """TopicFM+ with no sampled topics: `feat = feat_aug[t](feat, seeds)` for every augmenting layer,
+        each image alone (both in one call when their token counts agree: the same math).
+        feat0 [B, L, C], feat1 [B, S, C], seeds [B, K, C] -> (feat0, feat1)."""
+        B, L = feat0.shape[:2]
+        n = len(self.layers)
+        f0, f1 = feat0, feat1
+        for t, layer in enumerate(self.augmenting_layers()):
+            if L == feat1.shape[1]:
+                f01 = layer(jnp.concatenate([f0, f1], axis=0), jnp.concatenate([seeds, seeds], axis=0),
+                            jnp.concatenate([mask0, mask1], axis=0), None, dropout_rng=drop_key(n + 2 * t))
+                f0, f1 = f01[:B], f01[B:]
+            else:
+                f0 = layer(f0, seeds, mask0, None, dropout_rng=drop_key(n + 2 * t))
+                f1 = layer(f1, seeds, mask1, None, dropout_rng=drop_key(n + 2 * t + 1))
+        return f0, f1
