@@ -1,8 +1,13 @@
-"""Fine stage: 5x5 windows at the match-buffer slots, two fine cross layers, expectation + std.
+"""Fine stage: 5x5 windows at the match-buffer slots, the fine network, the refinement.
 
 Windows are gathered directly at the slots (no full unfold): coarse cell (y, x) is centred on
 fine pixel (stride*y, stride*x), stride = H_f / H_c (4), zero padding outside the map, taps in
 row-major (ky, kx) order. M slots per pair, W*W = WW taps, Cf channels.
+
+AAAI-23: two fine cross layers, then the expectation + std of window 1's heatmap against window 0's
+centre (`fine_expectation`); image0's keypoints are not refined.
+TopicFM+: an MLP-mixer over the two concatenated windows and a detector on window 0
+(`MixerFineNet`), then `dynamic_fine_matching`: both keypoints refined, confidence = fine x coarse.
 """
 
 from __future__ import annotations
@@ -14,8 +19,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from topicfm_jax.models.attention import EncoderLayer
-from topicfm_jax.precision import dot_precision
+from topicfm_jax.models.attention import LN_EPS, EncoderLayer
+from topicfm_jax.models.backbone import gelu
+from topicfm_jax.precision import dense_kwargs, dot_precision
+
+DETECTOR_TEMPERATURE = 0.1  # TopicFM+: softmax(score_map0 / 0.1) over window 0
 
 
 def pad_for_windows(feat_f, window: int):
@@ -84,13 +92,105 @@ def fine_expectation(f0, f1, policy: str = "exact"):
     hp = dot_precision(policy)
     sim = jnp.einsum("...c,...rc->...r", centre, f1, precision=hp, preferred_element_type=jnp.float32)
     heat = jax.nn.softmax(sim / jnp.sqrt(jnp.float32(c)), axis=-1)
-    g = jnp.asarray(_grid(window))
-    mean = jnp.einsum("...r,rd->...d", heat, g, precision=hp)
-    var = jnp.einsum("...r,rd->...d", heat, g**2, precision=hp) - mean**2
-    std = jnp.sqrt(jnp.maximum(var, 1e-10)).sum(-1)
+    mean, std = _spatial_expectation(heat, window, hp)
     return jnp.concatenate([mean, std[..., None]], axis=-1)
 
 
 def refine_keypoints(mkpts1_c, expec_f, window: int, scale_f: float):
     """mkpts1_f = mkpts1_c + (x, y) * (W // 2) * scale_f, with scale_f = H_i / H_f (image0's, as the reference)."""
     return mkpts1_c + expec_f[..., :2] * (window // 2) * scale_f
+
+
+class MixerBlock(nn.Module):
+    """MLP-mixer block of TopicFM+: x = x + LN1(token_mlp(x^T)^T); x = x + LN2(channel_mlp(x)).
+
+    Each MLP is Linear-GELU-Linear with biases at its input width (token MLP over the T tokens,
+    channel MLP over C); LayerNorm eps 1e-5. x [N, T, C] -> [N, T, C].
+    """
+
+    n_tokens: int
+    d_model: int
+    dtype: Any = None
+    precision: str = "exact"
+
+    def setup(self):
+        t, c, dt, kw = self.n_tokens, self.d_model, self.dtype, dense_kwargs(self.precision)
+        self.mlp1_0, self.mlp1_2 = nn.Dense(t, dtype=dt, **kw), nn.Dense(t, dtype=dt, **kw)
+        self.mlp2_0, self.mlp2_2 = nn.Dense(c, dtype=dt, **kw), nn.Dense(c, dtype=dt, **kw)
+        self.norm1 = nn.LayerNorm(epsilon=LN_EPS, dtype=dt)
+        self.norm2 = nn.LayerNorm(epsilon=LN_EPS, dtype=dt)
+
+    def __call__(self, x):
+        tokens = jnp.swapaxes(x, -1, -2)  # [N, C, T]
+        x = x + self.norm1(jnp.swapaxes(self.mlp1_2(gelu(self.mlp1_0(tokens))), -1, -2))
+        return x + self.norm2(self.mlp2_2(gelu(self.mlp2_0(x))))
+
+
+class MixerFineNet(nn.Module):
+    """The TopicFM+ fine network (reference `fine_net`): `n_blocks` MLP-mixer blocks over the two
+    windows concatenated along the tokens, then the detector (a mixer block over window 0's tokens and
+    Linear(C, 1)).
+
+    f0, f1 [N, WW, Cf] -> (f0_out, f1_out [N, WW, Cf], score_map0 [N, WW]).
+    """
+
+    window: int
+    d_model: int
+    n_blocks: int = 2
+    dtype: Any = None
+    precision: str = "exact"
+
+    def setup(self):
+        ww, c, kw = self.window**2, self.d_model, dict(dtype=self.dtype, precision=self.precision)
+        self.encoder_layers = [MixerBlock(2 * ww, c, **kw) for _ in range(self.n_blocks)]
+        self.detector = [MixerBlock(ww, c, **kw), nn.Dense(1, dtype=self.dtype, **dense_kwargs(self.precision))]
+
+    def __call__(self, f0, f1):
+        ww = f0.shape[-2]
+        x = jnp.concatenate([f0, f1], axis=-2)
+        for block in self.encoder_layers:
+            x = block(x)
+        o0, o1 = x[..., :ww, :], x[..., ww:, :]
+        score = self.detector[1](self.detector[0](o0))[..., 0]
+        return o0, o1, score
+
+
+def _spatial_expectation(heat, window: int, precision):
+    """heat [..., WW] (sums to 1) -> (mean [..., 2] = E[(x, y)] on the align-corners grid in [-1, 1],
+    std [...] = sum over x, y of sqrt(clamp(Var, 1e-10)))."""
+    g = jnp.asarray(_grid(window))
+    mean = jnp.einsum("...r,rd->...d", heat, g, precision=precision)
+    var = jnp.einsum("...r,rd->...d", heat, g**2, precision=precision) - mean**2
+    return mean, jnp.sqrt(jnp.maximum(var, 1e-10)).sum(-1)
+
+
+def dynamic_fine_matching(o0, o1, score_map0, policy: str = "exact") -> dict:
+    """TopicFM+'s `DynamicFineMatching` at test time, per slot.
+
+    o0, o1 [..., WW, Cf] (fine network outputs), score_map0 [..., WW] (detector scores) ->
+    heat0 = softmax(score_map0 / 0.1); f0 = sum heat0 * o0; logits1 = f0 . o1 / sqrt(Cf); heat1 its
+    softmax. Returns coords0, coords1 [..., 2] (spatial expectations of heat0 / heat1 in normalised
+    window coordinates, kornia's `spatial_expectation2d(..., True)`), fine_conf [...] = max(heat1),
+    logits1 [..., WW] and expec_f [..., 3] = (coords1, std of heat1) (the AAAI-23 layout; TopicFM+
+    itself uses no std).
+    """
+    ww, c = o0.shape[-2], o0.shape[-1]
+    window = int(round(ww**0.5))
+    hp = dot_precision(policy)
+    heat0 = jax.nn.softmax(score_map0.astype(jnp.float32) / DETECTOR_TEMPERATURE, axis=-1)
+    f0 = jnp.einsum("...r,...rc->...c", heat0.astype(o0.dtype), o0, precision=hp)
+    logits1 = jnp.einsum("...c,...rc->...r", f0, o1, precision=hp, preferred_element_type=jnp.float32)
+    logits1 = logits1 / jnp.sqrt(jnp.float32(c))
+    heat1 = jax.nn.softmax(logits1, axis=-1)
+    coords0, _ = _spatial_expectation(heat0, window, hp)
+    coords1, std1 = _spatial_expectation(heat1, window, hp)
+    return dict(coords0=coords0, coords1=coords1, fine_conf=heat1.max(axis=-1), logits1=logits1,
+                expec_f=jnp.concatenate([coords1, std1[..., None]], axis=-1))
+
+
+def refine_both(mkpts0_c, mkpts1_c, coarse_conf, fm: dict, window: int, scale_f: float):
+    """TopicFM+: both keypoints refined, mkpts{0,1}_f = mkpts{0,1}_c + coords{0,1} * (W // 2) * scale_f
+    (scale_f = H_i / H_f of image0, as the reference), and mconf = fine_conf x coarse confidence.
+    fm: `dynamic_fine_matching`'s dict. -> (mkpts0_f, mkpts1_f [..., 2], mconf [...])."""
+    r = (window // 2) * scale_f
+    return mkpts0_c + fm["coords0"] * r, mkpts1_c + fm["coords1"] * r, fm["fine_conf"] * coarse_conf
