@@ -1,8 +1,9 @@
 """The whole TopicFM model: backbone -> TopicFormer -> coarse matching -> fine refinement.
 
 Images enter as [B, H, W, 1] (NHWC, H and W multiples of 16), padding masks at 1/8 as
-[B, H/8, W/8] bool (True = real). Submodule names follow the reference state dict
-(`backbone`, `loftr_coarse`, `loftr_fine`) so the converter is one table.
+[B, H/8, W/8] bool (True = real). Submodule names follow the reference state dict of the config's
+generation (AAAI-23: `backbone`, `loftr_coarse`, `loftr_fine`; TopicFM+: `backbone`, `coarse_net`,
+`fine_net`) so the converter is one table.
 """
 
 from __future__ import annotations
@@ -17,12 +18,15 @@ from einops import rearrange
 
 from topicfm_jax.config import ModelConfig
 from topicfm_jax.models.backbone import FPN
-from topicfm_jax.models.coarse import coarse_matches, dual_softmax, match_buffer
+from topicfm_jax.models.coarse import cell_to_pixel, coarse_matches, dual_softmax, match_buffer
 from topicfm_jax.models.fine import (
     FineTransformer,
+    MixerFineNet,
+    dynamic_fine_matching,
     fine_expectation,
     gather_windows,
     pad_for_windows,
+    refine_both,
     refine_keypoints,
 )
 from topicfm_jax.models.topic import TopicFormer
@@ -45,11 +49,24 @@ class TopicFM(nn.Module):
         cfg, dt = self.cfg, _dtype(self.cfg)
         ex, pol = execution_settings(cfg), cfg.precision
         self.backbone = FPN(cfg.backbone.initial_dim, tuple(cfg.backbone.block_dims), dtype=dt,
-                            weight_grad=cfg.backbone.conv_weight_grad, precision=conv_precision(cfg))
-        self.loftr_coarse = TopicFormer(cfg.coarse, cfg.fix_zeroed_topic_features, dtype=dt, precision=pol,
-                                        token_chunk=ex["token_chunk"])
-        self.loftr_fine = FineTransformer(cfg.fine.d_model, cfg.fine.nhead, cfg.fine.attention, dtype=dt,
-                                          precision=pol)
+                            weight_grad=cfg.backbone.conv_weight_grad, precision=conv_precision(cfg), plus=cfg.plus)
+        topicformer = TopicFormer(cfg.coarse, cfg.fix_zeroed_topic_features, dtype=dt, precision=pol,
+                                  token_chunk=ex["token_chunk"], plus=cfg.plus)
+        if cfg.plus:
+            self.coarse_net = topicformer
+            self.fine_net = MixerFineNet(cfg.fine.window, cfg.fine.d_model, cfg.fine.n_mixer_blocks, dtype=dt,
+                                         precision=pol)
+        else:
+            self.loftr_coarse = topicformer
+            self.loftr_fine = FineTransformer(cfg.fine.d_model, cfg.fine.nhead, cfg.fine.attention, dtype=dt,
+                                              precision=pol)
+
+    def topicformer(self) -> TopicFormer:
+        return self.coarse_net if self.cfg.plus else self.loftr_coarse
+
+    def fine_network(self) -> nn.Module:
+        """The fine network: f(win0, win1) -> (win0_out, win1_out) (AAAI-23), (..., score_map0) (TopicFM+)."""
+        return self.fine_net if self.cfg.plus else self.loftr_fine
 
     # -- stages ---------------------------------------------------------------------------
     @policy_method
@@ -76,14 +93,14 @@ class TopicFM(nn.Module):
         """TopicFormer + dual softmax. Returns the TopicFormer dict plus `conf_matrix` [B, L, S]
         (left out with conf_matrix=False: `coarse_matches` then finds the matches without it).
 
-        `topic_mask_conf` (training): pairs of cells with different hard topics get -1e9 before
-        the dual softmax, as the reference's training does.
+        `topic_mask_conf` (AAAI-23 training): pairs of cells with different hard topics get -1e9 before
+        the dual softmax, as the reference's training does (TopicFM+ has no topic mask).
         """
         f0 = rearrange(feat_c0, "b h w c -> b (h w) c")
         f1 = rearrange(feat_c1, "b h w c -> b (h w) c")
         m0 = None if mask0 is None else rearrange(mask0, "b h w -> b (h w)")
         m1 = None if mask1 is None else rearrange(mask1, "b h w -> b (h w)")
-        out = self.loftr_coarse(f0, f1, m0, m1, rng=rng)
+        out = self.topicformer()(f0, f1, m0, m1, rng=rng)
         pair = None
         if topic_mask_conf:
             pair = out["topic_assign0"][:, :, None] == out["topic_assign1"][:, None, :]
@@ -92,12 +109,17 @@ class TopicFM(nn.Module):
         return out
 
     @policy_method
-    def fine(self, feat_f0, feat_f1, i_ids, j_ids, hw0_c, hw1_c):
-        """Windows at the slots and the fine transformer. i_ids, j_ids [B, M].
+    def fine_stage(self, feat_f0, feat_f1, i_ids, j_ids, hw0_c, hw1_c) -> dict:
+        """Windows at the slots and the fine network. i_ids, j_ids [B, M].
 
-        -> (win0, win1 [B, M, WW, Cf] before, win0_out, win1_out after, expec_f [B, M, 3])
+        -> dict: win0, win1 [B, M, WW, Cf] (before), win0_out, win1_out (after), expec_f [B, M, 3];
+        TopicFM+ also score_map0 [B, M, WW] (detector), logits1 [B, M, WW] (window 1 against the
+        detected feature of window 0), coords0, coords1 [B, M, 2] (normalised window offsets of both
+        images) and fine_conf [B, M] (max of window 1's heatmap): `fine.dynamic_fine_matching`.
+        TopicFM+'s expec_f is (coords1, std of window 1's heatmap).
         """
-        w = self.cfg.fine.window
+        cfg = self.cfg
+        w = cfg.fine.window
         s0, s1 = feat_f0.shape[1] // hw0_c[0], feat_f1.shape[1] // hw1_c[0]
 
         def windows(p0, p1, b, i, j):  # from the padded maps
@@ -109,13 +131,25 @@ class TopicFM(nn.Module):
         maps = (pad_for_windows(feat_f0, w), pad_for_windows(feat_f1, w))
         win0, win1 = windows(*maps, b_ids, i_ids, j_ids)  # returned; unused ones are dropped by XLA
         rows = (b_ids.reshape(-1), i_ids.reshape(-1), j_ids.reshape(-1))
-        o0, o1 = in_chunks(self.loftr_fine, windows, maps, rows, execution_settings(self.cfg)["fine_chunk"])
-        o0, o1 = o0.reshape(win0.shape), o1.reshape(win1.shape)
-        return win0, win1, o0, o1, fine_expectation(o0, o1, self.cfg.precision)
+        outs = in_chunks(self.fine_network(), windows, maps, rows, execution_settings(cfg)["fine_chunk"])
+        o0, o1 = outs[0].reshape(win0.shape), outs[1].reshape(win1.shape)
+        res = dict(win0=win0, win1=win1, win0_out=o0, win1_out=o1)
+        if cfg.plus:
+            res["score_map0"] = outs[2].reshape(win0.shape[:-1])
+            res.update(dynamic_fine_matching(o0, o1, res["score_map0"], cfg.precision))
+        else:
+            res["expec_f"] = fine_expectation(o0, o1, cfg.precision)
+        return res
 
     @policy_method
-    def fine_on_valid(self, feat_f0, feat_f1, cm, hw0_c, hw1_c):
-        """The fine stage on the leading slots of the buffer that hold matches.
+    def fine(self, feat_f0, feat_f1, i_ids, j_ids, hw0_c, hw1_c):
+        """`fine_stage` as a tuple (win0, win1, win0_out, win1_out, expec_f) (see there)."""
+        r = self.fine_stage(feat_f0, feat_f1, i_ids, j_ids, hw0_c, hw1_c)
+        return r["win0"], r["win1"], r["win0_out"], r["win1_out"], r["expec_f"]
+
+    @policy_method
+    def fine_on_valid(self, feat_f0, feat_f1, cm, hw0_c, hw1_c) -> dict:
+        """`fine_stage` on the leading slots of the buffer that hold matches.
 
         Valid slots come first (the buffer is sorted by confidence), so the fine stage runs on the
         first `size` slots, `size` the smallest of `fine_sizes(M)` that holds the batch's largest
@@ -127,8 +161,8 @@ class TopicFM(nn.Module):
 
         def branch(size):
             def run(mdl, f0, f1, i_ids, j_ids):
-                outs = mdl.fine(f0, f1, i_ids[:, :size], j_ids[:, :size], hw0_c, hw1_c)
-                return tuple(jnp.pad(x, [(0, 0), (0, M - size)] + [(0, 0)] * (x.ndim - 2)) for x in outs)
+                outs = mdl.fine_stage(f0, f1, i_ids[:, :size], j_ids[:, :size], hw0_c, hw1_c)
+                return {k: jnp.pad(x, [(0, 0), (0, M - size)] + [(0, 0)] * (x.ndim - 2)) for k, x in outs.items()}
 
             return run
 
@@ -142,26 +176,32 @@ class TopicFM(nn.Module):
         """Training forward (BatchNorm in training mode, Gumbel-top-k covisible topics per pair).
 
         image0/1 [B, H, W, 1]; mask0/1 [B, h, w] padding masks or None; gt a `CoarseGT`.
-        Returns the outputs `losses.total_loss` reads: conf_matrix [B, L, S] (masked to same-topic
-        pairs), prob_topics0/1, the fine slots (b_ids, i_ids, j_ids, fine_mask [B, M]) and their
-        expec_f [B, M, 3]; with cfg.loss.elbo_samples = N also conf_matrix_samples [N, B, L, S].
+        Returns the outputs `losses.total_loss` reads: conf_matrix [B, L, S] (AAAI-23: masked to
+        same-topic pairs; TopicFM+: no topic mask), prob_topics0/1, the fine slots (b_ids, i_ids, j_ids,
+        fine_mask [B, M]) and, AAAI-23, their expec_f [B, M, 3]; with cfg.loss.elbo_samples = N also
+        conf_matrix_samples [N, B, L, S].
+        TopicFM+ instead returns what its (sym_epi) fine loss needs, per slot: mkpts0_c, mkpts1_c and
+        the refined mkpts0_f, mkpts1_f [B, M, 2] (input pixels), coords0, coords1 [B, M, 2], score_map0
+        (detector logits) and logits1 [B, M, WW] (window 1's logits), fine_conf [B, M]; no expec_f, so
+        the AAAI-23 fine loss is not applied to it.
         """
         cfg = self.cfg
         r_topic, r_slots = jax.random.split(rng)
         c0, f0, c1, f1 = self.extract(image0, image1, train=True)
         hw0_c, hw1_c = c0.shape[1:3], c1.shape[1:3]
         n = cfg.loss.elbo_samples
+        topic_mask = not cfg.plus
         if n > 0:
-            samples = [self.coarse(c0, c1, mask0, mask1, r, topic_mask_conf=True)
+            samples = [self.coarse(c0, c1, mask0, mask1, r, topic_mask_conf=topic_mask)
                        for r in jax.random.split(r_topic, n)]
             out = dict(samples[0])
             out["conf_matrix_samples"] = jnp.stack([s["conf_matrix"] for s in samples])
         else:
-            out = self.coarse(c0, c1, mask0, mask1, r_topic, topic_mask_conf=True)
+            out = self.coarse(c0, c1, mask0, mask1, r_topic, topic_mask_conf=topic_mask)
         i_ids, j_ids, fmask = training_slots(r_slots, out["conf_matrix"], gt, hw0_c, hw1_c, cfg, mask0, mask1)
-        *_, expec = self.fine(f0, f1, i_ids, j_ids, hw0_c, hw1_c)
+        fo = self.fine_stage(f0, f1, i_ids, j_ids, hw0_c, hw1_c)
         B = i_ids.shape[0]
-        return dict(
+        res = dict(
             conf_matrix=out["conf_matrix"],
             prob_topics0=out["prob_topics0"],
             prob_topics1=out["prob_topics1"],
@@ -170,10 +210,18 @@ class TopicFM(nn.Module):
             i_ids=i_ids,
             j_ids=j_ids,
             fine_mask=fmask,
-            expec_f=expec,
             **({"conf_matrix_samples": out["conf_matrix_samples"]} if n > 0 else {}),
             **({"mask1": mask1} if mask1 is not None else {}),
         )
+        if cfg.plus:
+            scale_c = image0.shape[1] / hw0_c[0]
+            mk0, mk1 = cell_to_pixel(i_ids, hw0_c[1], scale_c), cell_to_pixel(j_ids, hw1_c[1], scale_c)
+            mk0_f, mk1_f, _ = refine_both(mk0, mk1, 1.0, fo, cfg.fine.window, image0.shape[1] / f0.shape[1])
+            res.update(mkpts0_c=mk0, mkpts1_c=mk1, mkpts0_f=mk0_f, mkpts1_f=mk1_f,
+                       **{k: fo[k] for k in ("coords0", "coords1", "score_map0", "logits1", "fine_conf")})
+        else:
+            res["expec_f"] = fo["expec_f"]
+        return res
 
     # -- inference ------------------------------------------------------------------------
     @policy_method
@@ -185,8 +233,11 @@ class TopicFM(nn.Module):
         matching). valid_hw0/1 [B, 2]: also make the backbone ignore the padding (see `FPN`).
 
         Keys: everything of `coarse` plus feat_c0/1, feat_f0/1 (NHWC), the CoarseMatches fields
-        (i_ids, j_ids, mconf, valid, mkpts0_c, mkpts1_c, [B, M]), win0/1 and win0_out/win1_out
-        [B, M, WW, Cf], expec_f [B, M, 3], mkpts0_f, mkpts1_f [B, M, 2].
+        (i_ids, j_ids, valid, mkpts0_c, mkpts1_c, [B, M]; coarse_mconf their confidence), win0/1 and
+        win0_out/win1_out [B, M, WW, Cf], expec_f [B, M, 3], mkpts0_f, mkpts1_f [B, M, 2] and mconf
+        [B, M], the final confidence (AAAI-23: the coarse one; TopicFM+: fine x coarse). TopicFM+ also
+        has the other `fine_stage` keys (score_map0, logits1, coords0/1, fine_conf). Slots are in
+        coarse-confidence order (descending), the reference's order of the matches.
         """
         cfg = self.cfg
         c0, f0, c1, f1 = self.extract(image0, image1, False, valid_hw0, valid_hw1)
@@ -204,17 +255,20 @@ class TopicFM(nn.Module):
                                 col_tile=ex["coarse_col_tile"], keep_bytes=ex["coarse_keep_bytes"],
                                 policy=cfg.precision)
         if cfg.match.fine_on_valid_only:
-            win0, win1, o0, o1, expec = self.fine_on_valid(f0, f1, cm, hw0_c, hw1_c)
+            fo = self.fine_on_valid(f0, f1, cm, hw0_c, hw1_c)
         else:
-            win0, win1, o0, o1, expec = self.fine(f0, f1, cm.i_ids, cm.j_ids, hw0_c, hw1_c)
+            fo = self.fine_stage(f0, f1, cm.i_ids, cm.j_ids, hw0_c, hw1_c)
         scale_f = image0.shape[1] / f0.shape[1]
+        if cfg.plus:  # both keypoints refined, confidence = fine x coarse
+            mk0_f, mk1_f, mconf = refine_both(cm.mkpts0_c, cm.mkpts1_c, cm.confidence, fo, cfg.fine.window, scale_f)
+        else:  # the AAAI-23 reference does not refine image0's keypoints
+            mk0_f, mconf = cm.mkpts0_c, cm.confidence
+            mk1_f = refine_keypoints(cm.mkpts1_c, fo["expec_f"], cfg.fine.window, scale_f)
+        out.update(fo)
         out.update(
             feat_c0=c0, feat_c1=c1, feat_f0=f0, feat_f1=f1,
-            i_ids=cm.i_ids, j_ids=cm.j_ids, mconf=cm.confidence, valid=cm.valid,
-            mkpts0_c=cm.mkpts0_c, mkpts1_c=cm.mkpts1_c,
-            win0=win0, win1=win1, win0_out=o0, win1_out=o1, expec_f=expec,
-            mkpts0_f=cm.mkpts0_c,  # the reference does not refine image0's keypoints
-            mkpts1_f=refine_keypoints(cm.mkpts1_c, expec, cfg.fine.window, scale_f),
+            i_ids=cm.i_ids, j_ids=cm.j_ids, mconf=mconf, coarse_mconf=cm.confidence, valid=cm.valid,
+            mkpts0_c=cm.mkpts0_c, mkpts1_c=cm.mkpts1_c, mkpts0_f=mk0_f, mkpts1_f=mk1_f,
         )
         return out
 
@@ -223,10 +277,10 @@ def in_chunks(module, windows, maps, rows, chunk: int):
     """module(*windows(*maps, *rows)) for rows = (b, i, j) [N], `chunk` rows at a time (0: all at once).
 
     `windows` gathers the [n, WW, Cf] windows of n rows from the fine maps; `module` is the fine
-    transformer. On a full buffer the fine stage is memory-bound when done at once (every
-    [N, 25, 128] activation is 61 MB at N = 4800), so the rows go through in cache-sized chunks
-    (nn.scan, weights shared, gathering inside each chunk; on CPU: `chunks.CPU_EXECUTION`, GPUs and TPUs
-    take them all at once). Rows are independent: the result is
+    network (its outputs: a tuple of [n, ...] arrays). On a full buffer the fine stage is memory-bound
+    when done at once (every [N, 25, 128] activation is 61 MB at N = 4800), so the rows go through in
+    cache-sized chunks (nn.scan, weights shared, gathering inside each chunk; on CPU:
+    `chunks.CPU_EXECUTION`, GPUs and TPUs take them all at once). Rows are independent: the result is
     the same as one call. N is padded to a multiple of `chunk` with cell 0 (sliced off after).
     """
     N = rows[0].shape[0]
@@ -234,8 +288,8 @@ def in_chunks(module, windows, maps, rows, chunk: int):
         return module(*windows(*maps, *rows))
     scan = nn.scan(lambda mdl, m, r: (m, mdl(*windows(*m, *r))), variable_broadcast="params",
                    split_rngs={"params": False})
-    _, (o0, o1) = scan(module, maps, tuple(to_chunks(r, chunk) for r in rows))
-    return from_chunks(o0, N), from_chunks(o1, N)
+    _, outs = scan(module, maps, tuple(to_chunks(r, chunk) for r in rows))
+    return tuple(from_chunks(o, N) for o in outs)
 
 
 def fine_sizes(M: int, smallest: int = 256) -> list[int]:
