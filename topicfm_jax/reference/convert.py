@@ -1,8 +1,12 @@
 """Reference (PyTorch) state dict -> flax variables {'params', 'batch_stats'}.
 
-One translation table from reference names to flax paths; the layout changes are stated once:
-conv OIHW -> HWIO, Linear [out, in] -> [in, out], BatchNorm weight/bias/running_mean/running_var
--> scale/bias/mean/var (the last two in `batch_stats`), LayerNorm weight/bias -> scale/bias.
+One translation table from reference names to flax paths, for both generations (the flax modules
+carry the reference's names: AAAI-23 `loftr_coarse.topic_transformers.N`, `loftr_fine.layers.N`;
+TopicFM+ `coarse_net.feat_aug.N`, `fine_net.encoder_layers.N`, `fine_net.detector.N`; an index `.N`
+becomes `_N`). The layout changes are stated once: conv OIHW -> HWIO, Linear [out, in] -> [in, out],
+BatchNorm weight/bias/running_mean/running_var -> scale/bias/mean/var (the last two in
+`batch_stats`), LayerNorm weight/bias -> scale/bias. A BatchNorm is told from a LayerNorm by its
+running statistics (TopicFM+ names the ConvBlocks' BatchNorms `norm`, like its LayerNorms).
 
 Reads a Lightning `.ckpt` (`state_dict`, keys prefixed `matcher.`), a plain `.pth` state dict,
 or an `.npz` with the reference names. torch is imported only for `.ckpt`/`.pth`.
@@ -31,10 +35,20 @@ _IGNORED = re.compile(r"(^|\.)num_batches_tracked$")
 _BN_LEAF = {"weight": ("params", "scale"), "bias": ("params", "bias"),
             "running_mean": ("batch_stats", "mean"), "running_var": ("batch_stats", "var")}
 _LN_LEAF = {"weight": "scale", "bias": "bias"}
+_BN_STATS = ("running_mean", "running_var")
 
 
-def translate(name: str) -> tuple[str, tuple[str, ...], str]:
-    """Reference key -> (collection, flax path, layout), layout in {'conv', 'linear', 'same'}."""
+def batchnorm_modules(names) -> set[str]:
+    """The module prefixes of a state dict's names that are BatchNorms: those with running statistics."""
+    return {n.rsplit(".", 1)[0] for n in names if n.rsplit(".", 1)[-1] in _BN_STATS}
+
+
+def translate(name: str, batchnorms: set[str] | None = None) -> tuple[str, tuple[str, ...], str]:
+    """Reference key -> (collection, flax path, layout), layout in {'auto', 'same'}.
+
+    `batchnorms`: the state dict's BatchNorm modules (`batchnorm_modules`); None: the AAAI-23 rule
+    (a module named `bn*` is a BatchNorm), with running statistics marking any other.
+    """
     parts = name.split(".")
     leaf = parts[-1]
     mods = parts[:-1]
@@ -43,30 +57,26 @@ def translate(name: str) -> tuple[str, tuple[str, ...], str]:
     while i < len(mods):
         p = mods[i]
         nxt = mods[i + 1] if i + 1 < len(mods) else None
-        if re.fullmatch(r"layer\d", p) and nxt is not None and nxt.isdigit():  # backbone stage block
-            out.append(f"{p}_{nxt}")
-            i += 2
-        elif re.fullmatch(r"layer\d_outconv2", p) and nxt in ("0", "1"):
+        if re.fullmatch(r"layer\d_outconv2", p) and nxt in ("0", "1"):
             out += [p, "block" if nxt == "0" else "conv"]
             i += 2
-        elif p in ("layers", "topic_transformers") and nxt is not None and nxt.isdigit():
+        elif nxt is not None and nxt.isdigit():  # a list entry: layer1.0, layers.3, feat_aug.1, mlp1.2, ...
             out.append(f"{p}_{nxt}")
-            i += 2
-        elif p == "mlp" and nxt is not None and nxt.isdigit():
-            out.append(f"mlp_{nxt}")
             i += 2
         else:
             out.append(p)
             i += 1
     last = out[-1] if out else ""
+    module = name.rsplit(".", 1)[0]
     if leaf == "seed_tokens":
         return "params", (*out, "seed_tokens"), "same"
-    if last.startswith("bn"):
+    is_bn = module in batchnorms if batchnorms is not None else last.startswith("bn")
+    if is_bn or leaf in _BN_STATS:
         if leaf not in _BN_LEAF:
             raise WeightsError(f"unknown BatchNorm entry {name!r}")
         coll, new = _BN_LEAF[leaf]
         return coll, (*out, new), "same"
-    if last.startswith("norm"):
+    if last.startswith("norm") or last.startswith("bn"):
         if leaf not in _LN_LEAF:
             raise WeightsError(f"unknown LayerNorm entry {name!r}")
         return "params", (*out, _LN_LEAF[leaf]), "same"
@@ -153,30 +163,62 @@ def read_state_dict(path: str | Path) -> dict[str, np.ndarray]:
     return out
 
 
+# per generation: (stem conv, coarse module, list of the augmenting layers)
+_NAMES = {"aaai23": ("backbone.conv1.weight", "loftr_coarse", "topic_transformers"),
+          "plus": ("backbone.layer0.conv.weight", "coarse_net", "feat_aug")}
+
+
+def generation_of(sd) -> str | None:
+    """'plus' for TopicFM+ weights (`coarse_net.*`, `fine_net.*`, `backbone.layer0`), 'aaai23' for AAAI-23
+    ones (`loftr_coarse.*`, `loftr_fine.*`, `backbone.conv1`), None when neither shows."""
+    if any(k.startswith(("coarse_net.", "fine_net.", "backbone.layer0.")) for k in sd):
+        return "plus"
+    if any(k.startswith(("loftr_coarse.", "loftr_fine.", "backbone.conv1.")) for k in sd):
+        return "aaai23"
+    return None
+
+
+def _count(sd, pattern: str) -> int | None:
+    found = {int(m.group(1)) for k in sd if (m := re.match(pattern, k))}
+    return max(found) + 1 if found else None
+
+
 def config_from_state_dict(sd: dict[str, np.ndarray]) -> dict[str, object]:
     """The config fields that the weights determine (for mismatch messages)."""
     got: dict[str, object] = {}
-    if "backbone.conv1.weight" in sd:
-        got["backbone.initial_dim"] = int(sd["backbone.conv1.weight"].shape[0])
+    gen = generation_of(sd)
+    if gen is None:
+        return got
+    got["generation"] = gen
+    stem, coarse, aug = _NAMES[gen]
+    if stem in sd:
+        got["backbone.initial_dim"] = int(sd[stem].shape[0])
     dims = [sd.get(f"backbone.layer{i}.0.conv.weight") for i in range(1, 5)]
     if all(d is not None for d in dims):
         got["backbone.block_dims"] = tuple(int(d.shape[0]) for d in dims)
-    if "loftr_coarse.seed_tokens" in sd:
-        k, c = sd["loftr_coarse.seed_tokens"].shape
+    if f"{coarse}.seed_tokens" in sd:
+        k, c = sd[f"{coarse}.seed_tokens"].shape
         got["coarse.n_topics"], got["coarse.d_model"] = int(k), int(c)
-    seeds = {int(m.group(1)) for k in sd if (m := re.match(r"loftr_coarse\.layers\.(\d+)\.", k))}
-    if seeds:
-        got["coarse.n_seed_layers"] = max(seeds) + 1
-    tts = {int(m.group(1)) for k in sd if (m := re.match(r"loftr_coarse\.topic_transformers\.(\d+)\.", k))}
-    if tts:
-        got["coarse.n_topic_transformers"] = (max(tts) + 1) // 2
-    if "loftr_fine.layers.0.q_proj.weight" in sd:
+    if (n := _count(sd, rf"{coarse}\.layers\.(\d+)\.")) is not None:
+        got["coarse.n_seed_layers"] = n
+    if (n := _count(sd, rf"{coarse}\.{aug}\.(\d+)\.")) is not None:
+        got["coarse.n_topic_transformers"] = n // 2
+    if gen == "aaai23" and "loftr_fine.layers.0.q_proj.weight" in sd:
         got["fine.d_model"] = int(sd["loftr_fine.layers.0.q_proj.weight"].shape[0])
+    if gen == "plus":
+        if "fine_net.encoder_layers.0.mlp2.0.weight" in sd:
+            got["fine.d_model"] = int(sd["fine_net.encoder_layers.0.mlp2.0.weight"].shape[0])
+        if "fine_net.detector.0.mlp1.0.weight" in sd:  # the detector's token MLP is over window 0
+            ww = int(sd["fine_net.detector.0.mlp1.0.weight"].shape[0])
+            got["fine.window"] = int(round(ww**0.5))
+        if (n := _count(sd, r"fine_net\.encoder_layers\.(\d+)\.")) is not None:
+            got["fine.n_mixer_blocks"] = n
     return got
 
 
 def _config_mismatches(cfg: ModelConfig, sd) -> list[str]:
     want = {
+        "generation": cfg.generation,
         "backbone.initial_dim": cfg.backbone.initial_dim,
         "backbone.block_dims": tuple(cfg.backbone.block_dims),
         "coarse.n_topics": cfg.coarse.n_topics,
@@ -184,9 +226,17 @@ def _config_mismatches(cfg: ModelConfig, sd) -> list[str]:
         "coarse.n_seed_layers": cfg.coarse.n_seed_layers,
         "coarse.n_topic_transformers": cfg.coarse.n_topic_transformers,
         "fine.d_model": cfg.fine.d_model,
+        "fine.window": cfg.fine.window,
+        "fine.n_mixer_blocks": cfg.fine.n_mixer_blocks,
     }
     got = config_from_state_dict(sd)
-    return [f"{k}: config says {want[k]}, weights have {v}" for k, v in got.items() if want[k] != v]
+    bad = [f"{k}: config says {want[k]!r}, weights have {v!r}" for k, v in got.items() if want[k] != v]
+    if got.get("generation", cfg.generation) != cfg.generation:  # the names differ: say which preset fits
+        hint = ("a TopicFM+ preset (fast, plus, ...)" if got["generation"] == "plus"
+                else "an AAAI-23 preset (outdoor, indoor, ...)")
+        bad = bad[:1] + [f"(TopicFM+ weights are named coarse_net/fine_net, AAAI-23 ones loftr_coarse/loftr_fine: "
+                         f"use {hint} or --reference-config)"] + bad[1:]
+    return bad
 
 
 @functools.lru_cache(maxsize=16)
@@ -216,9 +266,10 @@ def convert_state_dict(sd: dict[str, np.ndarray], cfg: ModelConfig, source: str 
     mism = _config_mismatches(cfg, sd)
     filled: dict[tuple[str, ...], np.ndarray] = {}
     unexpected, wrong = [], []
+    bns = batchnorm_modules(sd)
     for name, arr in sorted(sd.items()):
         try:
-            coll, path, layout = translate(name)
+            coll, path, layout = translate(name, bns)
         except WeightsError as e:
             unexpected.append(f"{name} ({e})")
             continue
@@ -261,9 +312,7 @@ def reference_name(collection: str, path: tuple[str, ...]) -> str:
     *mods, leaf = path
     out: list[str] = []
     for i, p in enumerate(mods):
-        if m := re.fullmatch(r"(layer\d)_(\d)", p):
-            out += [m.group(1), m.group(2)]
-        elif m := re.fullmatch(r"(layers|topic_transformers|mlp)_(\d+)", p):
+        if m := re.fullmatch(r"(\w+?)_(\d+)", p):  # a list entry: layer1_0, layers_3, feat_aug_1, mlp1_2, ...
             out += [m.group(1), m.group(2)]
         elif p == "block" and i and mods[i - 1].endswith("_outconv2"):
             out.append("0")
