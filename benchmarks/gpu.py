@@ -54,7 +54,9 @@ import numpy as np  # noqa: E402
 from inference import images, parse_sizes, stats, timed, xla_bytes  # noqa: E402
 
 from topicfm_jax.config import preset  # noqa: E402
-from topicfm_jax.inference.matcher import _avals_key, compiled_network, prepare_variables, random_variables  # noqa: E402
+from topicfm_jax.inference.network import compiled_network  # noqa: E402
+from topicfm_jax.inference.network import variable_avals as _avals_key  # noqa: E402
+from topicfm_jax.inference.variables import prepare_variables, random_variables  # noqa: E402
 from topicfm_jax.utils.chunks import execution_settings  # noqa: E402
 
 

@@ -56,7 +56,9 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from topicfm_jax.config import preset  # noqa: E402
-from topicfm_jax.inference.matcher import _avals_key, compiled_network, prepare_variables, random_variables  # noqa: E402
+from topicfm_jax.inference.network import compiled_network  # noqa: E402
+from topicfm_jax.inference.network import variable_avals as _avals_key  # noqa: E402
+from topicfm_jax.inference.variables import prepare_variables, random_variables  # noqa: E402
 from topicfm_jax.models.backbone import FPN  # noqa: E402
 from topicfm_jax.models.coarse import coarse_matches  # noqa: E402
 from topicfm_jax.models.topicfm import TopicFM  # noqa: E402

@@ -12,7 +12,8 @@ import pytest
 
 from topicfm_jax.config import ConfigError, ExecutionConfig, ModelConfig, preset
 from topicfm_jax.inference.export import MAGIC, export_matcher, load_exported, split_header
-from topicfm_jax.inference.matcher import Matcher, network_fn, network_specs, pairs_per_pass
+from topicfm_jax.inference.matcher import Matcher
+from topicfm_jax.inference.network import network_fn, network_specs, pairs_per_pass
 from topicfm_jax.models import coarse
 from topicfm_jax.utils.chunks import (
     ACCELERATOR_EXECUTION,

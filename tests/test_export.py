@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from topicfm_jax.inference.export import OUTPUT_KEYS, ExportError, export_matcher, load_exported
-from topicfm_jax.inference.matcher import Matcher, compiled_network
+from topicfm_jax.inference.matcher import Matcher
+from topicfm_jax.inference.network import compiled_network
 
 ROOT = Path(__file__).resolve().parents[1]
 SHAPE0, SHAPE1, BATCH = (128, 160), (112, 176), 2
@@ -23,7 +24,8 @@ run = load_exported(sys.argv[1])
 inp = np.load(sys.argv[2])
 out = run(inp["image0"], inp["image1"], inp["mask0"], inp["mask1"])
 np.savez(sys.argv[3], **out)
-heavy = sorted(m for m in sys.modules if m.startswith(("topicfm_jax.models", "topicfm_jax.inference.matcher", "flax")))
+heavy = sorted(m for m in sys.modules if m.startswith(("topicfm_jax.models", "topicfm_jax.inference.matcher",
+                                                        "topicfm_jax.inference.network", "flax")))
 print(json.dumps({"heavy": heavy, "batch": run.batch, "shape0": run.shape0, "shape1": run.shape1}))
 """
 

@@ -151,7 +151,7 @@ def test_resize_image_takes_h_w_and_picks_the_filter():
 def test_geometry_and_matcher_use_the_one_rule():
     from topicfm_jax import geometry as geo
     from topicfm_jax.config import ResizeConfig
-    from topicfm_jax.inference.matcher import resized_shape
+    from topicfm_jax.inference.preprocess import resized_shape
 
     assert geo.resize_shape(700, 1000, "shorter_down", 480) == resize_shape(1000, 700, "shorter_down", 480, 8)[::-1]
     img = _rgb(301, 403)

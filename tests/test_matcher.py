@@ -15,7 +15,10 @@ import pytest
 from topicfm_jax import checkpoint
 from topicfm_jax.checkpoint import CheckpointError, save_model
 from topicfm_jax.config import preset
-from topicfm_jax.inference.matcher import InputError, Matcher, compile_count, resized_shape
+from topicfm_jax.inference.matcher import Matcher
+from topicfm_jax.inference.network import compile_count
+from topicfm_jax.inference.preprocess import resized_shape
+from topicfm_jax.utils.images import InputError
 
 
 def scene(h, w, seed):
@@ -183,7 +186,7 @@ def test_ransac_keyword_adds_an_inlier_mask(m):
 def test_match_returns_the_reference_intermediates(m):
     """`match(..., return_intermediates=True)`: the parity route, NCHW features, compacted matches; the fine
     stage alone (`fine_at`) at those pairs gives the same fine keypoints."""
-    from topicfm_jax.inference.matcher import match
+    from topicfm_jax.inference.network import match
     from topicfm_jax.reference.intermediates import fine_at
 
     g0, g1 = m.prepare(A0)[0], m.prepare(A1)[0]  # 192x320: coarse 24x40

@@ -9,7 +9,7 @@ import pytest
 from conftest import require_torch
 
 from topicfm_jax.config import preset
-from topicfm_jax.inference.matcher import compile_count, match
+from topicfm_jax.inference.network import compile_count, match
 from topicfm_jax.models.attention import linear_attention
 from topicfm_jax.models.backbone import FPN, upsample2x_align_corners
 from topicfm_jax.models.topic import segmented_linear_attention

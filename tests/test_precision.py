@@ -124,7 +124,7 @@ def test_fast_policy_agrees_with_exact_on_the_shipped_model(fast_rows):
 def _lowered(policy_name, dtype="float32"):
     import jax
 
-    from topicfm_jax.inference.matcher import network_fn, network_specs
+    from topicfm_jax.inference.network import network_fn, network_specs
 
     m = Matcher.random("small").with_precision(policy_name).with_dtype(dtype)
     return jax.jit(network_fn(m.cfg)).lower(m.variables, *network_specs(1, (64, 96), (64, 96))).as_text()

@@ -11,7 +11,8 @@ from topicfm_jax.geometry import (
     reprojection_errors,
     symmetric_epipolar_distance_px,
 )
-from topicfm_jax.inference.matcher import InputError, MatchResult, ransac_check
+from topicfm_jax.inference.matcher import MatchResult, ransac_check
+from topicfm_jax.utils.images import InputError
 
 H_TRUE = np.array([[0.92, 0.06, 25.0], [-0.05, 1.08, 12.0], [1.2e-4, 2.5e-4, 1.0]])
 

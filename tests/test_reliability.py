@@ -172,7 +172,8 @@ def test_loading_never_writes(tmp_path):
 # -- item 3: Matcher input ranges ----------------------------------------------------------------
 
 from topicfm_jax.config import ResizeConfig  # noqa: E402
-from topicfm_jax.inference.matcher import INPUT_RANGES, InputError, InputWarning, MatchResult, to_gray_float  # noqa: E402
+from topicfm_jax.inference.matcher import MatchResult  # noqa: E402
+from topicfm_jax.utils.images import INPUT_RANGES, InputError, InputWarning, to_gray_float  # noqa: E402
 
 
 def _photo(h=96, w=128, seed=0):
@@ -409,11 +410,11 @@ def test_match_json_suffix_any_case(tmp_path, capsys):
 
 def test_compiled_buckets_are_bounded():
     """The Matcher's per-bucket executables are an LRU of MAX_COMPILED_BUCKETS entries."""
-    from topicfm_jax.inference import matcher
+    from topicfm_jax.inference import network
 
-    assert isinstance(matcher._EXECUTABLES, matcher.BoundedCache)
-    assert matcher._EXECUTABLES.limit == matcher.MAX_COMPILED_BUCKETS
-    c = matcher.BoundedCache(2)
+    assert isinstance(network._EXECUTABLES, network.BoundedCache)
+    assert network._EXECUTABLES.limit == network.MAX_COMPILED_BUCKETS
+    c = network.BoundedCache(2)
     c["a"], c["b"] = 1, 2
     assert c.get("a") == 1  # a is now the most recent
     c["c"] = 3

@@ -69,7 +69,8 @@ def build_matcher(args):
     """The Matcher the options ask for, with a description for the summary. Raises UserError."""
     from topicfm_jax.checkpoint import DEFAULT_SHIPPED, CheckpointError
     from topicfm_jax.config import ConfigError, ResizeConfig
-    from topicfm_jax.inference.matcher import InputError, Matcher
+    from topicfm_jax.inference.matcher import Matcher
+    from topicfm_jax.utils.images import InputError
 
     if args.threshold is not None and not 0.0 <= args.threshold < 1.0:
         raise UserError(f"--threshold must be in [0, 1), got {args.threshold}")
@@ -196,7 +197,7 @@ def run_match(args) -> int:
         matcher, what = build_matcher(args)
         if matcher.random_weights:
             print(RANDOM_WARNING, file=sys.stderr)
-        from topicfm_jax.inference.matcher import InputError
+        from topicfm_jax.utils.images import InputError
 
         try:
             matcher.prepare(gray0, f"image0 ({args.image0})")

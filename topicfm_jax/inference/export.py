@@ -53,7 +53,8 @@ def export_matcher(variables, cfg, shape0: tuple[int, int], shape1: tuple[int, i
     current backend). cfg.compute_dtype, cfg.precision and cfg.match (threshold, buffer size) are baked
     in too; the work split is each platform's (`chunks.resolve_execution`), recorded in the header.
     """
-    from topicfm_jax.inference.matcher import network_config, network_fn, network_specs, prepare_variables
+    from topicfm_jax.inference.network import network_config, network_fn, network_specs
+    from topicfm_jax.inference.variables import prepare_variables
     from topicfm_jax.utils.chunks import execution_settings, platform_kind, resolve_execution
 
     platforms = tuple(platforms) if platforms else (jax.export.default_export_platform(),)

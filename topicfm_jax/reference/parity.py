@@ -66,7 +66,7 @@ def run_parity(folder: str | Path, weights: str | None = None, min_assign: float
     import jax
     import jax.numpy as jnp
 
-    from topicfm_jax.inference.matcher import match
+    from topicfm_jax.inference.network import match
     from topicfm_jax.reference.convert import load_reference_weights
     from topicfm_jax.reference.intermediates import fine_at
 
