@@ -57,6 +57,23 @@ def test_draw_topics_colours_covisible_cells(tmp_path):
         viz.draw_topics(img, img, np.zeros((10, 10), int), tm, [0])
 
 
+def test_topic_map_stretched_over_a_whole_image():
+    """stride=None: a map of the resized image (here 2 x 3 cells) drawn on an original of another size."""
+    tm = np.array([[0, 1, 2], [2, 2, 0]])
+    np.testing.assert_array_equal(viz.stretch_topic_map(tm, (4, 5)),
+                                  [[0, 0, 1, 1, 2], [0, 0, 1, 1, 2], [2, 2, 2, 2, 0], [2, 2, 2, 2, 0]])
+    img = np.full((30, 50, 3), 200, np.uint8)
+    out = viz.draw_topics(img, img[:20], tm, tm, [2], stride=None)
+    assert out.shape == (30, 50 * 2 + viz.GAP, 3)
+    c2 = viz.topic_colors(1)[0].astype(float)
+    blend = 0.45 * 200 + 0.55 * c2
+    np.testing.assert_allclose(out[5, 45], blend, atol=1.0)  # cell (0, 2) covers x >= 34 of 50
+    np.testing.assert_allclose(out[25, 5], blend, atol=1.0)  # row 1 covers y >= 15 of 30
+    np.testing.assert_allclose(out[15, 50 + viz.GAP + 5], blend, atol=1.0)  # image1 is 20 rows: y >= 10
+    p = out[5, 5].astype(int)
+    assert p[0] == p[1] == p[2] < 200  # topic 0 is not covisible: greyed
+
+
 def test_match_grid_and_curves(tmp_path):
     pics = [[np.zeros((100, 200, 3), np.uint8), np.zeros((50, 50), np.uint8)],
             [None, np.ones((80, 80, 3), np.uint8)]]

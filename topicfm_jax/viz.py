@@ -220,6 +220,16 @@ def paint_topics(
     return np.clip(out.round(), 0, 255).astype(np.uint8)
 
 
+def stretch_topic_map(topic_map: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
+    """[h, w] cell map -> [H, W] per pixel, nearest neighbour: pixel (y, x) takes cell (y * h // H, x * w // W).
+
+    For a map that covers a whole image of another size (e.g. cells of the resized image drawn on the original).
+    """
+    H, W = hw
+    h, w = topic_map.shape
+    return topic_map[(np.arange(H) * h) // H][:, (np.arange(W) * w) // W]
+
+
 def draw_topics(
     image0: np.ndarray,
     image1: np.ndarray,
@@ -228,11 +238,18 @@ def draw_topics(
     covisible_ids: Sequence[int],
     path: str | Path | None = None,
     title: str | None = None,
+    stride: int | None = COARSE_STRIDE,
 ) -> np.ndarray:
     """Both images with the cells of each covisible topic in a per-topic colour (same colour in both
-    images), other cells greyed. topic_map0/1 [h, w] int at 1/8 resolution. Returns RGB uint8."""
-    a = paint_topics(image0, topic_map0, covisible_ids)
-    b = paint_topics(image1, topic_map1, covisible_ids)
+    images), other cells greyed. topic_map0/1 [h, w] int: cells of `stride` pixels of the image (1/8
+    by default), or with stride None cells covering the whole image, stretched to it
+    (`stretch_topic_map`: a map of the resized image on the original). Returns RGB uint8."""
+    if stride is None:
+        topic_map0 = stretch_topic_map(np.asarray(topic_map0), np.shape(image0)[:2])
+        topic_map1 = stretch_topic_map(np.asarray(topic_map1), np.shape(image1)[:2])
+        stride = 1
+    a = paint_topics(image0, topic_map0, covisible_ids, stride=stride)
+    b = paint_topics(image1, topic_map1, covisible_ids, stride=stride)
     canvas, _ = side_by_side(a, b)
     if title:
         annotate(canvas, [title])

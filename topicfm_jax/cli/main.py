@@ -7,12 +7,8 @@ import json
 import sys
 from pathlib import Path
 
+from topicfm_jax.cli.common import fail
 from topicfm_jax.config import PRESETS
-
-
-def _fail(msg: str, code: int = 2) -> int:
-    print(f"topicfm-jax: error: {msg}", file=sys.stderr)
-    return code
 
 
 def cmd_convert(args) -> int:
@@ -35,11 +31,11 @@ def cmd_convert(args) -> int:
         out = save_model(args.out_dir, cfg, variables, extra={"source": str(Path(args.weights).resolve())},
                          overwrite=args.force)
     except OutputExistsError as e:
-        return _fail(str(e))
+        return fail(str(e))
     except (ConfigError, WeightsError, FileNotFoundError, ImportError) as e:
-        return _fail(str(e))
+        return fail(str(e))
     except OSError as e:
-        return _fail(f"cannot write {args.out_dir}: {e}")
+        return fail(f"cannot write {args.out_dir}: {e}")
     print(f"wrote {out} (config.json + variables/); load with Matcher.from_checkpoint('{out}')")
     return 0
 
@@ -50,7 +46,7 @@ def cmd_parity(args) -> int:
     folder = Path(args.fixture_dir)
     for f in ("config.json", "inputs.npz", "outputs.npz"):
         if not (folder / f).exists():
-            return _fail(f"{folder / f} not found: a fixture folder holds config.json, inputs.npz, outputs.npz "
+            return fail(f"{folder / f} not found: a fixture folder holds config.json, inputs.npz, outputs.npz "
                          "and weights (see README, 'Parity fixtures')")
     rows = run_parity(folder, args.weights)
     print(format_table(rows))
@@ -90,20 +86,20 @@ def cmd_pack(args) -> int:
             cfg, variables = load_model(src)
             step = None
     except (CheckpointError, OutputExistsError, FileNotFoundError) as e:
-        return _fail(str(e))
+        return fail(str(e))
     except Exception as e:  # noqa: BLE001 - Orbax raises many types for a damaged training step
         from topicfm_jax.checkpoint import _short
 
-        return _fail(f"cannot read the checkpoint in {src}: {_short(e)}")
+        return fail(f"cannot read the checkpoint in {src}: {_short(e)}")
     meta = json.loads((src / "config.json").read_text())
     extra = {k: v for k, v in meta.items() if k != "model"}
     extra["packed_from"] = {"dir": str(src.resolve()), "step": step, "dtype": args.dtype}
     try:
         out = save_packed(args.out_dir, cfg, variables, extra, dtype=np.dtype(args.dtype), overwrite=args.force)
     except OutputExistsError as e:
-        return _fail(str(e))
+        return fail(str(e))
     except OSError as e:
-        return _fail(f"cannot write {args.out_dir}: {e}")
+        return fail(f"cannot write {args.out_dir}: {e}")
     size = (out / "variables.npz").stat().st_size / 2**20
     print(f"wrote {out} (config.json + variables.npz, {args.dtype}, {size:.1f} MiB)")
     return 0

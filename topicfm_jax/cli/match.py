@@ -26,17 +26,10 @@ from pathlib import Path
 
 import numpy as np
 
+from topicfm_jax.cli.common import UserError, fail
+
 RANDOM_WARNING = ("warning: --random-weights: the weights are random, so the matches are meaningless "
                   "(use it to check the plumbing only)")
-
-
-class UserError(Exception):
-    """An error the user can fix; the message says how."""
-
-
-def _fail(msg: str) -> int:
-    print(f"topicfm-jax match: error: {msg}", file=sys.stderr)
-    return 2
 
 
 def read_image(path: str, name: str) -> tuple[np.ndarray, np.ndarray]:
@@ -107,24 +100,15 @@ def build_matcher(args):
     return m, what
 
 
-def _nearest(topic_map: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
-    """[h, w] cell map -> [H, W] per pixel, nearest neighbour (cell of pixel y is floor(y * h / H))."""
-    H, W = hw
-    h, w = topic_map.shape
-    return topic_map[(np.arange(H) * h) // H][:, (np.arange(W) * w) // W]
-
-
 def draw_topics_panel(rgb0, rgb1, result, path: Path) -> Path:
-    """Covisible topics painted per topic on both original images (maps upsampled nearest, stride 1)."""
-    from topicfm_jax.viz import annotate, paint_topics, save_png, side_by_side
+    """Covisible topics painted per topic on both original images (the maps of the resized images stretched)."""
+    from topicfm_jax.viz import draw_topics
 
-    ids = result.covisible_topics.tolist()
-    a = paint_topics(rgb0, _nearest(result.topic_map0, rgb0.shape[:2]), ids, stride=1)
-    b = paint_topics(rgb1, _nearest(result.topic_map1, rgb1.shape[:2]), ids, stride=1)
-    canvas, _ = side_by_side(a, b)
-    probs = ", ".join(f"{t} ({p:.2f})" for t, p in zip(ids, result.covisible_probs.tolist()))
-    annotate(canvas, [f"covisible topics: {probs}"])
-    return save_png(canvas, path)
+    probs = ", ".join(f"{t} ({p:.2f})" for t, p in zip(result.covisible_topics.tolist(),
+                                                       result.covisible_probs.tolist()))
+    draw_topics(rgb0, rgb1, result.topic_map0, result.topic_map1, result.covisible_topics.tolist(), path=path,
+                title=f"covisible topics: {probs}", stride=None)
+    return path
 
 
 def write_matches(path: Path, result, info: dict) -> None:
@@ -235,7 +219,7 @@ def run_match(args) -> int:
         except OSError as e:
             raise UserError(f"cannot write the output: {e}") from e
     except UserError as e:
-        return _fail(str(e))
+        return fail(str(e), "match")
     total = time.perf_counter() - t0
     checked = "" if result.ransac is None else (
         f", {result.num_inliers} {result.ransac} inliers ({_share(result)})")

@@ -20,7 +20,7 @@ from topicfm_jax.config import COARSE_STRIDE, NETWORK_MULTIPLE, ModelConfig, Res
 from topicfm_jax.geometry import CHECK_MODELS, CHECK_PX, check_matches
 from topicfm_jax.inference.network import MatchOutput, compiled_network, variable_avals
 from topicfm_jax.inference.preprocess import common_bucket, pad_stack, prepare_image
-from topicfm_jax.inference.variables import calibrate_batch_stats, prepare_variables, random_variables
+from topicfm_jax.inference.variables import calibrate_batch_stats, prepare_variables, preset_random_variables
 from topicfm_jax.utils.images import InputError
 
 
@@ -86,9 +86,6 @@ def ransac_check(ransac: str | None) -> str | None:
     raise InputError(f"ransac must be 'F', 'H', 'none' or None, got {ransac!r}")
 
 
-_RANDOM_CACHE: dict[tuple[str, int], dict] = {}  # (preset, seed) -> random variables (immutable arrays)
-
-
 class Matcher:
     """TopicFM for users: any images in, keypoints in original coordinates out.
 
@@ -136,10 +133,7 @@ class Matcher:
         `calibrate_batch_stats`); random features then vary across the image instead of being one
         shared vector, which gives many confident (still meaningless) matches to test and measure with.
         """
-        cfg = preset(preset_name)
-        if (preset_name, seed) not in _RANDOM_CACHE:
-            _RANDOM_CACHE[(preset_name, seed)] = random_variables(cfg, seed)
-        m = cls(cfg, _RANDOM_CACHE[(preset_name, seed)], **kw)
+        m = cls(preset(preset_name), preset_random_variables(preset_name, seed), **kw)
         m.random_weights = True
         return m if calibrate_on is None else m.calibrated(calibrate_on)
 

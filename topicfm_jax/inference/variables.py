@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from topicfm_jax.config import ModelConfig
+from topicfm_jax.config import ModelConfig, preset
 from topicfm_jax.inference.preprocess import prepare_image
 from topicfm_jax.models.topicfm import TopicFM, init_variables
 from topicfm_jax.utils.images import InputError
@@ -37,6 +37,16 @@ def random_variables(cfg: ModelConfig, seed: int = 0) -> dict:
     return init_variables(cfg, jax.random.PRNGKey(seed))
 
 
+_RANDOM_CACHE: dict[tuple[str, int], dict] = {}  # (preset, seed) -> random variables (immutable arrays)
+
+
+def preset_random_variables(preset_name: str, seed: int = 0) -> dict:
+    """`random_variables(preset(preset_name), seed)`, made once per process (the arrays are immutable)."""
+    if (preset_name, seed) not in _RANDOM_CACHE:
+        _RANDOM_CACHE[(preset_name, seed)] = random_variables(preset(preset_name), seed)
+    return _RANDOM_CACHE[(preset_name, seed)]
+
+
 def calibrate_batch_stats(cfg: ModelConfig, variables, images) -> dict:
     """Variables whose BatchNorm running statistics are those of `images` (any images, resized by cfg.resize).
 
@@ -63,4 +73,4 @@ def calibrate_batch_stats(cfg: ModelConfig, variables, images) -> dict:
     return dict(params=v["params"], batch_stats=stats)
 
 
-__all__ = ["prepare_variables", "random_variables", "calibrate_batch_stats"]
+__all__ = ["prepare_variables", "random_variables", "preset_random_variables", "calibrate_batch_stats"]
