@@ -179,13 +179,18 @@ def test_fundamental_estimation_synthetic(method):
 
 
 def test_resize_rules():
-    assert geo.resize_shape(1000, 700, "shorter_down", 480) == (680, 480)  # 685.7 -> 686 -> 680
-    assert geo.resize_shape(403, 301, "shorter_down", 480) == (400, 296)  # no upscaling; floor to 8
-    assert geo.resize_shape(1296, 968, "fixed", 640) == (640, 480)
-    assert geo.resize_shape(1600, 1000, "longer", 1200) == (1200, 744)  # 750 -> 744
-    assert geo.resize_shape(1296, 968, "fixed", 640, max_size=320) == (320, 240)
+    def new(w, h, *args, **kw):  # the protocol resize of a w x h image -> (its Resize.new (w, h), image shape)
+        img, rs = geo.protocol_resize(np.zeros((h, w), np.uint8), *args, **kw)
+        assert img.shape == rs.new[::-1] and rs.native == (w, h)
+        return rs.new
+
+    assert new(1000, 700, "shorter_down", 480) == (680, 480)  # 685.7 -> 686 -> 680
+    assert new(403, 301, "shorter_down", 480) == (400, 296)  # no upscaling; floor to 8
+    assert new(1296, 968, "fixed", 640) == (640, 480)
+    assert new(1600, 1000, "longer", 1200) == (1200, 744)  # 750 -> 744
+    assert new(1296, 968, "fixed", 640, max_size=320) == (320, 240)
     with pytest.raises(ValueError, match="rule"):
-        geo.resize_shape(10, 10, "bogus")
+        new(10, 10, "bogus")
 
 
 def test_resize_scales_K_consistently():

@@ -153,10 +153,10 @@ def test_geometry_and_matcher_use_the_one_rule():
     from topicfm_jax.config import ResizeConfig
     from topicfm_jax.inference.preprocess import resized_shape
 
-    assert geo.resize_shape(700, 1000, "shorter_down", 480) == resize_shape(1000, 700, "shorter_down", 480, 8)[::-1]
     img = _rgb(301, 403)
     out, rs = geo.protocol_resize(img, "shorter_down", 240)
-    assert out.shape[:2] == (240, 320) and rs.native == (403, 301) and rs.new == (320, 240)
-    np.testing.assert_array_equal(out, geo.resize_image(img, rs.new))
+    assert out.shape[:2] == (240, 320) == resize_shape(301, 403, "shorter_down", 240, 8)
+    assert rs.native == (403, 301) and rs.new == (320, 240)  # Resize keeps (w, h) sizes, as OpenCV's dsize
+    np.testing.assert_array_equal(out, resize_image(img, (240, 320)))
     rule = ResizeConfig("longer", 640, False)
     assert resized_shape(333, 517, rule) == resize_shape(333, 517, "longer", 640, 16)

@@ -408,31 +408,14 @@ class Resize:
         return scale_matrix(*self.scale) @ np.asarray(K, dtype=np.float64)
 
 
-def resize_shape(
-    w: int, h: int, rule: str, size: int = 0, multiple: int = 8, max_size: int | None = None
-) -> tuple[int, int]:
-    """Adapter in (w, h) order for eval.py: `utils.images.resize_shape(h, w, ...)` with (w, h) in and out.
-
-    Rules as there: 'shorter_down' (HPatches), 'longer' (MegaDepth), 'fixed' (ScanNet 640x480 for size
-    640), 'none'; max_size caps the longer side; both sides floored to `multiple`. Prefer
-    `protocol_resize(image, ...)`, which returns the resized image and its `Resize`.
-    """
-    nh, nw = images.resize_shape(h, w, rule, size, multiple, max_size=max_size)
-    return nw, nh
-
-
-def resize_image(image: np.ndarray, new: tuple[int, int]) -> np.ndarray:
-    """cv2.resize to new = (w, h) (a `Resize.new`), INTER_AREA when shrinking, INTER_LINEAR when enlarging."""
-    return images.resize_image(image, (new[1], new[0]), "auto")
-
-
 def protocol_resize(
     image: np.ndarray, rule: str, size: int = 0, multiple: int = 8, max_size: int | None = None
 ) -> tuple[np.ndarray, Resize]:
     """An evaluation protocol's resize of one image [H, W(, C)] -> (resized image, its `Resize`).
 
-    The rule is `utils.images.resize_shape` (rules 'shorter_down', 'longer', 'fixed', 'none'; sides
-    floored to `multiple`, longer side capped at max_size); INTER_AREA when shrinking, else INTER_LINEAR.
+    The rule is `utils.images.resize_shape` ((H, W) order; rules 'shorter_down' (HPatches), 'longer'
+    (MegaDepth), 'fixed' (ScanNet 640x480 for size 640), 'none'; sides floored to `multiple`, longer side
+    capped at max_size); `utils.images.resize_image` 'auto': INTER_AREA when shrinking, else INTER_LINEAR.
     """
     h, w = image.shape[:2]
     nh, nw = images.resize_shape(h, w, rule, size, multiple, max_size=max_size)
