@@ -28,13 +28,13 @@ import sys
 
 
 def main(argv=None) -> int:
+    from topicfm_jax.utils.host_memory import keep_freed_memory
+
+    keep_freed_memory()  # before the first JAX computation (and any other thread), see utils.host_memory
     from topicfm_jax.training import flags
     from topicfm_jax.training.run_config import SetupError
 
     args = flags.parse_args(argv, __doc__)
-    from topicfm_jax.utils.host_memory import keep_freed_memory
-
-    keep_freed_memory()  # before the first JAX computation, see topicfm_jax.utils.host_memory
     try:
         if flags.distributed(args):
             from topicfm_jax.training.parallel import init_distributed
