@@ -176,16 +176,18 @@ def test_fine_on_valid_slots_equals_the_full_fine_stage(small):
     i_ids = jnp.asarray(rng.integers(0, 320, (1, M)), jnp.int32)
     j_ids = jnp.asarray(rng.integers(0, 320, (1, M)), jnp.int32)
     model = TopicFM(cfg)
-    full = model.apply(v, f0, f1, i_ids, j_ids, (16, 20), (16, 20), method=TopicFM.fine)
+    full = model.apply(v, f0, f1, i_ids, j_ids, (16, 20), (16, 20), method=TopicFM.fine_stage)
     for n_valid in (100, 300):
         valid = jnp.arange(M)[None] < n_valid
         z = jnp.zeros((1, M), jnp.float32)
         cm = CoarseMatches(i_ids, j_ids, z, valid, z[..., None], z[..., None])
         got = model.apply(v, f0, f1, cm, (16, 20), (16, 20), method=TopicFM.fine_on_valid)
-        for a, b in zip(got, full, strict=True):
-            np.testing.assert_allclose(np.asarray(a)[:, :n_valid], np.asarray(b)[:, :n_valid], rtol=1e-5, atol=1e-6)
+        assert got.keys() == full.keys()
+        for k in full:
+            np.testing.assert_allclose(np.asarray(got[k])[:, :n_valid], np.asarray(full[k])[:, :n_valid], rtol=1e-5,
+                                       atol=1e-6, err_msg=k)
         if n_valid == 100:  # slots past the executed branch are zero
-            assert np.all(np.asarray(got[-1])[:, 256:] == 0)
+            assert np.all(np.asarray(got["expec_f"])[:, 256:] == 0)
 
 
 def test_fine_in_chunks_equals_one_pass(small):
