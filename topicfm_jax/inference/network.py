@@ -263,6 +263,7 @@ def compile_count() -> int:
 
 
 def clear_compile_cache() -> None:
+    """Drop every compiled bucket and `match`'s jit cache (the next call compiles again)."""
     _EXECUTABLES.clear()
     _COMPILE_SECONDS.clear()
     _match_core.clear_cache()
