@@ -27,7 +27,7 @@ from topicfm_jax import viz
 
 @dataclass(frozen=True)
 class Protocol:
-    rule: str  # geometry.resize_shape rule
+    rule: str  # a utils.images.resize_shape rule (applied by geometry.protocol_resize)
     size: int
     frame: str  # where errors are computed: 'resized' or 'native'
 
