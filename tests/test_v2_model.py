@@ -276,3 +276,28 @@ def test_forward_train_outputs_for_the_plus_fine_loss():
     assert (conf[t0[:, None] != t1[None, :]] > 1e-6).any()
     d = np.abs(np.asarray(out["mkpts0_f"] - out["mkpts0_c"])).max()
     assert 0 < d <= 4.0  # refined within the window: (W // 2) * 2 px
+
+
+def test_fast_topicformer_ignores_padding():
+    """TopicFM-fast (full attention, features cross-attending to the seeds) on a padded pair with masks gives
+    the unpadded pair's topics and features on the real cells."""
+    from topicfm_jax.inference.network import match
+    from topicfm_jax.models.topicfm import init_variables
+
+    base = preset("plus_small")
+    cfg = base.replace(coarse=dataclasses.replace(base.coarse, attention="full", n_samples=0, n_topic_transformers=1))
+    v = init_variables(cfg, jax.random.PRNGKey(2))
+    rng = np.random.default_rng(6)
+    a, b = (rng.uniform(size=(64, 96)).astype(np.float32) for _ in range(2))
+    pa, pb = np.zeros((96, 128), np.float32), np.zeros((96, 128), np.float32)
+    pa[:64, :96], pb[:64, :96] = a, b
+    m = np.zeros((1, 12, 16), bool)
+    m[:, :8, :12] = True
+    _, alone = match(v, cfg, a, b, return_intermediates=True)
+    _, padded = match(v, cfg, pa, pb, m, m, return_intermediates=True, mask_backbone=True)
+    real = (np.arange(8)[:, None] * 16 + np.arange(12)[None]).ravel()
+    for k in ("prob_topics0", "prob_topics1", "topic_feat_c0", "topic_feat_c1"):
+        ref = alone[k][0]
+        assert np.abs(padded[k][0][real] - ref).max() <= 1e-5 * np.abs(ref).max(), k
+    np.testing.assert_allclose(padded["theta"], alone["theta"], rtol=1e-4)
+    np.testing.assert_allclose(padded["seeds_out"], alone["seeds_out"], rtol=1e-4, atol=1e-5)
