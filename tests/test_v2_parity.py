@@ -137,3 +137,27 @@ def test_reference_config_gives_the_plus_architecture(name):
     assert cfg.generation == "plus"
     assert cfg.coarse.attention == ("full" if name == "fast_full" else "linear")
     assert cfg.coarse.n_samples == (0 if name == "fast_full" else 4)
+
+
+def test_matcher_batch_equals_single_pairs():
+    """Matcher(cfg, variables) with a TopicFM+ config: a batch of two pairs of different sizes (each padded
+    to the common bucket with its own masks), in one pass or pair by pair, gives each pair's own result."""
+    import dataclasses
+
+    from topicfm_jax.inference.matcher import Matcher
+
+    folder, cfg = _fixture("plus_small")
+    v = load_reference_weights(folder / "weights_fp16.npz", cfg)
+    inp = np.load(folder / "inputs.npz")
+    a, b = inp["image0"][0, 0], inp["image1"][0, 0]
+    m = Matcher(cfg, v)
+    singles = [m(a, b), m(b, a)]
+    assert len(singles[0]) > 50 and len(singles[1]) > 50
+    for n in (None, 0):
+        batch = Matcher(dataclasses.replace(cfg, pairs_per_pass=n), v).match_batch([(a, b), (b, a)])
+        for got, want in zip(batch, singles, strict=True):
+            assert len(got) == len(want)
+            np.testing.assert_allclose(got.keypoints0, want.keypoints0, atol=1e-3)
+            np.testing.assert_allclose(got.keypoints1, want.keypoints1, atol=1e-3)
+            np.testing.assert_allclose(got.confidence, want.confidence, rtol=1e-4, atol=1e-6)
+            np.testing.assert_array_equal(got.topic_map0, want.topic_map0)
