@@ -14,6 +14,7 @@ from topicfm_jax.config import preset
 ROOT = Path(__file__).resolve().parents[1]
 
 
+@pytest.mark.slow
 def test_benchmark_quick_runs(tmp_path):
     out = tmp_path / "bench.json"
     script = ROOT / "benchmarks" / "inference.py"

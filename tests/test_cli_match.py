@@ -26,6 +26,7 @@ def images(tmp_path):
     return str(a), str(b)
 
 
+@pytest.mark.slow
 def test_match_writes_pictures_and_matches(images, tmp_path, capsys):
     out, js = tmp_path / "o" / "res.png", tmp_path / "o" / "m.json"
     rc = main(["match", *images, *RANDOM, "--out", str(out), "--json", str(js), "--topics", "--max-matches", "12"])
@@ -61,6 +62,7 @@ def test_match_writes_pictures_and_matches(images, tmp_path, capsys):
     assert z["inliers"].tolist() == d["inliers"] and info["num_inliers"] == k
 
 
+@pytest.mark.slow
 def test_ransac_options(images, tmp_path, capsys):
     js = tmp_path / "m.json"
     base = ["match", *images, *RANDOM, "--out", str(tmp_path / "r.png"), "--json", str(js)]

@@ -27,6 +27,7 @@ SHAPES = sorted({(hwc, k, s, co) for name in ("lite", "outdoor")
                                                      preset(name).backbone.block_dims, (64, 96))})
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("hwc,k,s,co", SHAPES, ids=[f"{h}x{w}x{c}-k{k}s{s}-{co}" for (h, w, c), k, s, co in SHAPES])
 def test_gradients_equal_xla_on_every_backbone_conv(hwc, k, s, co):
     """Every conv shape of the lite and outdoor backbones (at 64x96, batch 2 x 2 images):
@@ -56,6 +57,7 @@ def test_kernel_grad_gemm_is_the_tap_formula():
     np.testing.assert_allclose(np.asarray(got), want, rtol=1e-5, atol=1e-5)
 
 
+@pytest.mark.slow
 def test_conv_module_has_nn_conv_parameters():
     """Same parameter name, shape and initial values as nn.Conv (checkpoints unchanged)."""
     x = jnp.ones((1, 16, 16, 5))
@@ -80,6 +82,7 @@ def test_weight_grad_by_backend_and_shape():
         resolve_weight_grad("fft")
 
 
+@pytest.mark.slow
 def test_whole_model_gradients_agree_between_paths():
     """The small model's loss gradient (training mode, BatchNorm, TopicFormer, fine stage) with the
     GEMM kernel gradients equals the one with XLA's within float32 noise."""

@@ -455,6 +455,7 @@ def _run_real(out):
     return runner.main(argv)
 
 
+@pytest.mark.slow
 def test_eval_real_pairs_sift_orb(tmp_path, capsys):
     doc = _run_real(tmp_path / "a")
     table = capsys.readouterr().out

@@ -72,6 +72,7 @@ def _valid(out, k):
             if v[s]}
 
 
+@pytest.mark.slow
 def test_accelerator_settings_on_cpu_give_the_cpu_matches(images):
     """The shipped model, two pairs in one batch (one padded), CPU settings against the GPU/TPU ones."""
     a, b = images
@@ -102,12 +103,14 @@ def _loops(cfg, batch=2):
     return text.count("stablehlo.while")
 
 
+@pytest.mark.slow
 def test_lowered_for_an_accelerator_there_is_no_serial_loop():
     cfg = preset("small")
     assert _loops(resolve_execution(cfg, "cpu")) >= 4  # pairs, topic-attention chunks, coarse blocks
     assert _loops(resolve_execution(cfg, "tpu")) == 0
 
 
+@pytest.mark.slow
 def test_export_for_another_platform_takes_its_settings(tmp_path):
     m = Matcher.random("small", threshold=0.0)
     shape = (128, 160)

@@ -49,6 +49,7 @@ def exported(tmp_path_factory):
     return m, path
 
 
+@pytest.mark.slow
 def test_round_trip_in_a_process_without_model_code(exported, tmp_path):
     m, path = exported
     inp = inputs()

@@ -39,6 +39,7 @@ def probe(**env) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not on_glibc(), reason="keep_freed_memory tunes glibc malloc (Linux/glibc only)")
 def test_kept_memory_is_not_faulted_in_again():
     r = probe()
@@ -49,6 +50,7 @@ def test_kept_memory_is_not_faulted_in_again():
     assert min(r["faults"]) < pages // 20, r
 
 
+@pytest.mark.slow
 def test_switch_off_by_environment():
     assert probe(TOPICFM_KEEP_HOST_MEMORY="0")["applied"] is False
 
@@ -71,6 +73,7 @@ def decide(order: str, **env) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not on_glibc(), reason="keep_freed_memory tunes glibc malloc (Linux/glibc only)")
 @pytest.mark.parametrize("order", ["jax-first", "host-memory-first"])
 def test_applies_only_on_cpu_without_starting_a_backend(order):

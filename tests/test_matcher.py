@@ -54,6 +54,7 @@ def assert_same(r, s, tol=1e-3):
     np.testing.assert_allclose(r.covisible_probs, s.covisible_probs, rtol=1e-4, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_odd_size_result_in_original_coordinates(m):
     r = m(A0, A1)
     assert resized_shape(333, 517, m.cfg.resize) == (192, 320)
@@ -105,6 +106,7 @@ def test_keypoints_scale_with_an_upscaled_image(m):
     np.testing.assert_allclose(r.confidence, same.confidence, rtol=1e-5)
 
 
+@pytest.mark.slow
 def test_batch_equals_each_pair_alone_across_sizes(m):
     p1 = (A0, A1)
     alone = [m(*p1), m(*P2)]
@@ -115,6 +117,7 @@ def test_batch_equals_each_pair_alone_across_sizes(m):
     assert m.match_batch([]) == []
 
 
+@pytest.mark.slow
 def test_same_bucket_does_not_recompile(m):
     m(A0, A1)  # bucket (192, 320) x (192, 320), batch 1
     n = compile_count()

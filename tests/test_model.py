@@ -44,6 +44,7 @@ def test_gelu_is_the_exact_erf_form():
     assert np.abs(tanh - ref).max() > 1e-4  # the tolerance above tells the two apart
 
 
+@pytest.mark.slow
 def test_upsample_with_real_extent_equals_upsampling_the_crop():
     x = np.random.default_rng(1).normal(size=(1, 6, 8, 2)).astype(np.float32)
     crop = x[:, :4, :5]
@@ -53,6 +54,7 @@ def test_upsample_with_real_extent_equals_upsampling_the_crop():
     assert np.all(np.asarray(full)[:, 8:] == 0) and np.all(np.asarray(full)[:, :, 10:] == 0)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("chunked", [True, False])
 @pytest.mark.parametrize("L, S", [(40, 33), (1100, 1030)])  # the second: several padded token chunks
 def test_segmented_attention_equals_gathered_per_topic(L, S, chunked):
@@ -99,6 +101,7 @@ def small():
     return cfg, init_variables(cfg, jax.random.PRNGKey(3))
 
 
+@pytest.mark.slow
 def test_backbone_ignores_padding_when_told(small):
     cfg, v = small
     img = np.random.default_rng(4).uniform(size=(1, 96, 128, 1)).astype(np.float32)
@@ -114,6 +117,7 @@ def test_backbone_ignores_padding_when_told(small):
     assert np.abs(np.asarray(c_ref)[:, :12, :16] - np.asarray(c_alone)).max() > 1e-3
 
 
+@pytest.mark.slow
 def test_match_compiles_once_per_shape(small):
     cfg, v = small
     rng = np.random.default_rng(5)
@@ -128,6 +132,7 @@ def test_match_compiles_once_per_shape(small):
     assert compile_count() == n0 + 2
 
 
+@pytest.mark.slow
 def test_input_layouts_agree(small):
     cfg, v = small
     a = np.random.default_rng(6).uniform(size=(64, 80)).astype(np.float32)
@@ -139,6 +144,7 @@ def test_input_layouts_agree(small):
         match(v, cfg, a[:60], b)
 
 
+@pytest.mark.slow
 def test_zeroed_topic_quirk_and_its_opt_in_fix(small):
     """A selected topic present in one image only: the reference zeroes those features."""
     cfg, v = small
@@ -162,6 +168,7 @@ def test_zeroed_topic_quirk_and_its_opt_in_fix(small):
     np.testing.assert_allclose(np.asarray(out2["feat1"][0])[only1], f1[only1], rtol=1e-6)
 
 
+@pytest.mark.slow
 def test_fine_on_valid_slots_equals_the_full_fine_stage(small):
     """The bucketed fine stage (only the leading valid slots) equals running it on every slot."""
     from topicfm_jax.models.coarse import CoarseMatches
@@ -190,6 +197,7 @@ def test_fine_on_valid_slots_equals_the_full_fine_stage(small):
             assert np.all(np.asarray(got["expec_f"])[:, 256:] == 0)
 
 
+@pytest.mark.slow
 def test_fine_in_chunks_equals_one_pass(small):
     """The fine transformer over cache-sized chunks of slots gives the one-pass result (B = 2, M not a multiple)."""
     from topicfm_jax.models.topicfm import TopicFM
@@ -215,6 +223,7 @@ def test_fine_in_chunks_equals_one_pass(small):
 @pytest.mark.parametrize("rows_per_block,keep_sim,col_tile,masked", [
     (None, None, None, True), (50, True, None, True), (50, False, None, True), (50, True, 45, True),
     (None, None, 45, False)])
+@pytest.mark.slow
 def test_coarse_matches_equal_the_two_softmax_route(rows_per_block, keep_sim, col_tile, masked, monkeypatch):
     """coarse_matches (log domain, no [L, S] confidences) finds the matches of match_buffer(dual_softmax)."""
     from topicfm_jax.models import coarse
@@ -248,6 +257,7 @@ def test_coarse_matches_equal_the_two_softmax_route(rows_per_block, keep_sim, co
     np.testing.assert_array_equal(np.asarray(got.confidence) > 0, np.asarray(got.valid))
 
 
+@pytest.mark.slow
 def test_pairs_per_pass_gives_the_one_pass_result(small):
     """The network over one pair at a time (lax.map, padded for B = 3) equals one pass over the batch."""
     from skimage import data

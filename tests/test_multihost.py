@@ -159,6 +159,7 @@ def assert_same_run(a: Path, b: Path, step: int, lr_sum: float) -> None:
     np.testing.assert_allclose(ba, bb, rtol=1e-4, atol=1e-5)  # BatchNorm statistics over the global batch
 
 
+@pytest.mark.slow
 def test_two_processes_match_one_process_and_resume(tmp_path, cache):
     t0 = time.monotonic()
     multi, single, other = tmp_path / "multi", tmp_path / "single", tmp_path / "other"
@@ -200,6 +201,7 @@ def test_two_processes_match_one_process_and_resume(tmp_path, cache):
     np.testing.assert_array_equal(exported, flat(multi, 2)[0])
 
 
+@pytest.mark.slow
 def test_a_stop_on_one_process_stops_all_at_the_same_step(tmp_path, cache):
     """SIGTERM to process 1 alone, while its step 1 runs: both processes finish that step, agree at the
     next step boundary, save one checkpoint together at step 2 and exit 130; it resumes on 2 processes."""

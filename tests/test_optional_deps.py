@@ -7,6 +7,8 @@ import sys
 import tomllib
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 
 WITHOUT_TFDS = """
@@ -26,6 +28,7 @@ else:
 """
 
 
+@pytest.mark.slow
 def test_builders_without_tfds_name_the_extra():
     proc = subprocess.run([sys.executable, "-c", WITHOUT_TFDS], cwd=ROOT, capture_output=True, text=True,
                           timeout=300)
@@ -52,6 +55,7 @@ sys.exit(pytest.main(["-q", "-p", "no:cacheprovider", "tests/test_builders.py"])
 """
 
 
+@pytest.mark.slow
 def test_builder_tests_skip_without_tfds_but_fail_in_ci():
     import os
 

@@ -23,11 +23,13 @@ STAGES = ["feat_c0", "feat_c1", "seeds_out", "prob_topics0", "topic_assign0", "t
           "forced_win1_out", "forced_expec_f", "forced_mkpts1_f"]
 
 
+@pytest.mark.slow
 def test_parity_outdoor_full_npz():
     rows = run_parity(require_shared("parity", "outdoor_full"))
     _check(rows, STAGES + ["feat_f0 (sampled)", "forced_win0_out_center"])
 
 
+@pytest.mark.slow
 def test_parity_outdoor_small_npz():
     rows = run_parity(require_shared("parity", "outdoor_small"))
     _check(rows, STAGES + ["feat_f0", "feat_f1", "forced_win0_out", "fine_win1_out"])
@@ -41,6 +43,7 @@ def test_parity_outdoor_small_lightning_ckpt():
     _check(rows, STAGES)
 
 
+@pytest.mark.slow
 def test_unit_coarse_matching():
     z = np.load(require_shared("parity", "unit", "coarse_matching.npz"))
     conf = z["conf_matrix"]

@@ -61,6 +61,7 @@ def rows():
     return compare(a, b, info)
 
 
+@pytest.mark.slow
 def test_bfloat16_matches_agree_with_float32(rows):
     for pid, r in zip(PAIRS, rows):
         print(pid, {k: round(v, 4) if isinstance(v, float) else v for k, v in r.items()})
@@ -108,6 +109,7 @@ def fast_rows():
     return rows
 
 
+@pytest.mark.slow
 def test_fast_policy_agrees_with_exact_on_the_shipped_model(fast_rows):
     for pid, r in zip(FAST_PAIRS, fast_rows):
         print(pid, {k: round(v, 4) if isinstance(v, float) else v for k, v in r.items()})

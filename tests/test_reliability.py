@@ -231,6 +231,7 @@ def test_the_table_names_every_rule():
     assert set(INPUT_RANGES) == {"uint8", "uint16", "other integers", "floats", "refused"}
 
 
+@pytest.mark.slow
 def test_fuzz_matcher_inputs():
     """Random dtypes, shapes, value ranges, NaN/inf, empty arrays, numpy or jax: a result or InputError."""
     import jax.numpy as jnp

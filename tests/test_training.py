@@ -39,6 +39,7 @@ def fresh(mesh):
     return replicate(create_state(CFG, TC), mesh)
 
 
+@pytest.mark.slow
 def test_small_overfits_two_pairs(setup):
     mesh, src, step = setup
     batch = {k: np.stack([src[0][k], src[1][k]]) for k in src[0]}
@@ -100,6 +101,7 @@ def _params(state):
     return [np.asarray(x) for x in jax.tree.leaves(jax.device_get(state.params))]
 
 
+@pytest.mark.slow
 def test_exact_resume_and_checkpoint_policy(setup, tmp_path):
     mesh, src, step = setup
 
@@ -189,6 +191,7 @@ MULTI = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow
 def test_eight_simulated_devices_match_one():
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=8", JAX_PLATFORMS="cpu")
     r = subprocess.run([sys.executable, "-c", MULTI], env=env, capture_output=True, text=True, timeout=900)
@@ -223,6 +226,7 @@ def _train_small(root, ck, *extra, env=None, steps=100000, cache=None):
                           env={**os.environ, **cached, **(env or {})})
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("at", ["0:TERM", "2:INT"])
 def test_train_py_saves_when_stopped_during_a_step(tmp_path, at, jax_cache):
     """A signal that lands while a step runs (dispatched, state donated, results not yet taken; at step
@@ -243,6 +247,7 @@ def test_train_py_saves_when_stopped_during_a_step(tmp_path, at, jax_cache):
         assert TrainCheckpoints(ck).last.all_steps() == [reached, reached + 1]
 
 
+@pytest.mark.slow
 def test_train_py_second_signal_aborts(tmp_path, jax_cache):
     """The second signal aborts at once, without saving."""
     root = Path(__file__).resolve().parents[1]
@@ -253,6 +258,7 @@ def test_train_py_second_signal_aborts(tmp_path, jax_cache):
     assert TrainCheckpoints(ck).last.all_steps() == []
 
 
+@pytest.mark.slow
 def test_train_py_init_starts_from_a_model_folder(tmp_path, jax_cache):
     """--init DIR: the run starts from DIR's weights with a fresh optimiser (step 0), also with --resume
     when --ckpt-dir is new; a model of another preset is refused."""
@@ -319,6 +325,7 @@ def _photo_dir(root: Path, good: int, extra: dict[str, bytes]) -> Path:
     return root
 
 
+@pytest.mark.slow
 def test_train_py_skips_unreadable_photos(tmp_path, jax_cache):
     """A text file named .jpg is reported at start-up and left out; a file with a JPEG signature that
     does not decode is skipped (and counted) when first read; training finishes and saves."""
@@ -337,6 +344,7 @@ def test_train_py_skips_unreadable_photos(tmp_path, jax_cache):
     assert r.returncode == 2 and "none of the photo files can be read" in r.stderr, r.stderr[-2000:]
 
 
+@pytest.mark.slow
 def test_train_py_saves_on_an_unexpected_error_and_resumes_past_a_damaged_checkpoint(tmp_path, jax_cache):
     """An error in the loop saves the step reached (exit 1, the traceback shown); --resume skips a
     damaged newest checkpoint with a warning naming it and goes on from the newest intact one."""
