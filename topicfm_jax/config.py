@@ -117,8 +117,40 @@ class LossConfig:
     topic_weight: float = 1.0
     n_negatives: int = 10  # sampled non-matches per positive for the topic loss
     fine_weight: float = 1.0
+    # Slots of the fine loss: those whose image0 cell's true point lies within image1's window,
+    # ||GT offset||_inf < fine_correct_thr in window radii (both fine types).
     fine_correct_thr: float = 1.0
     elbo_samples: int = 0  # >0: the paper's ELBO variant with that many Monte-Carlo topic samples
+    # Fine loss: 'l2_with_std' (AAAI-23: window 1's expectation against the GT offset, weighted by its
+    # inverse std) or 'sym_epi' (TopicFM+: symmetric epipolar distance of both refined keypoints under the
+    # GT fundamental matrix; homography pairs: symmetric transfer error). None: by generation
+    # (`losses.fine_type_of`: aaai23 -> 'l2_with_std', plus -> 'sym_epi').
+    fine_type: Literal["l2_with_std", "sym_epi"] | None = None
+    # sym_epi: the per-slot error e = sqrt(d0^2 + d1^2) (input pixels) is clamped at this value (two coarse
+    # cells: a correct coarse match with a random-weight detector starts near 7 px, and rarely beyond it).
+    sym_epi_clamp_px: float = 16.0
+    # TopicFM+ training: the detector softmax temperature goes from detector_temperature_start to the
+    # test-time 0.1 (`models.fine.DETECTOR_TEMPERATURE`) over detector_temperature_steps optimiser steps,
+    # 'linear' or 'exponential' (geometric) in the step, then stays at 0.1. The reference states only the
+    # test-time value; the default (start 0.1) keeps it constant in training too.
+    detector_temperature_start: float = 0.1
+    detector_temperature_steps: int = 0
+    detector_temperature_decay: Literal["linear", "exponential"] = "exponential"
+
+    def __post_init__(self):
+        if self.fine_type not in (None, "l2_with_std", "sym_epi"):
+            raise ConfigError(f"loss.fine_type must be 'l2_with_std', 'sym_epi' or None (by generation), "
+                              f"got {self.fine_type!r}")
+        if not self.sym_epi_clamp_px > 0:
+            raise ConfigError(f"loss.sym_epi_clamp_px must be > 0 (pixels), got {self.sym_epi_clamp_px}")
+        if not self.detector_temperature_start > 0:
+            raise ConfigError(f"loss.detector_temperature_start must be > 0, got {self.detector_temperature_start}")
+        if not isinstance(self.detector_temperature_steps, int) or self.detector_temperature_steps < 0:
+            raise ConfigError(f"loss.detector_temperature_steps must be an integer >= 0, "
+                              f"got {self.detector_temperature_steps!r}")
+        if self.detector_temperature_decay not in ("linear", "exponential"):
+            raise ConfigError(f"loss.detector_temperature_decay must be 'linear' or 'exponential', "
+                              f"got {self.detector_temperature_decay!r}")
 
 
 @dataclass(frozen=True)

@@ -6,11 +6,18 @@
 - ``prob_topics0`` [B, L, K], ``prob_topics1`` [B, S, K]  per-cell topic distributions (optional;
   the topic term is 0 without them).
 - ``mask1``        [B, h1, w1] or [B, S] bool (optional): real image1 cells, masks topic negatives.
-- fine level (optional; the fine term is 0 without ``expec_f``):
+- fine level, by the fine type (`fine_type_of(cfg)`: cfg.loss.fine_type, else by generation):
+  'l2_with_std' (AAAI-23; the fine term is 0 without ``expec_f``):
   ``expec_f`` [B, M, 3] with either ``expec_f_gt`` [B, M, 2] + ``fine_mask`` [B, M], or the slot ids
   ``b_ids``, ``i_ids``, ``j_ids`` [B, M] int + ``fine_mask`` [B, M] bool, from which the targets are
   computed with `supervision.fine_targets` (slots whose image0 cell has no trustworthy warp,
   ``gt.warp_valid``, are masked out).
+  'sym_epi' (TopicFM+; the fine term is 0 without ``mkpts0_f``): ``mkpts0_f``, ``mkpts1_f`` [B, M, 2] (both
+  refined keypoints, input pixels) with the slot ids and ``fine_mask`` as above, and the pair geometry
+  `total_loss(..., geometry=)`: {'F_0to1': [B, 3, 3]} (depth + pose pairs) or {'H_0to1': [B, 3, 3]}
+  (homography pairs). See `sym_epi_loss`. The slots are those of 'l2_with_std' (fine_mask, a trustworthy
+  warp and the true point within image1's window: ||GT offset||_inf < cfg.loss.fine_correct_thr): the
+  epipolar distance of a wrong coarse match is no refinement target (it is minimised anywhere on a line).
 - ELBO mode (cfg.loss.elbo_samples = N > 0): ``conf_matrix_samples`` [N, B, L, S] (required) and,
   optionally, ``topic_samples0`` [N, B, L, K] / ``topic_samples1`` [N, B, S, K] (else the topic term
   uses ``prob_topics0/1``). See `elbo_coarse_loss` and `elbo_topic_loss`.
@@ -25,9 +32,10 @@ import jax.numpy as jnp
 
 from topicfm_jax.training.supervision import CoarseGT, fine_targets
 
-from ..config import FineConfig, LossConfig
+from ..config import FINE_STRIDE, FineConfig, LossConfig
 from .coarse import coarse_loss, elbo_coarse_loss, gather_gt_conf, safe_mean
-from .fine import fine_loss
+from .epipolar import fundamental_from_pose, symmetric_epipolar_sq, symmetric_transfer_sq
+from .fine import fine_loss, sym_epi_loss
 from .topic import elbo_topic_loss, negative_offsets, sample_topics, topic_loss, topic_terms
 
 __all__ = [
@@ -35,10 +43,15 @@ __all__ = [
     "elbo_coarse_loss",
     "elbo_topic_loss",
     "fine_loss",
+    "fine_type_of",
+    "fundamental_from_pose",
     "gather_gt_conf",
     "negative_offsets",
     "safe_mean",
     "sample_topics",
+    "sym_epi_loss",
+    "symmetric_epipolar_sq",
+    "symmetric_transfer_sq",
     "topic_loss",
     "topic_terms",
     "total_loss",
@@ -54,15 +67,49 @@ def _split_cfg(cfg) -> tuple[LossConfig, int]:
     raise TypeError(f"cfg must be a ModelConfig or a LossConfig, got {type(cfg).__name__}")
 
 
-def total_loss(outputs: Mapping[str, jax.Array], gt: CoarseGT, cfg) -> tuple[jax.Array, dict[str, jax.Array]]:
+def fine_type_of(cfg) -> str:
+    """The fine loss of `cfg` (a ModelConfig or a LossConfig): cfg.loss.fine_type when set, else by
+    generation, 'sym_epi' for TopicFM+ ('plus') and 'l2_with_std' for AAAI-23 (and a bare LossConfig)."""
+    lc, _ = _split_cfg(cfg)
+    if lc.fine_type is not None:
+        return lc.fine_type
+    return "sym_epi" if getattr(cfg, "generation", "aaai23") == "plus" else "l2_with_std"
+
+
+def _slot_targets(outputs, gt: CoarseGT, window: int):
+    missing = [k for k in ("b_ids", "i_ids", "j_ids", "fine_mask") if k not in outputs]
+    if missing:
+        raise KeyError(f"the 'sym_epi' fine loss needs the slots; outputs lack {missing}")
+    return fine_targets(
+        gt.w_pt0_i, gt.pt1_i, outputs["b_ids"], outputs["i_ids"], outputs["j_ids"],
+        outputs["fine_mask"], warp_valid=gt.warp_valid, window=window,
+    )  # fmt: skip
+
+
+def _sym_epi_term(outputs, gt: CoarseGT, lc: LossConfig, window: int, geometry):
+    if geometry is None or not ({"F_0to1", "H_0to1"} & set(geometry)):
+        raise KeyError("the 'sym_epi' fine loss needs the pair geometry: total_loss(..., geometry={'F_0to1': F}) "
+                       f"or {{'H_0to1': H}} [B, 3, 3]; got {None if geometry is None else sorted(geometry)}")
+    f_gt, f_mask = _slot_targets(outputs, gt, window)
+    correct = f_mask & (jnp.max(jnp.abs(f_gt), -1) < lc.fine_correct_thr)  # False for NaN / inf targets
+    kind, matrix = ("H", geometry["H_0to1"]) if "H_0to1" in geometry else ("F", geometry["F_0to1"])
+    return sym_epi_loss(outputs["mkpts0_f"], outputs["mkpts1_f"], correct, matrix, kind, lc.sym_epi_clamp_px,
+                        (window // 2) * FINE_STRIDE)
+
+
+def total_loss(outputs: Mapping[str, jax.Array], gt: CoarseGT, cfg,
+               geometry: Mapping[str, jax.Array] | None = None) -> tuple[jax.Array, dict[str, jax.Array]]:
     """Weighted sum of the coarse, topic and fine losses.
 
     outputs: model outputs (keys in the module doc). gt: `CoarseGT` of the batch.
-    cfg: a `ModelConfig` (uses cfg.loss and cfg.fine.window) or a `LossConfig` (window 5).
+    cfg: a `ModelConfig` (uses cfg.loss, cfg.fine.window and the generation) or a `LossConfig` (window 5).
+    geometry: the pairs' GT geometry for the 'sym_epi' fine loss, {'F_0to1': [B, 3, 3]} or {'H_0to1': ...}
+    (`training.step.pair_geometry`); unused by 'l2_with_std'.
     Returns (loss, metrics) with scalar metrics: loss, loss_c, loss_t, loss_f, n_gt (GT matches in the
     batch), n_fine (fine slots used). Every term is 0, with finite gradients, when its set is empty.
     """
     lc, window = _split_cfg(cfg)
+    fine_type = fine_type_of(cfg)
     zero = jnp.zeros((), jnp.float32)
     mask1 = outputs.get("mask1")
 
@@ -97,7 +144,16 @@ def total_loss(outputs: Mapping[str, jax.Array], gt: CoarseGT, cfg) -> tuple[jax
         loss_t = zero
 
     n_fine = jnp.zeros((), jnp.int32)
-    if "expec_f" in outputs:
+    needs, other = ("mkpts0_f", "expec_f") if fine_type == "sym_epi" else ("expec_f", "mkpts0_f")
+    if other in outputs and needs not in outputs:
+        raise ValueError(f"fine loss {fine_type!r} needs outputs[{needs!r}]; these outputs hold {other!r}, the fine "
+                         "level of the other generation: set cfg.loss.fine_type to None (by generation)")
+    if fine_type == "sym_epi":
+        if "mkpts0_f" in outputs:
+            loss_f, n_fine = _sym_epi_term(outputs, gt, lc, window, geometry)
+        else:
+            loss_f = zero
+    elif "expec_f" in outputs:
         if "expec_f_gt" in outputs:
             f_gt, f_mask = outputs["expec_f_gt"], outputs["fine_mask"]
         else:

@@ -13,6 +13,10 @@ Batch layout (numpy on the host, global arrays on the mesh):
     or              depth0/1 [B, H, W], K0/K1 [B, 3, 3], T_0to1/T_1to0 [B, 4, 4]   (depth + pose GT)
                     with depth in the (resized) image frame and K for that frame: `data.sources`
                     brings MegaDepth's native-resolution depth into the image frame.
+
+TopicFM+ (generation 'plus'): the 'sym_epi' fine loss also gets the pairs' geometry (`pair_geometry`:
+the homography, or F from K0, K1, T_0to1), and the detector temperature follows the step
+(`detector_temperature`, cfg.loss.detector_temperature_*; constant 0.1 by default).
 """
 
 from __future__ import annotations
@@ -25,8 +29,9 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from topicfm_jax.config import COARSE_STRIDE, ModelConfig, TrainConfig
-from topicfm_jax.losses import total_loss
+from topicfm_jax.config import COARSE_STRIDE, LossConfig, ModelConfig, TrainConfig
+from topicfm_jax.losses import fine_type_of, fundamental_from_pose, total_loss
+from topicfm_jax.models.fine import DETECTOR_TEMPERATURE
 from topicfm_jax.models.topicfm import TopicFM, init_variables
 from topicfm_jax.training.parallel import batch_sharding, replicated
 from topicfm_jax.training.supervision import CoarseGT, depth_pose_gt, homography_gt
@@ -90,19 +95,79 @@ def ground_truth(batch, hw0_c, hw1_c) -> CoarseGT:
                          batch["T_1to0"], hw0_c, hw1_c, m0, m1)
 
 
+def pair_geometry(batch) -> dict:
+    """The pairs' GT geometry for the 'sym_epi' fine loss: {'H_0to1': [B, 3, 3]} for homography batches,
+    else {'F_0to1': [B, 3, 3]}, the fundamental matrix of K0, K1, T_0to1 (`losses.fundamental_from_pose`)."""
+    if "H_0to1" in batch:
+        return {"H_0to1": jnp.asarray(batch["H_0to1"], jnp.float32)}
+    missing = [k for k in ("K0", "K1", "T_0to1") if k not in batch]
+    if missing:
+        raise KeyError(f"the 'sym_epi' fine loss needs H_0to1, or K0, K1 and T_0to1; missing {missing}")
+    return {"F_0to1": fundamental_from_pose(batch["K0"], batch["K1"], batch["T_0to1"])}
+
+
+def temperature_scheduled(lc: LossConfig) -> bool:
+    """Whether the detector temperature changes in training (else it is the test-time 0.1 throughout)."""
+    return lc.detector_temperature_steps > 0 and lc.detector_temperature_start != DETECTOR_TEMPERATURE
+
+
+def detector_temperature(lc: LossConfig, step) -> jax.Array:
+    """TopicFM+'s detector softmax temperature at optimiser step `step` (an int or a traced int32).
+
+    From T0 = lc.detector_temperature_start to T1 = 0.1 (the test-time value) over
+    N = lc.detector_temperature_steps steps, with t = min(step / N, 1): 'linear' T0 + (T1 - T0) t,
+    'exponential' T0 (T1 / T0)^t; 0.1 from step N on, and throughout when not `temperature_scheduled`.
+    """
+    end = jnp.float32(DETECTOR_TEMPERATURE)
+    if not temperature_scheduled(lc):
+        return end
+    start = jnp.float32(lc.detector_temperature_start)
+    t = jnp.clip(jnp.asarray(step, jnp.float32) / lc.detector_temperature_steps, 0.0, 1.0)
+    if lc.detector_temperature_decay == "linear":
+        value = start + (end - start) * t
+    else:
+        value = start * (end / start) ** t
+    return jnp.where(t >= 1.0, end, value)  # exactly 0.1 from step N on
+
+
+def with_detector_temperature(params, temperature):
+    """TopicFM+ params whose detector, run at the model's fixed temperature 0.1, acts as at `temperature`.
+
+    The detector ends in a Linear layer (fine_net/detector_1) and its scores enter only
+    softmax(score_map0 / 0.1); scaling that layer's kernel and bias by c = 0.1 / T gives
+    softmax(score_map0 / T) exactly, and differentiating through the scaling gives the gradients of
+    the model at temperature T. (score_map0 in the outputs is then the scaled score.)
+    """
+    fine = params["fine_net"]
+    if "detector_1" not in fine or set(fine["detector_1"]) != {"kernel", "bias"}:
+        raise KeyError(f"TopicFM+ params lack fine_net/detector_1 {{kernel, bias}}; fine_net holds {sorted(fine)}")
+    c = (jnp.float32(DETECTOR_TEMPERATURE) / temperature).astype(fine["detector_1"]["kernel"].dtype)
+    det = {k: v * c for k, v in fine["detector_1"].items()}
+    return {**params, "fine_net": {**fine, "detector_1": det}}
+
+
 def _coarse_hw(image):
     return image.shape[1] // COARSE_STRIDE, image.shape[2] // COARSE_STRIDE
 
 
-def loss_and_aux(params, batch_stats, batch, rng, cfg: ModelConfig):
+def loss_and_aux(params, batch_stats, batch, rng, cfg: ModelConfig, step=None):
+    """(loss, (metrics, new batch_stats)) of one batch. `step` (int or traced int32; None = 0) sets
+    TopicFM+'s detector temperature when cfg.loss schedules it (`detector_temperature`)."""
     hw0_c, hw1_c = _coarse_hw(batch["image0"]), _coarse_hw(batch["image1"])
     gt = ground_truth(batch, hw0_c, hw1_c)
+    scheduled = cfg.plus and temperature_scheduled(cfg.loss)
+    if scheduled:
+        temperature = detector_temperature(cfg.loss, 0 if step is None else step)
+        params = with_detector_temperature(params, temperature)
     out, mutated = TopicFM(cfg).apply(
         {"params": params, "batch_stats": batch_stats},
         batch["image0"][..., None], batch["image1"][..., None], batch.get("mask0"), batch.get("mask1"), rng, gt,
         method=TopicFM.forward_train, mutable=["batch_stats"],
     )
-    loss, metrics = total_loss(out, gt, cfg)
+    geometry = pair_geometry(batch) if fine_type_of(cfg) == "sym_epi" else None
+    loss, metrics = total_loss(out, gt, cfg, geometry)
+    if scheduled:
+        metrics = dict(metrics, detector_temperature=temperature)
     return loss, (metrics, mutated["batch_stats"])
 
 
@@ -110,7 +175,7 @@ def train_step(state: TrainState, batch, cfg: ModelConfig, tc: TrainConfig):
     """One optimiser step. Pure; jit it with `jit_train_step`."""
     rng = jax.random.fold_in(state.rng, state.step)
     (_, (metrics, batch_stats)), grads = jax.value_and_grad(loss_and_aux, has_aux=True)(
-        state.params, state.batch_stats, batch, rng, cfg
+        state.params, state.batch_stats, batch, rng, cfg, state.step
     )
     tx = make_optimizer(tc)
     updates, opt_state = tx.update(grads, state.opt_state, state.params)
