@@ -91,6 +91,7 @@ def test_ransac_options(images, tmp_path, capsys):
     assert e.value.code == 2
 
 
+@pytest.mark.slow
 def test_user_errors_exit_2_with_what_to_do(images, tmp_path, capsys, monkeypatch):
     a, b = images
     out = ["--out", str(tmp_path / "r.png")]

@@ -74,6 +74,7 @@ def test_odd_size_result_in_original_coordinates(m):
     assert r.topic_map0.min() >= 0 and r.topic_map0.max() < m.cfg.coarse.n_topics
 
 
+@pytest.mark.slow
 def test_input_kinds_give_the_same_matches(m):
     ref = m(A0, A1)
     f0, f1 = A0.astype(np.float32) / 255, A1.astype(np.float32) / 255

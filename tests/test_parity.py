@@ -35,6 +35,7 @@ def test_parity_outdoor_small_npz():
     _check(rows, STAGES + ["feat_f0", "feat_f1", "forced_win0_out", "fine_win1_out"])
 
 
+@pytest.mark.slow
 def test_parity_outdoor_small_lightning_ckpt():
     folder = require_shared("parity", "outdoor_small")
     require_torch()

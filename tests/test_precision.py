@@ -74,6 +74,7 @@ def test_bfloat16_matches_agree_with_float32(rows):
         assert r["same_covisible"], r
 
 
+@pytest.mark.slow
 def test_bfloat16_really_computes_in_bfloat16(rows):
     # float32 vs float32 would give identical sets and ~1e-7 changes: bf16 must show its 8-bit mantissa
     assert all(r["conf_rel_median"] > 1e-3 for r in rows), rows

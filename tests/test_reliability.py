@@ -399,6 +399,7 @@ def test_match_checks_outputs_before_matching(tmp_path, capsys, monkeypatch):
     assert ran == []  # refused before the model was built or anything matched
 
 
+@pytest.mark.slow
 def test_match_json_suffix_any_case(tmp_path, capsys):
     a = str(ROOT / "topicfm_jax" / "assets" / "san_marco_0.jpg")
     rnd = ["--random-weights", "--preset", "small", "--threshold", "0", "--resize", "160", "--ransac", "none"]

@@ -56,6 +56,7 @@ def test_small_overfits_two_pairs(setup):
     assert v["n_matches"] >= 10 and v["precision"] > 0.7, v
 
 
+@pytest.mark.slow
 def test_no_ground_truth_gives_finite_loss_and_gradients(setup):
     mesh, src, step = setup
     s = src[0]

@@ -148,6 +148,7 @@ def _mixer(x, p):
     return x + _ln(mlp(x, p["mlp2_0"], p["mlp2_2"]), p["norm2"])
 
 
+@pytest.mark.slow
 def test_mixer_fine_net_is_the_formula():
     rng = np.random.default_rng(0)
     n, ww, c = 6, 25, 16
@@ -210,6 +211,7 @@ def test_full_attention_masked_fill_as_the_reference():
     assert np.all(plain[:, 4:] == 0)  # the AAAI-23 form: zero message
 
 
+@pytest.mark.slow
 def test_plus_backbone_ignores_padding_when_told():
     cfg = preset("plus_small")
     fpn = FPN(cfg.backbone.initial_dim, cfg.backbone.block_dims, plus=True)
@@ -231,6 +233,7 @@ def _topicformer(n_samples: int, attention: str, **rates):
     return TopicFormer(c, plus=True)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("n_samples, attention", [(0, "full"), (4, "linear")])
 def test_dropout_acts_in_training_only(n_samples, attention):
     rng = np.random.default_rng(4)
@@ -252,6 +255,7 @@ def test_dropout_acts_in_training_only(n_samples, attention):
         np.testing.assert_allclose(np.asarray(got), eval0, rtol=1e-6, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_forward_train_outputs_for_the_plus_fine_loss():
     """TopicFM+ training: no topic mask in the conf matrix, refined keypoints of both images and the
     fine logits per slot, no AAAI-23 expec_f."""
@@ -278,6 +282,7 @@ def test_forward_train_outputs_for_the_plus_fine_loss():
     assert 0 < d <= 4.0  # refined within the window: (W // 2) * 2 px
 
 
+@pytest.mark.slow
 def test_fast_topicformer_ignores_padding():
     """TopicFM-fast (full attention, features cross-attending to the seeds) on a padded pair with masks gives
     the unpadded pair's topics and features on the real cells."""

@@ -36,6 +36,7 @@ def _fixture(name):
     return folder, cfg
 
 
+@pytest.mark.slow
 def test_parity_fast_full_npz():
     folder, _ = _fixture("fast_full")
     rows = run_parity(folder)
@@ -43,6 +44,7 @@ def test_parity_fast_full_npz():
     assert "topk_ids" not in {r.quantity for r in rows}  # n_samples 0: no covisible topics
 
 
+@pytest.mark.slow
 def test_parity_plus_small_npz():
     folder, _ = _fixture("plus_small")
     rows = run_parity(folder)
@@ -109,6 +111,7 @@ def test_fine_stage_from_the_forced_windows():
     np.testing.assert_allclose(np.asarray(mconf), ref["forced_mconf"], rtol=1e-5)
 
 
+@pytest.mark.slow
 def test_matcher_from_a_converted_lightning_checkpoint(tmp_path):
     """`topicfm-jax convert model.ckpt DIR --reference-config config.json`, then `Matcher.from_checkpoint(DIR)`
     on the fixture's images (padded to its 64 px buckets, unequal sizes): the reference's matches."""
@@ -139,6 +142,7 @@ def test_reference_config_gives_the_plus_architecture(name):
     assert cfg.coarse.n_samples == (0 if name == "fast_full" else 4)
 
 
+@pytest.mark.slow
 def test_matcher_batch_equals_single_pairs():
     """Matcher(cfg, variables) with a TopicFM+ config: a batch of two pairs of different sizes (each padded
     to the common bucket with its own masks), in one pass or pair by pair, gives each pair's own result."""
