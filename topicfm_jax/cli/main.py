@@ -118,7 +118,8 @@ def build_parser() -> argparse.ArgumentParser:
     c = sub.add_parser("convert", help="official PyTorch checkpoint -> Orbax model directory")
     c.add_argument("weights", help="model_best.ckpt (Lightning), a .pth state dict, or .npz with reference names")
     c.add_argument("out_dir")
-    c.add_argument("--preset", default="outdoor", help="config preset (outdoor, indoor, hpatches, small, lite)")
+    c.add_argument("--preset", default="outdoor", help=f"config preset: {', '.join(PRESETS)} (TopicFM+: "
+                   "topicfm_fast.ckpt -> fast, topicfm_plus.ckpt -> plus)")
     c.add_argument("--reference-config", help="JSON with the reference's lowered model config (overrides --preset)")
     c.add_argument("--force", action="store_true", help="replace a non-empty out_dir (once the new one is complete)")
     c.set_defaults(func=cmd_convert)

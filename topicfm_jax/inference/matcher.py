@@ -28,7 +28,10 @@ from topicfm_jax.utils.images import InputError
 class MatchResult:
     """Matches of one pair, in the ORIGINAL image coordinates. N valid matches.
 
-    keypoints0, keypoints1 [N, 2] (x, y) float32; confidence [N] descending; topic_map0/1 [h, w]
+    keypoints0, keypoints1 [N, 2] (x, y) float32; confidence [N] descending (TopicFM+: the final
+    confidence fine x coarse, which the network's slots, in the reference's coarse-confidence order, do
+    not follow: the matches are sorted by it here, ties kept in slot order; `match_batch_raw` and
+    `network.match` keep the reference's order); topic_map0/1 [h, w]
     int32 (hard topic per 8x8 cell of the RESIZED image, padding cropped: h = H_resized / 8);
     covisible_topics [K_co] int32 and covisible_probs [K_co] (descending); scale0/1 (sx, sy)
     from the resized image to the original (x_orig = x_resized * sx).
@@ -220,7 +223,7 @@ class Matcher:
         if not pairs:
             return []
         out, info = self.match_batch_raw(pairs)
-        results = [_result(out, k, *inf) for k, inf in enumerate(info)]
+        results = [_result(out, k, *inf, by_confidence=self.cfg.plus) for k, inf in enumerate(info)]
         if kind is not None:
             t1 = time.perf_counter()
             results = [r.checked(kind, ransac_px) for r in results]
@@ -236,9 +239,13 @@ class Matcher:
         return self.match_batch([(image0, image1)], ransac=ransac, ransac_px=ransac_px)[0]
 
 
-def _result(out: MatchOutput, k: int, hw0, hw1, s0, s1) -> MatchResult:
-    """Pair k of a host MatchOutput -> MatchResult: valid slots only, keypoints scaled to the original."""
-    v = np.asarray(out.valid[k], bool)
+def _result(out: MatchOutput, k: int, hw0, hw1, s0, s1, by_confidence: bool = False) -> MatchResult:
+    """Pair k of a host MatchOutput -> MatchResult: valid slots only, keypoints scaled to the original.
+    by_confidence (TopicFM+): the matches sorted by confidence, descending (a stable sort: ties keep
+    their slot order); else in slot order (AAAI-23: the slots already are in confidence order)."""
+    v = np.flatnonzero(np.asarray(out.valid[k], bool))
+    if by_confidence:
+        v = v[np.argsort(-np.asarray(out.confidence[k])[v], kind="stable")]
     h0, w0 = hw0[0] // COARSE_STRIDE, hw0[1] // COARSE_STRIDE
     h1, w1 = hw1[0] // COARSE_STRIDE, hw1[1] // COARSE_STRIDE
     return MatchResult(
