@@ -7,14 +7,20 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from topicfm_jax import geometry
 from topicfm_jax.config import LossConfig, preset
 from topicfm_jax.losses import (
     coarse_loss,
     elbo_coarse_loss,
     elbo_topic_loss,
     fine_loss,
+    fine_type_of,
+    fundamental_from_pose,
     negative_offsets,
     sample_topics,
+    sym_epi_loss,
+    symmetric_epipolar_sq,
+    symmetric_transfer_sq,
     topic_loss,
     total_loss,
 )
@@ -350,3 +356,174 @@ def test_total_loss_elbo_needs_samples():
     a, _ = total_loss(out, _gt(j, v), cfg)
     b, _ = total_loss(out, _gt(j, v), LossConfig())
     assert float(a) == pytest.approx(float(b), rel=1e-6)  # identical samples: the non-ELBO value
+
+
+# ---------------------------------------------------------------------------------------------------
+# sym_epi (TopicFM+)
+
+
+def _rotation(axis, deg):
+    a = np.asarray(axis, float) / np.linalg.norm(axis)
+    A = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    th = np.deg2rad(deg)
+    return np.eye(3) + np.sin(th) * A + (1 - np.cos(th)) * A @ A
+
+
+def _two_views(n=40, seed=0):
+    """Two cameras (different K, rotation + translation) and n exact correspondences (float64 pixels)."""
+    rng = np.random.default_rng(seed)
+    K0 = np.array([[500.0, 0, 320], [0, 510, 240], [0, 0, 1]])
+    K1 = np.array([[450.0, 0, 300], [0, 460, 250], [0, 0, 1]])
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = _rotation([0.1, 1.0, 0.05], 12), [-0.9, 0.1, 0.2]
+    X = rng.uniform([-2, -1.5, 4], [2, 1.5, 9], (n, 3))
+    x0 = X @ K0.T
+    x1 = (X @ T[:3, :3].T + T[:3, 3]) @ K1.T
+    return K0, K1, T, x0[:, :2] / x0[:, 2:], x1[:, :2] / x1[:, 2:]
+
+
+def test_fundamental_from_pose_matches_geometry_up_to_scale():
+    K0, K1, T, _, _ = _two_views()
+    got = np.asarray(fundamental_from_pose(K0[None], K1[None], T[None]))[0].astype(np.float64)
+    want = geometry.fundamental_from_pose(T, K0, K1)
+    want /= np.linalg.norm(want)
+    np.testing.assert_allclose(np.linalg.norm(got), 1.0, rtol=1e-6)
+    np.testing.assert_allclose(got * np.sign(np.sum(got * want)), want, atol=1e-6)
+
+
+def test_symmetric_epipolar_sq_against_geometry_and_zero_on_exact_matches():
+    K0, K1, T, p0, p1 = _two_views()
+    F64 = geometry.fundamental_from_pose(T, K0, K1)
+    F = fundamental_from_pose(K0[None], K1[None], T[None])
+    exact, ok = symmetric_epipolar_sq(p0[None].astype(np.float32), p1[None].astype(np.float32), F)
+    assert bool(np.all(ok)) and float(np.sqrt(np.asarray(exact)).max()) < 2e-3  # px, float32 rounding
+    noisy = p1 + np.random.default_rng(1).normal(scale=3.0, size=p1.shape)
+    got, ok = symmetric_epipolar_sq(p0[None].astype(np.float32), noisy[None].astype(np.float32), F)
+    want = geometry.symmetric_epipolar_distance_sq(p0, noisy, F64)
+    assert bool(np.all(ok))
+    np.testing.assert_allclose(np.asarray(got)[0], want, rtol=1e-3, atol=1e-4)
+
+
+def test_symmetric_transfer_sq_against_numpy():
+    H = np.array([[0.9, 0.08, 12.0], [-0.05, 1.1, -7.0], [2e-4, -1e-4, 1.0]])
+    rng = np.random.default_rng(2)
+    p0 = rng.uniform(0, 300, (30, 2))
+    p1 = geometry.apply_homography(H, p0) + rng.normal(scale=2.0, size=(30, 2))
+    want = (np.sum((p1 - geometry.apply_homography(H, p0)) ** 2, 1)
+            + np.sum((p0 - geometry.apply_homography(np.linalg.inv(H), p1)) ** 2, 1))
+    got, ok = symmetric_transfer_sq(p0[None].astype(np.float32), p1[None].astype(np.float32), -3.0 * H[None])
+    assert bool(np.all(ok))  # the sign and scale of H do not matter
+    np.testing.assert_allclose(np.asarray(got)[0], want, rtol=1e-3, atol=1e-4)
+
+
+def _stereo_F(f=400.0, cx=160.0, cy=120.0):
+    """Rectified stereo (same K, baseline along x): epipolar lines are image rows in both images."""
+    K = np.array([[f, 0, cx], [0, f, cy], [0, 0, 1]])
+    T = np.eye(4)
+    T[0, 3] = 1.0
+    return np.asarray(fundamental_from_pose(K[None], K[None], T[None]))
+
+
+def test_sym_epi_loss_known_offsets_clamp_and_mask():
+    """Rows as epipolar lines: a vertical offset dy of image1's keypoint gives d0 = d1 = |dy|, so
+    e^2 = 2 dy^2 (the horizontal disparity is free); value min(e^2, clamp^2) / unit^2, mean over used slots."""
+    F = _stereo_F()
+    rng = np.random.default_rng(3)
+    dy = np.array([0.0, 1.0, 3.0, 20.0, 5.0])
+    p0 = rng.uniform(20, 300, (1, 5, 2)).astype(np.float32)
+    p1 = p0 + np.stack([rng.uniform(-30, 0, 5), dy], -1)[None].astype(np.float32)
+    mask = np.array([[True, True, True, True, False]])
+    p1[0, 4] = 1e6  # a masked-out slot holding junk
+    clamp, unit = 16.0, 4.0
+    loss, n = sym_epi_loss(p0, p1, mask, F, "F", clamp, unit)
+    want = np.minimum(2 * dy[:4] ** 2, clamp**2) / unit**2  # slot 3: 800 px^2 > 256, clamped
+    assert int(n) == 4
+    np.testing.assert_allclose(float(loss), want.mean(), rtol=1e-4)
+    g0, g1 = jax.grad(lambda a, b: sym_epi_loss(a, b, mask, F, "F", clamp, unit)[0], argnums=(0, 1))(p0, p1)
+    g1 = np.asarray(g1)
+    # d/dy1 of 2 (y1 - y0)^2 / unit^2 / 4 slots; no gradient beyond the clamp, none on the masked slot
+    np.testing.assert_allclose(g1[0, :4, 1], [0.0, 4 * 1.0 / 16 / 4, 4 * 3.0 / 16 / 4, 0.0], atol=1e-4)
+    np.testing.assert_allclose(np.asarray(g0)[0, :4, 1], -g1[0, :4, 1], atol=1e-4)
+    assert np.all(g1[0, 4] == 0) and np.all(np.asarray(g0)[0, 4] == 0)
+    assert np.all(np.isfinite(g1)) and np.abs(g1[0, :4, 0]).max() < 1e-4  # along the line: free
+    # homography: x1 = H x0 + delta with H a zoom s and a shift: e^2 = |delta|^2 (1 + 1 / s^2)
+    s = 1.25
+    H = np.array([[[s, 0, 7.0], [0, s, -3.0], [0, 0, 1]]], np.float32)
+    delta = np.array([[0.0, 0.0], [1.0, 2.0], [-3.0, 0.5], [15.0, 0.0]])
+    q1 = (p0[:, :4] * s + np.array([7.0, -3.0]) + delta).astype(np.float32)
+    loss, n = sym_epi_loss(p0[:, :4], q1, np.ones((1, 4), bool), H, "H", clamp, unit)
+    e2 = np.sum(delta**2, 1) * (1 + 1 / s**2)
+    np.testing.assert_allclose(float(loss), np.mean(np.minimum(e2, clamp**2)) / unit**2, rtol=1e-4)
+    assert int(n) == 4
+
+
+def test_sym_epi_loss_degenerate_and_empty_are_zero_with_finite_grads():
+    p = np.random.default_rng(4).uniform(0, 100, (2, 3, 2)).astype(np.float32)
+    no_translation = np.asarray(fundamental_from_pose(np.eye(3)[None], np.eye(3)[None], np.eye(4)[None]))
+    F = np.concatenate([no_translation, _stereo_F()])  # pair 0 has no epipolar geometry
+    loss_grad = jax.value_and_grad(lambda a, m, F: sym_epi_loss(a, a + 1.0, m, F, "F")[0])
+    for mask, Fm in ((np.ones((2, 3), bool), np.concatenate([no_translation] * 2)), (np.zeros((2, 3), bool), F)):
+        val, g = loss_grad(p, mask, Fm)
+        assert float(val) == 0.0 and np.all(np.isfinite(np.asarray(g)))
+        assert int(sym_epi_loss(p, p + 1.0, mask, Fm, "F")[1]) == 0
+    # pair 0 drops out (no F), pair 1 counts: d = 1 px per keypoint, e^2 = 2
+    loss, n = sym_epi_loss(p, p + 1.0, np.ones((2, 3), bool), F, "F", 16.0, 4.0)
+    assert int(n) == 3
+    np.testing.assert_allclose(float(loss), 2.0 / 16.0, rtol=1e-4)
+    with pytest.raises(ValueError, match="kind"):
+        sym_epi_loss(p, p, np.ones((2, 3), bool), F, "E")
+
+
+def test_fine_type_by_generation_and_explicit():
+    assert fine_type_of(preset("plus_small")) == fine_type_of(preset("fast")) == "sym_epi"
+    assert fine_type_of(preset("small")) == fine_type_of(LossConfig()) == "l2_with_std"
+    assert fine_type_of(LossConfig(fine_type="sym_epi")) == "sym_epi"
+    cfg = preset("plus")
+    assert fine_type_of(cfg.replace(loss=dataclasses.replace(cfg.loss, fine_type="l2_with_std"))) == "l2_with_std"
+
+
+def _plus_outputs():
+    """Slots on a translation-by-(10, 6) homography GT on a 3 x 5 grid: cells 1, 2, 6 at their GT cells,
+    cell 14 (no trustworthy warp) and cell 7 paired with a cell two columns off (not within the window)."""
+    Ht = np.array([[1, 0, 10], [0, 1, 6], [0, 0, 1]], np.float32)
+    gt = homography_gt(Ht[None], (3, 5), (3, 5))
+    i = np.array([[1, 2, 6, 14, 7]])
+    jj = np.asarray(gt.j_ids)[0, i].copy()
+    jj[0, 3], jj[0, 4] = 0, np.asarray(gt.j_ids)[0, 7] + 2
+    rng = np.random.default_rng(5)
+    mk0 = (np.stack([i % 5, i // 5], -1) * 8 + rng.uniform(-3, 3, (1, 5, 2))).astype(np.float32)
+    mk1 = (mk0 + np.array([10.0, 6.0]) + rng.uniform(-2, 2, (1, 5, 2))).astype(np.float32)
+    out = dict(conf_matrix=np.full((1, 15, 15), 0.5, np.float32), b_ids=np.zeros((1, 5), np.int32), i_ids=i,
+               j_ids=jj, fine_mask=np.ones((1, 5), bool), mkpts0_f=mk0, mkpts1_f=mk1)
+    return out, gt, Ht
+
+
+def test_total_loss_sym_epi_on_the_correct_slots():
+    out, gt, Ht = _plus_outputs()
+    cfg = preset("plus_small")
+    loss, m = jax.jit(lambda o, g, h: total_loss(o, g, cfg, {"H_0to1": h}))(out, gt, Ht[None])
+    d = out["mkpts1_f"][0, :3] - out["mkpts0_f"][0, :3] - np.array([10.0, 6.0])  # pure shift: both sides
+    want = np.mean(np.minimum(2 * np.sum(d.astype(np.float64) ** 2, 1), 16.0**2)) / 4.0**2
+    assert int(m["n_fine"]) == 3
+    np.testing.assert_allclose(float(m["loss_f"]), want, rtol=1e-4)
+    np.testing.assert_allclose(float(loss), float(m["loss_c"]) + float(m["loss_f"]), rtol=1e-6)  # no topics
+    # a fundamental matrix instead: the rows of this shift are not epipolar lines, the value changes
+    F = _stereo_F()
+    _, mF = total_loss(out, gt, cfg, {"F_0to1": F})
+    dF = geometry.symmetric_epipolar_distance_sq(out["mkpts0_f"][0, :3], out["mkpts1_f"][0, :3], F[0])
+    np.testing.assert_allclose(float(mF["loss_f"]), np.mean(np.minimum(dF, 256.0)) / 16.0, rtol=1e-3)
+
+
+def test_total_loss_fine_type_errors():
+    out, gt, Ht = _plus_outputs()
+    with pytest.raises(KeyError, match="geometry"):
+        total_loss(out, gt, preset("plus_small"))
+    with pytest.raises(ValueError, match="'l2_with_std' needs outputs\\['expec_f'\\]"):
+        total_loss(out, gt, preset("small"), {"H_0to1": Ht[None]})
+    aaai, (j, v) = _outputs()
+    with pytest.raises(ValueError, match="'sym_epi' needs outputs\\['mkpts0_f'\\]"):
+        total_loss(aaai, _gt(j, v), preset("plus_small"))
+    # without any fine outputs the fine term is 0 for either type
+    bare = {k: out[k] for k in ("conf_matrix",)}
+    _, m = total_loss(bare, gt, preset("plus_small"))
+    assert float(m["loss_f"]) == 0.0 and int(m["n_fine"]) == 0
