@@ -158,10 +158,10 @@ def bench_one(cfg, v, w: int, h: int, batch: int, warmup: int, runs: int, stages
     row["valid_matches"] = int(np.asarray(out.valid).sum())
     row["xla_mb"] = (xla_bytes(exe) or 0) / 2**20
 
-    # bare float32 FPN, same dims, the 2B images in one batch (as the matcher's backbone runs them),
-    # timed alternately with the matcher
+    # bare float32 FPN, same dims and generation (TopicFM+: its GELU stem and output LayerNorms), the 2B
+    # images in one batch (as the matcher's backbone runs them), timed alternately with the matcher
     bb = dict(params=v["params"]["backbone"], batch_stats=v["batch_stats"]["backbone"])
-    fpn = FPN(cfg.backbone.initial_dim, tuple(cfg.backbone.block_dims))
+    fpn = FPN(cfg.backbone.initial_dim, tuple(cfg.backbone.block_dims), plus=cfg.plus)
     x = jnp.concatenate([im0, im1], axis=0)[..., None]
     fexe, _ = compile_timed(lambda p, x: fpn.apply(p, x), bb, x)
     tm, tf = timed_alternately([(exe, (v, im0, im1, m0, m1)), (fexe, (bb, x))], warmup, runs)
