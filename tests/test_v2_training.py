@@ -205,7 +205,7 @@ def test_small_fast_overfits_two_pairs():
     """A small TopicFM-fast overfits two synthetic pairs: the thresholds of test_training's
     test_small_overfits_two_pairs (loss / 5 in 60 steps, >= 10 coarse matches, precision > 0.7), with the
     sym_epi fine loss in the total; the detector temperature anneals 1.0 -> 0.1 over 40 steps (with the
-    constant 0.1 the fine loss falls about twice slower) and each step's temperature is the schedule's."""
+    constant 0.1 the fine loss after 60 steps is about 3x higher) and each step's temperature is the schedule's."""
     cfg = with_loss(small_fast(), detector_temperature_start=1.0, detector_temperature_steps=40)
     tc = TrainConfig(batch_size=2, lr=2e-3, warmup_steps=1)
     mesh = make_mesh(1)
