@@ -37,6 +37,7 @@ def _as_f32(variables):
     return jax.tree.map(lambda x: np.asarray(x, np.float32), jax.device_get(variables))
 
 
+@pytest.mark.slow
 def test_packed_folder_loads_in_matcher_from_checkpoint(plus, pair, tmp_path):
     """Model folder -> `topicfm-jax pack` (float32 and float16) -> Matcher.from_checkpoint: the plus config
     and the same matches as the matcher on those (rounded) weights."""
@@ -62,6 +63,7 @@ def test_packed_folder_loads_in_matcher_from_checkpoint(plus, pair, tmp_path):
     assert cfg.generation == "plus"
 
 
+@pytest.mark.slow
 def test_results_are_in_final_confidence_order(plus, pair):
     """TopicFM+'s final confidence (fine x coarse) does not follow the slots' coarse order: the result is
     sorted by it (stable), the raw output keeps the slots' order."""

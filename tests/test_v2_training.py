@@ -90,19 +90,25 @@ def test_detector_temperature_through_the_output_layer_is_the_tempered_softmax()
     """`with_detector_temperature(params, T)` run at the model's fixed 0.1 is the fine matching at T:
     checked against the dynamic fine matching in float64 numpy on the unscaled detector scores."""
     cfg = preset("plus_small")
-    params = jax.device_get(init_variables(cfg, jax.random.PRNGKey(3))["params"])
     net = MixerFineNet(cfg.fine.window, cfg.fine.d_model, cfg.fine.n_mixer_blocks)
     rng = np.random.default_rng(0)
     w0, w1 = (jnp.asarray(rng.normal(size=(6, 25, cfg.fine.d_model)).astype(np.float32)) for _ in range(2))
-    o0, o1, raw = (np.asarray(x, np.float64) for x in net.apply({"params": params["fine_net"]}, w0, w1))
+    params = {"fine_net": jax.device_get(net.init(jax.random.PRNGKey(3), w0, w1)["params"])}
+
+    @jax.jit
+    def tempered(T):  # the temperature as a traced value, as in the train step
+        scaled = with_detector_temperature(params, T)
+        q0, q1, score = net.apply({"params": scaled["fine_net"]}, w0, w1)
+        return q0, q1, score, dynamic_fine_matching(q0, q1, score)
+
+    assert jax.tree.structure(with_detector_temperature(params, 0.5)) == jax.tree.structure(params)
+    # at 0.1 the scale is exactly 1: the network's own outputs (and detector scores)
+    o0, o1, raw = (np.asarray(x, np.float64) for x in tempered(jnp.float32(0.1))[:3])
     grid = _grid(cfg.fine.window).astype(np.float64)
     for T in (1.0, 0.35, 0.1):
-        scaled = with_detector_temperature(params, jnp.float32(T))
-        assert set(jax.tree.leaves(jax.tree.map(lambda a, b: a.shape == b.shape, scaled, params))) == {True}
-        q0, q1, score = net.apply({"params": scaled["fine_net"]}, w0, w1)
+        q0, _, score, fm = tempered(jnp.float32(T))
         np.testing.assert_array_equal(np.asarray(q0), o0.astype(np.float32))  # the windows are untouched
         np.testing.assert_allclose(np.asarray(score), raw * 0.1 / T, rtol=1e-5, atol=1e-6)
-        fm = dynamic_fine_matching(q0, q1, score)
         heat0 = _softmax(raw / T)
         f0 = np.einsum("nr,nrc->nc", heat0, o0)
         heat1 = _softmax(np.einsum("nc,nrc->nr", f0, o1) / np.sqrt(o0.shape[-1]))
