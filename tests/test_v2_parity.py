@@ -128,9 +128,16 @@ def test_matcher_from_a_converted_lightning_checkpoint(tmp_path):
     inp, ref = np.load(folder / "inputs.npz"), np.load(folder / "outputs.npz")
     r = m(inp["image0"][0, 0], inp["image1"][0, 0])
     assert len(r) == len(ref["mconf"])
-    np.testing.assert_allclose(r.keypoints0, ref["mkpts0_f"], atol=parity.TOL_PX_PLUS)
-    np.testing.assert_allclose(r.keypoints1, ref["mkpts1_f"], atol=parity.TOL_PX_PLUS)
-    assert np.abs(r.confidence - ref["mconf"]).max() <= parity.TOL_MCONF_PLUS * ref["mconf"].max()
+    assert np.all(np.diff(r.confidence) <= 0)  # the Matcher's order: final confidence, descending
+    # pair each reference match with ours by position (matches are mutual nearest neighbours, so cells
+    # are unique and pixels apart; near-equal confidences may order differently within float noise)
+    d = (np.linalg.norm(ref["mkpts0_f"][:, None] - r.keypoints0[None], axis=-1)
+         + np.linalg.norm(ref["mkpts1_f"][:, None] - r.keypoints1[None], axis=-1))
+    j = d.argmin(axis=1)
+    assert len(set(j.tolist())) == len(j), "two reference matches paired with the same match"
+    np.testing.assert_allclose(r.keypoints0[j], ref["mkpts0_f"], atol=parity.TOL_PX_PLUS)
+    np.testing.assert_allclose(r.keypoints1[j], ref["mkpts1_f"], atol=parity.TOL_PX_PLUS)
+    assert np.abs(r.confidence[j] - ref["mconf"]).max() <= parity.TOL_MCONF_PLUS * ref["mconf"].max()
     np.testing.assert_array_equal(r.covisible_topics, ref["topk_ids"][0])
 
 

@@ -29,7 +29,8 @@ from topicfm_jax.utils.images import InputError
 
 @struct.dataclass
 class MatchOutput:
-    """Static-shape result of `match`. M = match-buffer size, slots sorted by confidence.
+    """Static-shape result of `match`. M = match-buffer size, slots sorted by confidence (TopicFM+: by the
+    coarse confidence, the reference's order; `Matcher` results are sorted by the final confidence).
 
     keypoints0/1 [B, M, 2] (x, y) in the network input's pixels; confidence, valid [B, M];
     i_ids, j_ids [B, M] coarse cells; expec_f [B, M, 3]; topic_map0/1 [B, h, w] hard topic per

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import argparse
 
-from topicfm_jax.config import TrainConfig, preset
+from topicfm_jax.config import PRESETS, TrainConfig, preset
 from topicfm_jax.data.augment import PHOTOMETRIC_PRESETS
 from topicfm_jax.data.sources import KINDS
 from topicfm_jax.training.run_config import RunConfig, RunConfigError, SetupError, default
@@ -80,7 +80,7 @@ def build_parser(description: str | None = None) -> argparse.ArgumentParser:
     h, w = tc.image_hw
     warp_scale = ",".join(f"{x:g}" for x in default("warp_scale"))
     p = argparse.ArgumentParser(description=description, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--preset", default=default("preset"), help="model preset: outdoor, indoor, hpatches, small, lite")
+    p.add_argument("--preset", default=default("preset"), help="model preset: " + ", ".join(PRESETS))
     p.add_argument("--data", default=default("data"), choices=list(KINDS))
     p.add_argument("--data-dir", action="append",
                    help="photos folder (synthetic; default: scikit-image's photos; repeat the flag for several "
