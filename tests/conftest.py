@@ -32,3 +32,14 @@ def require_torch():
 def shared_parity():
     return require_shared("parity")
 
+
+def assert_parity(rows, must_have) -> None:
+    """Every `run_parity` row within tolerance, and every stage in `must_have` compared (the table on failure)."""
+    from topicfm_jax.reference.parity import format_table
+
+    table = format_table(rows)
+    bad = [r for r in rows if not r.ok]
+    assert not bad, "parity failures:\n" + table
+    names = {r.quantity for r in rows}
+    missing = set(must_have) - names
+    assert not missing, f"stages not compared: {missing}\n{table}"

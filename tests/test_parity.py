@@ -2,20 +2,10 @@
 
 import numpy as np
 import pytest
-from conftest import require_shared, require_torch
+from conftest import assert_parity, require_shared, require_torch
 
 from topicfm_jax.models.coarse import match_buffer
-from topicfm_jax.reference.parity import format_table, run_parity
-
-
-def _check(rows, must_have):
-    table = format_table(rows)
-    bad = [r for r in rows if not r.ok]
-    assert not bad, "parity failures:\n" + table
-    names = {r.quantity for r in rows}
-    missing = set(must_have) - names
-    assert not missing, f"stages not compared: {missing}\n{table}"
-
+from topicfm_jax.reference.parity import run_parity
 
 STAGES = ["feat_c0", "feat_c1", "seeds_out", "prob_topics0", "topic_assign0", "topic_assign1", "theta",
           "topk_ids", "topic_feat_c0", "topic_feat_c1", "conf_matrix", "match set", "mkpts1_f",
@@ -26,13 +16,13 @@ STAGES = ["feat_c0", "feat_c1", "seeds_out", "prob_topics0", "topic_assign0", "t
 @pytest.mark.slow
 def test_parity_outdoor_full_npz():
     rows = run_parity(require_shared("parity", "outdoor_full"))
-    _check(rows, STAGES + ["feat_f0 (sampled)", "forced_win0_out_center"])
+    assert_parity(rows, STAGES + ["feat_f0 (sampled)", "forced_win0_out_center"])
 
 
 @pytest.mark.slow
 def test_parity_outdoor_small_npz():
     rows = run_parity(require_shared("parity", "outdoor_small"))
-    _check(rows, STAGES + ["feat_f0", "feat_f1", "forced_win0_out", "fine_win1_out"])
+    assert_parity(rows, STAGES + ["feat_f0", "feat_f1", "forced_win0_out", "fine_win1_out"])
 
 
 @pytest.mark.slow
@@ -41,7 +31,7 @@ def test_parity_outdoor_small_lightning_ckpt():
     require_torch()
     rows = run_parity(folder, weights="model.ckpt")
     assert rows[0].quantity == "model.ckpt"
-    _check(rows, STAGES)
+    assert_parity(rows, STAGES)
 
 
 @pytest.mark.slow

@@ -6,12 +6,12 @@ import json
 import jax
 import numpy as np
 import pytest
-from conftest import require_shared, require_torch
+from conftest import assert_parity, require_shared, require_torch
 
 from topicfm_jax.config import from_reference_config
 from topicfm_jax.reference import parity
 from topicfm_jax.reference.convert import load_reference_weights
-from topicfm_jax.reference.parity import format_table, run_parity
+from topicfm_jax.reference.parity import run_parity
 
 STAGES = ["feat_c0", "feat_c1", "seeds_out", "prob_topics0", "prob_topics1", "topic_assign0", "topic_assign1",
           "theta", "topic_feat_c0", "topic_feat_c1", "conf_matrix", "match set", "match order",
@@ -19,15 +19,6 @@ STAGES = ["feat_c0", "feat_c1", "seeds_out", "prob_topics0", "prob_topics1", "to
           "mconf (default route)", "coarse_mconf", "mkpts0_c", "mkpts1_c", "fine_win0_out", "fine_win1_out",
           "score_map0", "mconf", "mkpts0_f", "mkpts1_f", "forced_win0_out", "forced_win1_out", "forced_score_map0",
           "forced_mconf", "forced_mkpts0_c", "forced_mkpts1_c", "forced_mkpts0_f", "forced_mkpts1_f"]
-
-
-def _check(rows, must_have):
-    table = format_table(rows)
-    bad = [r for r in rows if not r.ok]
-    assert not bad, "parity failures:\n" + table
-    names = {r.quantity for r in rows}
-    missing = set(must_have) - names
-    assert not missing, f"stages not compared: {missing}\n{table}"
 
 
 def _fixture(name):
@@ -40,7 +31,7 @@ def _fixture(name):
 def test_parity_fast_full_npz():
     folder, _ = _fixture("fast_full")
     rows = run_parity(folder)
-    _check(rows, STAGES + ["feat_f0 (sampled)", "feat_f1 (sampled)"])
+    assert_parity(rows, STAGES + ["feat_f0 (sampled)", "feat_f1 (sampled)"])
     assert "topk_ids" not in {r.quantity for r in rows}  # n_samples 0: no covisible topics
 
 
@@ -48,8 +39,8 @@ def test_parity_fast_full_npz():
 def test_parity_plus_small_npz():
     folder, _ = _fixture("plus_small")
     rows = run_parity(folder)
-    _check(rows, STAGES + ["feat_f0", "feat_f1", "topk_ids", "topk_probs", "fine_win0", "fine_win1", "forced_win0",
-                           "forced_win1"])
+    assert_parity(rows, STAGES + ["feat_f0", "feat_f1", "topk_ids", "topk_probs", "fine_win0", "fine_win1",
+                                  "forced_win0", "forced_win1"])
 
 
 def test_parity_plus_small_lightning_ckpt():
@@ -57,7 +48,7 @@ def test_parity_plus_small_lightning_ckpt():
     require_torch()
     rows = run_parity(folder, weights="model.ckpt")
     assert rows[0].quantity == "model.ckpt"
-    _check(rows, STAGES)
+    assert_parity(rows, STAGES)
 
 
 def test_cli_parity_prints_the_table_and_exits_1_beyond_tolerance(capsys, monkeypatch):
