@@ -132,6 +132,35 @@ def test_H_maps_blob_centres_with_perspective_transform():
     assert checked >= 4
 
 
+def test_mild_fraction_mixes_default_ranges_into_wide_warps():
+    wide = HomographyConfig(max_rotation_deg=60, scale_range=(0.5, 2.0), max_perspective=0.15,
+                            crop_scale_range=(0.6, 0.8), mild_fraction=0.3)
+    mild = wide.mild()
+    d = HomographyConfig()
+    assert (mild.max_rotation_deg, mild.scale_range, mild.max_perspective, mild.mild_fraction) == (
+        d.max_rotation_deg, d.scale_range, d.max_perspective, 0.0)
+    assert mild.crop_scale_range == (0.6, 0.8)  # the other ranges are kept
+    rng = np.random.default_rng(0)
+    draws = [wide.draw(rng) for _ in range(2000)]
+    share = np.mean([g == mild for g in draws])
+    assert abs(share - 0.3) < 0.04 and all(g in (mild, wide) for g in draws)
+    # no mixing draws nothing: the pair stream of a config without it is unchanged
+    rng = np.random.default_rng(1)
+    assert HomographyConfig().draw(rng) == HomographyConfig()
+    assert rng.uniform() == np.random.default_rng(1).uniform()
+    # every pair of a fully mild run keeps its zoom inside the mild range (measured at image0's centre)
+    ds = SyntheticPairs([_texture()], size=SIZE, seed=3, photometric=None,
+                        geometry=HomographyConfig(scale_range=(2.5, 3.0), max_perspective=0.0, mild_fraction=1.0))
+    c = np.array([(SIZE[1] - 1) / 2, (SIZE[0] - 1) / 2])
+    for k in range(4):
+        Hm = ds[k]["H_0to1"].astype(np.float64)
+        p = cv2.perspectiveTransform(np.array([[c, c + [1, 0], c + [0, 1]]]), Hm)[0]
+        zoom = np.sqrt(abs(np.cross(p[1] - p[0], p[2] - p[0])))
+        assert 0.8 - 0.05 < zoom < 1.25 + 0.05, (k, zoom)
+    with pytest.raises(ValueError, match="mild_fraction"):
+        HomographyConfig(mild_fraction=1.5)
+
+
 def test_mask1_marks_cells_made_of_in_photo_pixels_and_gt_respects_it():
     ones = np.ones((200, 260), np.float32)
     geo = HomographyConfig(max_translation=0.3, scale_range=(0.7, 1.0), min_valid_fraction=0.0, max_tries=1)

@@ -293,6 +293,7 @@ def test_train_py_init_starts_from_a_model_folder(tmp_path, jax_cache):
     (["--warp-scale", "2,1"], "need 0 < low <= high"),
     (["--milestones", "500,100"], "positive and increasing"),
     (["--warp-perspective", "0.3"], "max_perspective must lie in [0, 0.25)"),
+    (["--warp-mild-fraction", "1.5"], "--warp-mild-fraction: 1.5 is not a number in [0, 1]"),
     (["--preset", "huge"], "unknown preset 'huge'"),
     (["--export", str(Path(__file__).resolve().parents[1] / "topicfm_jax" / "weights" / "lite")], "is not empty"),
 ])

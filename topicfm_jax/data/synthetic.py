@@ -19,6 +19,7 @@ Pixel coordinates follow OpenCV: pixel (x, y) has its centre at integer (x, y).
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import threading
 import warnings
@@ -67,6 +68,10 @@ class HomographyConfig:
     crop_scale_range: tuple[float, float] = (0.5, 1.0)  # image0's crop / the largest crop of the photo
     min_valid_fraction: float = 0.3  # wanted share of image1 cells from inside the photo
     max_tries: int = 20  # draws of H before keeping the best one
+    # share of pairs whose rotation, zoom and perspective are drawn from the default (mild) ranges above
+    # instead of the configured ones: wide warps for robustness, mild ones so that near-identity pairs
+    # (illumination changes, small viewpoint changes) stay in the mix. 0 draws no extra random number.
+    mild_fraction: float = 0.0
 
     def __post_init__(self):
         lo, hi = self.scale_range
@@ -83,6 +88,20 @@ class HomographyConfig:
             raise ValueError("max_rotation_deg and max_translation must be >= 0")
         if self.max_tries < 1:
             raise ValueError(f"max_tries must be >= 1, got {self.max_tries}")
+        if not 0 <= self.mild_fraction <= 1:
+            raise ValueError(f"mild_fraction must lie in [0, 1], got {self.mild_fraction}")
+
+    def mild(self) -> HomographyConfig:
+        """This config with the default rotation, zoom and perspective ranges (and no further mixing)."""
+        d = HomographyConfig
+        return dataclasses.replace(self, max_rotation_deg=d.max_rotation_deg, scale_range=d.scale_range,
+                                   max_perspective=d.max_perspective, mild_fraction=0.0)
+
+    def draw(self, rng: np.random.Generator) -> HomographyConfig:
+        """The ranges of one pair: `mild()` with probability `mild_fraction`, else this config."""
+        if self.mild_fraction > 0 and rng.uniform() < self.mild_fraction:
+            return self.mild()
+        return self
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -370,7 +389,7 @@ class SyntheticPairs:
     def make_pair(self, photo: np.ndarray, rng: np.random.Generator) -> dict[str, np.ndarray]:
         """One pair from a gray float32 photo, drawing from `rng` (see the class doc for the output)."""
         H, W = self.size
-        cfg = self.geometry
+        cfg = self.geometry.draw(rng)
         # crop of the photo with the output aspect ratio; shrink the photo first so that the crop is
         # about W px wide (area interpolation against aliasing), then both warps run near 1:1.
         ph, pw = photo.shape

@@ -38,6 +38,14 @@ positive_float = _number(float, 0.0, True, "a positive number")
 non_negative = _number(float, 0.0, False, "a number >= 0")
 
 
+def fraction(text: str) -> float:
+    """argparse type: a number in [0, 1]."""
+    v = non_negative(text)
+    if v > 1:
+        raise argparse.ArgumentTypeError(f"{text} is not a number in [0, 1]")
+    return v
+
+
 def image_size(text: str) -> tuple[int, int]:
     """'HxW' with H, W positive multiples of 16."""
     parts = text.lower().split("x")
@@ -120,6 +128,9 @@ def build_parser(description: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("--warp-perspective", type=non_negative, default=default("warp_perspective"),
                    help=f"synthetic: max corner shift, fraction of the size (default {default('warp_perspective'):g}, "
                    "below 0.25)")
+    p.add_argument("--warp-mild-fraction", type=fraction, default=default("warp_mild_fraction"),
+                   help="synthetic: share of pairs drawn from the default (mild) rotation, zoom and perspective "
+                        f"ranges instead of the --warp-* ones (default {default('warp_mild_fraction'):g})")
     p.add_argument("--photometric", choices=list(PHOTOMETRIC_PRESETS), default=default("photometric"),
                    help="synthetic: photometric augmentation ranges (topicfm_jax.data.augment)")
     p.add_argument("--workers", type=positive_int, default=default("workers"), help="reader threads")
@@ -169,7 +180,8 @@ def configs(args: argparse.Namespace):
             steps=args.steps, preset=args.preset, data=args.data, data_dir=tuple(args.data_dir or ()),
             index=args.index, intrinsics=args.intrinsics, epoch_length=args.epoch_length,
             warp_rotation=args.warp_rotation, warp_scale=tuple(args.warp_scale),
-            warp_perspective=args.warp_perspective, photometric=args.photometric, workers=args.workers,
+            warp_perspective=args.warp_perspective,
+            warp_mild_fraction=args.warp_mild_fraction, photometric=args.photometric, workers=args.workers,
             val_pairs=args.val_pairs, val_every=args.val_every, save_every=args.save_every, keep=args.keep,
             resume=args.resume, init=args.init, export=args.export, force=args.force,
             progress=not args.no_progress)

@@ -49,6 +49,7 @@ class RunConfig:
     warp_rotation: float = HomographyConfig.max_rotation_deg  # synthetic: max rotation, degrees
     warp_scale: tuple[float, float] = HomographyConfig.scale_range  # synthetic: zoom range (low, high)
     warp_perspective: float = HomographyConfig.max_perspective  # synthetic: max corner shift, fraction of the size
+    warp_mild_fraction: float = HomographyConfig.mild_fraction  # synthetic: share of pairs with the mild warps
     photometric: str = "default"  # synthetic: a name of data.augment.PHOTOMETRIC_PRESETS
     workers: int = 4  # reader threads
     # validation and checkpoints
@@ -87,7 +88,8 @@ class RunConfig:
         """The synthetic warps' HomographyConfig (its other ranges at their defaults)."""
         try:
             return HomographyConfig(max_rotation_deg=float(self.warp_rotation), scale_range=self.warp_scale,
-                                    max_perspective=float(self.warp_perspective))
+                                    max_perspective=float(self.warp_perspective),
+                                    mild_fraction=float(self.warp_mild_fraction))
         except (TypeError, ValueError) as e:
             raise RunConfigError("warp_*", str(e)) from None
 
