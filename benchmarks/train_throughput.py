@@ -3,10 +3,12 @@
     python benchmarks/train_throughput.py --presets small,lite,outdoor --size 240x320 --batch 2 --steps 5
     python benchmarks/train_throughput.py --presets lite --profile      # + the per-stage table
 
-Each preset's step is built once per path of the backbone's kernel gradients
-(`topicfm_jax.models.conv`): `auto` (the default: on CPU GEMMs where they measured faster, XLA's
-elsewhere), `xla` (XLA's own everywhere, the plain path) and, with --paths, `gemm` (GEMMs
-everywhere). They are timed alternately in one process (one step of each in turn, so all see the
+Each preset's step is built once per path of the backbone's convolutions (`topicfm_jax.models.conv`,
+`PATHS`: conv_library, conv_weight_grad): `auto` (the default: on CPU Eigen's convolutions and the
+GEMM kernel gradients where they measured faster), `xla` (the plain path: XLA's defaults, YNNPACK's
+convolutions and their own kernel gradients) and, with --paths, `eigen` (Eigen's convolutions and
+kernel gradients everywhere), `ynn` (YNNPACK with the GEMM kernel gradients where they paid there)
+and `gemm` (GEMMs everywhere). They are timed alternately in one process (one step of each in turn, so all see the
 same machine load), and the ratio auto / xla is printed. The
 steady-state rate is the median over --steps timed steps on a fixed synthetic batch (the fastest
 step is reported too: on a shared machine it is the steadier figure); compile time is reported
@@ -17,6 +19,7 @@ backward, for both paths. Prints tables and writes JSON (--json).
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import sys
 import time
@@ -31,20 +34,24 @@ from inference import timed_alternately  # noqa: E402
 
 from topicfm_jax.config import ModelConfig, TrainConfig, preset  # noqa: E402
 from topicfm_jax.data.sources import make_source  # noqa: E402
+from topicfm_jax.models.conv import compiler_options  # noqa: E402
 from topicfm_jax.models.topicfm import TopicFM  # noqa: E402
 from topicfm_jax.training.parallel import make_mesh, replicate, shard_batch  # noqa: E402
 from topicfm_jax.training.step import create_state, jit_train_step, loss_and_aux  # noqa: E402
 from topicfm_jax.utils.host_memory import keep_freed_memory  # noqa: E402
 
-PATHS = ("auto", "xla")
+# path -> (BackboneConfig.conv_library, BackboneConfig.conv_weight_grad); None = the default choice
+PATHS = {"auto": (None, None), "xla": ("ynn", "xla"), "eigen": ("eigen", "xla"), "ynn": ("ynn", None),
+         "gemm": (None, "gemm")}
+DEFAULT_PATHS = ("auto", "xla")
 
 
-def with_weight_grad(cfg: ModelConfig, path: str) -> ModelConfig:
-    """The preset with the kernel-gradient path `path` (auto = None, the default; xla; gemm)."""
+def with_path(cfg: ModelConfig, path: str) -> ModelConfig:
+    """The preset with the convolution path `path` (a key of PATHS)."""
     import dataclasses
 
-    wg = None if path == "auto" else path
-    return cfg.replace(backbone=dataclasses.replace(cfg.backbone, conv_weight_grad=wg))
+    library, wg = PATHS[path]
+    return cfg.replace(backbone=dataclasses.replace(cfg.backbone, conv_library=library, conv_weight_grad=wg))
 
 
 def host_batch(size, batch: int) -> dict:
@@ -52,12 +59,12 @@ def host_batch(size, batch: int) -> dict:
     return {k: np.stack([src[i][k] for i in range(batch)]) for k in src[0]}
 
 
-def measure(name: str, size, batch: int, steps: int, paths=PATHS) -> dict:
+def measure(name: str, size, batch: int, steps: int, paths=DEFAULT_PATHS) -> dict:
     """Steps of every path in `paths`, alternated. -> {path: {compile_s, step_s, pairs_per_s}, ...}."""
     tc = TrainConfig(batch_size=batch, lr=1e-3, warmup_steps=1)
     mesh = make_mesh()
     b = shard_batch(host_batch(size, batch), mesh)
-    runs = {p: step_call(with_weight_grad(preset(name), p), tc, mesh, b) for p in paths}
+    runs = {p: step_call(with_path(preset(name), p), tc, mesh, b) for p in paths}
     times = timed_alternately([(run, ()) for run, _ in runs.values()], warmup=1, runs=steps)
     out = {"preset": name, "size": list(size), "batch": batch, "devices": mesh.size,
            "platform": jax.devices()[0].platform}
@@ -72,7 +79,9 @@ def measure(name: str, size, batch: int, steps: int, paths=PATHS) -> dict:
 
 def stage_fns(cfg: ModelConfig, tc: TrainConfig, batch: dict):
     """Jitted functions of one stage each (forward, forward + backward) on the given batch, and the
-    arguments to call them with: {stage: (fn, args)}."""
+    arguments to call them with: {stage: (fn, args)}. Compiled as the train step is (its
+    convolution library)."""
+    jit = functools.partial(jax.jit, compiler_options=compiler_options(cfg.backbone.conv_library))
     model = TopicFM(cfg)
     st = create_state(cfg, tc)
     params, bs = st.params, st.batch_stats
@@ -85,7 +94,7 @@ def stage_fns(cfg: ModelConfig, tc: TrainConfig, batch: dict):
                                           mutable=["batch_stats"])
         return c0, f0, c1, f1
 
-    feats = jax.jit(backbone)(params)
+    feats = jit(backbone)(params)
     cts = [jnp.asarray(np.random.default_rng(i).standard_normal(f.shape), f.dtype) for i, f in enumerate(feats)]
 
     def backbone_loss(p):
@@ -98,7 +107,7 @@ def stage_fns(cfg: ModelConfig, tc: TrainConfig, batch: dict):
                           method=TopicFM.coarse)
         return out["conf_matrix"]
 
-    cm = jax.jit(topicformer)(params, c0, c1)
+    cm = jit(topicformer)(params, c0, c1)
     ct_cm = jnp.asarray(np.random.default_rng(9).standard_normal(cm.shape), cm.dtype)
 
     def topicformer_loss(p, c0, c1):
@@ -108,12 +117,12 @@ def stage_fns(cfg: ModelConfig, tc: TrainConfig, batch: dict):
         return loss_and_aux(p, bs, b, rng, cfg)[0]
 
     return {
-        "backbone fwd": (jax.jit(backbone), (params,)),
-        "backbone fwd+bwd": (jax.jit(jax.grad(backbone_loss)), (params,)),
-        "topicformer fwd": (jax.jit(topicformer), (params, c0, c1)),
-        "topicformer fwd+bwd": (jax.jit(jax.grad(topicformer_loss, argnums=(0, 1, 2))), (params, c0, c1)),
-        "whole loss fwd": (jax.jit(loss), (params,)),
-        "whole loss fwd+bwd": (jax.jit(jax.grad(loss)), (params,)),
+        "backbone fwd": (jit(backbone), (params,)),
+        "backbone fwd+bwd": (jit(jax.grad(backbone_loss)), (params,)),
+        "topicformer fwd": (jit(topicformer), (params, c0, c1)),
+        "topicformer fwd+bwd": (jit(jax.grad(topicformer_loss, argnums=(0, 1, 2))), (params, c0, c1)),
+        "whole loss fwd": (jit(loss), (params,)),
+        "whole loss fwd+bwd": (jit(jax.grad(loss)), (params,)),
     }
 
 
@@ -131,7 +140,7 @@ def step_call(cfg: ModelConfig, tc: TrainConfig, mesh, batch):
     return run, time.perf_counter() - t
 
 
-def profile(name: str, size, batch: int, runs: int, paths=PATHS) -> dict:
+def profile(name: str, size, batch: int, runs: int, paths=DEFAULT_PATHS) -> dict:
     """Fastest ms of each stage and of the whole train step for each path, over `runs` calls taken in
     turn (the minimum: the differences below are then not swamped by load spikes); plus the derived
     rows: the rest of the loss (ground truth, coarse and topic losses, fine stage and loss) and the
@@ -142,7 +151,7 @@ def profile(name: str, size, batch: int, runs: int, paths=PATHS) -> dict:
     b = shard_batch(hb, mesh)
     fns = {}
     for p in paths:
-        cfg = with_weight_grad(preset(name), p)
+        cfg = with_path(preset(name), p)
         fns[p] = stage_fns(cfg, tc, hb)
         fns[p]["whole step"] = (step_call(cfg, tc, mesh, b)[0], ())
     calls = [(p, s, fn, args) for p in paths for s, (fn, args) in fns[p].items()]
@@ -184,7 +193,8 @@ def main(argv=None):
     p.add_argument("--size", default="240x320")
     p.add_argument("--batch", type=int, default=2)
     p.add_argument("--steps", type=int, default=5)
-    p.add_argument("--paths", default=",".join(PATHS), help="kernel-gradient paths to time: gemm,xla")
+    p.add_argument("--paths", default=",".join(DEFAULT_PATHS),
+                   help=f"convolution paths to time, of {', '.join(PATHS)} (default %(default)s)")
     p.add_argument("--profile", action="store_true", help="also the per-stage table")
     p.add_argument("--json")
     a = p.parse_args(argv)

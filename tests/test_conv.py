@@ -1,6 +1,8 @@
-"""The convolution with GEMM kernel gradients (topicfm_jax.models.conv) against XLA's own."""
+"""The convolution (topicfm_jax.models.conv): GEMM kernel gradients against the library's own, and
+Eigen's convolutions (the CPU default, a compile option) against YNNPACK's (XLA's default)."""
 
 import dataclasses
+import re
 
 import flax.linen as nn
 import jax
@@ -9,13 +11,24 @@ import numpy as np
 import pytest
 
 from topicfm_jax.config import preset
-from topicfm_jax.models.conv import Conv, conv2d, conv_shapes, kernel_grad_gemm, resolve_weight_grad
+from topicfm_jax.models.conv import (
+    Conv,
+    compiler_options,
+    conv2d,
+    conv_shapes,
+    kernel_grad_gemm,
+    resolve_conv_library,
+    resolve_weight_grad,
+)
 from topicfm_jax.training.step import create_state, loss_and_aux
 
 
-def _grads(x, k, g, stride, pad, weight_grad):
-    f = lambda x, k: jnp.vdot(conv2d(x, k, stride, pad, weight_grad), g)
-    return jax.jit(jax.grad(f, argnums=(0, 1)))(x, k)
+def _grads(x, k, g, stride, pad, weight_grad, library="ynn"):
+    """(value, dx, dk) of a conv jitted with `library`'s compile options."""
+    f = lambda x, k: jnp.vdot(conv2d(x, k, stride, pad, weight_grad, library=library), g)
+    opts = compiler_options(library)
+    y = jax.jit(lambda x, k: conv2d(x, k, stride, pad, weight_grad, library=library), compiler_options=opts)(x, k)
+    return (y, *jax.jit(jax.grad(f, argnums=(0, 1)), compiler_options=opts)(x, k))
 
 
 def _rel(a, b):
@@ -30,18 +43,48 @@ SHAPES = sorted({(hwc, k, s, co) for name in ("lite", "outdoor")
 @pytest.mark.slow
 @pytest.mark.parametrize("hwc,k,s,co", SHAPES, ids=[f"{h}x{w}x{c}-k{k}s{s}-{co}" for (h, w, c), k, s, co in SHAPES])
 def test_gradients_equal_xla_on_every_backbone_conv(hwc, k, s, co):
-    """Every conv shape of the lite and outdoor backbones (at 64x96, batch 2 x 2 images):
-    value, input gradient and kernel gradient within 1e-5 relative of XLA's."""
+    """Every conv shape of the lite and outdoor backbones (at 64x96, batch 2 x 2 images), with
+    YNNPACK's and Eigen's convolutions and either kernel gradient: value, input gradient and kernel
+    gradient within 1e-5 relative of XLA's defaults (YNNPACK, its own kernel gradient)."""
     r = np.random.default_rng(k * 1000 + co)
     x = jnp.asarray(r.standard_normal((4, *hwc)), jnp.float32)
     kern = jnp.asarray(r.standard_normal((k, k, hwc[2], co)) / np.sqrt(k * k * hwc[2]), jnp.float32)
     y = conv2d(x, kern, s, k // 2, "xla")
     np.testing.assert_array_equal(np.asarray(conv2d(x, kern, s, k // 2, "gemm")), np.asarray(y))
     g = jnp.asarray(r.standard_normal(y.shape), jnp.float32)
-    dx0, dk0 = _grads(x, kern, g, s, k // 2, "xla")
-    dx1, dk1 = _grads(x, kern, g, s, k // 2, "gemm")
-    assert _rel(dk1, dk0) < 1e-5
-    assert _rel(dx1, dx0) < 1e-5
+    y0, dx0, dk0 = _grads(x, kern, g, s, k // 2, "xla")
+    for wg, lib in (("gemm", "ynn"), ("xla", "eigen"), ("gemm", "eigen")):
+        y1, dx1, dk1 = _grads(x, kern, g, s, k // 2, wg, lib)
+        assert _rel(y1, y0) < 1e-5, (wg, lib)
+        assert _rel(dk1, dk0) < 1e-5, (wg, lib)
+        assert _rel(dx1, dx0) < 1e-5, (wg, lib)
+
+
+def test_conv_library_by_backend_and_its_compile_option():
+    """None is Eigen on CPU and nothing elsewhere; on CPU the option takes the convolutions (and
+    nothing else) away from YNNPACK in the compiled program, and YNNPACK is what XLA does without it."""
+    assert resolve_conv_library(None, "cpu") == "eigen" and resolve_conv_library("ynn", "cpu") == "ynn"
+    assert resolve_conv_library(None, "gpu") is None and resolve_conv_library("eigen", "gpu") is None
+    assert compiler_options("ynn", "cpu") is None and compiler_options(None, "gpu") is None
+    assert compiler_options(None, "cpu") == compiler_options("eigen", "cpu") is not None
+    with pytest.raises(ValueError, match="conv_library"):
+        resolve_conv_library("mkl")
+    if jax.default_backend() != "cpu":
+        return
+    x, kern, w = jnp.ones((1, 32, 32, 32)), jnp.ones((3, 3, 32, 64)), jnp.ones((64, 8))
+
+    def ynn_bodies(opts):
+        """The bodies of the compiled program's YNNPACK fusions."""
+        f = lambda x, k: conv2d(x, k, 1, 1, "xla").reshape(-1, 64) @ w
+        text = jax.jit(f, compiler_options=opts).lower(x, kern).compile().as_text()
+        called = [re.search(r"calls=%([\w.\-]+)", line).group(1) for line in text.splitlines()
+                  if "__ynn_fusion" in line]
+        return [re.search(r"^%" + re.escape(c) + r" .*?^}", text, re.M | re.S).group(0) for c in called]
+
+    plain, eigen = ynn_bodies(None), ynn_bodies(compiler_options(None))
+    assert any(" convolution(" in b for b in plain)  # XLA's default: YNNPACK runs the convolution
+    assert not any(" convolution(" in b for b in eigen)  # with the option it does not
+    assert any(" dot(" in b for b in plain) and any(" dot(" in b for b in eigen)  # the products stay with it
 
 
 def test_kernel_grad_gemm_is_the_tap_formula():
@@ -71,11 +114,18 @@ def test_conv_module_has_nn_conv_parameters():
                                                      use_bias=False).apply(theirs, x)))
 
 
-def test_weight_grad_by_backend_and_shape():
+def test_weight_grad_by_backend_library_and_shape():
     cpu = jax.default_backend() == "cpu"
-    assert resolve_weight_grad(None, 3, 1, 128, 128) == ("gemm" if cpu else "xla")
-    assert resolve_weight_grad(None, 1, 1, 64, 96) == ("gemm" if cpu else "xla")
-    assert resolve_weight_grad(None, 3, 1, 64, 64) == "xla"  # skinny tap products: XLA's is faster
+    gemm_on_cpu = "gemm" if cpu else "xla"
+    # Eigen (the CPU default): GEMMs for the 1x1 convs and the stem only
+    assert resolve_weight_grad(None, 1, 1, 64, 96) == gemm_on_cpu
+    assert resolve_weight_grad(None, 7, 2, 1, 64) == gemm_on_cpu
+    assert resolve_weight_grad(None, 3, 1, 128, 128) == "xla"
+    assert resolve_weight_grad(None, 3, 2, 64, 96) == "xla"
+    # YNNPACK: also the strided and the wide 3x3 convs
+    assert resolve_weight_grad(None, 3, 1, 128, 128, "ynn") == gemm_on_cpu
+    assert resolve_weight_grad(None, 3, 2, 64, 96, "ynn") == gemm_on_cpu
+    assert resolve_weight_grad(None, 3, 1, 64, 64, "ynn") == "xla"  # skinny tap products: XLA's is faster
     assert resolve_weight_grad("gemm", 3, 1, 64, 64) == "gemm"
     assert resolve_weight_grad("xla") == "xla"
     with pytest.raises(ValueError, match="weight_grad"):

@@ -41,9 +41,14 @@ class BackboneConfig:
     initial_dim: int = 128
     block_dims: tuple[int, int, int, int] = (128, 192, 256, 384)
     # How the convolutions' kernel gradients are computed in training (topicfm_jax.models.conv):
-    # 'gemm' (one GEMM per kernel tap), 'xla' (XLA's own), None = by backend ('gemm' on CPU, where
-    # XLA's is slow; 'xla' elsewhere). Speed only: the gradients agree to float32 rounding.
+    # 'gemm' (one GEMM per kernel tap), 'xla' (the library's own), None = by backend, library and
+    # shape ('gemm' on CPU where it measured faster; 'xla' elsewhere). Speed only: the gradients
+    # agree to float32 rounding.
     conv_weight_grad: Literal["xla", "gemm"] | None = None
+    # Which library XLA:CPU runs the convolutions with, set through the jit's compiler options
+    # (models.conv.compiler_options): 'eigen' or 'ynn' (YNNPACK, XLA's default); None = 'eigen' on CPU,
+    # where it measured 1.2x faster forward and 2.6-3.3x faster kernel gradients. No effect elsewhere.
+    conv_library: Literal["eigen", "ynn"] | None = None
 
 
 @dataclass(frozen=True)
@@ -287,6 +292,8 @@ def validate(cfg: ModelConfig) -> None:
         raise ConfigError(f"resize.mode must be 'none', 'longer' or 'shorter', got {cfg.resize.mode!r}")
     if b.conv_weight_grad not in (None, "xla", "gemm"):
         raise ConfigError(f"backbone.conv_weight_grad must be 'xla', 'gemm' or None, got {b.conv_weight_grad!r}")
+    if b.conv_library not in (None, "eigen", "ynn"):
+        raise ConfigError(f"backbone.conv_library must be 'eigen', 'ynn' or None, got {b.conv_library!r}")
     if cfg.compute_dtype not in ("float32", "bfloat16"):
         raise ConfigError(f"compute_dtype must be 'float32' or 'bfloat16', got {cfg.compute_dtype!r}")
     if cfg.precision not in ("exact", "fast"):

@@ -106,11 +106,12 @@ class ConvBlock(nn.Module):
     precision: Any = None
     plus: bool = False
     kernel: int = 3
+    conv_library: str | None = None
 
     @nn.compact
     def __call__(self, x, train: bool = False):
         x = Conv(self.features, self.kernel, self.stride, name="conv", dtype=self.dtype, weight_grad=self.weight_grad,
-                 precision=self.precision)(x)
+                 precision=self.precision, library=self.conv_library)(x)
         x = nn.BatchNorm(use_running_average=not train, momentum=0.9, epsilon=PLUS_NORM_EPS if self.plus else BN_EPS,
                          name="norm" if self.plus else "bn", dtype=self.dtype)(x)
         return gelu(x)
@@ -124,14 +125,15 @@ class OutConv2(nn.Module):
     weight_grad: str | None = None
     precision: Any = None
     plus: bool = False
+    conv_library: str | None = None
 
     @nn.compact
     def __call__(self, x, train: bool = False, cut=None, stride: int = 1):
         kw = dict(dtype=self.dtype, weight_grad=self.weight_grad, precision=self.precision)
-        x = ConvBlock(self.features, name="block", plus=self.plus, **kw)(x, train)
+        x = ConvBlock(self.features, name="block", plus=self.plus, conv_library=self.conv_library, **kw)(x, train)
         if cut is not None:
             x = cut(x, stride)
-        return Conv(self.features, 3, name="conv", **kw)(x)
+        return Conv(self.features, 3, name="conv", library=self.conv_library, **kw)(x)
 
 
 class FPN(nn.Module):
@@ -143,8 +145,10 @@ class FPN(nn.Module):
     the network is the reference's, padding included.
 
     `weight_grad`: how the convolutions' kernel gradients are computed (`models.conv`; None = by
-    backend). Training speed only. `precision`: the convolutions' `lax.Precision`, forward and
-    backward (`precision.conv_precision`; None = the enclosing scope's).
+    backend, `conv_library` and shape). Training speed only. `conv_library`: the library the
+    enclosing jit runs convolutions with (`models.conv.compiler_options`; None = by backend).
+    `precision`: the convolutions' `lax.Precision`, forward and backward (`precision.conv_precision`;
+    None = the enclosing scope's).
 
     `plus`: the TopicFM+ backbone (see the module doc). With `valid_hw` its padding is zeroed after the
     output LayerNorms too (a LayerNorm of zeros is its bias), so the fine windows at the image border
@@ -157,14 +161,15 @@ class FPN(nn.Module):
     weight_grad: str | None = None
     precision: Any = None
     plus: bool = False
+    conv_library: str | None = None
 
     @nn.compact
     def __call__(self, x, train: bool = False, valid_hw=None):
         d0, d1, d2, d3 = self.block_dims
-        dt, wg, pr = self.dtype, self.weight_grad, self.precision
-        conv = functools.partial(Conv, dtype=dt, weight_grad=wg, precision=pr)
-        outconv2 = functools.partial(OutConv2, dtype=dt, weight_grad=wg, precision=pr, plus=self.plus)
-        block = functools.partial(ConvBlock, dtype=dt, weight_grad=wg, precision=pr, plus=self.plus)
+        dt, wg, pr, lib = self.dtype, self.weight_grad, self.precision, self.conv_library
+        conv = functools.partial(Conv, dtype=dt, weight_grad=wg, precision=pr, library=lib)
+        outconv2 = functools.partial(OutConv2, dtype=dt, weight_grad=wg, precision=pr, plus=self.plus, conv_library=lib)
+        block = functools.partial(ConvBlock, dtype=dt, weight_grad=wg, precision=pr, plus=self.plus, conv_library=lib)
 
         def cut(h, stride):
             return h if valid_hw is None else h * _level_mask(valid_hw, h.shape[1:3], stride, h.dtype)

@@ -1,21 +1,27 @@
-"""2-D convolution, NHWC x HWIO, with a choice of how the kernel gradient is computed.
+"""2-D convolution, NHWC x HWIO: which library runs it on CPU, and how its kernel gradient is computed.
 
-The forward pass and the input gradient are XLA's (`lax.conv_general_dilated` and its transpose).
-The kernel gradient has two forms:
+The library (`BackboneConfig.conv_library`, `compiler_options`): XLA:CPU (jax 0.10) hands
+convolutions to YNNPACK by default. On the 2-core dev CPU (Sapphire Rapids, AVX-512) Eigen's
+convolutions are faster for every conv of the backbone, above all the kernel gradients: at batch 4
+images of 240x320 the lite backbone's kernel gradients take 1314 ms with YNNPACK and 504 ms with Eigen,
+outdoor's 4563 and 1362; the forward 294 -> 212 (lite) and 961 -> 809 ms (outdoor); the input
+gradient 286 -> 237 and 989 -> 852 ms. `conv_library=None` picks Eigen on CPU; the choice is a
+compile option, so every `jax.jit` that runs the model passes `compiler_options(...)`. On other
+backends it is no option at all.
 
-- `xla`: XLA's own (a convolution of the input with the output gradient). On XLA:CPU it runs
-  several times slower than the forward for the backbone's shapes;
+The kernel gradient (`BackboneConfig.conv_weight_grad`):
+
+- `xla`: the library's own (a convolution of the input with the output gradient);
 - `gemm`: one matrix product per kernel tap, `dK[i, j] = X_ij^T G`, where `X_ij` [B*Ho*Wo, Cin]
   is the (strided) view of the zero-padded input seen by tap (i, j) and `G` [B*Ho*Wo, Cout] the
   output gradient. A 1x1 kernel is a single product; a kernel with few input taps (the 7x7 stem
   on a gray image: 49) is one product of the stacked views (im2col) instead.
 
-Both give the same gradient up to float32 summation order. `weight_grad=None` picks by backend and
-shape: on CPU `gemm` where it measured faster than XLA's (`gemm_pays`), `xla` elsewhere and on
-other backends (GPU/TPU convolution kernels are fast for the weight gradient). Measured on the
-2-core dev CPU, batch 4 images of 240x320 (`benchmarks/train_throughput.py --convs`): the outdoor
-backbone's kernel gradients 8.5 s (xla) -> 3.7 s (gemm); lite's 1.78 -> ~1.4 s, where its
-64-channel full-resolution convs stay with XLA (the per-tap products are too skinny to pay there).
+Both give the same gradient up to float32 summation order. `weight_grad=None` picks by backend,
+library and shape (`gemm_pays`): on CPU `gemm` where it measured faster than the library's own,
+`xla` elsewhere and on other backends. With Eigen that is the 1x1 convs and the stem (outdoor's
+1x1 kernel gradients 29 -> 13 ms, 65 -> 29 ms; Eigen's own wins every 3x3 conv); with YNNPACK also
+the strided convs and the 3x3 convs with at least 96 x 96 channels.
 """
 
 from __future__ import annotations
@@ -31,23 +37,49 @@ from jax import lax
 
 WeightGrad = Literal["xla", "gemm"]
 WEIGHT_GRADS = ("xla", "gemm")
+ConvLibrary = Literal["eigen", "ynn"]
+CONV_LIBRARIES = ("eigen", "ynn")
+# XLA:CPU's YNNPACK fusion types: jax 0.10.2's default list is these two plus INDIVIDUAL_CONVOLUTION, so
+# this list leaves convolutions (only) to Eigen.
+_YNN_FUSIONS_WITHOUT_CONV = "LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT,LIBRARY_FUSION_TYPE_REDUCE"
 _DN = ("NHWC", "HWIO", "NHWC")
 _IM2COL_TAPS = 64  # at most this many input taps (kh * kw * Cin): one product of the stacked views
 
 
-def gemm_pays(kernel: int, stride: int, cin: int, cout: int) -> bool:
-    """Whether the GEMM kernel gradient measured faster than XLA's on CPU for this conv: 1x1 and
-    strided convs, the stem, and 3x3 convs with at least 96 x 96 channels (with 64 channels per side
-    the tap products are too skinny for the CPU's GEMM and XLA's is as fast or faster)."""
-    return kernel == 1 or stride > 1 or cin * kernel * kernel <= _IM2COL_TAPS or cin * cout >= 96 * 96
+def resolve_conv_library(library: str | None, backend: str | None = None) -> str | None:
+    """The library XLA runs the convolutions with: None -> 'eigen' on CPU; None on other backends
+    (whatever is asked: the choice exists on CPU only)."""
+    if library is not None and library not in CONV_LIBRARIES:
+        raise ValueError(f"conv_library must be one of {CONV_LIBRARIES} or None, got {library!r}")
+    if (backend or jax.default_backend()) != "cpu":
+        return None
+    return library or "eigen"
+
+
+def compiler_options(library: str | None, backend: str | None = None) -> dict[str, str] | None:
+    """`jax.jit(..., compiler_options=...)` that make XLA run the convolutions with `library`
+    (`resolve_conv_library`); None where nothing changes (YNNPACK on CPU, other backends)."""
+    if resolve_conv_library(library, backend) == "eigen":
+        return {"xla_cpu_experimental_ynn_fusion_type": _YNN_FUSIONS_WITHOUT_CONV}
+    return None
+
+
+def gemm_pays(kernel: int, stride: int, cin: int, cout: int, library: str = "eigen") -> bool:
+    """Whether the GEMM kernel gradient measured faster than the library's own on CPU for this conv.
+    Eigen: 1x1 convs and the stem. YNNPACK: also the strided convs and the 3x3 convs with at least
+    96 x 96 channels (with 64 channels per side the tap products are too skinny for the CPU's GEMM)."""
+    if kernel == 1 or cin * kernel * kernel <= _IM2COL_TAPS:
+        return True
+    return library == "ynn" and (stride > 1 or cin * cout >= 96 * 96)
 
 
 def resolve_weight_grad(weight_grad: str | None, kernel: int = 3, stride: int = 1, cin: int = 96,
-                        cout: int = 96) -> str:
-    """None -> by backend and shape ('gemm' on CPU where `gemm_pays`, else 'xla'); an explicit
-    choice is checked and kept."""
+                        cout: int = 96, library: str | None = None) -> str:
+    """None -> by backend, library and shape ('gemm' on CPU where `gemm_pays`, else 'xla'); an
+    explicit choice is checked and kept."""
     if weight_grad is None:
-        return "gemm" if jax.default_backend() == "cpu" and gemm_pays(kernel, stride, cin, cout) else "xla"
+        lib = resolve_conv_library(library)
+        return "gemm" if lib is not None and gemm_pays(kernel, stride, cin, cout, lib) else "xla"
     if weight_grad not in WEIGHT_GRADS:
         raise ValueError(f"conv weight_grad must be one of {WEIGHT_GRADS} or None, got {weight_grad!r}")
     return weight_grad
@@ -102,16 +134,19 @@ def _bwd(stride, pad, precision, res, g):
 _conv_gemm_grad.defvjp(_fwd, _bwd)
 
 
-def conv2d(x, kernel, stride: int = 1, pad: int = 0, weight_grad: str | None = None, precision=None):
+def conv2d(x, kernel, stride: int = 1, pad: int = 0, weight_grad: str | None = None, precision=None,
+           library: str | None = None):
     """Convolution with symmetric zero padding. x [B, H, W, Cin], kernel [kh, kw, Cin, Cout]
     -> [B, (H + 2 pad - kh) // stride + 1, (W + 2 pad - kw) // stride + 1, Cout].
 
-    `weight_grad` ('xla', 'gemm', None = by backend) only changes how the kernel gradient is
-    computed (see the module doc); the value and the input gradient are the same. `precision`: a
-    `lax.Precision` for the forward and every backward product (None: the scope's default).
+    `weight_grad` ('xla', 'gemm', None = by backend, library and shape) only changes how the kernel
+    gradient is computed (see the module doc); the value and the input gradient are the same.
+    `library`: the one the enclosing jit runs convolutions with (None = by backend), which the
+    choice of `weight_grad=None` depends on; it does not set it (`compiler_options` does).
+    `precision`: a `lax.Precision` for the forward and every backward product (None: the scope's).
     """
     kh, _, ci, co = kernel.shape
-    if resolve_weight_grad(weight_grad, kh, stride, ci, co) == "gemm":
+    if resolve_weight_grad(weight_grad, kh, stride, ci, co, library) == "gemm":
         return _conv_gemm_grad(x, kernel, stride, pad, precision)
     return _conv(x, kernel, stride, pad, precision)
 
@@ -130,13 +165,14 @@ class Conv(nn.Module):
     dtype: Any = None
     weight_grad: str | None = None
     precision: Any = None
+    library: str | None = None
 
     @nn.compact
     def __call__(self, x):
         k = self.param("kernel", nn.initializers.lecun_normal(),
                        (self.kernel, self.kernel, x.shape[-1], self.features), jnp.float32)
         x, k = nn.dtypes.promote_dtype(x, k, dtype=self.dtype)
-        return conv2d(x, k, self.stride, self.kernel // 2, self.weight_grad, self.precision)
+        return conv2d(x, k, self.stride, self.kernel // 2, self.weight_grad, self.precision, self.library)
 
 
 def conv_shapes(initial_dim: int, block_dims: Sequence[int], hw: tuple[int, int]) -> list[tuple]:

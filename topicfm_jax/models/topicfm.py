@@ -49,7 +49,8 @@ class TopicFM(nn.Module):
         cfg, dt = self.cfg, _dtype(self.cfg)
         ex, pol = execution_settings(cfg), cfg.precision
         self.backbone = FPN(cfg.backbone.initial_dim, tuple(cfg.backbone.block_dims), dtype=dt,
-                            weight_grad=cfg.backbone.conv_weight_grad, precision=conv_precision(cfg), plus=cfg.plus)
+                            weight_grad=cfg.backbone.conv_weight_grad, precision=conv_precision(cfg), plus=cfg.plus,
+                            conv_library=cfg.backbone.conv_library)
         topicformer = TopicFormer(cfg.coarse, cfg.fix_zeroed_topic_features, dtype=dt, precision=pol,
                                   token_chunk=ex["token_chunk"], plus=cfg.plus)
         if cfg.plus:

@@ -31,6 +31,7 @@ from flax import struct
 
 from topicfm_jax.config import COARSE_STRIDE, LossConfig, ModelConfig, TrainConfig
 from topicfm_jax.losses import fine_type_of, fundamental_from_pose, total_loss
+from topicfm_jax.models.conv import compiler_options
 from topicfm_jax.models.fine import DETECTOR_TEMPERATURE
 from topicfm_jax.models.topicfm import TopicFM, init_variables
 from topicfm_jax.training.parallel import batch_sharding, replicated
@@ -186,13 +187,15 @@ def train_step(state: TrainState, batch, cfg: ModelConfig, tc: TrainConfig):
 
 
 def jit_train_step(cfg: ModelConfig, tc: TrainConfig, mesh):
-    """`train_step` jitted over `mesh`: batch P('data'), state P() (replicated) and donated."""
+    """`train_step` jitted over `mesh`: batch P('data'), state P() (replicated) and donated; the
+    convolutions run with `cfg.backbone.conv_library` (`models.conv.compiler_options`)."""
     rep, data = replicated(mesh), batch_sharding(mesh)
     return jax.jit(
         functools.partial(train_step, cfg=cfg, tc=tc),
         in_shardings=(rep, data),
         out_shardings=(rep, rep),
         donate_argnums=(0,),
+        compiler_options=compiler_options(cfg.backbone.conv_library, mesh.devices.flat[0].platform),
     )
 
 
