@@ -145,7 +145,10 @@ class ExportedMatcher:
         self.batch = int(avals[0].shape[0])
         self.shape0 = tuple(int(x) for x in avals[0].shape[1:])
         self.shape1 = tuple(int(x) for x in avals[1].shape[1:])
-        self._call = jax.jit(exported.call)
+        from topicfm_jax.utils.conv_library import compiler_options
+
+        # compiled here, so the convolutions take this backend's default library (Eigen on CPU)
+        self._call = jax.jit(exported.call, compiler_options=compiler_options(None))
 
     def _check(self, x, shape, dtype, name):
         a = np.asarray(x)

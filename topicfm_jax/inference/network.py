@@ -24,6 +24,7 @@ from flax import struct
 from topicfm_jax.config import COARSE_STRIDE, NETWORK_MULTIPLE, LossConfig, ModelConfig, ResizeConfig
 from topicfm_jax.models.topicfm import TopicFM
 from topicfm_jax.utils.chunks import execution_settings, from_chunks, to_chunks
+from topicfm_jax.utils.conv_library import compiler_options, resolve_conv_library
 from topicfm_jax.utils.images import InputError
 
 
@@ -145,12 +146,23 @@ def _forward(variables, cfg: ModelConfig, image0, image1, mask0, mask1, intermed
     return jax.tree.map(lambda a: from_chunks(a, B), jax.lax.map(one, parts))
 
 
-_match_core = jax.jit(_forward, static_argnames=("cfg", "intermediates", "mask_backbone"))
+_MATCH_CORES: dict = {}  # conv library (models.conv.resolve_conv_library) -> `_forward` jitted with its options
+
+
+def _match_core(cfg: ModelConfig):
+    """`_forward` jitted (cfg and the flags static) with the compile options of cfg's conv library."""
+    lib = resolve_conv_library(cfg.backbone.conv_library)
+    fn = _MATCH_CORES.get(lib)
+    if fn is None:
+        fn = _MATCH_CORES[lib] = jax.jit(_forward, static_argnames=("cfg", "intermediates", "mask_backbone"),
+                                         compiler_options=compiler_options(lib))
+    return fn
 
 
 def match(variables, cfg: ModelConfig, image0, image1, mask0=None, mask1=None, return_intermediates=False,
           mask_backbone: bool = False):
-    """Match network-ready images. Jit-compiled once per (cfg, shapes).
+    """Match network-ready images. Jit-compiled once per (cfg, shapes), the convolutions with cfg's
+    library (`models.conv.compiler_options`: Eigen on CPU).
 
     image0 [B, H0, W0] | [H0, W0] | [B, 1, H0, W0] float32 in [0, 1] (H, W multiples of 16).
     mask0/1: padding masks (True = real), [B, H/8, W/8] or full resolution. The reference applies
@@ -165,7 +177,7 @@ def match(variables, cfg: ModelConfig, image0, image1, mask0=None, mask1=None, r
     m0, m1 = _as_coarse_mask(mask0, im0, "mask0"), _as_coarse_mask(mask1, im1, "mask1")
     if (m0 is None) != (m1 is None):
         raise InputError("give both mask0 and mask1, or neither")
-    res, out = _match_core(variables, cfg, im0, im1, m0, m1, bool(return_intermediates), bool(mask_backbone))
+    res, out = _match_core(cfg)(variables, cfg, im0, im1, m0, m1, bool(return_intermediates), bool(mask_backbone))
     if not return_intermediates:
         return res
     from topicfm_jax.reference.intermediates import reference_intermediates
@@ -252,7 +264,8 @@ def compiled_network(cfg: ModelConfig, variables, batch: int, shape0, shape1, av
     if exe is not None:
         return exe, 0.0
     t = time.perf_counter()
-    exe = jax.jit(network_fn(cfg)).lower(variables, *network_specs(batch, shape0, shape1)).compile()
+    jitted = jax.jit(network_fn(cfg), compiler_options=compiler_options(cfg.backbone.conv_library))
+    exe = jitted.lower(variables, *network_specs(batch, shape0, shape1)).compile()
     _EXECUTABLES[key] = exe
     _COMPILE_SECONDS[key] = time.perf_counter() - t
     return exe, _COMPILE_SECONDS[key]
@@ -260,14 +273,15 @@ def compiled_network(cfg: ModelConfig, variables, batch: int, shape0, shape1, av
 
 def compile_count() -> int:
     """Compiled variants so far: `match`'s jit cache plus the Matcher's per-bucket executables."""
-    return _match_core._cache_size() + len(_EXECUTABLES)
+    return sum(fn._cache_size() for fn in _MATCH_CORES.values()) + len(_EXECUTABLES)
 
 
 def clear_compile_cache() -> None:
     """Drop every compiled bucket and `match`'s jit cache (the next call compiles again)."""
     _EXECUTABLES.clear()
     _COMPILE_SECONDS.clear()
-    _match_core.clear_cache()
+    for fn in _MATCH_CORES.values():
+        fn.clear_cache()
 
 
 __all__ = [

@@ -1,6 +1,6 @@
 """2-D convolution, NHWC x HWIO: which library runs it on CPU, and how its kernel gradient is computed.
 
-The library (`BackboneConfig.conv_library`, `compiler_options`): XLA:CPU (jax 0.10) hands
+The library (`BackboneConfig.conv_library`, `utils.conv_library.compiler_options`): XLA:CPU (jax 0.10) hands
 convolutions to YNNPACK by default. On the 2-core dev CPU (Sapphire Rapids, AVX-512) Eigen's
 convolutions are faster for every conv of the backbone, above all the kernel gradients: at batch 4
 images of 240x320 the lite backbone's kernel gradients take 1314 ms with YNNPACK and 504 ms with Eigen,
@@ -35,33 +35,15 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+from topicfm_jax.utils.conv_library import CONV_LIBRARIES, compiler_options, resolve_conv_library
+
+__all__ = ["CONV_LIBRARIES", "compiler_options", "resolve_conv_library", "gemm_pays", "resolve_weight_grad",
+           "kernel_grad_gemm", "conv2d", "Conv", "conv_shapes"]
+
 WeightGrad = Literal["xla", "gemm"]
 WEIGHT_GRADS = ("xla", "gemm")
-ConvLibrary = Literal["eigen", "ynn"]
-CONV_LIBRARIES = ("eigen", "ynn")
-# XLA:CPU's YNNPACK fusion types: jax 0.10.2's default list is these two plus INDIVIDUAL_CONVOLUTION, so
-# this list leaves convolutions (only) to Eigen.
-_YNN_FUSIONS_WITHOUT_CONV = "LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT,LIBRARY_FUSION_TYPE_REDUCE"
 _DN = ("NHWC", "HWIO", "NHWC")
 _IM2COL_TAPS = 64  # at most this many input taps (kh * kw * Cin): one product of the stacked views
-
-
-def resolve_conv_library(library: str | None, backend: str | None = None) -> str | None:
-    """The library XLA runs the convolutions with: None -> 'eigen' on CPU; None on other backends
-    (whatever is asked: the choice exists on CPU only)."""
-    if library is not None and library not in CONV_LIBRARIES:
-        raise ValueError(f"conv_library must be one of {CONV_LIBRARIES} or None, got {library!r}")
-    if (backend or jax.default_backend()) != "cpu":
-        return None
-    return library or "eigen"
-
-
-def compiler_options(library: str | None, backend: str | None = None) -> dict[str, str] | None:
-    """`jax.jit(..., compiler_options=...)` that make XLA run the convolutions with `library`
-    (`resolve_conv_library`); None where nothing changes (YNNPACK on CPU, other backends)."""
-    if resolve_conv_library(library, backend) == "eigen":
-        return {"xla_cpu_experimental_ynn_fusion_type": _YNN_FUSIONS_WITHOUT_CONV}
-    return None
 
 
 def gemm_pays(kernel: int, stride: int, cin: int, cout: int, library: str = "eigen") -> bool:
