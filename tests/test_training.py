@@ -147,6 +147,10 @@ def test_exact_resume_and_checkpoint_policy(setup, tmp_path):
     ck.write_config({"model": CFG.to_dict()})
     cfg2, var = load_model(tmp_path / "run")
     assert cfg2 == CFG and set(var) == {"params", "batch_stats"}
+    # a step by number from best/ too (step 3 left last/), and a missing one names both folders
+    assert set(ck.restore_variables(3)) == {"params", "batch_stats"}
+    with pytest.raises(CheckpointError, match=r"no step 7 .*have \[4, 5\].*have \[3\]"):
+        ck.restore_variables(7)
 
     # an incompatible model is refused with a clear message
     with pytest.raises(CheckpointError, match="does not fit"):

@@ -404,29 +404,32 @@ class TrainCheckpoints:
     def restore_variables(self, step: int | None = None) -> dict:
         """params and batch_stats (numpy) without a template, on any machine and whatever mesh wrote them.
 
-        `step` of last/, or by default the step in best/ (if any) or else the latest of last/.
+        `step` of last/ or best/, or by default the step in best/ (if any) or else the latest of last/.
         """
-        mngr = self.last
+        mngr, best = self.last, self.best
+        if best is None and (self.path / "best").is_dir():  # opened without best_metric (load_model)
+            best = ocp.CheckpointManager(self.path / "best", item_handlers=_item_handlers(),
+                                         options=ocp.CheckpointManagerOptions(
+                                             create=False, enable_async_checkpointing=False))
+        best_steps = best.all_steps() if best is not None else []
         if step is None:
-            best = self.best
-            if best is None and (self.path / "best").is_dir():  # opened without best_metric (load_model)
-                best = ocp.CheckpointManager(self.path / "best", item_handlers=_item_handlers(),
-                                             options=ocp.CheckpointManagerOptions(
-                                                 create=False, enable_async_checkpointing=False))
-            if best is not None and best.latest_step() is not None:
+            if best_steps:
                 mngr = best  # it keeps one step, the best
             step = mngr.latest_step()
             if step is None:
                 raise CheckpointError(
                     f"{self.path}: neither {VARIABLES_DIR}/ nor training checkpoints (last/, best/)")
         elif step not in self.last.all_steps():
-            raise CheckpointError(f"no step {step} in {self.path / 'last'} (have {self.last.all_steps()})")
+            if step not in best_steps:
+                raise CheckpointError(f"no step {step} in {self.path / 'last'} (have {self.last.all_steps()}) "
+                                      f"or {self.path / 'best'} (have {list(best_steps)})")
+            mngr = best
         # a numpy target from the metadata: the saved shardings name devices that may not exist here
         meta = mngr.item_metadata(step)["state"]
         target = jax.tree.map(lambda m: np.empty(m.shape, m.dtype), meta)
         got = mngr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(target)))
-        if mngr not in (self.last, self.best):
-            mngr.close()
+        if best is not None and best is not self.best:
+            best.close()
         return {"params": got["state"]["params"], "batch_stats": got["state"]["batch_stats"]}
 
     def close(self) -> None:

@@ -25,7 +25,7 @@ class Pose(Benchmark):
     kind = "pose"
     description = (
         "- pose (MegaDepth-1500 / ScanNet-1500): ScanNet resized to 640x480 and evaluated there (K scaled);\n"
-        "  MegaDepth longer side 1200 (sides floored to 8) and evaluated at native resolution (keypoints\n"
+        "  MegaDepth longer side 1200 (sides floored to --multiple, 16) and evaluated at native resolution (keypoints\n"
         "  scaled back, native K, as LoFTR); other pose sets at native size. Essential matrix RANSAC\n"
         f"  {geo.POSE_RANSAC_PX:g} px / mean focal, prob {geo.POSE_CONFIDENCE:g}, recoverPose per candidate; "
         "AUC@5/10/20 deg of\n"
