@@ -226,7 +226,9 @@ def test_small_fast_overfits_two_pairs():
         assert float(m["detector_temperature"]) == pytest.approx(max(0.1, 0.1 ** (k / 40)), rel=1e-5)
         hist.append(m)
     losses = [float(m["loss"]) for m in hist]
-    assert losses[-1] < losses[0] / 5, f"loss {losses[0]:.3f} -> {losses[-1]:.3f}"
+    # the median of the last 10 steps: single steps spike by 1.5x at this lr, so the last step alone
+    # passes or fails with the float32 summation order (e.g. the convolution library)
+    assert np.median(losses[-10:]) < losses[0] / 5, f"loss {losses[0]:.3f} -> {losses[-10:]}"
     fine = [float(m["loss_f"]) for m in hist]
     assert np.mean(fine[-5:]) < fine[0] / 2, f"loss_f {fine[0]:.3f} -> {fine[-5:]}"
     v = held_out_scores({"params": state.params, "batch_stats": state.batch_stats},
