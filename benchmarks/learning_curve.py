@@ -10,7 +10,8 @@ The left panel plots each phase's dev AUC@5 (all homography pairs; hollow: a pha
 were not shipped, `"shipped": false`) with SIFT's and ORB's as lines;
 the right one, when --metrics is given, the periodic validation AUC@5 of a training run on its own
 held-out synthetic pairs (`val_auc5` in metrics.jsonl; pairs seen = pairs before the run + step x
-batch).
+batch). `--mark STEP:TEXT` draws a dotted line at a training step of the run on that panel (e.g. where
+the data mix, and with it the held-out pairs, changed).
 """
 
 from __future__ import annotations
@@ -35,7 +36,17 @@ def validation_points(metrics: Path, batch: int, offset: int) -> tuple[list[int]
     return xs, ys
 
 
-def plot(history: dict, out: Path, metrics: Path | None = None, batch: int = 2, offset: int = 0) -> Path:
+def parse_mark(text: str) -> tuple[int, str]:
+    """'STEP:TEXT' -> (STEP, TEXT)."""
+    step, _, label = text.partition(":")
+    try:
+        return int(step), label
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not STEP:TEXT, e.g. 2250:mild warps mixed in") from None
+
+
+def plot(history: dict, out: Path, metrics: Path | None = None, batch: int = 2, offset: int = 0,
+         marks: tuple[tuple[int, str], ...] = ()) -> Path:
     phases = history["phases"]
     fig, axes = plt.subplots(1, 2 if metrics else 1, figsize=(11 if metrics else 6, 4), squeeze=False)
     ax = axes[0, 0]
@@ -58,6 +69,11 @@ def plot(history: dict, out: Path, metrics: Path | None = None, batch: int = 2, 
         vx, vy = validation_points(metrics, batch, offset)
         ax2 = axes[0, 1]
         ax2.plot(vx, vy, ".-", color="tab:purple")
+        for step, label in marks:
+            x = offset + step * batch
+            ax2.axvline(x, color="grey", ls=":")
+            ax2.annotate(label, (x, 0.02), xycoords=("data", "axes fraction"), fontsize=8, rotation=90,
+                         xytext=(3, 0), textcoords="offset points", va="bottom")
         ax2.set_xlabel("synthetic pairs seen")
         ax2.set_ylabel("validation AUC@5 px (held-out synthetic)")
         ax2.set_title(f"training run: {metrics.parent.name}")
@@ -75,10 +91,12 @@ def main(argv=None) -> int:
     p.add_argument("--metrics", help="a training run's metrics.jsonl for the validation panel")
     p.add_argument("--batch", type=int, default=2, help="the run's batch size (pairs per step)")
     p.add_argument("--offset", type=int, default=0, help="pairs seen before the run started")
+    p.add_argument("--mark", type=parse_mark, action="append", default=[],
+                   help="STEP:TEXT, a dotted line at that step of the run on the validation panel (repeatable)")
     p.add_argument("--out", required=True)
     a = p.parse_args(argv)
     out = plot(json.loads(Path(a.history).read_text()), Path(a.out), Path(a.metrics) if a.metrics else None,
-               a.batch, a.offset)
+               a.batch, a.offset, tuple(a.mark))
     print(f"wrote {out}")
     return 0
 

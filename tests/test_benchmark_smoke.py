@@ -86,5 +86,8 @@ def test_learning_curve_plots_history_and_validation(tmp_path):
         {"step": 10, "loss": 1.0}, {"step": 500, "val_auc5": 0.29}, {"step": 1000, "val_auc5": 0.31})))
     xs, ys = learning_curve.validation_points(metrics, 2, 2000)
     assert xs == [3000, 4000] and ys == pytest.approx([29.0, 31.0])
-    out = learning_curve.plot(hist, tmp_path / "curve.png", metrics, 2, 2000)
+    out = learning_curve.plot(hist, tmp_path / "curve.png", metrics, 2, 2000, ((500, "data changed"),))
     assert out.stat().st_size > 10_000
+    assert learning_curve.parse_mark("2250:mild warps") == (2250, "mild warps")
+    with pytest.raises(Exception, match="STEP:TEXT"):
+        learning_curve.parse_mark("later:x")
