@@ -46,7 +46,7 @@ class BackboneConfig:
     # agree to float32 rounding.
     conv_weight_grad: Literal["xla", "gemm"] | None = None
     # Which library XLA:CPU runs the convolutions with, set through the jit's compiler options
-    # (models.conv.compiler_options): 'eigen' or 'ynn' (YNNPACK, XLA's default); None = 'eigen' on CPU,
+    # (utils.conv_library.compiler_options): 'eigen' or 'ynn' (YNNPACK, XLA's default); None = 'eigen' on CPU,
     # where it measured 1.2x faster forward and 2.6-3.3x faster kernel gradients. No effect elsewhere.
     conv_library: Literal["eigen", "ynn"] | None = None
 

@@ -146,7 +146,7 @@ def _forward(variables, cfg: ModelConfig, image0, image1, mask0, mask1, intermed
     return jax.tree.map(lambda a: from_chunks(a, B), jax.lax.map(one, parts))
 
 
-_MATCH_CORES: dict = {}  # conv library (models.conv.resolve_conv_library) -> `_forward` jitted with its options
+_MATCH_CORES: dict = {}  # conv library (utils.conv_library.resolve_conv_library) -> `_forward` jitted with its options
 
 
 def _match_core(cfg: ModelConfig):
@@ -162,7 +162,7 @@ def _match_core(cfg: ModelConfig):
 def match(variables, cfg: ModelConfig, image0, image1, mask0=None, mask1=None, return_intermediates=False,
           mask_backbone: bool = False):
     """Match network-ready images. Jit-compiled once per (cfg, shapes), the convolutions with cfg's
-    library (`models.conv.compiler_options`: Eigen on CPU).
+    library (`utils.conv_library.compiler_options`: Eigen on CPU).
 
     image0 [B, H0, W0] | [H0, W0] | [B, 1, H0, W0] float32 in [0, 1] (H, W multiples of 16).
     mask0/1: padding masks (True = real), [B, H/8, W/8] or full resolution. The reference applies

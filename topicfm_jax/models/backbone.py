@@ -146,7 +146,7 @@ class FPN(nn.Module):
 
     `weight_grad`: how the convolutions' kernel gradients are computed (`models.conv`; None = by
     backend, `conv_library` and shape). Training speed only. `conv_library`: the library the
-    enclosing jit runs convolutions with (`models.conv.compiler_options`; None = by backend).
+    enclosing jit runs convolutions with (`utils.conv_library.compiler_options`; None = by backend).
     `precision`: the convolutions' `lax.Precision`, forward and backward (`precision.conv_precision`;
     None = the enclosing scope's).
 

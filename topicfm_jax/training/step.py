@@ -188,7 +188,7 @@ def train_step(state: TrainState, batch, cfg: ModelConfig, tc: TrainConfig):
 
 def jit_train_step(cfg: ModelConfig, tc: TrainConfig, mesh):
     """`train_step` jitted over `mesh`: batch P('data'), state P() (replicated) and donated; the
-    convolutions run with `cfg.backbone.conv_library` (`models.conv.compiler_options`)."""
+    convolutions run with `cfg.backbone.conv_library` (`utils.conv_library.compiler_options`)."""
     rep, data = replicated(mesh), batch_sharding(mesh)
     return jax.jit(
         functools.partial(train_step, cfg=cfg, tc=tc),
