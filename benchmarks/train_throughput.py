@@ -8,8 +8,8 @@ Each preset's step is built once per path of the backbone's convolutions (`topic
 GEMM kernel gradients where they measured faster), `xla` (the plain path: XLA's defaults, YNNPACK's
 convolutions and their own kernel gradients) and, with --paths, `eigen` (Eigen's convolutions and
 kernel gradients everywhere), `ynn` (YNNPACK with the GEMM kernel gradients where they paid there)
-and `gemm` (GEMMs everywhere). They are timed alternately in one process (one step of each in turn, so all see the
-same machine load), and the ratio auto / xla is printed. The
+and `gemm` (GEMMs everywhere). They are timed alternately in one process (one step of each in turn,
+so all see the same machine load), and the ratio auto / xla is printed. The
 steady-state rate is the median over --steps timed steps on a fixed synthetic batch (the fastest
 step is reported too: on a shared machine it is the steadier figure); compile time is reported
 separately. --profile also times the step's stages alone, forward and forward +
@@ -201,6 +201,9 @@ def main(argv=None):
     keep_freed_memory()  # before the first JAX computation, as train.py
     size = tuple(int(x) for x in a.size.lower().split("x"))
     paths = tuple(a.paths.split(","))
+    unknown = [x for x in paths if x not in PATHS]
+    if unknown:
+        p.error(f"--paths: unknown path(s) {', '.join(unknown)}; choose from {', '.join(PATHS)}")
     rows, profiles = [], []
     for n in a.presets.split(","):
         if a.profile:
