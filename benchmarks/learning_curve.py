@@ -52,11 +52,13 @@ def plot(history: dict, out: Path, metrics: Path | None = None, batch: int = 2, 
     ax = axes[0, 0]
     xs = [p["pairs_seen"] for p in phases]
     ax.plot(xs, [p["dev_auc5"] for p in phases], "-", color="tab:blue", label="TopicFM lite, per phase")
-    for x, p in zip(xs, phases):
+    for k, (x, p) in enumerate(zip(xs, phases)):
         shipped = p.get("shipped", True)
         ax.plot([x], [p["dev_auc5"]], "o", color="tab:blue", mfc="tab:blue" if shipped else "white")
-        ax.annotate(p["name"] + ("" if shipped else " (not shipped)") if "not shipped" not in p["name"] else p["name"],
-                    (x, p["dev_auc5"]), textcoords="offset points", xytext=(-10, 8), fontsize=8, ha="right")
+        label = p["name"].replace(" (not shipped)", "")  # hollow markers say it
+        ax.annotate(label, (x, p["dev_auc5"]), textcoords="offset points", xytext=(4, 8 if k % 2 else -12),
+                    fontsize=7, ha="left")
+    ax.plot([], [], "o", color="tab:blue", mfc="white", label="not shipped (hollow)")
     for key, name, colour in (("sift_auc5", "SIFT", "tab:red"), ("orb_auc5", "ORB", "tab:green")):
         if key in history:
             ax.axhline(history[key], color=colour, ls="--", label=f"{name} ({history[key]:.1f})")
@@ -64,7 +66,7 @@ def plot(history: dict, out: Path, metrics: Path | None = None, batch: int = 2, 
     ax.set_ylabel("dev homography AUC@5 px (30 pairs)")
     ax.set_title("dev set (eval.py)")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8, loc="center right")
+    ax.legend(fontsize=7, loc="lower right")
     if metrics:
         vx, vy = validation_points(metrics, batch, offset)
         ax2 = axes[0, 1]
