@@ -11,16 +11,9 @@ import numpy as np
 import pytest
 
 from topicfm_jax.config import preset
-from topicfm_jax.models.conv import (
-    Conv,
-    compiler_options,
-    conv2d,
-    conv_shapes,
-    kernel_grad_gemm,
-    resolve_conv_library,
-    resolve_weight_grad,
-)
+from topicfm_jax.models.conv import Conv, conv2d, conv_shapes, kernel_grad_gemm, resolve_weight_grad
 from topicfm_jax.training.step import create_state, loss_and_aux
+from topicfm_jax.utils.conv_library import compiler_options, resolve_conv_library
 
 
 def _grads(x, k, g, stride, pad, weight_grad, library="ynn"):

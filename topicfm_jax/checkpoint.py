@@ -407,7 +407,8 @@ class TrainCheckpoints:
         `step` of last/ or best/, or by default the step in best/ (if any) or else the latest of last/.
         """
         mngr, best = self.last, self.best
-        if best is None and (self.path / "best").is_dir():  # opened without best_metric (load_model)
+        if (step is None or step not in self.last.all_steps()) and best is None and (self.path / "best").is_dir():
+            # opened without best_metric (load_model), and best/ is needed
             best = ocp.CheckpointManager(self.path / "best", item_handlers=_item_handlers(),
                                          options=ocp.CheckpointManagerOptions(
                                              create=False, enable_async_checkpointing=False))

@@ -35,10 +35,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from topicfm_jax.utils.conv_library import CONV_LIBRARIES, compiler_options, resolve_conv_library
-
-__all__ = ["CONV_LIBRARIES", "compiler_options", "resolve_conv_library", "gemm_pays", "resolve_weight_grad",
-           "kernel_grad_gemm", "conv2d", "Conv", "conv_shapes"]
+from topicfm_jax.utils.conv_library import resolve_conv_library
 
 WeightGrad = Literal["xla", "gemm"]
 WEIGHT_GRADS = ("xla", "gemm")

@@ -9,11 +9,8 @@ model code).
 
 from __future__ import annotations
 
-from typing import Literal
-
 import jax
 
-ConvLibrary = Literal["eigen", "ynn"]
 CONV_LIBRARIES = ("eigen", "ynn")
 # XLA:CPU's YNNPACK fusion types: jax 0.10.2's default list is these two plus INDIVIDUAL_CONVOLUTION, so
 # this list leaves convolutions (only) to Eigen.
