@@ -7,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from topicfm_jax.config import preset
@@ -91,3 +92,28 @@ def test_learning_curve_plots_history_and_validation(tmp_path):
     assert learning_curve.parse_mark("2250:mild warps") == (2250, "mild warps")
     with pytest.raises(Exception, match="STEP:TEXT"):
         learning_curve.parse_mark("later:x")
+
+
+def test_loss_curve_paths_compares_every_pair_by_window(capsys):
+    """loss_curve_paths.compare: relative differences per pair of paths and window of steps (no training)."""
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import loss_curve_paths as lc
+
+    base = np.linspace(6.0, 2.0, 120)
+    drift = np.where(np.arange(120) < 10, 0.0, 1e-3)  # the paths part after step 10
+    res = {"preset": "lite", "paths": ["auto", "xla", "eigen"], "loss": {
+        "auto": list(base * (1 + drift)), "xla": list(base), "eigen": list(base * (1 - drift))},
+        "step_s": {"auto": [9.0, 1.0, 1.2], "xla": [9.0, 2.0, 2.2], "eigen": [9.0, 1.5, 1.5]}}
+    cmp = lc.compare(res)
+    assert list(cmp) == ["auto vs xla", "auto vs eigen", "xla vs eigen"]
+    rows = cmp["auto vs xla"]
+    assert list(rows) == ["1-1", "2-10", "11-50", "51-100", "101-120", "last50_mean"]  # windows cut at 120 steps
+    assert rows["1-1"]["max"] == 0.0 and rows["2-10"]["max"] == 0.0
+    assert rows["11-50"]["median"] == pytest.approx(1e-3, rel=1e-3)
+    assert cmp["auto vs eigen"]["51-100"]["max"] == pytest.approx(2e-3, rel=1e-3)
+    assert rows["last50_mean"]["xla"] == pytest.approx(base[-50:].mean())
+    text = lc.report(res, cmp)
+    assert "auto 1.10 s, xla 2.10 s, eigen 1.50 s" in text  # medians without the compiling first step
+    with pytest.raises(SystemExit):
+        lc.main(["--paths", "auto"])  # one path: nothing to compare
+    assert "give two or more" in capsys.readouterr().err
