@@ -14,7 +14,8 @@ The paths differ only in float32 summation order, and training amplifies any dif
 step, so the curves part slowly. A third path (`eigen`: Eigen's convolutions with their own kernel
 gradients) shows how far two orders drift apart; `auto` against `xla` should drift no further.
 Prints the relative loss difference of each pair of paths over windows of steps, the means of the
-last 50 losses and the median step times; --json keeps every step's loss, --plot draws the curves.
+last 50 losses and the median step times; --json keeps every step's loss, --plot draws the curves
+(`--replot JSON --plot PNG` draws them again from a saved JSON, without training).
 """
 
 from __future__ import annotations
@@ -109,13 +110,14 @@ def plot(res: dict, path: str) -> None:
     import matplotlib.pyplot as plt
 
     fig, (top, bottom) = plt.subplots(2, 1, figsize=(8, 6), sharex=True, height_ratios=(2, 1))
-    ref = np.asarray(res["loss"][res["paths"][-1]])
+    ref_path = "xla" if "xla" in res["paths"] else res["paths"][-1]  # against the plain path where it ran
+    ref = np.asarray(res["loss"][ref_path])
     for p in res["paths"]:
         la = np.asarray(res["loss"][p])
         steps = np.arange(1, len(la) + 1)
         top.plot(steps, la, lw=0.8, label=p)
-        if p != res["paths"][-1]:
-            bottom.semilogy(steps, np.abs(la - ref) / np.abs(ref) + 1e-9, lw=0.8, label=f"{p} vs {res['paths'][-1]}")
+        if p != ref_path:
+            bottom.semilogy(steps, np.abs(la - ref) / np.abs(ref) + 1e-9, lw=0.8, label=f"{p} vs {ref_path}")
     top.set_ylabel("training loss")
     top.legend()
     bottom.set_xlabel("step")
@@ -131,7 +133,13 @@ def main(argv=None) -> None:
     p.add_argument("--paths", default="auto,xla,eigen", help=f"of {', '.join(PATHS)} (default %(default)s)")
     p.add_argument("--json")
     p.add_argument("--plot")
+    p.add_argument("--replot", metavar="JSON", help="draw --plot from this saved --json; no training")
     a, train_argv = p.parse_known_args(argv)
+    if a.replot:
+        if not a.plot:
+            p.error("--replot needs --plot PNG")
+        plot(json.loads(Path(a.replot).read_text()), a.plot)
+        return
     paths = tuple(a.paths.split(","))
     unknown = [x for x in paths if x not in PATHS]
     if unknown or len(paths) < 2:
