@@ -81,7 +81,8 @@ def compare(res: dict) -> dict:
         la, lb = np.asarray(res["loss"][a]), np.asarray(res["loss"][b])
         rel = np.abs(la - lb) / np.maximum(np.abs(la + lb) / 2, 1e-12)
         rows = {}
-        for lo, hi in WINDOWS:
+        last = WINDOWS[-1][1]
+        for lo, hi in (*WINDOWS, (last + 1, n)):  # and one window for any steps past the last
             if lo > n:
                 break
             w = rel[lo - 1:min(hi, n)]

@@ -112,6 +112,9 @@ def test_loss_curve_paths_compares_every_pair_by_window(capsys):
     assert rows["11-50"]["median"] == pytest.approx(1e-3, rel=1e-3)
     assert cmp["auto vs eigen"]["51-100"]["max"] == pytest.approx(2e-3, rel=1e-3)
     assert rows["last50_mean"]["xla"] == pytest.approx(base[-50:].mean())
+    long = {**res, "paths": ["auto", "xla"], "loss": {"auto": [1.0] * 320, "xla": [1.0] * 319 + [1.5]}}
+    tail = lc.compare(long)["auto vs xla"]
+    assert list(tail)[-2:] == ["301-320", "last50_mean"] and tail["301-320"]["max"] == pytest.approx(0.4)
     text = lc.report(res, cmp)
     assert "auto 1.10 s, xla 2.10 s, eigen 1.50 s" in text  # medians without the compiling first step
     with pytest.raises(SystemExit):
