@@ -56,8 +56,9 @@ def plot(history: dict, out: Path, metrics: Path | None = None, batch: int = 2, 
         shipped = p.get("shipped", True)
         ax.plot([x], [p["dev_auc5"]], "o", color="tab:blue", mfc="tab:blue" if shipped else "white")
         label = p["name"].replace(" (not shipped)", "")  # hollow markers say it
-        ax.annotate(label, (x, p["dev_auc5"]), textcoords="offset points", xytext=(4, 8 if k % 2 else -12),
-                    fontsize=7, ha="left")
+        ax.annotate(label, (x, p["dev_auc5"]), textcoords="offset points", xytext=(4, 6 if k % 2 else -8),
+                    fontsize=7, ha="left", va="bottom" if k % 2 else "top", rotation=30,
+                    rotation_mode="anchor")  # slanted: neighbouring phases' labels do not run into each other
     ax.plot([], [], "o", color="tab:blue", mfc="white", label="not shipped (hollow)")
     for key, name, colour in (("sift_auc5", "SIFT", "tab:red"), ("orb_auc5", "ORB", "tab:green")):
         if key in history:
