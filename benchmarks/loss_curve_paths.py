@@ -24,7 +24,6 @@ import argparse
 import itertools
 import json
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -32,7 +31,7 @@ import jax
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from train_throughput import PATHS, with_path  # noqa: E402
+from train_throughput import PATHS, parse_paths, with_path  # noqa: E402
 
 from topicfm_jax.data.loader import Loader  # noqa: E402
 from topicfm_jax.training import flags  # noqa: E402
@@ -46,8 +45,9 @@ WINDOWS = ((1, 1), (2, 10), (11, 50), (51, 100), (101, 200), (201, 300))  # incl
 
 def run(train_argv: list[str], paths: tuple[str, ...]) -> dict:
     """Lockstep training on each path. -> {"loss": {path: [per step]}, "step_s": {path: [per step]}, ...}."""
-    with tempfile.TemporaryDirectory() as unused:
-        args = flags.parse_args([*train_argv, "--ckpt-dir", unused])  # held-out pairs stay out, unscored
+    # train.py's flags as given (its held-out pairs stay out of training, unscored); nothing is saved,
+    # so --ckpt-dir is only a placeholder the parser asks for
+    args = flags.parse_args([*train_argv, "--ckpt-dir", "unused"])
     model_cfg, train_cfg, run_cfg = flags.configs(args)
     data = build_data(train_cfg, run_cfg)
     mesh = make_mesh()
@@ -141,10 +141,7 @@ def main(argv=None) -> None:
             p.error("--replot needs --plot PNG")
         plot(json.loads(Path(a.replot).read_text()), a.plot)
         return
-    paths = tuple(a.paths.split(","))
-    unknown = [x for x in paths if x not in PATHS]
-    if unknown or len(paths) < 2:
-        p.error(f"--paths: give two or more of {', '.join(PATHS)} (got {a.paths})")
+    paths = parse_paths(p, a.paths, at_least=2)
     keep_freed_memory()  # before the first JAX computation, as train.py
     res = run(train_argv, paths)
     cmp = compare(res)

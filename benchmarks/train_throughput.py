@@ -46,6 +46,17 @@ PATHS = {"auto": (None, None), "xla": ("ynn", "xla"), "eigen": ("eigen", "xla"),
 DEFAULT_PATHS = ("auto", "xla")
 
 
+def parse_paths(parser: argparse.ArgumentParser, text: str, at_least: int = 1) -> tuple[str, ...]:
+    """'auto,xla' -> ('auto', 'xla'); a name not in PATHS, or fewer than `at_least`, is a usage error."""
+    paths = tuple(text.split(","))
+    unknown = [x for x in paths if x not in PATHS]
+    if unknown or len(paths) < at_least:
+        count = {1: "one", 2: "two"}.get(at_least, str(at_least))
+        parser.error(f"--paths: give {count} or more of {', '.join(PATHS)}"
+                     + (f"; unknown: {', '.join(unknown)}" if unknown else f" (got {text})"))
+    return paths
+
+
 def with_path(cfg: ModelConfig, path: str) -> ModelConfig:
     """The preset with the convolution path `path` (a key of PATHS)."""
     import dataclasses
@@ -200,10 +211,7 @@ def main(argv=None):
     a = p.parse_args(argv)
     keep_freed_memory()  # before the first JAX computation, as train.py
     size = tuple(int(x) for x in a.size.lower().split("x"))
-    paths = tuple(a.paths.split(","))
-    unknown = [x for x in paths if x not in PATHS]
-    if unknown:
-        p.error(f"--paths: unknown path(s) {', '.join(unknown)}; choose from {', '.join(PATHS)}")
+    paths = parse_paths(p, a.paths)
     rows, profiles = [], []
     for n in a.presets.split(","):
         if a.profile:
