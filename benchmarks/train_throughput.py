@@ -7,8 +7,10 @@ Each preset's step is built once per path of the backbone's convolutions (`topic
 `PATHS`: conv_library, conv_weight_grad): `auto` (the default: on CPU Eigen's convolutions and the
 GEMM kernel gradients where they measured faster), `xla` (the plain path: XLA's defaults, YNNPACK's
 convolutions and their own kernel gradients) and, with --paths, `eigen` (Eigen's convolutions and
-kernel gradients everywhere), `ynn` (YNNPACK with the GEMM kernel gradients where they paid there)
-and `gemm` (GEMMs everywhere). They are timed alternately in one process (one step of each in turn,
+kernel gradients everywhere), `ynn` (YNNPACK with the GEMM kernel gradients where they paid there),
+`gemm` (GEMMs everywhere) and `bound` (the default path with every conv kernel gradient replaced by
+zeros: not a training path but the floor that no kernel-gradient implementation can go below, so it
+shows what the rest of the step leaves). They are timed alternately in one process (one step of each in turn,
 so all see the same machine load), and the ratio auto / xla is printed. The
 steady-state rate is the median over --steps timed steps on a fixed synthetic batch (the fastest
 step is reported too: on a shared machine it is the steadier figure); compile time is reported
@@ -19,6 +21,7 @@ backward, for both paths. Prints tables and writes JSON (--json).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import functools
 import json
 import sys
@@ -34,6 +37,7 @@ from inference import timed_alternately  # noqa: E402
 
 from topicfm_jax.config import ModelConfig, TrainConfig, preset  # noqa: E402
 from topicfm_jax.data.sources import make_source  # noqa: E402
+from topicfm_jax.models import conv as conv_module  # noqa: E402
 from topicfm_jax.models.topicfm import TopicFM  # noqa: E402
 from topicfm_jax.training.parallel import make_mesh, replicate, shard_batch  # noqa: E402
 from topicfm_jax.training.step import create_state, jit_train_step, loss_and_aux  # noqa: E402
@@ -42,7 +46,8 @@ from topicfm_jax.utils.host_memory import keep_freed_memory  # noqa: E402
 
 # path -> (BackboneConfig.conv_library, BackboneConfig.conv_weight_grad); None = the default choice
 PATHS = {"auto": (None, None), "xla": ("ynn", "xla"), "eigen": ("eigen", "xla"), "ynn": ("ynn", None),
-         "gemm": (None, "gemm")}
+         "gemm": (None, "gemm"), "bound": (None, "gemm")}
+BOUND = "bound"  # traced with `zero_kernel_grads`: every kernel gradient is zeros (a floor, not a path to train)
 DEFAULT_PATHS = ("auto", "xla")
 
 
@@ -65,6 +70,26 @@ def with_path(cfg: ModelConfig, path: str) -> ModelConfig:
     return cfg.replace(backbone=dataclasses.replace(cfg.backbone, conv_library=library, conv_weight_grad=wg))
 
 
+@contextlib.contextmanager
+def zero_kernel_grads(active: bool = True):
+    """While tracing inside this block (with `active`), the GEMM kernel gradient of every conv
+    (`topicfm_jax.models.conv.kernel_grad_gemm`, which the `bound` path takes for all convs) returns
+    zeros of its shape; the forward and the input gradients are unchanged."""
+    if not active:
+        yield
+        return
+    real = conv_module.kernel_grad_gemm
+
+    def zeros(x, g, kernel_hw, stride, pad, precision=None):
+        return jnp.zeros((*kernel_hw, x.shape[-1], g.shape[-1]), x.dtype)
+
+    conv_module.kernel_grad_gemm = zeros
+    try:
+        yield
+    finally:
+        conv_module.kernel_grad_gemm = real
+
+
 def host_batch(size, batch: int) -> dict:
     src = make_source("synthetic", size=size, seed=0, length=batch)
     return {k: np.stack([src[i][k] for i in range(batch)]) for k in src[0]}
@@ -75,7 +100,10 @@ def measure(name: str, size, batch: int, steps: int, paths=DEFAULT_PATHS) -> dic
     tc = TrainConfig(batch_size=batch, lr=1e-3, warmup_steps=1)
     mesh = make_mesh()
     b = shard_batch(host_batch(size, batch), mesh)
-    runs = {p: step_call(with_path(preset(name), p), tc, mesh, b) for p in paths}
+    runs = {}
+    for p in paths:
+        with zero_kernel_grads(p == BOUND):  # step_call traces and runs the first step
+            runs[p] = step_call(with_path(preset(name), p), tc, mesh, b)
     times = timed_alternately([(run, ()) for run, _ in runs.values()], warmup=1, runs=steps)
     out = {"preset": name, "size": list(size), "batch": batch, "devices": mesh.size,
            "platform": jax.devices()[0].platform}
@@ -163,8 +191,11 @@ def profile(name: str, size, batch: int, runs: int, paths=DEFAULT_PATHS) -> dict
     fns = {}
     for p in paths:
         cfg = with_path(preset(name), p)
-        fns[p] = stage_fns(cfg, tc, hb)
-        fns[p]["whole step"] = (step_call(cfg, tc, mesh, b)[0], ())
+        with zero_kernel_grads(p == BOUND):  # every stage traces (one call each) inside the block
+            fns[p] = stage_fns(cfg, tc, hb)
+            fns[p]["whole step"] = (step_call(cfg, tc, mesh, b)[0], ())
+            for fn, args in fns[p].values():
+                jax.block_until_ready(fn(*args))
     calls = [(p, s, fn, args) for p in paths for s, (fn, args) in fns[p].items()]
     times = timed_alternately([(fn, args) for *_, fn, args in calls], warmup=1, runs=runs)
     ms = {p: {} for p in paths}

@@ -120,3 +120,32 @@ def test_loss_curve_paths_compares_every_pair_by_window(capsys):
     with pytest.raises(SystemExit):
         lc.main(["--paths", "auto"])  # one path: nothing to compare
     assert "give two or more" in capsys.readouterr().err
+
+
+def test_bound_path_zeroes_only_the_kernel_gradients():
+    """train_throughput.zero_kernel_grads (the `bound` path): inside it the kernel gradient of a GEMM-path
+    conv is zeros and the input gradient is XLA's; outside it both are the real ones again."""
+    import jax
+    import jax.numpy as jnp
+
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import train_throughput as tt
+
+    from topicfm_jax.models.conv import conv2d
+
+    rng = np.random.default_rng(0)
+    x = jnp.asarray(rng.standard_normal((1, 8, 10, 4)), jnp.float32)
+    k = jnp.asarray(rng.standard_normal((3, 3, 4, 5)), jnp.float32)
+
+    def loss(path):
+        return lambda x, k: jnp.sum(jnp.sin(conv2d(x, k, 1, 1, weight_grad=path)))
+
+    dx_ref, dk_ref = jax.grad(loss("xla"), argnums=(0, 1))(x, k)
+    with tt.zero_kernel_grads():
+        dx, dk = jax.grad(loss("gemm"), argnums=(0, 1))(x, k)
+    assert tt.PATHS[tt.BOUND][1] == "gemm"
+    assert float(jnp.abs(dk).max()) == 0.0 and dk.shape == k.shape
+    np.testing.assert_allclose(dx, dx_ref, rtol=1e-5, atol=1e-6)
+    _, dk_after = jax.grad(loss("gemm"), argnums=(0, 1))(x, k)
+    np.testing.assert_allclose(dk_after, dk_ref, rtol=1e-4, atol=1e-5)
+    assert float(jnp.abs(dk_ref).max()) > 0
