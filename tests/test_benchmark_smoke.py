@@ -149,3 +149,25 @@ def test_bound_path_zeroes_only_the_kernel_gradients():
     _, dk_after = jax.grad(loss("gemm"), argnums=(0, 1))(x, k)
     np.testing.assert_allclose(dk_after, dk_ref, rtol=1e-4, atol=1e-5)
     assert float(jnp.abs(dk_ref).max()) > 0
+
+
+@pytest.mark.slow  # one small-preset train step compiled twice (~1 min on 2 cores)
+def test_step_trace_sums_ops_by_stage(tmp_path):
+    """benchmarks/step_trace.py: a profiler trace of the small preset's train step, summed per op, with
+    each op labelled by the model scope it came from, forward and backward apart."""
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import step_trace
+
+    res = step_trace.trace_step("small", (64, 96), 2, 1, top=10, trace_dir=str(tmp_path))
+    assert Path(res["trace"]).is_file() and res["wall_ms"] > 0
+    stages = res["stages"]
+    for s in ("backbone fwd", "backbone bwd", "TopicFormer + dual softmax fwd", "TopicFormer + dual softmax bwd",
+              "fine stage fwd", "fine stage bwd"):
+        assert stages.get(s, 0) > 0, (s, stages)
+    assert res["total_ms"] == pytest.approx(sum(stages.values()))
+    assert res["total_ms"] == pytest.approx(sum(res["kinds"].values()))
+    assert len(res["ops"]) == 10 and res["ops"][0]["ms"] >= res["ops"][-1]["ms"] > 0
+    assert step_trace.stage_of("jit(train_step)/transpose(jvp(TopicFM.forward_train))/TopicFM.coarse/x") == (
+        "TopicFormer + dual softmax bwd")
+    assert step_trace.stage_of("jit(train_step)/jvp(TopicFM.forward_train)/TopicFM.extract/conv") == "backbone fwd"
+    assert "small 64x96 batch 2" in step_trace.fmt(res)

@@ -139,3 +139,23 @@ def test_export_for_another_platform_takes_its_settings(tmp_path):
     # a raw jax.export file (no header) still loads, with empty metadata
     (tmp_path / "raw.jaxexp").write_bytes(split_header(both)[1])
     assert load_exported(tmp_path / "raw.jaxexp").metadata == {}
+
+
+def _train_loss_loops(cfg):
+    from topicfm_jax.config import TrainConfig
+    from topicfm_jax.data.sources import make_source
+    from topicfm_jax.training.step import create_state, loss_and_aux
+
+    src = make_source("synthetic", size=(64, 96), seed=0, length=2)
+    batch = {k: np.stack([src[i][k] for i in range(2)]) for k in src[0]}
+    st = create_state(cfg, TrainConfig(batch_size=2, lr=1e-3, warmup_steps=1))
+    fn = jax.grad(lambda p: loss_and_aux(p, st.batch_stats, batch, jax.random.PRNGKey(0), cfg)[0])
+    return jax.jit(fn).lower(st.params).as_text().count("stablehlo.while")
+
+
+def test_training_runs_the_fine_slots_in_one_pass():
+    """The train step's fine stage is one pass whatever fine.chunk says (a chunked scan only slows the
+    backward there); at inference the chunk still applies (test_model's chunked-fine test)."""
+    cfg = preset("small")
+    assert _train_loss_loops(cfg.replace(fine=dataclasses.replace(cfg.fine, chunk=8))) == _train_loss_loops(
+        cfg.replace(fine=dataclasses.replace(cfg.fine, chunk=0)))

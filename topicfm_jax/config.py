@@ -88,8 +88,9 @@ class FineConfig:
     nhead: int = 4  # aaai23 only (the fine transformer); TopicFM+'s MLP-mixer has no heads
     attention: Literal["linear", "full"] = "linear"  # aaai23 only
     n_mixer_blocks: int = 2  # plus only: MLP-mixer blocks over the two concatenated windows
-    # Slots per pass of the fine transformer (0 = all at once). None = by backend: 128 (cache-sized) on
-    # CPU, 0 on GPU/TPU (see `chunks.resolve_execution`). Speed only.
+    # Slots per pass of the fine transformer at inference (0 = all at once). None = by backend: 128
+    # (cache-sized) on CPU, 0 on GPU/TPU (see `chunks.resolve_execution`). Speed only. Training takes
+    # its few slots (match.train_coarse_percent of the cells) in one pass on every backend.
     chunk: int | None = None
 
 

@@ -110,8 +110,9 @@ class TopicFM(nn.Module):
         return out
 
     @policy_method
-    def fine_stage(self, feat_f0, feat_f1, i_ids, j_ids, hw0_c, hw1_c) -> dict:
-        """Windows at the slots and the fine network. i_ids, j_ids [B, M].
+    def fine_stage(self, feat_f0, feat_f1, i_ids, j_ids, hw0_c, hw1_c, chunk: int | None = None) -> dict:
+        """Windows at the slots and the fine network. i_ids, j_ids [B, M]. `chunk`: rows per pass of the
+        fine network (`in_chunks`; 0 = one pass; None = `cfg.fine.chunk` resolved for the backend).
 
         -> dict: win0, win1 [B, M, WW, Cf] (before), win0_out, win1_out (after), expec_f [B, M, 3];
         TopicFM+ also score_map0 [B, M, WW] (detector), logits1 [B, M, WW] (window 1 against the
@@ -132,7 +133,8 @@ class TopicFM(nn.Module):
         maps = (pad_for_windows(feat_f0, w), pad_for_windows(feat_f1, w))
         win0, win1 = windows(*maps, b_ids, i_ids, j_ids)  # returned; unused ones are dropped by XLA
         rows = (b_ids.reshape(-1), i_ids.reshape(-1), j_ids.reshape(-1))
-        outs = in_chunks(self.fine_network(), windows, maps, rows, execution_settings(cfg)["fine_chunk"])
+        chunk = execution_settings(cfg)["fine_chunk"] if chunk is None else chunk
+        outs = in_chunks(self.fine_network(), windows, maps, rows, chunk)
         o0, o1 = outs[0].reshape(win0.shape), outs[1].reshape(win1.shape)
         res = dict(win0=win0, win1=win1, win0_out=o0, win1_out=o1)
         if cfg.plus:
@@ -200,7 +202,10 @@ class TopicFM(nn.Module):
         else:
             out = self.coarse(c0, c1, mask0, mask1, r_topic, topic_mask_conf=topic_mask)
         i_ids, j_ids, fmask = training_slots(r_slots, out["conf_matrix"], gt, hw0_c, hw1_c, cfg, mask0, mask1)
-        fo = self.fine_stage(f0, f1, i_ids, j_ids, hw0_c, hw1_c)
+        # one pass: the training slots are few (train_coarse_percent of L per pair), and a chunked scan's
+        # backward stacks its residuals and writes them back chunk by chunk (on CPU the lite step took
+        # 2.02 s with 128-row chunks against 1.78 s in one pass, alternated)
+        fo = self.fine_stage(f0, f1, i_ids, j_ids, hw0_c, hw1_c, chunk=0)
         B = i_ids.shape[0]
         res = dict(
             conf_matrix=out["conf_matrix"],
