@@ -39,7 +39,8 @@ from topicfm_jax.training.parallel import make_mesh, shard_batch  # noqa: E402
 from topicfm_jax.utils.host_memory import keep_freed_memory  # noqa: E402
 
 # trace events that are not XLA ops (the runtime's own spans, Python frames)
-_NOT_OPS = ("ThunkExecutor", "$", "PjitFunction", "SlinkyThreadPool", "CommonPjRt", "PjRt", "Thunk")
+_NOT_OPS = ("ThunkExecutor", "$", "PjitFunction", "SlinkyThreadPool", "CommonPjRt", "PjRt", "Thunk",
+            "ParseArguments")
 _SCOPES = ("TopicFM.extract", "TopicFM.coarse", "TopicFM.fine_stage", "TopicFM.forward_train")
 
 
