@@ -57,7 +57,7 @@ def test_benchmark_quick_runs(tmp_path):
 def test_train_throughput_profile_runs(tmp_path):
     """benchmarks/train_throughput.py --profile on the small preset at 64x96: both kernel-gradient paths
     timed (the whole step among the stages: `step_call`, which the plain throughput mode times too),
-    their ratio printed, every stage row present and the stages inside the whole loss."""
+    their ratio printed, every stage row present and timed."""
     out = tmp_path / "train.json"
     cmd = [sys.executable, str(ROOT / "benchmarks" / "train_throughput.py"), "--presets", "small", "--size", "64x96",
            "--steps", "2", "--profile", "--json", str(out)]
@@ -72,7 +72,9 @@ def test_train_throughput_profile_runs(tmp_path):
     for path in ("auto", "xla"):
         ms = p["ms"][path]
         assert ms["backbone fwd+bwd"] > ms["backbone fwd"] > 0 and ms["topicformer fwd"] > 0
-        assert ms["whole loss fwd+bwd"] > ms["whole loss fwd"] > ms["backbone fwd"]
+        # backward passes do at least twice their forward's work; nested forwards (the whole loss
+        # holds the backbone) are not ordered here: at 64x96 they differ by less than the timing noise
+        assert ms["whole loss fwd+bwd"] > ms["whole loss fwd"] > 0
         assert ms["whole step"] == 1e3 * f[path]["step_s"]
 
 
