@@ -35,7 +35,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import train_throughput as tt  # noqa: E402
 
 from topicfm_jax.config import TrainConfig, preset  # noqa: E402
-from topicfm_jax.training.parallel import make_mesh, shard_batch  # noqa: E402
+from topicfm_jax.training.parallel import make_mesh, replicate, shard_batch  # noqa: E402
+from topicfm_jax.training.step import create_state, jit_train_step  # noqa: E402
 from topicfm_jax.utils.host_memory import keep_freed_memory  # noqa: E402
 
 # trace events that are not XLA ops (the runtime's own spans, Python frames)
@@ -107,9 +108,6 @@ def trace_step(name: str, size, batch: int, steps: int, path: str = "auto", top:
         run, _ = tt.step_call(cfg, tc, mesh, b)
     jax.block_until_ready(run())
     # the same jit, lowered again for its compiled HLO (names match the executable that runs)
-    from topicfm_jax.training.parallel import replicate
-    from topicfm_jax.training.step import create_state, jit_train_step
-
     with tt.zero_kernel_grads(path == tt.BOUND):
         hlo = jit_train_step(cfg, tc, mesh).lower(replicate(create_state(cfg, tc), mesh), b).compile().as_text()
     out_dir = trace_dir or tempfile.mkdtemp(prefix="step_trace_")
