@@ -2,7 +2,7 @@
 
     python benchmarks/step_trace.py --preset lite --size 240x320 --batch 2 --steps 3 --top 25
 
-Runs `train_throughput.step_call` (the jitted, donated train step on a fixed synthetic batch), warms
+Runs `train_throughput.step_call` (the compiled, donated train step on a fixed synthetic batch), warms
 it up, records --steps steps with `jax.profiler` (a Perfetto trace, no TensorBoard needed) and sums
 the trace's op events (XLA thunks: fusions, dots, copies, convolutions) per op name. Each op is
 labelled from the compiled HLO's metadata with the model scope it came from (`TopicFM.extract`,
@@ -35,14 +35,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import train_throughput as tt  # noqa: E402
 
 from topicfm_jax.config import TrainConfig, preset  # noqa: E402
-from topicfm_jax.training.parallel import make_mesh, replicate, shard_batch  # noqa: E402
-from topicfm_jax.training.step import create_state, jit_train_step  # noqa: E402
+from topicfm_jax.training.parallel import make_mesh, shard_batch  # noqa: E402
 from topicfm_jax.utils.host_memory import keep_freed_memory  # noqa: E402
 
 # trace events that are not XLA ops (the runtime's own spans, Python frames)
 _NOT_OPS = ("ThunkExecutor", "$", "PjitFunction", "SlinkyThreadPool", "CommonPjRt", "PjRt", "Thunk",
             "ParseArguments")
-_SCOPES = ("TopicFM.extract", "TopicFM.coarse", "TopicFM.fine_stage", "TopicFM.forward_train")
+# model scope -> stage name; the innermost scope named in an op's path wins, so inner ones come first
+_SCOPES = {"TopicFM.extract": "backbone", "TopicFM.coarse": "TopicFormer + dual softmax",
+           "TopicFM.fine_stage": "fine stage", "TopicFM.forward_train": "slots, rest of the forward"}
 
 
 def op_labels(hlo_text: str) -> dict[str, str]:
@@ -57,11 +58,9 @@ def stage_of(op_name: str) -> str:
     """'backbone bwd', 'coarse fwd', ... from an op_name path; 'other' outside the model (optimiser,
     ground truth, losses)."""
     direction = "bwd" if "transpose(jvp(" in op_name else "fwd"
-    names = {"TopicFM.extract": "backbone", "TopicFM.coarse": "TopicFormer + dual softmax",
-             "TopicFM.fine_stage": "fine stage", "TopicFM.forward_train": "slots, rest of the forward"}
-    for scope in _SCOPES:  # the innermost model scope named in the path wins (listed inner first)
+    for scope, stage in _SCOPES.items():
         if scope in op_name:
-            return f"{names[scope]} {direction}"
+            return f"{stage} {direction}"
     return f"other {direction}" if op_name else "unlabelled"
 
 
@@ -86,9 +85,10 @@ def summarise(times: dict, labels: dict, steps: int, top: int) -> dict:
     for name, (us, n) in times.items():
         ms = us / 1e3 / steps
         label = labels.get(name, "")
-        per_stage[stage_of(label)] += ms
+        stage = stage_of(label)
+        per_stage[stage] += ms
         per_kind[re.sub(r"\.\d+$", "", name)] += ms
-        ops.append({"op": name, "ms": ms, "calls": n // steps, "stage": stage_of(label), "op_name": label})
+        ops.append({"op": name, "ms": ms, "calls": n // steps, "stage": stage, "op_name": label})
     ops.sort(key=lambda r: -r["ms"])
 
     def ranked(d):
@@ -105,11 +105,8 @@ def trace_step(name: str, size, batch: int, steps: int, path: str = "auto", top:
     cfg = tt.with_path(preset(name), path)
     b = shard_batch(tt.host_batch(size, batch), mesh)
     with tt.zero_kernel_grads(path == tt.BOUND):
-        run, _ = tt.step_call(cfg, tc, mesh, b)
+        run, _, compiled = tt.step_call(cfg, tc, mesh, b)  # compiles and runs the first step
     jax.block_until_ready(run())
-    # the same jit, lowered again for its compiled HLO (names match the executable that runs)
-    with tt.zero_kernel_grads(path == tt.BOUND):
-        hlo = jit_train_step(cfg, tc, mesh).lower(replicate(create_state(cfg, tc), mesh), b).compile().as_text()
     out_dir = trace_dir or tempfile.mkdtemp(prefix="step_trace_")
     t = time.perf_counter()
     jax.profiler.start_trace(out_dir, create_perfetto_trace=True)
@@ -120,7 +117,7 @@ def trace_step(name: str, size, batch: int, steps: int, path: str = "auto", top:
     files = sorted(glob.glob(str(Path(out_dir) / "plugins" / "profile" / "*" / "perfetto_trace.json.gz")))
     if not files:
         raise RuntimeError(f"jax.profiler wrote no perfetto_trace.json.gz under {out_dir}")
-    res = summarise(op_times(files[-1]), op_labels(hlo), steps, top)
+    res = summarise(op_times(files[-1]), op_labels(compiled.as_text()), steps, top)
     res.update(preset=name, size=list(size), batch=batch, steps=steps, path=path, wall_ms=1e3 * wall,
                trace=files[-1])
     return res

@@ -37,6 +37,7 @@ from inference import timed_alternately  # noqa: E402
 
 from topicfm_jax.config import ModelConfig, TrainConfig, preset  # noqa: E402
 from topicfm_jax.data.sources import make_source  # noqa: E402
+from topicfm_jax.data.synthetic import collate  # noqa: E402
 from topicfm_jax.models import conv as conv_module  # noqa: E402
 from topicfm_jax.models.topicfm import TopicFM  # noqa: E402
 from topicfm_jax.training.parallel import make_mesh, replicate, shard_batch  # noqa: E402
@@ -92,7 +93,7 @@ def zero_kernel_grads(active: bool = True):
 
 def host_batch(size, batch: int) -> dict:
     src = make_source("synthetic", size=size, seed=0, length=batch)
-    return {k: np.stack([src[i][k] for i in range(batch)]) for k in src[0]}
+    return collate([src[i] for i in range(batch)])
 
 
 def measure(name: str, size, batch: int, steps: int, paths=DEFAULT_PATHS) -> dict:
@@ -104,10 +105,10 @@ def measure(name: str, size, batch: int, steps: int, paths=DEFAULT_PATHS) -> dic
     for p in paths:
         with zero_kernel_grads(p == BOUND):  # step_call traces and runs the first step
             runs[p] = step_call(with_path(preset(name), p), tc, mesh, b)
-    times = timed_alternately([(run, ()) for run, _ in runs.values()], warmup=1, runs=steps)
+    times = timed_alternately([(run, ()) for run, *_ in runs.values()], warmup=1, runs=steps)
     out = {"preset": name, "size": list(size), "batch": batch, "devices": mesh.size,
            "platform": jax.devices()[0].platform}
-    for (p, (_, comp)), ts in zip(runs.items(), times):
+    for (p, (_, comp, _)), ts in zip(runs.items(), times):
         med = float(np.median(ts))
         out[p] = {"compile_s": comp, "step_s": med, "pairs_per_s": batch / med, "min_step_s": float(min(ts)),
                   "steps_s": [float(t) for t in ts]}
@@ -166,17 +167,19 @@ def stage_fns(cfg: ModelConfig, tc: TrainConfig, batch: dict):
 
 
 def step_call(cfg: ModelConfig, tc: TrainConfig, mesh, batch):
-    """(run, compile seconds): `run()` does one donated train step on `batch`, keeping the new state."""
-    step = jit_train_step(cfg, tc, mesh)
+    """(run, compile seconds, compiled): `run()` does one donated train step on `batch`, keeping the new
+    state; `compiled` is the executable it runs (`jax.stages.Compiled`: its HLO names the ops of a
+    profiler trace). The seconds cover tracing, compiling and the first step."""
     holder = {"state": replicate(create_state(cfg, tc), mesh)}
+    t = time.perf_counter()
+    compiled = jit_train_step(cfg, tc, mesh).lower(holder["state"], batch).compile()
 
     def run():
-        holder["state"], m = step(holder["state"], batch)
+        holder["state"], m = compiled(holder["state"], batch)
         return m
 
-    t = time.perf_counter()
     jax.block_until_ready(run())
-    return run, time.perf_counter() - t
+    return run, time.perf_counter() - t, compiled
 
 
 def profile(name: str, size, batch: int, runs: int, paths=DEFAULT_PATHS) -> dict:

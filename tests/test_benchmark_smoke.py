@@ -153,7 +153,7 @@ def test_bound_path_zeroes_only_the_kernel_gradients():
     assert float(jnp.abs(dk_ref).max()) > 0
 
 
-@pytest.mark.slow  # one small-preset train step compiled twice (~1 min on 2 cores)
+@pytest.mark.slow  # one small-preset train step compiled (~30 s on 2 cores)
 def test_step_trace_sums_ops_by_stage(tmp_path):
     """benchmarks/step_trace.py: a profiler trace of the small preset's train step, summed per op, with
     each op labelled by the model scope it came from, forward and backward apart."""

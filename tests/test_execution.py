@@ -144,10 +144,11 @@ def test_export_for_another_platform_takes_its_settings(tmp_path):
 def _train_loss_loops(cfg):
     from topicfm_jax.config import TrainConfig
     from topicfm_jax.data.sources import make_source
+    from topicfm_jax.data.synthetic import collate
     from topicfm_jax.training.step import create_state, loss_and_aux
 
     src = make_source("synthetic", size=(64, 96), seed=0, length=2)
-    batch = {k: np.stack([src[i][k] for i in range(2)]) for k in src[0]}
+    batch = collate([src[i] for i in range(2)])
     st = create_state(cfg, TrainConfig(batch_size=2, lr=1e-3, warmup_steps=1))
     fn = jax.grad(lambda p: loss_and_aux(p, st.batch_stats, batch, jax.random.PRNGKey(0), cfg)[0])
     return jax.jit(fn).lower(st.params).as_text().count("stablehlo.while")
