@@ -132,6 +132,57 @@ def test_H_maps_blob_centres_with_perspective_transform():
     assert checked >= 4
 
 
+def _similarity_only(zoom, crop_scale):
+    return HomographyConfig(max_rotation_deg=0.0, scale_range=(zoom, zoom), max_translation=0.0,
+                            max_perspective=0.0, crop_scale_range=(crop_scale, crop_scale),
+                            min_valid_fraction=0.0, max_tries=1)
+
+
+def _detail(img):
+    """Mean absolute Laplacian of the central half (away from any black border)."""
+    h, w = img.shape
+    lap = cv2.Laplacian(img.astype(np.float32), cv2.CV_32F)
+    return float(np.abs(lap[h // 4 : 3 * h // 4, w // 4 : 3 * w // 4]).mean())
+
+
+def test_zoomed_in_image1_keeps_the_photos_detail():
+    """A 4x zoom of a photo 4x larger than the output: image1 is rendered from the photo itself,
+    not by magnifying image0 (which has averaged the fine texture away), and H still holds."""
+    photo = _texture(seed=5, shape=(96 * 4 + 8, 128 * 4 + 8), sigma=1.0)
+    ds = SyntheticPairs([photo], size=SIZE, seed=0, photometric=None, geometry=_similarity_only(4.0, 1.0))
+    it = ds[0]
+    np.testing.assert_allclose(np.linalg.det(it["H_0to1"][:2, :2].astype(np.float64)), 16.0, rtol=1e-3)
+    magnified = cv2.warpPerspective(it["image0"], it["H_0to1"].astype(np.float64), SIZE[::-1],
+                                    flags=cv2.INTER_LINEAR)
+    assert _detail(it["image1"]) > 3 * _detail(magnified), (_detail(it["image1"]), _detail(magnified))
+    # and H still holds: at the scale image0 resolves, image1 is image0 magnified
+    def coarse(x):
+        return cv2.GaussianBlur(x, (0, 0), 6.0)[16:-16, 16:-16].ravel()
+
+    assert np.corrcoef(coarse(it["image1"]), coarse(magnified))[0, 1] > 0.9
+    shifted = np.roll(magnified, 8, axis=1)
+    assert np.corrcoef(coarse(it["image1"]), coarse(shifted))[0, 1] < 0.7
+
+
+def test_zoomed_out_image1_does_not_alias():
+    """A fine grating (period 3.3 px) at image0's 1:1 scale, zoomed out 3x in image1: above image1's
+    Nyquist limit, so area-resizing first leaves it near flat grey, where a bilinear warp would alias
+    it."""
+    xs = np.arange(128 * 2, dtype=np.float32)  # crop_scale 0.5 of 256 px: image0 is exactly 1:1
+    grating = 0.5 + 0.5 * np.sin(2 * np.pi * xs / 3.3)
+    photo = np.tile(grating, (200, 1)).astype(np.float32)
+    ds = SyntheticPairs([photo], size=SIZE, seed=0, photometric=None, geometry=_similarity_only(1 / 3, 0.5))
+    it = ds[0]
+    im0, im1, m1 = it["image0"], it["image1"], it["mask1"]
+    assert im0.std() > 0.2  # image0 shows the grating (about 1:1; a pure sine has std 0.35)
+    inside = np.kron(m1, np.ones((8, 8), bool))
+    assert inside.mean() > 0.05
+    # the same grating sampled bilinearly every 3 px (what a direct warp does) keeps a strong pattern
+    direct = cv2.warpAffine(photo, np.float32([[3, 0, 0], [0, 3, 0]]), (40, 40),
+                            flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
+    assert im1[inside].std() < 0.05 < direct.std(), (im1[inside].std(), direct.std())
+
+
 def test_mild_fraction_mixes_default_ranges_into_wide_warps():
     wide = HomographyConfig(max_rotation_deg=60, scale_range=(0.5, 2.0), max_perspective=0.15,
                             crop_scale_range=(0.6, 0.8), mild_fraction=0.3)

@@ -4,6 +4,9 @@ Each pair is made from one photo:
 
 - image0 is an axis-aligned crop of the photo (random size and place, the caller's aspect ratio),
   resized to the output size (H, W). It lies wholly inside the photo, so mask0 is all True.
+- Each image is rendered from the photo at its own resolution (`render`): an image that shows the
+  photo smaller than 1:1 is made from an area-resized copy, so a zoomed-in image1 keeps the photo's
+  detail instead of magnifying image0's pixels, and a zoomed-out one does not alias.
 - A random homography H_0to1 (rotation, scale, translation and a bounded perturbation of each corner,
   in image0's pixel frame) is drawn, and image1 is the photo warped by H_0to1 @ A, where A maps photo
   pixels to image0 pixels. Hence image1(H_0to1 p) = image0(p) for every image0 pixel p, exactly up
@@ -226,6 +229,41 @@ def cell_mask(mask: np.ndarray, stride: int = COARSE_STRIDE) -> np.ndarray:
     return mask.reshape(h // stride, stride, w // stride, stride).all(axis=(1, 3))
 
 
+def local_scale(M: np.ndarray, at: np.ndarray) -> float:
+    """How many output pixels one source pixel spans (the square root of the Jacobian's area factor)
+    where the homography M [3, 3] (source -> output pixels) maps onto the output point `at` [2]."""
+    q = np.linalg.inv(M) @ np.array([at[0], at[1], 1.0])
+    q = q / q[2]
+    w = float(M[2] @ q)
+    p = (M @ q) / w
+    J = (M[:2, :2] - np.outer(p[:2], M[2, :2])) / w
+    return float(np.sqrt(abs(np.linalg.det(J))))
+
+
+def render(photo: np.ndarray, M: np.ndarray, size: tuple[int, int], border: int) -> tuple[np.ndarray, np.ndarray]:
+    """The photo [h, w] warped by M [3, 3] (photo -> output pixels) into size = (H, W), and the
+    [H, W] bool mask of output pixels whose source lies inside the photo (outside it: 0 with
+    BORDER_CONSTANT, the edge pixels with BORDER_REPLICATE).
+
+    Where M shrinks the photo (fewer than one output pixel per photo pixel at the output's centre),
+    the photo is first resized by that factor with area interpolation, so that the warp itself runs
+    near 1:1: no aliasing when zooming out, and all of the photo's detail when zooming in."""
+    H, W = size
+    g = local_scale(M, np.array([(W - 1) / 2, (H - 1) / 2]))
+    if g < 1:
+        ph, pw = photo.shape
+        ws, hs = max(int(round(pw * g)), 2), max(int(round(ph * g)), 2)
+        photo = cv2.resize(photo, (ws, hs), interpolation=cv2.INTER_AREA)
+        rx, ry = ws / pw, hs / ph  # cv2.resize: pixel centres x -> (x + 0.5) r - 0.5
+        D = np.array([[rx, 0.0, 0.5 * rx - 0.5], [0.0, ry, 0.5 * ry - 0.5], [0.0, 0.0, 1.0]])
+        M = M @ np.linalg.inv(D)
+    out = cv2.warpPerspective(photo, M, (W, H), flags=cv2.INTER_LINEAR, borderMode=border, borderValue=0.0)
+    mask = source_mask(M, photo.shape, size)
+    if border == cv2.BORDER_CONSTANT:
+        out = np.where(mask, out, 0.0)
+    return np.clip(out, 0.0, 1.0).astype(np.float32), mask
+
+
 # ---------------------------------------------------------------------------------------------------
 # the dataset
 
@@ -390,43 +428,28 @@ class SyntheticPairs:
         """One pair from a gray float32 photo, drawing from `rng` (see the class doc for the output)."""
         H, W = self.size
         cfg = self.geometry.draw(rng)
-        # crop of the photo with the output aspect ratio; shrink the photo first so that the crop is
-        # about W px wide (area interpolation against aliasing), then both warps run near 1:1.
+        # crop of the photo with the output aspect ratio, in the photo's own pixels
         ph, pw = photo.shape
         crop_w = rng.uniform(*cfg.crop_scale_range) * min(pw, ph * W / H)
-        f = W / crop_w
-        if f < 1:
-            ws, hs = max(int(round(pw * f)), 2), max(int(round(ph * f)), 2)
-            photo = cv2.resize(photo, (ws, hs), interpolation=cv2.INTER_AREA)
-            crop_w *= ws / pw
-        hs, ws = photo.shape
-        crop_w = min(crop_w, ws - 1.0, (hs - 1.0) * W / H)
+        crop_w = min(crop_w, pw - 1.0, (ph - 1.0) * W / H)
         crop_h = crop_w * H / W
-        x0 = rng.uniform(0.0, ws - 1.0 - crop_w)
-        y0 = rng.uniform(0.0, hs - 1.0 - crop_h)
+        x0 = rng.uniform(0.0, pw - 1.0 - crop_w)
+        y0 = rng.uniform(0.0, ph - 1.0 - crop_h)
         sx = W / crop_w  # image0 pixel u <-> photo x0 + u / sx, inside [x0, x0 + crop_w)
         A = np.array([[sx, 0.0, -x0 * sx], [0.0, sx, -y0 * sx], [0.0, 0.0, 1.0]])
-        image0 = cv2.warpPerspective(
-            photo, A, (W, H), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
-        )
 
         best = None
         for _ in range(cfg.max_tries):
             Hm = random_homography(rng, (H, W), cfg)
-            m1 = source_mask(Hm @ A, (hs, ws), (H, W))
-            c1 = cell_mask(m1)
-            frac = float(c1.mean())
+            frac = float(cell_mask(source_mask(Hm @ A, (ph, pw), (H, W))).mean())
             if best is None or frac > best[0]:
-                best = (frac, Hm, m1, c1)
+                best = (frac, Hm)
             if frac >= cfg.min_valid_fraction:
                 break
-        _, Hm, m1, c1 = best
-        image1 = cv2.warpPerspective(
-            photo, Hm @ A, (W, H), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0.0
-        )
-        image1 = np.where(m1, image1, 0.0).astype(np.float32)
-        image0 = np.clip(image0, 0.0, 1.0).astype(np.float32)
-        image1 = np.clip(image1, 0.0, 1.0)
+        Hm = best[1]
+        image0, _ = render(photo, A, (H, W), border=cv2.BORDER_REPLICATE)
+        image1, m1 = render(photo, Hm @ A, (H, W), border=cv2.BORDER_CONSTANT)
+        c1 = cell_mask(m1)
         if self.photometric is not None:
             image0 = photometric_augment(image0, rng, self.photometric)
             image1 = photometric_augment(image1, rng, self.photometric)

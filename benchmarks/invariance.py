@@ -1,0 +1,141 @@
+"""Where a matcher stops working: homography success over a grid of in-plane rotation x zoom.
+
+    python benchmarks/invariance.py --weights topicfm_jax/weights/lite --methods topicfm,sift
+
+Each pair is made from one held-out photo (default: `../shared/data/natural/phototourism`, photos that
+no training run of this repo reads): image0 is a centre crop of the photo resized to --size, image1
+the same photo under an exact similarity about image0's centre, rotated by `rot` degrees and zoomed
+in by `zoom` (image0's content appears `zoom` times larger in image1). No perspective, no photometric
+change: the grid isolates the two nuisances. Every pixel of image1 outside the photo is black.
+Per pair: RANSAC homography from the top matches (the homography benchmark's `estimate_homography`)
+and its mean corner error in image0's frame; a pair succeeds when that error is below --px.
+
+Prints, per method, the success rate (%) of each (rotation, zoom) cell over the photos and writes
+them to --json. These are synthetic pairs for a diagnosis, not a benchmark of record: the dev-set
+numbers come from eval.py.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+from topicfm_jax import geometry as geo  # noqa: E402
+from topicfm_jax.data.synthetic import list_images, read_gray  # noqa: E402
+
+DEFAULT_PHOTOS = ROOT.parent / "shared" / "data" / "natural" / "phototourism"
+
+
+def similarity(rot_deg: float, zoom: float, size: tuple[int, int]) -> np.ndarray:
+    """[3, 3] float64: image0 pixels -> image1 pixels, rotation and zoom about the centre of a
+    size = (H, W) frame."""
+    h, w = size
+    c = np.array([(w - 1) / 2, (h - 1) / 2])
+    t = np.deg2rad(rot_deg)
+    R = zoom * np.array([[np.cos(t), -np.sin(t)], [np.sin(t), np.cos(t)]])
+    S = np.eye(3)
+    S[:2, :2] = R
+    S[:2, 2] = c - R @ c
+    return S
+
+
+def make_pair(photo: np.ndarray, rot_deg: float, zoom: float, size: tuple[int, int]):
+    """(image0 [H, W], image1 [H, W], H_0to1 [3, 3]) from a gray float photo [h, w]."""
+    H, W = size
+    ph, pw = photo.shape
+    f = max(H / ph, W / pw)  # the photo scaled to cover the frame, centre crop
+    A = np.array([[f, 0, (W - pw * f) / 2], [0, f, (H - ph * f) / 2], [0, 0, 1.0]])
+    S = similarity(rot_deg, zoom, size)
+    image0 = cv2.warpPerspective(photo, A, (W, H), flags=cv2.INTER_AREA if f < 1 else cv2.INTER_LINEAR)
+    image1 = cv2.warpPerspective(photo, S @ A, (W, H), flags=cv2.INTER_LINEAR,
+                                 borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+    return image0.astype(np.float32), image1.astype(np.float32), S
+
+
+def corner_error(method, image0, image1, H_gt) -> float:
+    """Mean corner error (px, image0's frame) of the RANSAC homography of the method's matches."""
+    m = method(image0, image1)
+    H, _ = geo.estimate_homography(m["keypoints0"], m["keypoints1"], m["confidence"])
+    return geo.homography_corner_error(H_gt, H, image0.shape[::-1])
+
+
+def run(methods: dict, photos: list[np.ndarray], rotations, zooms, size, px: float, log=print) -> dict:
+    """{method: {"success": [R, Z] %, "median_error": [R, Z] px, "seconds": total}}."""
+    out = {}
+    for name, method in methods.items():
+        succ = np.zeros((len(rotations), len(zooms)))
+        med = np.zeros_like(succ)
+        t0 = time.perf_counter()
+        for i, r in enumerate(rotations):
+            for j, z in enumerate(zooms):
+                errs = [corner_error(method, *make_pair(p, r, z, size)) for p in photos]
+                succ[i, j] = 100.0 * np.mean(np.asarray(errs) < px)
+                med[i, j] = float(np.median(errs))
+            log(f"  {name}: rotation {r:g} done")
+        out[name] = {"success": succ.tolist(), "median_error": med.tolist(),
+                     "seconds": time.perf_counter() - t0}
+    return out
+
+
+def table(name: str, succ, rotations, zooms, px: float) -> str:
+    head = f"{name}: success (corner error < {px:g} px, %)\n" + "rot \\ zoom | " + " | ".join(
+        f"{z:g}x" for z in zooms)
+    rows = [f"{r:>10g} | " + " | ".join(f"{v:5.0f}" for v in row) for r, row in zip(rotations, succ)]
+    return "\n".join([head, *rows])
+
+
+def floats(text: str) -> list[float]:
+    return [float(x) for x in text.split(",") if x.strip()]
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--weights", help="a model folder (default: the shipped weights)")
+    p.add_argument("--random-preset", help="random weights of this preset instead (for smoke tests)")
+    p.add_argument("--methods", default="topicfm,sift", help="comma list of topicfm, sift, orb")
+    p.add_argument("--photos", default=str(DEFAULT_PHOTOS), help="a folder of photos (held out from training)")
+    p.add_argument("--max-photos", type=int, default=6)
+    p.add_argument("--size", default="480x640", help="HxW of both images (multiples of 16)")
+    p.add_argument("--rotations", default="0,30,45,60,90,180", help="degrees, comma list")
+    p.add_argument("--zooms", default="1,1.5,2,2.8,4", help="comma list")
+    p.add_argument("--px", type=float, default=5.0, help="success threshold on the corner error")
+    p.add_argument("--json", help="write the grids here")
+    a = p.parse_args(argv)
+
+    from topicfm_jax.evaluation.methods import build_methods
+
+    files = list_images(a.photos)[: a.max_photos]
+    if not files:
+        p.error(f"no photos in {a.photos}")
+    photos = [read_gray(f) for f in files]
+    size = tuple(int(v) for v in a.size.lower().split("x"))
+    rotations, zooms = floats(a.rotations), floats(a.zooms)
+    weights = a.weights
+    if weights is None and a.random_preset is None:
+        weights = str(ROOT / "topicfm_jax" / "weights" / "lite")
+    methods, _ = build_methods(a.methods, weights=weights, random_preset=a.random_preset)
+    print(f"{len(photos)} photos from {a.photos}, {size[0]}x{size[1]}, weights {weights or a.random_preset}")
+    res = run(methods, photos, rotations, zooms, size, a.px)
+    for name, r in res.items():
+        print()
+        print(table(name, r["success"], rotations, zooms, a.px))
+        print(f"({r['seconds']:.0f} s)")
+    if a.json:
+        Path(a.json).write_text(json.dumps({
+            "photos": [str(f) for f in files], "size": size, "rotations": rotations, "zooms": zooms,
+            "px": a.px, "weights": weights or f"random {a.random_preset}", "results": res}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
