@@ -11,8 +11,13 @@ Per pair: RANSAC homography from the top matches (the homography benchmark's `es
 and its mean corner error in image0's frame; a pair succeeds when that error is below --px.
 
 Prints, per method, the success rate (%) of each (rotation, zoom) cell over the photos and writes
-them to --json. These are synthetic pairs for a diagnosis, not a benchmark of record: the dev-set
-numbers come from eval.py.
+them to --json. `--shifts` adds a check of the sub-pixel refinement: image1 is image0 translated by
+dx px to the right (less than half a coarse cell), and the table gives the median measured x offset
+of the matches (robust to the few wrong ones) against dx. An unbiased refinement gives a ratio of 1;
+a ratio below 1 means the refined keypoints are pulled toward the centres of their coarse cells.
+
+These are synthetic pairs for a diagnosis, not a benchmark of record: the dev-set numbers come
+from eval.py.
 """
 
 from __future__ import annotations
@@ -87,6 +92,37 @@ def run(methods: dict, photos: list[np.ndarray], rotations, zooms, size, px: flo
     return out
 
 
+def shift_response(method, photos: list[np.ndarray], shifts, size, margin: int = 16) -> list[dict]:
+    """Per shift dx: {"dx", "median" (measured x offset k1 - k0, px, over the matches of all photos
+    whose image0 keypoint lies `margin` px inside both images), "ratio" = median / dx, "within_0.5px"
+    (share of those matches whose offset is within 0.5 px of (dx, 0)), "n"}."""
+    out = []
+    for dx in shifts:
+        offsets = []
+        for p in photos:
+            image0, _, _ = make_pair(p, 0.0, 1.0, size)
+            image1 = cv2.warpAffine(image0, np.float32([[1, 0, dx], [0, 1, 0]]), size[::-1], flags=cv2.INTER_LINEAR)
+            m = method(image0, image1)
+            k0, k1 = m["keypoints0"], m["keypoints1"]
+            inside = ((k0[:, 0] >= margin) & (k0[:, 0] < size[1] - margin - abs(dx))
+                      & (k0[:, 1] >= margin) & (k0[:, 1] < size[0] - margin))
+            offsets.append((k1 - k0)[inside])
+        d = np.concatenate(offsets) if offsets else np.zeros((0, 2))
+        med = float(np.median(d[:, 0])) if len(d) else float("nan")
+        close = float(np.mean(np.hypot(d[:, 0] - dx, d[:, 1]) < 0.5)) if len(d) else float("nan")
+        out.append({"dx": dx, "median": med, "ratio": med / dx if dx else float("nan"),
+                    "within_0.5px": close, "n": len(d)})
+    return out
+
+
+def shift_table(name: str, rows: list[dict]) -> str:
+    head = f"{name}: sub-pixel refinement, image1 = image0 shifted by dx px\n" \
+           "    dx | median measured | ratio | within 0.5 px | matches"
+    body = [f"{r['dx']:6g} | {r['median']:15.3f} | {r['ratio']:5.2f} | {100 * r['within_0.5px']:12.0f}% | {r['n']}"
+            for r in rows]
+    return "\n".join([head, *body])
+
+
 def table(name: str, succ, rotations, zooms, px: float) -> str:
     head = f"{name}: success (corner error < {px:g} px, %)\n" + "rot \\ zoom | " + " | ".join(
         f"{z:g}x" for z in zooms)
@@ -109,6 +145,7 @@ def main(argv=None) -> int:
     p.add_argument("--rotations", default="0,30,45,60,90,180", help="degrees, comma list")
     p.add_argument("--zooms", default="1,1.5,2,2.8,4", help="comma list")
     p.add_argument("--px", type=float, default=5.0, help="success threshold on the corner error")
+    p.add_argument("--shifts", default="1,2,3", help="sub-cell shifts (px) for the refinement check; '' skips it")
     p.add_argument("--json", help="write the grids here")
     a = p.parse_args(argv)
 
@@ -125,15 +162,21 @@ def main(argv=None) -> int:
         weights = str(ROOT / "topicfm_jax" / "weights" / "lite")
     methods, _ = build_methods(a.methods, weights=weights, random_preset=a.random_preset)
     print(f"{len(photos)} photos from {a.photos}, {size[0]}x{size[1]}, weights {weights or a.random_preset}")
-    res = run(methods, photos, rotations, zooms, size, a.px)
+    res = run(methods, photos, rotations, zooms, size, a.px) if rotations and zooms else {}
     for name, r in res.items():
         print()
         print(table(name, r["success"], rotations, zooms, a.px))
         print(f"({r['seconds']:.0f} s)")
+    shifts = {name: shift_response(m, photos, floats(a.shifts), size) for name, m in methods.items()}
+    for name, rows in shifts.items():
+        if rows:
+            print()
+            print(shift_table(name, rows))
     if a.json:
         Path(a.json).write_text(json.dumps({
             "photos": [str(f) for f in files], "size": size, "rotations": rotations, "zooms": zooms,
-            "px": a.px, "weights": weights or f"random {a.random_preset}", "results": res}, indent=1))
+            "px": a.px, "weights": weights or f"random {a.random_preset}", "results": res,
+            "shifts": shifts}, indent=1))
     return 0
 
 
