@@ -5,8 +5,10 @@
 Each pair is made from one held-out photo (default: `../shared/data/natural/phototourism`, photos that
 no training run of this repo reads): image0 is a centre crop of the photo resized to --size, image1
 the same photo under an exact similarity about image0's centre, rotated by `rot` degrees and zoomed
-in by `zoom` (image0's content appears `zoom` times larger in image1). No perspective, no photometric
-change: the grid isolates the two nuisances. Every pixel of image1 outside the photo is black.
+by `zoom` (image0's content appears `zoom` times larger in image1; below 1, smaller, amid more of
+the photo). No perspective, no photometric change: the grid isolates the two nuisances. Both images
+are rendered like the training pairs (`data.synthetic.render`: area-resized first where they show
+the photo below 1:1); every pixel of image1 outside the photo is black.
 Per pair: RANSAC homography from the top matches (the homography benchmark's `estimate_homography`)
 and its mean corner error in image0's frame; a pair succeeds when that error is below --px.
 
@@ -36,7 +38,7 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 from topicfm_jax import geometry as geo  # noqa: E402
-from topicfm_jax.data.synthetic import list_images, read_gray  # noqa: E402
+from topicfm_jax.data.synthetic import list_images, read_gray, render  # noqa: E402
 
 DEFAULT_PHOTOS = ROOT.parent / "shared" / "data" / "natural" / "phototourism"
 
@@ -61,10 +63,9 @@ def make_pair(photo: np.ndarray, rot_deg: float, zoom: float, size: tuple[int, i
     f = max(H / ph, W / pw)  # the photo scaled to cover the frame, centre crop
     A = np.array([[f, 0, (W - pw * f) / 2], [0, f, (H - ph * f) / 2], [0, 0, 1.0]])
     S = similarity(rot_deg, zoom, size)
-    image0 = cv2.warpPerspective(photo, A, (W, H), flags=cv2.INTER_AREA if f < 1 else cv2.INTER_LINEAR)
-    image1 = cv2.warpPerspective(photo, S @ A, (W, H), flags=cv2.INTER_LINEAR,
-                                 borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
-    return image0.astype(np.float32), image1.astype(np.float32), S
+    image0, _ = render(photo, A, size, border=cv2.BORDER_REPLICATE)
+    image1, _ = render(photo, S @ A, size, border=cv2.BORDER_CONSTANT)
+    return image0, image1, S
 
 
 def corner_error(method, image0, image1, H_gt) -> float:
@@ -143,7 +144,8 @@ def main(argv=None) -> int:
     p.add_argument("--max-photos", type=int, default=6)
     p.add_argument("--size", default="480x640", help="HxW of both images (multiples of 16)")
     p.add_argument("--rotations", default="0,30,45,60,90,180", help="degrees, comma list")
-    p.add_argument("--zooms", default="1,1.5,2,2.8,4", help="comma list")
+    p.add_argument("--zooms", default="0.35,0.5,0.7,1,1.5,2,2.8",
+                   help="comma list; below 1 image1 shows image0 smaller")
     p.add_argument("--px", type=float, default=5.0, help="success threshold on the corner error")
     p.add_argument("--shifts", default="1,2,3", help="sub-cell shifts (px) for the refinement check; '' skips it")
     p.add_argument("--json", help="write the grids here")

@@ -48,7 +48,7 @@ def test_similarity_fixes_the_centre_and_scales_by_zoom(inv):
 
 def test_sift_succeeds_on_the_pairs_and_fails_against_a_wrong_gt(inv, photo):
     sift = sift_method()
-    for rot, zoom in ((0.0, 1.0), (45.0, 1.5), (180.0, 1.0)):
+    for rot, zoom in ((0.0, 1.0), (45.0, 1.5), (180.0, 1.0), (30.0, 0.6)):
         im0, im1, H = inv.make_pair(photo, rot, zoom, SIZE)
         assert im0.shape == im1.shape == SIZE and im0.dtype == np.float32
         assert inv.corner_error(sift, im0, im1, H) < 2.0, (rot, zoom)
