@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from topicfm_jax.config import preset
+from topicfm_jax.data.synthetic import collate
 from topicfm_jax.models.conv import Conv, conv2d, conv_shapes, kernel_grad_gemm, resolve_weight_grad
 from topicfm_jax.training.step import create_state, loss_and_aux
 from topicfm_jax.utils.conv_library import compiler_options, resolve_conv_library
@@ -134,7 +135,7 @@ def test_whole_model_gradients_agree_between_paths():
 
     base = preset("small")
     src = make_source("synthetic", size=(64, 96), seed=0, length=2)
-    batch = {k: jnp.asarray(np.stack([src[i][k] for i in range(2)])) for k in src[0]}
+    batch = {k: jnp.asarray(v) for k, v in collate([src[0], src[1]]).items()}
     grads = {}
     for wg in ("xla", "gemm"):
         cfg = base.replace(backbone=dataclasses.replace(base.backbone, conv_weight_grad=wg))

@@ -18,6 +18,7 @@ from topicfm_jax.checkpoint import CheckpointError, TrainCheckpoints, load_model
 from topicfm_jax.config import TrainConfig, preset
 from topicfm_jax.data.loader import Loader
 from topicfm_jax.data.sources import make_source
+from topicfm_jax.data.synthetic import collate
 from topicfm_jax.models.topic import gumbel_top_k
 from topicfm_jax.training.parallel import make_mesh, replicate, shard_batch
 from topicfm_jax.training.step import create_state, jit_train_step, learning_rate_schedule
@@ -42,7 +43,7 @@ def fresh(mesh):
 @pytest.mark.slow
 def test_small_overfits_two_pairs(setup):
     mesh, src, step = setup
-    batch = {k: np.stack([src[0][k], src[1][k]]) for k in src[0]}
+    batch = collate([src[0], src[1]])
     state, losses = fresh(mesh), []
     for _ in range(60):
         state, m = step(state, shard_batch(batch, mesh))
@@ -60,7 +61,7 @@ def test_small_overfits_two_pairs(setup):
 def test_no_ground_truth_gives_finite_loss_and_gradients(setup):
     mesh, src, step = setup
     s = src[0]
-    batch = {k: np.stack([s[k], s[k]]) for k in s}
+    batch = collate([s, s])
     batch["H_0to1"] = np.stack([np.array([[1, 0, 5000], [0, 1, 5000], [0, 0, 1]], np.float32)] * 2)
     state, m = step(fresh(mesh), shard_batch(batch, mesh))
     m = jax.device_get(m)
@@ -177,7 +178,7 @@ MULTI = textwrap.dedent("""
     from topicfm_jax.training.step import create_state, jit_train_step
     cfg, tc = preset("small"), TrainConfig(batch_size=8, lr=1e-3, warmup_steps=1)
     src = make_source("synthetic", size=(64, 96), seed=2, length=8)
-    batch = {k: np.stack([src[i][k] for i in range(8)]) for k in src[0]}
+    batch = collate([src[i] for i in range(8)])
     out = {}
     for n in (1, 8):
         mesh = make_mesh(n)
