@@ -174,6 +174,7 @@ MULTI = textwrap.dedent("""
     import jax, numpy as np
     from topicfm_jax.config import TrainConfig, preset
     from topicfm_jax.data.sources import make_source
+    from topicfm_jax.data.synthetic import collate
     from topicfm_jax.training.parallel import make_mesh, replicate, shard_batch
     from topicfm_jax.training.step import create_state, jit_train_step
     cfg, tc = preset("small"), TrainConfig(batch_size=8, lr=1e-3, warmup_steps=1)
