@@ -240,10 +240,12 @@ def local_scale(M: np.ndarray, at: np.ndarray) -> float:
     return float(np.sqrt(abs(np.linalg.det(J))))
 
 
-def render(photo: np.ndarray, M: np.ndarray, size: tuple[int, int], border: int) -> tuple[np.ndarray, np.ndarray]:
-    """The photo [h, w] warped by M [3, 3] (photo -> output pixels) into size = (H, W), and the
-    [H, W] bool mask of output pixels whose source lies inside the photo (outside it: 0 with
-    BORDER_CONSTANT, the edge pixels with BORDER_REPLICATE).
+def render(photo: np.ndarray, M: np.ndarray, size: tuple[int, int],
+           border: int) -> tuple[np.ndarray, np.ndarray | None]:
+    """The photo [h, w] warped by M [3, 3] (photo -> output pixels) into size = (H, W), and, with
+    border BORDER_CONSTANT, the [H, W] bool mask of output pixels whose source lies inside the photo
+    (outside it the output is 0). With BORDER_REPLICATE the edge pixels fill the outside and the mask
+    is None (not computed: it is the costliest step of a pair).
 
     Where M shrinks the photo (fewer than one output pixel per photo pixel at the output's centre),
     the photo is first resized by that factor with area interpolation, so that the warp itself runs
@@ -258,8 +260,9 @@ def render(photo: np.ndarray, M: np.ndarray, size: tuple[int, int], border: int)
         D = np.array([[rx, 0.0, 0.5 * rx - 0.5], [0.0, ry, 0.5 * ry - 0.5], [0.0, 0.0, 1.0]])
         M = M @ np.linalg.inv(D)
     out = cv2.warpPerspective(photo, M, (W, H), flags=cv2.INTER_LINEAR, borderMode=border, borderValue=0.0)
-    mask = source_mask(M, photo.shape, size)
+    mask = None
     if border == cv2.BORDER_CONSTANT:
+        mask = source_mask(M, photo.shape, size)
         out = np.where(mask, out, 0.0)
     return np.clip(out, 0.0, 1.0).astype(np.float32), mask
 
