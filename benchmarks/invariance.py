@@ -56,12 +56,17 @@ def similarity(rot_deg: float, zoom: float, size: tuple[int, int]) -> np.ndarray
     return S
 
 
-def make_pair(photo: np.ndarray, rot_deg: float, zoom: float, size: tuple[int, int]):
-    """(image0 [H, W], image1 [H, W], H_0to1 [3, 3]) from a gray float photo [h, w]."""
+def cover(photo: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """[3, 3]: photo pixels -> image0 pixels, the photo scaled to cover the (H, W) frame, centred."""
     H, W = size
     ph, pw = photo.shape
-    f = max(H / ph, W / pw)  # the photo scaled to cover the frame, centre crop
-    A = np.array([[f, 0, (W - pw * f) / 2], [0, f, (H - ph * f) / 2], [0, 0, 1.0]])
+    f = max(H / ph, W / pw)
+    return np.array([[f, 0, (W - pw * f) / 2], [0, f, (H - ph * f) / 2], [0, 0, 1.0]])
+
+
+def make_pair(photo: np.ndarray, rot_deg: float, zoom: float, size: tuple[int, int]):
+    """(image0 [H, W], image1 [H, W], H_0to1 [3, 3]) from a gray float photo [h, w]."""
+    A = cover(photo, size)
     S = similarity(rot_deg, zoom, size)
     image0, _ = render(photo, A, size, border=cv2.BORDER_REPLICATE)
     image1, _ = render(photo, S @ A, size, border=cv2.BORDER_CONSTANT)
@@ -101,7 +106,7 @@ def shift_response(method, photos: list[np.ndarray], shifts, size, margin: int =
     for dx in shifts:
         offsets = []
         for p in photos:
-            image0, _, _ = make_pair(p, 0.0, 1.0, size)
+            image0, _ = render(p, cover(p, size), size, border=cv2.BORDER_REPLICATE)
             image1 = cv2.warpAffine(image0, np.float32([[1, 0, dx], [0, 1, 0]]), size[::-1], flags=cv2.INTER_LINEAR)
             m = method(image0, image1)
             k0, k1 = m["keypoints0"], m["keypoints1"]
