@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 
 from topicfm_jax import geometry
-from topicfm_jax.config import LossConfig, preset
+from topicfm_jax.config import ConfigError, LossConfig, preset
 from topicfm_jax.losses import (
+    balanced_mean,
     coarse_loss,
     elbo_coarse_loss,
     elbo_topic_loss,
@@ -90,6 +91,33 @@ def test_coarse_loss_empty_is_zero_with_finite_grad():
     assert np.isfinite(np.asarray(g)).all() and float(jnp.abs(g).max()) == 0.0
     g = jax.grad(lambda c: coarse_loss(c, j, v))(jnp.asarray(conf))
     assert np.isfinite(np.asarray(g)).all() and float(jnp.abs(g).max()) > 0
+
+
+def test_pair_balance_weighs_every_pair_the_same():
+    """'pair': the mean of the per-pair means over the pairs with GT; 'match' (the default) weighs a pair
+    by its GT count. They agree when every pair has as many matches, and both ignore a pair without GT."""
+    conf, _, _, j, v = _inputs()
+    v = v.copy()
+    v[0] = False
+    v[0, :2] = True  # pair 0: 2 GT matches, pair 1: several
+    nll = -ALPHA * np.log(np.clip(np.take_along_axis(conf, j[..., None], 2)[..., 0], 1e-6, 1 - 1e-6))
+    per_pair = [nll[b][v[b]].mean() for b in range(B)]
+    np.testing.assert_allclose(float(coarse_loss(conf, j, v, ALPHA, "pair")), np.mean(per_pair), rtol=1e-5)
+    np.testing.assert_allclose(float(coarse_loss(conf, j, v, ALPHA)), nll[v].mean(), rtol=1e-5)
+    assert abs(np.mean(per_pair) - nll[v].mean()) > 1e-3  # the two weightings differ here
+    one = v.copy()
+    one[0] = False  # pair 0 has no GT: it is left out of the mean, not counted as a 0
+    np.testing.assert_allclose(float(coarse_loss(conf, j, one, ALPHA, "pair")), nll[1][one[1]].mean(), rtol=1e-5)
+    same = np.zeros_like(v)
+    same[:, :4] = True  # equal counts: the weightings agree
+    np.testing.assert_allclose(float(coarse_loss(conf, j, same, ALPHA, "pair")),
+                               float(coarse_loss(conf, j, same, ALPHA)), rtol=1e-6)
+    none = np.zeros_like(v)
+    assert float(balanced_mean(jnp.asarray(nll), jnp.asarray(none), "pair")) == 0.0
+    g = jax.grad(lambda c: coarse_loss(c, j, none, ALPHA, "pair"))(jnp.asarray(conf))
+    assert np.isfinite(np.asarray(g)).all() and float(jnp.abs(g).max()) == 0.0
+    with pytest.raises(ValueError, match="balance must be one of"):
+        balanced_mean(jnp.asarray(nll), jnp.asarray(v), "pixel")
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -291,6 +319,24 @@ def test_total_loss_is_the_weighted_sum():
         [float(m["loss_c"]), float(m["loss_t"]), float(m["loss_f"])], [lc, lt, lf], rtol=1e-5
     )
     assert int(m["n_gt"]) == v.sum() and float(m["loss"]) == float(loss)
+
+
+def test_total_loss_pair_balance_reaches_coarse_and_topic_terms():
+    out, (j, v) = _outputs()
+    v = v.copy()
+    v[0, 2:] = False  # unequal GT counts, so that 'pair' and 'match' differ
+    cfg = dataclasses.replace(LossConfig(), balance="pair")
+    _, m = jax.jit(lambda o, g: total_loss(o, g, cfg))(out, _gt(j, v))
+    _, m_ref = jax.jit(lambda o, g: total_loss(o, g, LossConfig()))(out, _gt(j, v))
+    lc = float(coarse_loss(out["conf_matrix"], j, v, cfg.focal_alpha, "pair"))
+    lt = float(topic_loss(out["prob_topics0"], out["prob_topics1"], j, v, cfg.focal_alpha, cfg.n_negatives,
+                          balance="pair"))
+    np.testing.assert_allclose([float(m["loss_c"]), float(m["loss_t"])], [lc, lt], rtol=1e-5)
+    assert abs(float(m["loss_c"]) - float(m_ref["loss_c"])) > 1e-4
+    assert abs(float(m["loss_t"]) - float(m_ref["loss_t"])) > 1e-4
+    assert float(m["loss_f"]) == float(m_ref["loss_f"])  # the fine term averages its slots either way
+    with pytest.raises(ConfigError, match="loss.balance must be"):
+        LossConfig(balance="pixel")
 
 
 def test_total_loss_computes_fine_targets_from_slot_ids():

@@ -407,6 +407,8 @@ def test_flag_defaults_come_from_the_configs():
     _, _, run = flags.configs(args)
     assert run.data_dir == ("a,b", "c") and run.warp_scale == (0.5, 2.0) and run.photometric == "strong"
     assert not run.progress and run.keep == 1 and run.source_dir() == ["a,b", "c"]
+    model, _, _ = flags.configs(flags.parse_args(["--steps", "3", "--ckpt-dir", "x", "--loss-balance", "pair"]))
+    assert model.loss.balance == "pair" and model.replace(loss=preset("small").loss) == preset("small")
 
 
 def test_run_config_round_trip_and_checks():
@@ -445,6 +447,13 @@ def test_old_run_folder_config_resumes_and_compatibility_rules(tmp_path):
         check_resumable(old, CFG, TrainConfig(batch_size=4), run, tmp_path)
     with pytest.raises(SetupError, match="different model config than --preset lite"):
         check_resumable(old, preset("lite"), TrainConfig(batch_size=2), run.replace(preset="lite"), tmp_path)
+    # the loss balance is the run's choice: a 'match' run goes on with --loss-balance pair, and back
+    pair = CFG.replace(loss=dataclasses.replace(CFG.loss, balance="pair"))
+    check_resumable(old, pair, TrainConfig(batch_size=2), run, tmp_path)
+    check_resumable({**old, "model": pair.to_dict()}, CFG, TrainConfig(batch_size=2), run, tmp_path)
+    other = CFG.replace(loss=dataclasses.replace(CFG.loss, balance="pair", topic_weight=2.0))
+    with pytest.raises(SetupError, match="different model config"):
+        check_resumable(old, other, TrainConfig(batch_size=2), run, tmp_path)
 
 
 def test_loop_schedule_of_logs_validation_and_saves():

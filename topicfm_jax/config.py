@@ -142,8 +142,16 @@ class LossConfig:
     detector_temperature_start: float = 0.1
     detector_temperature_steps: int = 0
     detector_temperature_decay: Literal["linear", "exponential"] = "exponential"
+    # How the pairs of a batch weigh in the coarse and topic terms (`losses.balanced_mean`): 'match', every
+    # GT match the same (the reference: a pair weighs as much as it overlaps), or 'pair', every pair the
+    # same (its own mean first), so that low-overlap pairs (strong zoom) are not drowned out by mild ones.
+    # The fine term always averages its slots.
+    balance: Literal["match", "pair"] = "match"
 
     def __post_init__(self):
+        if self.balance not in ("match", "pair"):
+            raise ConfigError(f"loss.balance must be 'match' (each GT match weighs the same) or 'pair' (each pair "
+                              f"weighs the same), got {self.balance!r}")
         if self.fine_type not in (None, "l2_with_std", "sym_epi"):
             raise ConfigError(f"loss.fine_type must be 'l2_with_std', 'sym_epi' or None (by generation), "
                               f"got {self.fine_type!r}")

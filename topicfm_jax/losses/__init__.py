@@ -33,12 +33,13 @@ import jax.numpy as jnp
 from topicfm_jax.training.supervision import CoarseGT, fine_targets
 
 from ..config import FINE_STRIDE, FineConfig, LossConfig
-from .coarse import coarse_loss, elbo_coarse_loss, gather_gt_conf, safe_mean
+from .coarse import balanced_mean, coarse_loss, elbo_coarse_loss, gather_gt_conf, safe_mean
 from .epipolar import fundamental_from_pose, symmetric_epipolar_sq, symmetric_transfer_sq
 from .fine import fine_loss, sym_epi_loss
 from .topic import elbo_topic_loss, negative_offsets, sample_topics, topic_loss, topic_terms
 
 __all__ = [
+    "balanced_mean",
     "coarse_loss",
     "elbo_coarse_loss",
     "elbo_topic_loss",
@@ -124,21 +125,21 @@ def total_loss(outputs: Mapping[str, jax.Array], gt: CoarseGT, cfg,
             raise ValueError(
                 f"conf_matrix_samples has {cs.shape[0]} samples, cfg.loss.elbo_samples={lc.elbo_samples}"
             )
-        loss_c = elbo_coarse_loss(cs, gt.j_ids, gt.valid, lc.focal_alpha)
+        loss_c = elbo_coarse_loss(cs, gt.j_ids, gt.valid, lc.focal_alpha, lc.balance)
     else:
         if "conf_matrix" not in outputs:
             raise KeyError(f"outputs must hold 'conf_matrix' [B, L, S]; got keys {sorted(outputs)}")
-        loss_c = coarse_loss(outputs["conf_matrix"], gt.j_ids, gt.valid, lc.focal_alpha)
+        loss_c = coarse_loss(outputs["conf_matrix"], gt.j_ids, gt.valid, lc.focal_alpha, lc.balance)
 
     if lc.elbo_samples > 0 and "topic_samples0" in outputs and "topic_samples1" in outputs:
         loss_t = elbo_topic_loss(
             outputs["topic_samples0"], outputs["topic_samples1"], gt.j_ids, gt.valid,
-            lc.focal_alpha, lc.n_negatives, mask1,
+            lc.focal_alpha, lc.n_negatives, mask1, lc.balance,
         )  # fmt: skip
     elif "prob_topics0" in outputs and "prob_topics1" in outputs:
         loss_t = topic_loss(
             outputs["prob_topics0"], outputs["prob_topics1"], gt.j_ids, gt.valid,
-            lc.focal_alpha, lc.n_negatives, mask1,
+            lc.focal_alpha, lc.n_negatives, mask1, lc.balance,
         )  # fmt: skip
     else:
         loss_t = zero

@@ -6,10 +6,13 @@ gradient is finite (0), instead of LoFTR's NaN / dummy-match workaround.
 
 from __future__ import annotations
 
+from functools import partial
+
 import jax
 import jax.numpy as jnp
 
 CONF_EPS = 1e-6  # conf is clamped to [CONF_EPS, 1 - CONF_EPS] before the log
+BALANCES = ("match", "pair")  # how `balanced_mean` weighs the pairs of a batch (config.LossConfig.balance)
 
 
 def safe_mean(values: jax.Array, mask: jax.Array) -> jax.Array:
@@ -19,6 +22,27 @@ def safe_mean(values: jax.Array, mask: jax.Array) -> jax.Array:
     mask = mask.astype(bool)
     total = jnp.where(mask, values, 0.0).sum()
     return total / jnp.maximum(mask.sum(), 1).astype(values.dtype)
+
+
+def balanced_mean(values: jax.Array, mask: jax.Array, balance: str = "match") -> jax.Array:
+    """Mean of `values` [B, ...] over `mask` (same shape), by `balance`:
+
+    'match': `safe_mean`, every masked-in entry of the batch weighs the same (the reference), so a pair
+    weighs as much as it has entries (GT matches): a 3x zoom with 250 matches counts 1/8 of a mild pair.
+    'pair': the mean of each pair's own mean, over the pairs with at least one entry: every pair of the
+    batch weighs the same, whatever its overlap. Both are 0, with finite gradients, when the mask is empty.
+    """
+    if balance == "match":
+        return safe_mean(values, mask)
+    if balance != "pair":
+        raise ValueError(f"balance must be one of {BALANCES}, got {balance!r}")
+    mask = mask.astype(bool)
+    axes = tuple(range(1, values.ndim))
+    total = jnp.where(mask, values, 0.0).sum(axes)  # [B]
+    count = mask.sum(axes)
+    per_pair = total / jnp.maximum(count, 1).astype(values.dtype)
+    has = count > 0
+    return per_pair.sum() / jnp.maximum(has.sum(), 1).astype(values.dtype)
 
 
 def gather_gt_conf(conf_matrix: jax.Array, j_ids: jax.Array) -> jax.Array:
@@ -41,21 +65,22 @@ def positive_nll(conf_matrix: jax.Array, j_ids: jax.Array, alpha: float = 0.25) 
     return -alpha * jnp.log(conf)
 
 
-@jax.jit
-def coarse_loss(conf_matrix, j_ids, valid, alpha: float = 0.25) -> jax.Array:
+@partial(jax.jit, static_argnames=("balance",))
+def coarse_loss(conf_matrix, j_ids, valid, alpha: float = 0.25, balance: str = "match") -> jax.Array:
     """Mean over GT matches of -alpha * log(conf): a scalar.
 
     conf_matrix: [B, L, S] dual-softmax confidences (already masked). j_ids: [B, L] int32 GT cell of
-    each image0 cell; valid: [B, L] bool (CoarseGT). Mean over all positives of the batch; 0 if none.
+    each image0 cell; valid: [B, L] bool (CoarseGT). Mean over all positives of the batch ('match') or
+    of each pair's mean ('pair', see `balanced_mean`); 0 if none.
     """
     conf_matrix = jnp.asarray(conf_matrix)
     j_ids, valid = jnp.asarray(j_ids), jnp.asarray(valid)
     _check(conf_matrix, j_ids, valid)
-    return safe_mean(positive_nll(conf_matrix, j_ids, alpha), valid)
+    return balanced_mean(positive_nll(conf_matrix, j_ids, alpha), valid, balance)
 
 
-@jax.jit
-def elbo_coarse_loss(conf_samples, j_ids, valid, alpha: float = 0.25) -> jax.Array:
+@partial(jax.jit, static_argnames=("balance",))
+def elbo_coarse_loss(conf_samples, j_ids, valid, alpha: float = 0.25, balance: str = "match") -> jax.Array:
     """Monte-Carlo estimate of the data term -E_q(z)[log p(M | z, I)] of the paper's ELBO.
 
     conf_samples: [N, B, L, S], one dual-softmax confidence matrix per topic sample z^(n) ~ q(z | I)
@@ -69,4 +94,4 @@ def elbo_coarse_loss(conf_samples, j_ids, valid, alpha: float = 0.25) -> jax.Arr
     j_ids, valid = jnp.asarray(j_ids), jnp.asarray(valid)
     _check(conf_samples[0], j_ids, valid)
     nll = jax.vmap(lambda c: positive_nll(c, j_ids, alpha))(conf_samples)  # [N, B, L]
-    return safe_mean(nll.mean(0), valid)
+    return balanced_mean(nll.mean(0), valid, balance)

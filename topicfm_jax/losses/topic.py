@@ -18,7 +18,7 @@ from functools import partial
 import jax
 import jax.numpy as jnp
 
-from .coarse import safe_mean
+from .coarse import balanced_mean
 
 TOPIC_EPS = 1e-6
 
@@ -76,13 +76,15 @@ def topic_terms(prob_topics0, prob_topics1, j_ids, valid, n_negatives: int = 10,
     return pos_nll, valid, neg_nll, neg_mask
 
 
-@partial(jax.jit, static_argnames=("n_negatives",))
+@partial(jax.jit, static_argnames=("n_negatives", "balance"))
 def topic_loss(
-    prob_topics0, prob_topics1, j_ids, valid, alpha: float = 0.25, n_negatives: int = 10, mask1=None
+    prob_topics0, prob_topics1, j_ids, valid, alpha: float = 0.25, n_negatives: int = 10, mask1=None,
+    balance: str = "match",
 ) -> jax.Array:
-    """Scalar topic loss (see the module doc). Shapes as in `topic_terms`; 0 when there is no GT match."""
+    """Scalar topic loss (see the module doc). Shapes as in `topic_terms`; 0 when there is no GT match.
+    balance: how the pairs of the batch weigh, 'match' or 'pair' (`coarse.balanced_mean`)."""
     pos, pm, neg, nm = topic_terms(prob_topics0, prob_topics1, j_ids, valid, n_negatives, mask1)
-    return alpha * (safe_mean(pos, pm) + safe_mean(neg, nm))
+    return alpha * (balanced_mean(pos, pm, balance) + balanced_mean(neg, nm, balance))
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -112,9 +114,10 @@ def sample_topics(key, prob_topics, n_samples: int, temperature: float = 1.0, ha
     return onehot + soft - jax.lax.stop_gradient(soft)
 
 
-@partial(jax.jit, static_argnames=("n_negatives",))
+@partial(jax.jit, static_argnames=("n_negatives", "balance"))
 def elbo_topic_loss(
-    topic_samples0, topic_samples1, j_ids, valid, alpha: float = 0.25, n_negatives: int = 10, mask1=None
+    topic_samples0, topic_samples1, j_ids, valid, alpha: float = 0.25, n_negatives: int = 10, mask1=None,
+    balance: str = "match",
 ) -> jax.Array:
     """Monte-Carlo topic term of the ELBO: the topic loss evaluated on N sampled topic assignments.
 
@@ -128,5 +131,5 @@ def elbo_topic_loss(
         raise ValueError(
             f"topic_samples0/1 must be [N, B, L, K] / [N, B, S, K] with one N, got {s0.shape}, {s1.shape}"
         )
-    per = jax.vmap(lambda a, b: topic_loss(a, b, j_ids, valid, alpha, n_negatives, mask1))(s0, s1)
+    per = jax.vmap(lambda a, b: topic_loss(a, b, j_ids, valid, alpha, n_negatives, mask1, balance))(s0, s1)
     return per.mean()

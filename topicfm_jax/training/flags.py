@@ -8,8 +8,9 @@ raises `SetupError` with the flag named (train.py prints it as one line and exit
 from __future__ import annotations
 
 import argparse
+import dataclasses
 
-from topicfm_jax.config import PRESETS, TrainConfig, preset
+from topicfm_jax.config import PRESETS, LossConfig, TrainConfig, preset
 from topicfm_jax.data.augment import PHOTOMETRIC_PRESETS
 from topicfm_jax.data.sources import KINDS
 from topicfm_jax.training.run_config import RunConfig, RunConfigError, SetupError, default
@@ -131,6 +132,10 @@ def build_parser(description: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("--warp-mild-fraction", type=fraction, default=default("warp_mild_fraction"),
                    help="synthetic: share of pairs drawn from the default (mild) rotation, zoom and perspective "
                         f"ranges instead of the --warp-* ones (default {default('warp_mild_fraction'):g})")
+    p.add_argument("--loss-balance", choices=["match", "pair"],
+                   help="how the pairs of a batch weigh in the coarse and topic losses: 'match', every GT match "
+                   "the same (the reference), or 'pair', every pair the same, so that low-overlap pairs (strong "
+                   f"zoom) count as much as mild ones (default: the preset's, '{LossConfig.balance}')")
     p.add_argument("--photometric", choices=list(PHOTOMETRIC_PRESETS), default=default("photometric"),
                    help="synthetic: photometric augmentation ranges (topicfm_jax.data.augment)")
     p.add_argument("--workers", type=positive_int, default=default("workers"), help="reader threads")
@@ -172,6 +177,8 @@ def configs(args: argparse.Namespace):
         model = preset(args.preset)
     except ValueError as e:
         raise SetupError(f"--preset: {e}") from None
+    if args.loss_balance is not None:
+        model = model.replace(loss=dataclasses.replace(model.loss, balance=args.loss_balance))
     train = TrainConfig(batch_size=args.batch_size, lr=args.lr, seed=args.seed, image_hw=tuple(args.size),
                         warmup_steps=args.warmup_steps, milestones=tuple(args.milestones))
     check_data_flags(args)

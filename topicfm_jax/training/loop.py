@@ -36,7 +36,7 @@ import numpy as np
 from topicfm_jax.checkpoint import CheckpointError, OutputExistsError, TrainCheckpoints, check_output_dir, load_model
 from topicfm_jax.config import ModelConfig, TrainConfig
 from topicfm_jax.training.parallel import local_replica, make_mesh, replicate, shard_batch
-from topicfm_jax.training.resume import check_resumable, restore_newest_intact
+from topicfm_jax.training.resume import check_resumable, restore_newest_intact, same_model
 from topicfm_jax.training.run_config import RUN_KEY, RunConfig, SetupError
 from topicfm_jax.training.step import create_state, jit_train_step, variables_of
 from topicfm_jax.training.stop import StopRequest, test_fail_hook, test_signal_hook
@@ -127,7 +127,7 @@ def initial_weights(model_cfg: ModelConfig, run: RunConfig, ckpts: TrainCheckpoi
         init_cfg, variables = load_model(run.init)
     except (CheckpointError, ValueError) as e:
         raise SetupError(f"--init {run.init}: {e}") from None
-    if init_cfg != model_cfg:
+    if not same_model(init_cfg, model_cfg):
         raise SetupError(f"--init {run.init} holds a model that differs from --preset {run.preset}; "
                          "use the preset it was trained with")
     meta["init"] = str(Path(run.init).resolve())

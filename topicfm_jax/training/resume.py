@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 
@@ -38,14 +39,21 @@ def restore_newest_intact(ckpts, state):
                           + "; ".join(f"step {k}: {why}" for k, why in failed))
 
 
+def same_model(old, new) -> bool:
+    """Whether weights trained under ModelConfig `old` go on under `new`: the same config, but for
+    `loss.balance`, a choice of the run (like the schedule) that the weights do not depend on."""
+    return old.replace(loss=dataclasses.replace(old.loss, balance=new.loss.balance)) == new
+
+
 def check_resumable(old_meta: dict | None, model_cfg, train_cfg, run, workdir) -> None:
     """SetupError unless a run folder whose config.json is `old_meta` (None: none written) can go on
-    with these settings: the same model config, and the same global batch (the data position counts
-    global batches). Anything else may change between sessions."""
+    with these settings: the same model config (but for `loss.balance`, a choice of the run like the
+    schedule), and the same global batch (the data position counts global batches). Anything else may
+    change between sessions."""
     from topicfm_jax.config import ModelConfig
     from topicfm_jax.training.run_config import SetupError
 
-    if old_meta is not None and ModelConfig.from_dict(old_meta["model"]) != model_cfg:
+    if old_meta is not None and not same_model(ModelConfig.from_dict(old_meta["model"]), model_cfg):
         raise SetupError(f"{workdir} holds a different model config than --preset {run.preset}; "
                          "use another --ckpt-dir or the same preset")
     old_batch = (old_meta or {}).get("train", {}).get("batch_size", train_cfg.batch_size)
