@@ -18,6 +18,8 @@
   (homography pairs). See `sym_epi_loss`. The slots are those of 'l2_with_std' (fine_mask, a trustworthy
   warp and the true point within image1's window: ||GT offset||_inf < cfg.loss.fine_correct_thr): the
   epipolar distance of a wrong coarse match is no refinement target (it is minimised anywhere on a line).
+- cfg.loss.balance: 'match' (the reference) averages the coarse and topic terms over every GT match of
+  the batch, 'pair' averages each pair's mean (`balanced_mean`), so that every pair weighs the same.
 - ELBO mode (cfg.loss.elbo_samples = N > 0): ``conf_matrix_samples`` [N, B, L, S] (required) and,
   optionally, ``topic_samples0`` [N, B, L, K] / ``topic_samples1`` [N, B, S, K] (else the topic term
   uses ``prob_topics0/1``). See `elbo_coarse_loss` and `elbo_topic_loss`.
