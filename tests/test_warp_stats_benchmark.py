@@ -49,3 +49,26 @@ def test_cli_reads_the_warp_zoom(ws, tmp_path, capsys):
     rows = {r["zoom"]: r for r in json.loads(out.read_text())["rows"]}
     assert rows["0.9-1.1x"]["pairs"] == 4
     assert 0 < zoomed < 0.4 * rows["0.9-1.1x"]["median_gt"]  # about 1 / 2.4^2 of the overlap
+
+
+def test_weights_score_each_bin(ws, tmp_path, capsys):
+    """--weights adds the held-out scores per bin (here a random `small` model on two zoom bins)."""
+    from topicfm_jax.checkpoint import save_model
+    from topicfm_jax.config import preset
+    from topicfm_jax.models.topicfm import init_variables
+
+    cfg = preset("small")
+    save_model(tmp_path / "m", cfg, init_variables(cfg, image_hw=(64, 64)))
+    out = tmp_path / "w.json"
+    assert ws.main(["--size", "64x96", "--warp-scale", "0.9,2.2", "--warp-mild-fraction", "0", "--pairs", "3",
+                    "--edges", "1.5", "--weights", str(tmp_path / "m"), "--json", str(out)]) == 0
+    assert "correct matches %" in capsys.readouterr().out
+    rows = json.loads(out.read_text())["rows"]
+    assert [r["zoom"] for r in rows] == ["<1.5x", ">=1.5x"]
+    for r in rows:
+        if r["pairs"]:
+            assert 0.0 <= r["precision_pct"] <= 100.0 and 0.0 <= r["auc5_pct"] <= 100.0
+        else:
+            assert "precision_pct" not in r
+    with pytest.raises(SystemExit):
+        ws.main(["--edges", "2,1"])
