@@ -116,6 +116,9 @@ class ResizeConfig:
     only_downscale: bool = False
 
 
+LOSS_BALANCES = ("match", "pair")  # LossConfig.balance: how the pairs of a batch weigh in the losses
+
+
 @dataclass(frozen=True)
 class LossConfig:
     coarse_weight: float = 1.0
@@ -146,10 +149,10 @@ class LossConfig:
     # GT match the same (the reference: a pair weighs as much as it overlaps), or 'pair', every pair the
     # same (its own mean first), so that low-overlap pairs (strong zoom) are not drowned out by mild ones.
     # The fine term always averages its slots.
-    balance: Literal["match", "pair"] = "match"
+    balance: Literal["match", "pair"] = "match"  # one of LOSS_BALANCES
 
     def __post_init__(self):
-        if self.balance not in ("match", "pair"):
+        if self.balance not in LOSS_BALANCES:
             raise ConfigError(f"loss.balance must be 'match' (each GT match weighs the same) or 'pair' (each pair "
                               f"weighs the same), got {self.balance!r}")
         if self.fine_type not in (None, "l2_with_std", "sym_epi"):

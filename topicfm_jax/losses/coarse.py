@@ -11,8 +11,9 @@ from functools import partial
 import jax
 import jax.numpy as jnp
 
+from ..config import LOSS_BALANCES
+
 CONF_EPS = 1e-6  # conf is clamped to [CONF_EPS, 1 - CONF_EPS] before the log
-BALANCES = ("match", "pair")  # how `balanced_mean` weighs the pairs of a batch (config.LossConfig.balance)
 
 
 def safe_mean(values: jax.Array, mask: jax.Array) -> jax.Array:
@@ -28,14 +29,15 @@ def balanced_mean(values: jax.Array, mask: jax.Array, balance: str = "match") ->
     """Mean of `values` [B, ...] over `mask` (same shape), by `balance`:
 
     'match': `safe_mean`, every masked-in entry of the batch weighs the same (the reference), so a pair
-    weighs as much as it has entries (GT matches): a 3x zoom with 250 matches counts 1/8 of a mild pair.
+    weighs as much as it has entries (GT matches): a 3x zoom-in with ~230 GT matches counts about 1/7 of
+    a near-identity pair with ~1,600 (`benchmarks/warp_stats.py`).
     'pair': the mean of each pair's own mean, over the pairs with at least one entry: every pair of the
     batch weighs the same, whatever its overlap. Both are 0, with finite gradients, when the mask is empty.
     """
     if balance == "match":
         return safe_mean(values, mask)
     if balance != "pair":
-        raise ValueError(f"balance must be one of {BALANCES}, got {balance!r}")
+        raise ValueError(f"balance must be one of {LOSS_BALANCES}, got {balance!r}")
     mask = mask.astype(bool)
     axes = tuple(range(1, values.ndim))
     total = jnp.where(mask, values, 0.0).sum(axes)  # [B]

@@ -10,7 +10,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 
-from topicfm_jax.config import PRESETS, LossConfig, TrainConfig, preset
+from topicfm_jax.config import LOSS_BALANCES, PRESETS, LossConfig, TrainConfig, preset
 from topicfm_jax.data.augment import PHOTOMETRIC_PRESETS
 from topicfm_jax.data.sources import KINDS
 from topicfm_jax.training.run_config import RunConfig, RunConfigError, SetupError, default
@@ -132,7 +132,7 @@ def build_parser(description: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("--warp-mild-fraction", type=fraction, default=default("warp_mild_fraction"),
                    help="synthetic: share of pairs drawn from the default (mild) rotation, zoom and perspective "
                         f"ranges instead of the --warp-* ones (default {default('warp_mild_fraction'):g})")
-    p.add_argument("--loss-balance", choices=["match", "pair"],
+    p.add_argument("--loss-balance", choices=list(LOSS_BALANCES),
                    help="how the pairs of a batch weigh in the coarse and topic losses: 'match', every GT match "
                    "the same (the reference), or 'pair', every pair the same, so that low-overlap pairs (strong "
                    f"zoom) count as much as mild ones (default: the preset's, '{LossConfig.balance}')")
