@@ -223,7 +223,9 @@ def test_plus_backbone_ignores_padding_when_told():
     c_alone, f_alone = jax.jit(fpn.apply)(v, jnp.asarray(img))
     c_pad, f_pad = jax.jit(fpn.apply, static_argnums=2)(v, jnp.asarray(padded), False, jnp.asarray([[32, 48]]))
     for pad, alone in ((c_pad[:, :4, :6], c_alone), (f_pad[:, :16, :24], f_alone)):
-        assert np.abs(np.asarray(pad) - alone).max() <= 1e-5 * np.abs(alone).max()  # the parity tolerance
+        # float32 summation order: the padded map's convs block differently (1.8e-5 of the max on an AMD
+        # EPYC, under 1e-5 on the earlier machines); padding that leaks in is off by ~0.5 of it
+        assert np.abs(np.asarray(pad) - alone).max() <= 1e-4 * np.abs(alone).max()
     # the output LayerNorms would turn the padding into their bias: it is zeroed again, as the unfold pads
     assert np.all(np.asarray(c_pad)[:, 4:] == 0) and np.all(np.asarray(f_pad)[:, :, 24:] == 0)
 
