@@ -1,7 +1,7 @@
 """The shipped model's learning curve: dev-set homography AUC@5 against synthetic pairs seen.
 
     python benchmarks/learning_curve.py topicfm_jax/weights/lite/history.json \
-        --metrics ../runs/lite_v2/metrics.jsonl --out topicfm_jax/weights/lite/learning_curve.png
+        --metrics docs/lite_v2/metrics.jsonl --out topicfm_jax/weights/lite/learning_curve.png
 
 history.json (kept beside the weights, one entry per shipped phase):
     {"sift_auc5": 52.2, "orb_auc5": 46.9,
