@@ -1,9 +1,30 @@
 """Shared test fixtures. Tests that read ../shared fail (not skip) under CI=true when it is missing."""
 
 import os
+import tempfile
 from pathlib import Path
 
-import pytest
+# Test programs are small and most of the suite's time is XLA compiling them (on one core per worker), so:
+# - one persistent compilation cache for the whole run: every xdist worker and every train.py / eval.py
+#   subprocess a test starts (they inherit the environment) reuses what another has compiled.
+#   JAX_COMPILATION_CACHE_DIR from the caller wins (an empty value turns the cache off);
+# - XLA's backend (LLVM) optimisation level 0: the train step of the small preset compiles in half the
+#   time (22 -> 11 s) and runs 1.5x slower at test sizes. Results agree with level 3 to float32 rounding
+#   (another summation order), inside every test's tolerance. XLA_FLAGS from the caller come first, so
+#   they win where they set the same flag.
+# Both are read when JAX starts its backend: set here, before any test imports JAX.
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(Path(tempfile.gettempdir()) / "topicfm_jax_test_cache"))
+TEST_XLA_FLAGS = "--xla_backend_optimization_level=0"
+if "--xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {TEST_XLA_FLAGS}".strip()
+
+
+def xla_flags(*flags: str) -> str:
+    """XLA_FLAGS for a subprocess: this run's flags (the test settings above) plus `flags`."""
+    return " ".join([os.environ.get("XLA_FLAGS", ""), *flags]).strip()
+
+
+import pytest  # noqa: E402
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 

@@ -20,6 +20,7 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
+from conftest import xla_flags
 
 from topicfm_jax.checkpoint import TrainCheckpoints, load_model
 from topicfm_jax.data.loader import Loader
@@ -84,7 +85,7 @@ def start(tag: str, n_proc: int, devices: int, args: list[str], tmp: Path, procs
     `env_of[i]`: extra environment variables for process i; `cache`: the compilation cache folder
     (default tmp/jax_cache)."""
     env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_")}
-    env.update(JAX_PLATFORMS="cpu", XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}",
+    env.update(JAX_PLATFORMS="cpu", XLA_FLAGS=xla_flags(f"--xla_force_host_platform_device_count={devices}"),
                PYTHONPATH=os.pathsep.join([str(REPO), env.get("PYTHONPATH", "")]),
                JAX_COMPILATION_CACHE_DIR=str(cache or tmp / "jax_cache"),
                JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import xla_flags
 
 from topicfm_jax.training import parallel
 
@@ -72,7 +73,7 @@ EIGHT_DEVICES = textwrap.dedent(
 
 def test_mesh_on_eight_simulated_devices():
     env = dict(os.environ)
-    env.update(XLA_FLAGS="--xla_force_host_platform_device_count=8", JAX_PLATFORMS="cpu")
+    env.update(XLA_FLAGS=xla_flags("--xla_force_host_platform_device_count=8"), JAX_PLATFORMS="cpu")
     env["PYTHONPATH"] = os.pathsep.join([str(REPO), env.get("PYTHONPATH", "")])
     r = subprocess.run(
         [sys.executable, "-c", EIGHT_DEVICES], env=env, capture_output=True, text=True, timeout=120

@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import xla_flags
 
 from topicfm_jax.checkpoint import CheckpointError, TrainCheckpoints, load_model
 from topicfm_jax.config import TrainConfig, preset
@@ -200,7 +201,7 @@ MULTI = textwrap.dedent("""
 
 @pytest.mark.slow
 def test_eight_simulated_devices_match_one():
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=8", JAX_PLATFORMS="cpu")
+    env = dict(os.environ, XLA_FLAGS=xla_flags("--xla_force_host_platform_device_count=8"), JAX_PLATFORMS="cpu")
     r = subprocess.run([sys.executable, "-c", MULTI], env=env, capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stderr[-3000:]
     import json
