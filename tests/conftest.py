@@ -8,25 +8,26 @@ from pathlib import Path
 # - one persistent compilation cache for the whole run: every xdist worker and every train.py / eval.py
 #   subprocess a test starts (they inherit the environment) reuses what another has compiled.
 #   JAX_COMPILATION_CACHE_DIR from the caller wins (an empty value turns the cache off);
-# - XLA's backend (LLVM) optimisation level 0: the train step of the small preset compiles in half the
-#   time (22 -> 11 s) and runs 1.5x slower at test sizes. Results agree with level 3 to float32 rounding
-#   (another summation order), inside every test's tolerance. XLA_FLAGS from the caller come first, so
-#   they win where they set the same flag.
+# - XLA's backend (LLVM) optimisation level 0 and XLA:CPU's older (non-"fusion emitter") code generator:
+#   the train step of the small preset at 64x96 compiles in 8-12 s instead of 22 s and runs 1.5x slower
+#   (0.18 s instead of 0.12 s a step). Results agree with the defaults to float32 rounding (another
+#   summation order), inside every test's tolerance. XLA_FLAGS from the caller are kept; when they
+#   set the optimisation level themselves, nothing is added.
 # Both are read when JAX starts its backend: set here, before any test imports JAX.
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(Path(tempfile.gettempdir()) / "topicfm_jax_test_cache"))
-TEST_XLA_FLAGS = "--xla_backend_optimization_level=0"
+TEST_XLA_FLAGS = "--xla_backend_optimization_level=0 --xla_cpu_use_fusion_emitters=false"
 if "--xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {TEST_XLA_FLAGS}".strip()
-
-
-def xla_flags(*flags: str) -> str:
-    """XLA_FLAGS for a subprocess: this run's flags (the test settings above) plus `flags`."""
-    return " ".join([os.environ.get("XLA_FLAGS", ""), *flags]).strip()
 
 
 import pytest  # noqa: E402
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
+
+
+def xla_flags(*flags: str) -> str:
+    """XLA_FLAGS for a subprocess: this run's flags (the test settings above) plus `flags`."""
+    return " ".join([os.environ.get("XLA_FLAGS", ""), *flags]).strip()
 
 
 def require_shared(*parts) -> Path:

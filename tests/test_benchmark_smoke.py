@@ -53,29 +53,30 @@ def test_benchmark_quick_runs(tmp_path):
     assert r["work_floor"] > 1 and r["work_floor_at_gemm_rate"] > 1
 
 
-@pytest.mark.slow  # ~3 min on 2 cores: 14 programs to compile
+@pytest.mark.slow  # ~1 min on 2 cores: 7 programs to compile
 def test_train_throughput_profile_runs(tmp_path):
-    """benchmarks/train_throughput.py --profile on the small preset at 64x96: both kernel-gradient paths
-    timed (the whole step among the stages: `step_call`, which the plain throughput mode times too),
-    their ratio printed, every stage row present and timed."""
+    """benchmarks/train_throughput.py --profile on the small preset at 64x96, the default (auto) path
+    alone: every stage row present and timed, the whole step among them (`step_call`, which the plain
+    throughput mode times too); no path ratio with one path. (The other path's programs only differ in
+    the convolutions' kernel gradients, which test_conv checks against each other.)"""
     out = tmp_path / "train.json"
     cmd = [sys.executable, str(ROOT / "benchmarks" / "train_throughput.py"), "--presets", "small", "--size", "64x96",
-           "--steps", "2", "--profile", "--json", str(out)]
+           "--steps", "2", "--profile", "--paths", "auto", "--json", str(out)]
     proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    assert "small: the default (auto) path is" in proc.stdout and "backbone bwd" in proc.stdout
+    assert "backbone bwd" in proc.stdout and "the default (auto) path is" not in proc.stdout
     d = json.loads(out.read_text())
     (p,) = d["profiles"]
     f = p["fastest"]
-    assert f["auto"]["pairs_per_s"] > 0 and f["xla"]["pairs_per_s"] > 0
-    assert f["speedup"] == f["xla"]["step_s"] / f["auto"]["step_s"]
-    for path in ("auto", "xla"):
-        ms = p["ms"][path]
-        assert ms["backbone fwd+bwd"] > ms["backbone fwd"] > 0 and ms["topicformer fwd"] > 0
-        # backward passes do at least twice their forward's work; nested forwards (the whole loss
-        # holds the backbone) are not ordered here: at 64x96 they differ by less than the timing noise
-        assert ms["whole loss fwd+bwd"] > ms["whole loss fwd"] > 0
-        assert ms["whole step"] == 1e3 * f[path]["step_s"]
+    assert list(p["ms"]) == ["auto"] and "speedup" not in f and f["auto"]["pairs_per_s"] > 0
+    ms = p["ms"]["auto"]
+    assert ms["backbone fwd+bwd"] > ms["backbone fwd"] > 0 and ms["topicformer fwd"] > 0
+    # backward passes do at least twice their forward's work; nested forwards (the whole loss holds the
+    # backbone) are not ordered here: at 64x96 they differ by less than the timing noise
+    assert ms["whole loss fwd+bwd"] > ms["whole loss fwd"] > 0
+    assert ms["whole step"] == 1e3 * f["auto"]["step_s"]
+    for row in ("backbone bwd", "topicformer bwd", "rest fwd (GT, losses, fine)", "optimiser + step overhead"):
+        assert row in ms and np.isfinite(ms[row]), row
 
 
 def test_learning_curve_plots_history_and_validation(tmp_path):

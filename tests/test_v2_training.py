@@ -188,8 +188,10 @@ def test_depth_pose_batch_trains_with_the_epipolar_loss():
 
 @pytest.mark.slow
 def test_loss_and_aux_takes_the_temperature_from_the_step():
-    """With a schedule the step sets the temperature: after the schedule's end the loss is bitwise the
-    constant-0.1 loss, before it the fine loss differs (the coarse loss does not depend on it)."""
+    """With a schedule the step sets the temperature: after the schedule's end the loss is the constant-0.1
+    loss, before it the fine loss differs (the coarse loss does not depend on it). The two programs are
+    compiled apart (the step traced, or no step), so "the same" is to float32 rounding: XLA may fuse
+    them differently (it does with the test suite's compiler flags, conftest.py)."""
     const = preset("plus_small")
     sched = with_loss(const, detector_temperature_start=2.0, detector_temperature_steps=5)
     src = make_source("synthetic", size=(64, 64), seed=2, length=4)
@@ -202,8 +204,9 @@ def test_loss_and_aux_takes_the_temperature_from_the_step():
     assert float(late["detector_temperature"]) == np.float32(0.1)
     assert float(early["detector_temperature"]) == np.float32(2.0)
     for k in base:
-        assert float(late[k]) == float(base[k]), k
-    assert float(early["loss_c"]) == float(base["loss_c"]) and float(early["loss_f"]) != float(base["loss_f"])
+        np.testing.assert_allclose(float(late[k]), float(base[k]), rtol=1e-6, err_msg=k)
+    np.testing.assert_allclose(float(early["loss_c"]), float(base["loss_c"]), rtol=1e-6)
+    assert abs(float(early["loss_f"]) - float(base["loss_f"])) > 1e-3 * abs(float(base["loss_f"])), (early, base)
 
 
 @pytest.mark.slow
