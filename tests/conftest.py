@@ -15,19 +15,21 @@ from pathlib import Path
 #   set the optimisation level themselves, nothing is added.
 # Both are read when JAX starts its backend: set here, before any test imports JAX.
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(Path(tempfile.gettempdir()) / "topicfm_jax_test_cache"))
-TEST_XLA_FLAGS = "--xla_backend_optimization_level=0 --xla_cpu_use_fusion_emitters=false"
+TEST_XLA_FLAGS = ("--xla_backend_optimization_level=0", "--xla_cpu_use_fusion_emitters=false")
+
+
+def xla_flags(*flags: str) -> str:
+    """XLA_FLAGS for a subprocess: this run's flags (with the test settings set below) plus `flags`."""
+    return " ".join([os.environ.get("XLA_FLAGS", ""), *flags]).strip()
+
+
 if "--xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {TEST_XLA_FLAGS}".strip()
+    os.environ["XLA_FLAGS"] = xla_flags(*TEST_XLA_FLAGS)
 
 
 import pytest  # noqa: E402
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
-
-
-def xla_flags(*flags: str) -> str:
-    """XLA_FLAGS for a subprocess: this run's flags (the test settings above) plus `flags`."""
-    return " ".join([os.environ.get("XLA_FLAGS", ""), *flags]).strip()
 
 
 def require_shared(*parts) -> Path:
