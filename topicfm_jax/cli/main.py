@@ -1,4 +1,4 @@
-"""`topicfm-jax` command line: convert, parity, match."""
+"""`topicfm-jax` command line: convert, parity, pack, match."""
 
 from __future__ import annotations
 
@@ -55,37 +55,54 @@ def cmd_parity(args) -> int:
     return 1 if bad else 0
 
 
+def _steps(text: str) -> list[int]:
+    """'1000,1250,1500' -> [1000, 1250, 1500] (argparse type of --average)."""
+    try:
+        steps = [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated steps such as 1000,1250,1500, got {text!r}"
+                                         ) from None
+    if len(steps) < 2 or len(set(steps)) != len(steps):
+        raise argparse.ArgumentTypeError(f"expected two or more different steps, got {text!r}")
+    return steps
+
+
+def _read_variables(src: Path, args):
+    """(cfg, variables, what was read) for cmd_pack: a model folder, one step of a run, or an average of steps."""
+    from topicfm_jax.checkpoint import CheckpointError, TrainCheckpoints, load_config, load_model
+    from topicfm_jax.training.averaging import average_variables
+
+    if args.average and (args.step is not None or args.latest):
+        raise CheckpointError("--average names the steps to pack; leave out --step and --latest")
+    if args.step is None and not args.latest and not args.average:
+        cfg, variables = load_model(src)
+        return cfg, variables, {"step": None}
+    cfg = load_config(src)
+    if not (src / "last").is_dir():  # TrainCheckpoints would create it (reading never writes)
+        raise CheckpointError(f"{src}: no training checkpoints (last/) for --step, --latest or --average")
+    ck = TrainCheckpoints(src)
+    try:
+        if args.average:
+            return cfg, average_variables([ck.restore_variables(s) for s in args.average]), {
+                "step": None, "averaged_steps": args.average}
+        step = args.step if args.step is not None else ck.latest_step()
+        return cfg, ck.restore_variables(step), {"step": step}
+    finally:
+        ck.close()
+
+
 def cmd_pack(args) -> int:
     """Training run (or model directory) -> compact model directory (config.json + float16 npz)."""
     import numpy as np
 
-    from topicfm_jax.checkpoint import (
-        CheckpointError,
-        OutputExistsError,
-        TrainCheckpoints,
-        check_output_dir,
-        load_config,
-        load_model,
-        save_packed,
-    )
+    from topicfm_jax.checkpoint import CheckpointError, OutputExistsError, check_output_dir, save_packed
+    from topicfm_jax.training.averaging import AveragingError
 
     src = Path(args.src)
     try:
         check_output_dir(args.out_dir, args.force, "--force")  # before the read
-        if args.step is not None or args.latest:
-            cfg = load_config(src)
-            if not (src / "last").is_dir():  # TrainCheckpoints would create it (reading never writes)
-                raise CheckpointError(f"{src}: no training checkpoints (last/) for --step/--latest")
-            ck = TrainCheckpoints(src)
-            try:
-                step = args.step if args.step is not None else ck.latest_step()
-                variables = ck.restore_variables(step)
-            finally:
-                ck.close()
-        else:
-            cfg, variables = load_model(src)
-            step = None
-    except (CheckpointError, OutputExistsError, FileNotFoundError) as e:
+        cfg, variables, read = _read_variables(src, args)
+    except (CheckpointError, OutputExistsError, FileNotFoundError, AveragingError) as e:
         return fail(str(e))
     except Exception as e:  # noqa: BLE001 - Orbax raises many types for a damaged training step
         from topicfm_jax.checkpoint import _short
@@ -93,7 +110,21 @@ def cmd_pack(args) -> int:
         return fail(f"cannot read the checkpoint in {src}: {_short(e)}")
     meta = json.loads((src / "config.json").read_text())
     extra = {k: v for k, v in meta.items() if k != "model"}
-    extra["packed_from"] = {"dir": str(src.resolve()), "step": step, "dtype": args.dtype}
+    extra["packed_from"] = {"dir": str(src.resolve()), **read, "dtype": args.dtype}
+    if args.bn_pairs:
+        from tqdm import tqdm
+
+        from topicfm_jax.inference.variables import pooled_batch_stats
+        from topicfm_jax.training.averaging import run_batches
+        from topicfm_jax.training.run_config import SetupError
+
+        try:
+            batches = run_batches(meta, args.bn_pairs, args.bn_seed)
+            bar = tqdm(batches, desc="BatchNorm statistics", unit="batch", disable=args.no_progress, file=sys.stderr)
+            variables = pooled_batch_stats(cfg, variables, bar)
+        except (AveragingError, SetupError) as e:
+            return fail(f"--bn-pairs: {src}: {e}")
+        extra["packed_from"]["bn_pairs"] = {"pairs": args.bn_pairs, "seed": args.bn_seed}
     try:
         out = save_packed(args.out_dir, cfg, variables, extra, dtype=np.dtype(args.dtype), overwrite=args.force)
     except OutputExistsError as e:
@@ -134,6 +165,12 @@ def build_parser() -> argparse.ArgumentParser:
     k.add_argument("out_dir")
     k.add_argument("--step", type=int, help="training step to pack (default: best, else latest)")
     k.add_argument("--latest", action="store_true", help="pack the latest step rather than the best")
+    k.add_argument("--average", type=_steps, metavar="STEPS",
+                   help="pack the mean of these steps' weights, e.g. 1000,1250,1500 (late steps of one run)")
+    k.add_argument("--bn-pairs", type=int, default=0, metavar="N",
+                   help="recompute the BatchNorm statistics over N of the run's own training pairs (default 0: keep)")
+    k.add_argument("--bn-seed", type=int, default=0, help="which training pairs --bn-pairs draws (default 0)")
+    k.add_argument("--no-progress", action="store_true", help="no progress bar for --bn-pairs")
     k.add_argument("--dtype", default="float16", choices=["float16", "float32"])
     k.add_argument("--force", action="store_true", help="replace a non-empty out_dir (once the new one is complete)")
     k.set_defaults(func=cmd_pack)
