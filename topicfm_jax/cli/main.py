@@ -122,7 +122,7 @@ def cmd_pack(args) -> int:
             batches = run_batches(meta, args.bn_pairs, args.bn_seed)
             bar = tqdm(batches, desc="BatchNorm statistics", unit="batch", disable=args.no_progress, file=sys.stderr)
             variables = pooled_batch_stats(cfg, variables, bar)
-        except (AveragingError, SetupError) as e:
+        except (ValueError, SetupError) as e:  # AveragingError, the pairs' own errors (unequal sizes)
             return fail(f"--bn-pairs: {src}: {e}")
         extra["packed_from"]["bn_pairs"] = {"pairs": args.bn_pairs, "seed": args.bn_seed}
     try:

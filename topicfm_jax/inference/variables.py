@@ -49,9 +49,10 @@ def preset_random_variables(preset_name: str, seed: int = 0) -> dict:
 
 
 def _batch_statistics(cfg: ModelConfig):
-    """A jitted `(params, x0, x1) -> batch_stats`: the BatchNorm statistics (mean, biased variance) of
-    one training-mode pass of the backbone over x0 and x1 [B, H, W, 1] (batched together when their
-    shapes agree, as in training).
+    """`(params, like, x0, x1) -> batch_stats` (jitted inside): the BatchNorm statistics (mean, biased
+    variance) of one training-mode pass of the backbone over x0 and x1 [B, H, W, 1] (batched together
+    when their shapes agree, as in training). `like` is a batch_stats tree of the model, for its
+    structure only.
 
     It runs from running statistics 0 and 1: with n = m * old + (1 - m) * batch this gives the
     momentum m and the batch statistics exactly, whatever m is.
