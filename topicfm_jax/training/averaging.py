@@ -31,10 +31,10 @@ def average_variables(trees: Sequence[dict]) -> dict:
     """
     if not trees:
         raise AveragingError("average_variables: no variables given")
-    first = {k: trees[0][k] for k in ("params", "batch_stats")}
+    picked = [{k: t[k] for k in ("params", "batch_stats")} for t in trees]
+    first = picked[0]
     ref = jax.tree_util.tree_structure(first)
-    for k, t in enumerate(trees[1:], 1):
-        other = {name: t[name] for name in ("params", "batch_stats")}
+    for k, other in enumerate(picked[1:], 1):
         if jax.tree_util.tree_structure(other) != ref:
             raise AveragingError(f"average_variables: variables {k} have other parameters than variables 0")
         pairs = zip(jax.tree_util.tree_flatten_with_path(first)[0], jax.tree.leaves(other))
@@ -46,7 +46,7 @@ def average_variables(trees: Sequence[dict]) -> dict:
     def mean(*xs):
         return (sum(np.asarray(x, np.float64) for x in xs) / len(xs)).astype(np.float32)
 
-    return jax.tree.map(mean, *[{k: t[k] for k in ("params", "batch_stats")} for t in trees])
+    return jax.tree.map(mean, *picked)
 
 
 def run_batches(meta: dict, n_pairs: int, seed: int = 0, batch_size: int | None = None
