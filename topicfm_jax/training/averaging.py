@@ -58,6 +58,7 @@ def run_batches(meta: dict, n_pairs: int, seed: int = 0, batch_size: int | None 
     pairs. `seed` picks which pairs; B is `batch_size` (default the run's global batch), the last batch
     may be smaller.
     """
+    from topicfm_jax.data.loader import _stack as stack_examples
     from topicfm_jax.training.loop import build_data
     from topicfm_jax.training.run_config import recorded_run_config
 
@@ -74,5 +75,6 @@ def run_batches(meta: dict, n_pairs: int, seed: int = 0, batch_size: int | None 
     b = batch_size or train_cfg.batch_size
     picks = np.random.default_rng(seed).choice(data.train_idx, size=n_pairs, replace=False)
     for start in range(0, n_pairs, b):
-        items = [data.source[int(i)] for i in picks[start:start + b]]
-        yield np.stack([it["image0"] for it in items]), np.stack([it["image1"] for it in items])
+        rows = picks[start:start + b]
+        batch = stack_examples([data.source[int(i)] for i in rows], rows)  # the loader's batching and its checks
+        yield batch["image0"], batch["image1"]
