@@ -153,10 +153,13 @@ def main(argv=None) -> int:
                    help="comma list; below 1 image1 shows image0 smaller")
     p.add_argument("--px", type=float, default=5.0, help="success threshold on the corner error")
     p.add_argument("--shifts", default="1,2,3", help="sub-cell shifts (px) for the refinement check; '' skips it")
+    p.add_argument("--scale-search", metavar="FACTORS",
+                   help="TopicFM with scale search over these relative factors (e.g. 1,0.5,2)")
     p.add_argument("--json", help="write the grids here")
     a = p.parse_args(argv)
 
     from topicfm_jax.evaluation.methods import build_methods
+    from topicfm_jax.inference.scale_search import parse_factors
 
     files = list_images(a.photos)[: a.max_photos]
     if not files:
@@ -167,7 +170,8 @@ def main(argv=None) -> int:
     weights = a.weights
     if weights is None and a.random_preset is None:
         weights = str(ROOT / "topicfm_jax" / "weights" / "lite")
-    methods, _ = build_methods(a.methods, weights=weights, random_preset=a.random_preset)
+    methods, _ = build_methods(a.methods, weights=weights, random_preset=a.random_preset,
+                               scale_factors=parse_factors(a.scale_search))
     print(f"{len(photos)} photos from {a.photos}, {size[0]}x{size[1]}, weights {weights or a.random_preset}")
     res = run(methods, photos, rotations, zooms, size, a.px) if rotations and zooms else {}
     for name, r in res.items():

@@ -508,3 +508,17 @@ def test_eval_topicfm_random_weights(synthetic, tmp_path, capsys):
     assert label in doc["summary"]["homography/synth/warp"]
     r = next(r for r in saved["pairs"] if r["method"] == label)
     assert r["size0"] == [160, 128]  # 600x480 capped to 160 on the longer side
+
+
+def test_eval_scale_search_option(synthetic, tmp_path, capsys):
+    manifest, _ = synthetic
+    base = ["--random-weights", "--preset", "small", "--methods", "topicfm", "--manifest", str(manifest),
+            "--select", "^synth/h$", "--max-size", "160", "--out", str(tmp_path), "--no-progress"]
+    with pytest.raises(SystemExit) as e:
+        runner.main([*base, "--scale-search", "1,zero"])
+    assert e.value.code == 2 and "--scale-search" in capsys.readouterr().err
+    runner.main([*base, "--scale-search", "1,0.5"])
+    label = "topicfm[RANDOM-small][scales 1,0.5]"
+    saved = json.loads((tmp_path / "results.json").read_text())
+    assert "scale search" in saved["meta"]["methods"][label]
+    assert {r["method"] for r in saved["pairs"]} == {label}

@@ -155,6 +155,19 @@ def _check_info(result) -> dict | None:
                 found_model=result.ransac_model is not None)
 
 
+def _search_counts(result) -> str:
+    """'1: 12, 0.5: 6, 2: 311 inliers' (the counts the scale search compared)."""
+    return ", ".join(f"{f:g}: {n}" for f, n in result.scale_inliers.items()) + " inliers"
+
+
+def _search_info(result) -> dict | None:
+    """The scale search for --json (None without one)."""
+    if result.scale_factor is None:
+        return None
+    return dict(factors=list(result.scale_inliers), inliers=list(result.scale_inliers.values()),
+                chosen=result.scale_factor)
+
+
 def run_match(args) -> int:
     t0 = time.perf_counter()
     try:
@@ -165,6 +178,13 @@ def run_match(args) -> int:
         ransac_px = getattr(args, "ransac_px", None)
         if ransac_px is not None and not ransac_px > 0:
             raise UserError(f"--ransac-px must be > 0 (pixels of the original images), got {ransac_px}")
+        from topicfm_jax.inference.scale_search import parse_factors
+        from topicfm_jax.utils.images import InputError
+
+        try:
+            factors = parse_factors(getattr(args, "scale_search", None))
+        except InputError as e:
+            raise UserError(f"--scale-search: {e}") from e
         out = Path(args.out)
         if out.suffix.lower() != ".png":
             raise UserError(f"--out must name a .png file, got {out}")
@@ -181,8 +201,6 @@ def run_match(args) -> int:
         matcher, what = build_matcher(args)
         if matcher.random_weights:
             print(RANDOM_WARNING, file=sys.stderr)
-        from topicfm_jax.utils.images import InputError
-
         try:
             matcher.prepare(gray0, f"image0 ({args.image0})")
             matcher.prepare(gray1, f"image1 ({args.image1})")
@@ -190,12 +208,20 @@ def run_match(args) -> int:
             raise UserError(str(e)) from e
         if matcher.random_weights:  # BatchNorm statistics of this pair: lines to look at (still meaningless)
             matcher = matcher.calibrated([gray0, gray1])
-        result = matcher(gray0, gray1, ransac=ransac, ransac_px=ransac_px)
+        if factors is None:
+            result = matcher(gray0, gray1, ransac=ransac, ransac_px=ransac_px)
+        else:
+            try:
+                result = matcher.match_scales(gray0, gray1, factors, ransac=ransac, ransac_px=ransac_px)
+            except InputError as e:
+                raise UserError(f"--scale-search: {e}") from e
         timing = dict(matcher.last_timing)
 
         from topicfm_jax.viz import draw_matches
 
         title = [f"TopicFM ({what}): {len(result)} matches"]
+        if result.scale_factor is not None:
+            title[0] += f" at relative scale {result.scale_factor:g} (scale search: {_search_counts(result)})"
         if result.ransac is not None:
             title.append(f"{_check_name(result)}: {result.num_inliers} inliers (green), "
                          f"{len(result) - result.num_inliers} outliers (red, dashed)")
@@ -213,7 +239,7 @@ def run_match(args) -> int:
                             size1=[int(gray1.shape[1]), int(gray1.shape[0])], model=what,
                             random_weights=matcher.random_weights, threshold=matcher.cfg.match.thr,
                             compute_dtype=matcher.cfg.compute_dtype, resize=dataclasses.asdict(matcher.cfg.resize),
-                            ransac=_check_info(result), timing=timing)
+                            ransac=_check_info(result), timing=timing, scale_search=_search_info(result))
                 write_matches(js, result, info)
                 written.append(str(js))
         except OSError as e:
@@ -223,6 +249,8 @@ def run_match(args) -> int:
     total = time.perf_counter() - t0
     checked = "" if result.ransac is None else (
         f", {result.num_inliers} {result.ransac} inliers ({_share(result)})")
+    if result.scale_factor is not None:
+        checked = f" at relative scale {result.scale_factor:g} (scale search){checked}"
     print(f"{len(result)} matches{checked} in {timing['total_s']:.2f} s (compile {timing['compile_s']:.2f} s, run "
           f"{timing['run_s']:.2f} s; {total:.2f} s in all) -> {', '.join(written)}")
     return 0

@@ -14,14 +14,20 @@ from topicfm_jax.evaluation.baselines import Method
 METHOD_NAMES = ("topicfm", "sift", "orb")
 
 
-def topicfm_method(matcher) -> Method:
+def topicfm_method(matcher, scale_factors=None) -> Method:
     """Wrap a `topicfm_jax.inference.matcher.Matcher` as a method (the caller sets its resize rule).
 
-    Besides the three arrays the dict carries topic_map0/1 [h, w] and covisible_topics [K_co] when
-    the matcher returns them (for `viz.draw_topics`)."""
+    scale_factors: None, the plain match; else a scale search over these relative factors
+    (`Matcher.match_scales`, the candidate with the most F inliers; the evaluation still runs its own
+    robust estimate on the returned matches). Besides the three arrays the dict carries
+    topic_map0/1 [h, w] and covisible_topics [K_co] when the matcher returns them (for
+    `viz.draw_topics`)."""
 
     def match(image0: np.ndarray, image1: np.ndarray) -> dict:
-        res = matcher(image0, image1)
+        if scale_factors is None:
+            res = matcher(image0, image1)
+        else:
+            res = matcher.match_scales(image0, image1, scale_factors, ransac=None)
         conf = np.asarray(res.confidence, dtype=np.float32).reshape(-1)
         k0 = np.asarray(res.keypoints0, dtype=np.float32).reshape(-1, 2)
         k1 = np.asarray(res.keypoints1, dtype=np.float32).reshape(-1, 2)
@@ -56,11 +62,16 @@ def load_topicfm(weights: str | None = None, random_preset: str | None = None, s
 
 
 def build_methods(names: str, weights: str | None = None, random_preset: str | None = None,
-                  seed: int = 0) -> tuple[dict[str, Method], dict[str, str]]:
+                  seed: int = 0, scale_factors=None) -> tuple[dict[str, Method], dict[str, str]]:
     """{label: method} and {label: description} for a comma list of method names, in its order.
 
     topicfm needs `weights` (a checkpoint folder) unless `random_preset` names a preset for random
-    weights (label topicfm[RANDOM-<preset>], a smoke test only). Unknown names -> SystemExit."""
+    weights (label topicfm[RANDOM-<preset>], a smoke test only). scale_factors (a tuple, or None):
+    topicfm with scale search over them, label topicfm[scales 1,0.5,2]. Unknown names -> SystemExit."""
+    if scale_factors is not None:
+        from topicfm_jax.inference.scale_search import check_factors
+
+        scale_factors = check_factors(scale_factors)
     methods, about = {}, {}
     for name in [m.strip() for m in names.split(",") if m.strip()]:
         if name == "sift":
@@ -74,15 +85,19 @@ def build_methods(names: str, weights: str | None = None, random_preset: str | N
             if random_preset is not None:
                 label = f"topicfm[RANDOM-{random_preset}]"
                 matcher = load_topicfm(random_preset=random_preset, seed=seed)
-                about[label] = (f"TopicFM with RANDOM weights (preset {random_preset}, seed {seed}): "
-                                "NOT a trained model, numbers are meaningless except as a smoke test")
+                desc = (f"TopicFM with RANDOM weights (preset {random_preset}, seed {seed}): "
+                        "NOT a trained model, numbers are meaningless except as a smoke test")
             else:
                 if not weights:
                     raise SystemExit("method topicfm needs --weights DIR (or --random-weights --preset NAME)")
                 label = "topicfm"
                 matcher = load_topicfm(weights=weights)
-                about[label] = f"TopicFM, weights {weights}"
-            methods[label] = topicfm_method(matcher)
+                desc = f"TopicFM, weights {weights}"
+            if scale_factors is not None:
+                label += "[scales " + ",".join(f"{f:g}" for f in scale_factors) + "]"
+                desc += "; scale search: one match per relative factor, the most F inliers wins"
+            methods[label] = topicfm_method(matcher, scale_factors)
+            about[label] = desc
         else:
             raise SystemExit(f"unknown method {name!r}; choose from {', '.join(METHOD_NAMES)}")
     return methods, about

@@ -263,6 +263,9 @@ def parse_args(argv=None):
     ap.add_argument("--data-root", help="image root for --scene-info")
     ap.add_argument("--out", default="runs/eval", help="output folder (default runs/eval)")
     ap.add_argument("--methods", default="topicfm,sift,orb", help="comma list of topicfm, sift, orb")
+    ap.add_argument("--scale-search", metavar="FACTORS",
+                    help="TopicFM matches each pair at these relative scales (comma list, e.g. 1,0.5,2) "
+                         "and keeps the one with the most F inliers (Matcher.match_scales); default: off")
     ap.add_argument("--limit", type=int, default=None, help="only the first N pairs (after --select)")
     ap.add_argument("--select", help="regex on pair ids, e.g. 'hpatches|wxbs'")
     ap.add_argument("--kinds", help=f"comma list of {', '.join(registry.KINDS)}")
@@ -279,6 +282,18 @@ def parse_args(argv=None):
     ap.add_argument("--restart", action="store_true",
                     help="ignore an earlier results.json in --out (default: continue it, same settings)")
     return ap.parse_args(argv)
+
+
+def scale_factors(text: str | None) -> tuple[float, ...] | None:
+    """--scale-search -> factors or None; a bad list -> SystemExit(2) with the reason."""
+    from topicfm_jax.inference.scale_search import parse_factors
+    from topicfm_jax.utils.images import InputError
+
+    try:
+        return parse_factors(text)
+    except InputError as e:
+        print(f"error: --scale-search: {e}", file=sys.stderr)
+        raise SystemExit(2) from None
 
 
 def options_from_args(args) -> EvalOptions:
@@ -302,7 +317,8 @@ def main(argv=None, extra_methods: dict | None = None) -> dict:
         print("error: no valid pair left to evaluate", file=sys.stderr)
         raise SystemExit(2)
     methods, about = build_methods(args.methods, weights=args.weights,
-                                   random_preset=args.preset if args.random_weights else None, seed=args.seed)
+                                   random_preset=args.preset if args.random_weights else None, seed=args.seed,
+                                   scale_factors=scale_factors(args.scale_search))
     for label, m in (extra_methods or {}).items():
         methods[label] = m
         about[label] = getattr(m, "__doc__", None) or label

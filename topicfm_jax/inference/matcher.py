@@ -39,6 +39,9 @@ class MatchResult:
     Geometric check (`Matcher(..., ransac="F"|"H")` or `result.checked(...)`; None when none ran):
     inliers [N] bool; ransac "F" | "H"; ransac_px, the threshold used (original pixels);
     ransac_model, the [3, 3] F or H found (None when too few matches or no model: all outliers).
+
+    Scale search (`Matcher.match_scales`; None otherwise): scale_factor, the relative factor whose
+    matches these are; scale_inliers, {factor: inlier count} of every factor tried, in order.
     """
 
     keypoints0: np.ndarray
@@ -54,6 +57,8 @@ class MatchResult:
     ransac: str | None = None
     ransac_px: float | None = None
     ransac_model: np.ndarray | None = None
+    scale_factor: float | None = None
+    scale_inliers: dict[float, int] | None = None
 
     def __len__(self) -> int:
         return len(self.confidence)
@@ -237,6 +242,16 @@ class Matcher:
         ransac "F" | "H" adds the geometric check (`result.inliers`); default None: none.
         """
         return self.match_batch([(image0, image1)], ransac=ransac, ransac_px=ransac_px)[0]
+
+    def match_scales(self, image0, image1, factors=None, *, ransac: str | None = "F",
+                     ransac_px: float | None = None) -> MatchResult:
+        """Match one pair at several relative scales and keep the one with the most inliers (for pairs
+        whose scales differ by 2x or more; see `inference.scale_search`). factors: relative zooms of
+        image1 against image0 (default (1, 0.5, 2)); each costs at most one plain match."""
+        from topicfm_jax.inference.scale_search import DEFAULT_FACTORS, match_scales
+
+        return match_scales(self, image0, image1, DEFAULT_FACTORS if factors is None else factors,
+                            ransac=ransac, ransac_px=ransac_px)
 
 
 def _result(out: MatchOutput, k: int, hw0, hw1, s0, s1, by_confidence: bool = False) -> MatchResult:
