@@ -170,8 +170,11 @@ def main(argv=None) -> int:
     weights = a.weights
     if weights is None and a.random_preset is None:
         weights = str(ROOT / "topicfm_jax" / "weights" / "lite")
-    methods, _ = build_methods(a.methods, weights=weights, random_preset=a.random_preset,
-                               scale_factors=parse_factors(a.scale_search))
+    try:
+        factors = parse_factors(a.scale_search)
+    except ValueError as e:  # InputError
+        p.error(f"--scale-search: {e}")
+    methods, _ = build_methods(a.methods, weights=weights, random_preset=a.random_preset, scale_factors=factors)
     print(f"{len(photos)} photos from {a.photos}, {size[0]}x{size[1]}, weights {weights or a.random_preset}")
     res = run(methods, photos, rotations, zooms, size, a.px) if rotations and zooms else {}
     for name, r in res.items():
