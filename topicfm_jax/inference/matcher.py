@@ -18,6 +18,7 @@ import numpy as np
 
 from topicfm_jax.config import COARSE_STRIDE, NETWORK_MULTIPLE, ModelConfig, ResizeConfig, preset
 from topicfm_jax.geometry import CHECK_MODELS, CHECK_PX, check_matches
+from topicfm_jax.inference import scale_search
 from topicfm_jax.inference.network import MatchOutput, compiled_network, variable_avals
 from topicfm_jax.inference.preprocess import common_bucket, pad_stack, prepare_image
 from topicfm_jax.inference.variables import calibrate_batch_stats, prepare_variables, preset_random_variables
@@ -243,15 +244,12 @@ class Matcher:
         """
         return self.match_batch([(image0, image1)], ransac=ransac, ransac_px=ransac_px)[0]
 
-    def match_scales(self, image0, image1, factors=None, *, ransac: str | None = "F",
+    def match_scales(self, image0, image1, factors=scale_search.DEFAULT_FACTORS, *, ransac: str | None = "F",
                      ransac_px: float | None = None) -> MatchResult:
         """Match one pair at several relative scales and keep the one with the most inliers (for pairs
         whose scales differ by 2x or more; see `inference.scale_search`). factors: relative zooms of
         image1 against image0 (default (1, 0.5, 2)); each costs at most one plain match."""
-        from topicfm_jax.inference.scale_search import DEFAULT_FACTORS, match_scales
-
-        return match_scales(self, image0, image1, DEFAULT_FACTORS if factors is None else factors,
-                            ransac=ransac, ransac_px=ransac_px)
+        return scale_search.match_scales(self, image0, image1, factors, ransac=ransac, ransac_px=ransac_px)
 
 
 def _result(out: MatchOutput, k: int, hw0, hw1, s0, s1, by_confidence: bool = False) -> MatchResult:
