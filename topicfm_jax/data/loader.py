@@ -54,7 +54,9 @@ def training_indices(source: Source | int, held: np.ndarray) -> np.ndarray:
     return np.setdiff1d(np.arange(total, dtype=np.int64), np.asarray(held, np.int64))
 
 
-def _stack(examples: Sequence[Mapping[str, Any]], rows: np.ndarray) -> dict[str, np.ndarray]:
+def stack_examples(examples: Sequence[Mapping[str, Any]], rows: np.ndarray) -> dict[str, np.ndarray]:
+    """One batch from source examples: each array entry stacked on a new leading axis (string entries
+    dropped), plus `index` [B] int32 = rows, the source indices. Errors name a key whose shapes differ."""
     out = {}
     for key, first in examples[0].items():
         if isinstance(first, str | bytes):
@@ -195,7 +197,7 @@ class Loader:
         self._fill()
         pos, rows, valid, futures = self._pending[0]
         try:
-            batch = _stack([f.result() for f in futures], rows)
+            batch = stack_examples([f.result() for f in futures], rows)
         except BaseException:
             self._cancel()  # the position stays; a retry reads this batch again
             raise

@@ -58,7 +58,7 @@ def run_batches(meta: dict, n_pairs: int, seed: int = 0, batch_size: int | None 
     pairs. `seed` picks which pairs; B is `batch_size` (default the run's global batch), the last batch
     may be smaller.
     """
-    from topicfm_jax.data.loader import _stack as stack_examples
+    from topicfm_jax.data.loader import stack_examples
     from topicfm_jax.training.loop import build_data
     from topicfm_jax.training.run_config import recorded_run_config
 
