@@ -3,11 +3,15 @@
     python benchmarks/learning_curve.py topicfm_jax/weights/lite/history.json \
         --metrics docs/lite_v2/metrics.jsonl --out topicfm_jax/weights/lite/learning_curve.png
 
-history.json (kept beside the weights, one entry per shipped phase):
+history.json (kept beside the weights, one entry per evaluated phase or checkpoint):
     {"sift_auc5": 52.2, "orb_auc5": 46.9,
      "phases": [{"name": "...", "pairs_seen": 2000, "dev_auc5": 45.4, ...}, ...]}
-The left panel plots each phase's dev AUC@5 (all homography pairs; hollow: a phase whose weights
-were not shipped, `"shipped": false`) with SIFT's and ORB's as lines;
+The left panel plots each phase's dev AUC@5 (all homography pairs), one line and colour per training
+run (the first word of the phase's name, e.g. "v8"; hollow: weights that were never shipped,
+`"shipped": false`; the shipped ones, filled, are labelled) with SIFT's and ORB's as lines. `--fit-from
+PAIRS` adds the least-squares line through every evaluation from PAIRS pairs on (phases with
+`"fit": false` left out), drawn on to `--extend-to` pairs: the read-off of what more of the same
+training would give;
 the right one, when --metrics is given, the periodic validation AUC@5 of a training run on its own
 held-out synthetic pairs (`val_auc5` in metrics.jsonl; pairs seen = pairs before the run + step x
 batch). `--mark STEP:TEXT` draws a dotted line at a training step of the run on that panel (e.g. where
@@ -21,6 +25,7 @@ import json
 from pathlib import Path
 
 import matplotlib
+import numpy as np
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
@@ -45,21 +50,51 @@ def parse_mark(text: str) -> tuple[int, str]:
         raise argparse.ArgumentTypeError(f"{text!r} is not STEP:TEXT, e.g. 2250:mild warps mixed in") from None
 
 
+def run_of(phase: dict) -> str:
+    """The training run a phase belongs to: the first word of its name ('v8 step 2000' -> 'v8')."""
+    return phase["name"].split()[0]
+
+
+def trend(phases: list[dict], from_pairs: int) -> dict:
+    """The dev AUC@5 of the phases from `from_pairs` pairs on (`"fit": false` ones left out) ->
+    {n, mean, std, slope_per_1000, intercept}: the least-squares line AUC = intercept + slope x pairs."""
+    pts = [(p["pairs_seen"], p["dev_auc5"]) for p in phases if p["pairs_seen"] >= from_pairs and p.get("fit", True)]
+    if len(pts) < 2:
+        raise ValueError(f"a trend needs two evaluations from {from_pairs} pairs on, found {len(pts)}")
+    x, y = np.array(pts, dtype=np.float64).T
+    slope, intercept = np.polyfit(x, y, 1)
+    return {"n": len(pts), "mean": float(y.mean()), "std": float(y.std()), "slope_per_1000": float(1e3 * slope),
+            "intercept": float(intercept)}
+
+
 def plot(history: dict, out: Path, metrics: Path | None = None, batch: int = 2, offset: int = 0,
-         marks: tuple[tuple[int, str], ...] = ()) -> Path:
+         marks: tuple[tuple[int, str], ...] = (), fit_from: int | None = None,
+         extend_to: int | None = None) -> Path:
     phases = history["phases"]
-    fig, axes = plt.subplots(1, 2 if metrics else 1, figsize=(11 if metrics else 6, 4), squeeze=False)
+    fig, axes = plt.subplots(1, 2 if metrics else 1, figsize=(12 if metrics else 7, 4.5), squeeze=False,
+                             width_ratios=[1.4, 1] if metrics else None)
     ax = axes[0, 0]
-    xs = [p["pairs_seen"] for p in phases]
-    ax.plot(xs, [p["dev_auc5"] for p in phases], "-", color="tab:blue", label="TopicFM lite, per phase")
-    for k, (x, p) in enumerate(zip(xs, phases)):
-        shipped = p.get("shipped", True)
-        ax.plot([x], [p["dev_auc5"]], "o", color="tab:blue", mfc="tab:blue" if shipped else "white")
-        label = p["name"].replace(" (not shipped)", "")  # hollow markers say it
-        ax.annotate(label, (x, p["dev_auc5"]), textcoords="offset points", xytext=(4, 6 if k % 2 else -8),
-                    fontsize=7, ha="left", va="bottom" if k % 2 else "top", rotation=30,
-                    rotation_mode="anchor")  # slanted: neighbouring phases' labels do not run into each other
-    ax.plot([], [], "o", color="tab:blue", mfc="white", label="not shipped (hollow)")
+    runs = list(dict.fromkeys(run_of(p) for p in phases))  # in order of first appearance
+    colours = plt.get_cmap("tab10")
+    for r, run in enumerate(runs):
+        pts = sorted((p["pairs_seen"], p["dev_auc5"], p.get("shipped", True), p["name"])
+                     for p in phases if run_of(p) == run)
+        c = colours(r % 10)
+        ax.plot([q[0] for q in pts], [q[1] for q in pts], "-", color=c, lw=1, label=run)
+        for x, y, shipped, name in pts:
+            ax.plot([x], [y], "o", ms=5, color=c, mfc=c if shipped else "white")
+            if shipped:
+                ax.annotate(name.replace(" (not shipped)", ""), (x, y), textcoords="offset points", xytext=(0, 7),
+                            fontsize=7, ha="center", va="bottom")
+    ax.plot([], [], "o", color="grey", mfc="white", label="never shipped (hollow)")
+    if fit_from is not None:
+        t = trend(phases, fit_from)
+        x_end = max([extend_to or 0] + [p["pairs_seen"] for p in phases])
+        xf = np.array([fit_from, x_end], dtype=np.float64)
+        ax.plot(xf, t["intercept"] + t["slope_per_1000"] * xf / 1e3, "-", color="black", lw=2, alpha=0.6,
+                label=f"fit from {fit_from:,} pairs ({t['n']} evals): {t['slope_per_1000']:+.2f} per 1,000")
+    if extend_to is not None:
+        ax.axvline(extend_to, color="grey", ls=":")
     for key, name, colour in (("sift_auc5", "SIFT", "tab:red"), ("orb_auc5", "ORB", "tab:green")):
         if key in history:
             ax.axhline(history[key], color=colour, ls="--", label=f"{name} ({history[key]:.1f})")
@@ -67,7 +102,7 @@ def plot(history: dict, out: Path, metrics: Path | None = None, batch: int = 2, 
     ax.set_ylabel("dev homography AUC@5 px (30 pairs)")
     ax.set_title("dev set (eval.py)")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, loc="lower right")
+    ax.legend(fontsize=7, loc="lower right", ncol=2)
     if metrics:
         vx, vy = validation_points(metrics, batch, offset)
         ax2 = axes[0, 1]
@@ -96,10 +131,20 @@ def main(argv=None) -> int:
     p.add_argument("--offset", type=int, default=0, help="pairs seen before the run started")
     p.add_argument("--mark", type=parse_mark, action="append", default=[],
                    help="STEP:TEXT, a dotted line at that step of the run on the validation panel (repeatable)")
+    p.add_argument("--fit-from", type=int, help="draw the least-squares line through the evaluations from PAIRS on")
+    p.add_argument("--extend-to", type=int, help="draw that line on to PAIRS pairs (a dotted line marks it)")
     p.add_argument("--out", required=True)
     a = p.parse_args(argv)
-    out = plot(json.loads(Path(a.history).read_text()), Path(a.out), Path(a.metrics) if a.metrics else None,
-               a.batch, a.offset, tuple(a.mark))
+    history = json.loads(Path(a.history).read_text())
+    try:
+        out = plot(history, Path(a.out), Path(a.metrics) if a.metrics else None, a.batch, a.offset, tuple(a.mark),
+                   a.fit_from, a.extend_to)
+    except ValueError as e:
+        p.error(str(e))
+    if a.fit_from is not None:
+        t = trend(history["phases"], a.fit_from)
+        print(f"fit from {a.fit_from} pairs: {t['n']} evaluations, mean {t['mean']:.1f}, std {t['std']:.1f}, "
+              f"slope {t['slope_per_1000']:+.3f} per 1,000 pairs")
     print(f"wrote {out}")
     return 0
 

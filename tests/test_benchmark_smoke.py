@@ -97,6 +97,33 @@ def test_learning_curve_plots_history_and_validation(tmp_path):
         learning_curve.parse_mark("later:x")
 
 
+def test_learning_curve_trend_fits_the_evaluations_from_a_pair_count(tmp_path, capsys):
+    """The fitted line: only evaluations from --fit-from on, `"fit": false` left out; runs split by name."""
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import learning_curve
+
+    phases = [{"name": "v1", "pairs_seen": 1000, "dev_auc5": 10.0},  # before fit_from
+              {"name": "v2 step 500", "pairs_seen": 2000, "dev_auc5": 40.0, "shipped": False},
+              {"name": "v2 step 1000", "pairs_seen": 4000, "dev_auc5": 44.0},
+              {"name": "v3 step 500", "pairs_seen": 3000, "dev_auc5": 0.0, "fit": False},  # left out
+              {"name": "v3 step 1000", "pairs_seen": 6000, "dev_auc5": 48.0, "shipped": False}]
+    t = learning_curve.trend(phases, 2000)
+    assert t["n"] == 3 and t["mean"] == pytest.approx(44.0)
+    assert t["slope_per_1000"] == pytest.approx(2.0) and t["intercept"] == pytest.approx(36.0)
+    assert [learning_curve.run_of(p) for p in phases] == ["v1", "v2", "v2", "v3", "v3"]
+    with pytest.raises(ValueError, match="two evaluations from 5000"):
+        learning_curve.trend(phases, 5000)
+    hist = tmp_path / "history.json"
+    hist.write_text(json.dumps({"sift_auc5": 52.2, "phases": phases}))
+    out = tmp_path / "curve.png"
+    assert learning_curve.main([str(hist), "--fit-from", "2000", "--extend-to", "8000", "--out", str(out)]) == 0
+    assert out.stat().st_size > 10_000
+    assert "3 evaluations, mean 44.0" in capsys.readouterr().out
+    with pytest.raises(SystemExit) as e:
+        learning_curve.main([str(hist), "--fit-from", "5000", "--out", str(out)])
+    assert e.value.code == 2
+
+
 def test_loss_curve_paths_compares_every_pair_by_window(capsys):
     """loss_curve_paths.compare: relative differences per pair of paths and window of steps (no training)."""
     sys.path.insert(0, str(ROOT / "benchmarks"))
