@@ -57,19 +57,20 @@ def run_of(phase: dict) -> str:
 
 def trend(phases: list[dict], from_pairs: int) -> dict:
     """The dev AUC@5 of the phases from `from_pairs` pairs on (`"fit": false` ones left out) ->
-    {n, mean, std, slope_per_1000, intercept}: the least-squares line AUC = intercept + slope x pairs."""
+    {from_pairs, n, mean, std, slope_per_1000, intercept}: the least-squares line AUC = intercept + slope x pairs."""
     pts = [(p["pairs_seen"], p["dev_auc5"]) for p in phases if p["pairs_seen"] >= from_pairs and p.get("fit", True)]
     if len(pts) < 2:
         raise ValueError(f"a trend needs two evaluations from {from_pairs} pairs on, found {len(pts)}")
     x, y = np.array(pts, dtype=np.float64).T
     slope, intercept = np.polyfit(x, y, 1)
-    return {"n": len(pts), "mean": float(y.mean()), "std": float(y.std()), "slope_per_1000": float(1e3 * slope),
-            "intercept": float(intercept)}
+    return {"from_pairs": from_pairs, "n": len(pts), "mean": float(y.mean()), "std": float(y.std()),
+            "slope_per_1000": float(1e3 * slope), "intercept": float(intercept)}
 
 
 def plot(history: dict, out: Path, metrics: Path | None = None, batch: int = 2, offset: int = 0,
-         marks: tuple[tuple[int, str], ...] = (), fit_from: int | None = None,
+         marks: tuple[tuple[int, str], ...] = (), fit: dict | None = None,
          extend_to: int | None = None) -> Path:
+    """`fit`: a `trend` to draw as a line from its first pair count on to `extend_to` (or the last phase)."""
     phases = history["phases"]
     fig, axes = plt.subplots(1, 2 if metrics else 1, figsize=(12 if metrics else 7, 4.5), squeeze=False,
                              width_ratios=[1.4, 1] if metrics else None)
@@ -84,15 +85,15 @@ def plot(history: dict, out: Path, metrics: Path | None = None, batch: int = 2, 
         for x, y, shipped, name in pts:
             ax.plot([x], [y], "o", ms=5, color=c, mfc=c if shipped else "white")
             if shipped:
-                ax.annotate(name.replace(" (not shipped)", ""), (x, y), textcoords="offset points", xytext=(0, 7),
+                ax.annotate(name, (x, y), textcoords="offset points", xytext=(0, 7),
                             fontsize=7, ha="center", va="bottom")
     ax.plot([], [], "o", color="grey", mfc="white", label="never shipped (hollow)")
-    if fit_from is not None:
-        t = trend(phases, fit_from)
+    if fit is not None:
         x_end = max([extend_to or 0] + [p["pairs_seen"] for p in phases])
-        xf = np.array([fit_from, x_end], dtype=np.float64)
-        ax.plot(xf, t["intercept"] + t["slope_per_1000"] * xf / 1e3, "-", color="black", lw=2, alpha=0.6,
-                label=f"fit from {fit_from:,} pairs ({t['n']} evals): {t['slope_per_1000']:+.2f} per 1,000")
+        xf = np.array([fit["from_pairs"], x_end], dtype=np.float64)
+        ax.plot(xf, fit["intercept"] + fit["slope_per_1000"] * xf / 1e3, "-", color="black", lw=2, alpha=0.6,
+                label=f"fit from {fit['from_pairs']:,} pairs ({fit['n']} evals): "
+                      f"{fit['slope_per_1000']:+.2f} per 1,000")
     if extend_to is not None:
         ax.axvline(extend_to, color="grey", ls=":")
     for key, name, colour in (("sift_auc5", "SIFT", "tab:red"), ("orb_auc5", "ORB", "tab:green")):
@@ -136,15 +137,16 @@ def main(argv=None) -> int:
     p.add_argument("--out", required=True)
     a = p.parse_args(argv)
     history = json.loads(Path(a.history).read_text())
-    try:
-        out = plot(history, Path(a.out), Path(a.metrics) if a.metrics else None, a.batch, a.offset, tuple(a.mark),
-                   a.fit_from, a.extend_to)
-    except ValueError as e:
-        p.error(str(e))
+    fit = None
     if a.fit_from is not None:
-        t = trend(history["phases"], a.fit_from)
-        print(f"fit from {a.fit_from} pairs: {t['n']} evaluations, mean {t['mean']:.1f}, std {t['std']:.1f}, "
-              f"slope {t['slope_per_1000']:+.3f} per 1,000 pairs")
+        try:
+            fit = trend(history["phases"], a.fit_from)
+        except ValueError as e:
+            p.error(str(e))
+        print(f"fit from {a.fit_from} pairs: {fit['n']} evaluations, mean {fit['mean']:.1f}, std {fit['std']:.1f}, "
+              f"slope {fit['slope_per_1000']:+.3f} per 1,000 pairs")
+    out = plot(history, Path(a.out), Path(a.metrics) if a.metrics else None, a.batch, a.offset, tuple(a.mark),
+               fit, a.extend_to)
     print(f"wrote {out}")
     return 0
 
