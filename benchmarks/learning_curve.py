@@ -1,7 +1,7 @@
 """The shipped model's learning curve: dev-set homography AUC@5 against synthetic pairs seen.
 
     python benchmarks/learning_curve.py topicfm_jax/weights/lite/history.json \
-        --metrics docs/lite_v2/metrics.jsonl --out topicfm_jax/weights/lite/learning_curve.png
+        --metrics docs/lite_v2/metrics.jsonl --offset 2000 --out topicfm_jax/weights/lite/learning_curve.png
 
 history.json (kept beside the weights, one entry per evaluated phase or checkpoint):
     {"sift_auc5": 52.2, "orb_auc5": 46.9,
@@ -12,10 +12,12 @@ run (the first word of the phase's name, e.g. "v8"; hollow: weights that were ne
 PAIRS` adds the least-squares line through every evaluation from PAIRS pairs on (phases with
 `"fit": false` left out), drawn on to `--extend-to` pairs: the read-off of what more of the same
 training would give;
-the right one, when --metrics is given, the periodic validation AUC@5 of a training run on its own
+the right one, when --metrics is given, the periodic validation AUC@5 of training runs on their own
 held-out synthetic pairs (`val_auc5` in metrics.jsonl; pairs seen = pairs before the run + step x
-batch). `--mark STEP:TEXT` draws a dotted line at a training step of the run on that panel (e.g. where
-the data mix, and with it the held-out pairs, changed).
+batch). `--metrics PATH` repeats, one line per run, named after the file's folder; `--offset N` gives
+each run's pairs before it, in the same order (0 where left out). `--mark STEP:TEXT` draws a dotted
+line at a training step of the first run on that panel (e.g. where the data mix, and with it the
+held-out pairs, changed). Runs validate on different held-out pairs, so compare each line with itself.
 """
 
 from __future__ import annotations
@@ -67,12 +69,14 @@ def trend(phases: list[dict], from_pairs: int) -> dict:
             "slope_per_1000": float(1e3 * slope), "intercept": float(intercept)}
 
 
-def plot(history: dict, out: Path, metrics: Path | None = None, batch: int = 2, offset: int = 0,
+def plot(history: dict, out: Path, metrics: tuple[tuple[Path, int], ...] = (), batch: int = 2,
          marks: tuple[tuple[int, str], ...] = (), fit: dict | None = None,
          extend_to: int | None = None) -> Path:
-    """`fit`: a `trend` to draw as a line from its first pair count on to `extend_to` (or the last phase)."""
+    """`metrics`: (metrics.jsonl, pairs before the run) per run for the validation panel (none: no panel);
+    `marks` are steps of the first. `fit`: a `trend` to draw as a line from its first pair count on to
+    `extend_to` (or the last phase)."""
     phases = history["phases"]
-    fig, axes = plt.subplots(1, 2 if metrics else 1, figsize=(12 if metrics else 7, 4.5), squeeze=False,
+    fig, axes = plt.subplots(1, 2 if metrics else 1, figsize=(12 if metrics else 7, 4.5), squeeze=False, sharex=True,
                              width_ratios=[1.4, 1] if metrics else None)
     ax = axes[0, 0]
     runs = list(dict.fromkeys(run_of(p) for p in phases))  # in order of first appearance
@@ -105,18 +109,22 @@ def plot(history: dict, out: Path, metrics: Path | None = None, batch: int = 2, 
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, loc="lower right", ncol=2)
     if metrics:
-        vx, vy = validation_points(metrics, batch, offset)
         ax2 = axes[0, 1]
-        ax2.plot(vx, vy, ".-", color="tab:purple")
+        val_colours = ("tab:purple", "tab:brown", "tab:olive", "tab:cyan")
+        for i, (path, offset) in enumerate(metrics):
+            vx, vy = validation_points(path, batch, offset)
+            ax2.plot(vx, vy, ".-", color=val_colours[i % len(val_colours)], label=path.parent.name)
+        first_offset = metrics[0][1]
         for step, label in marks:
-            x = offset + step * batch
+            x = first_offset + step * batch
             ax2.axvline(x, color="grey", ls=":")
             ax2.annotate(label, (x, 0.02), xycoords=("data", "axes fraction"), fontsize=8, rotation=90,
                          xytext=(3, 0), textcoords="offset points", va="bottom")
         ax2.set_xlabel("synthetic pairs seen")
         ax2.set_ylabel("validation AUC@5 px (held-out synthetic)")
-        ax2.set_title(f"training run: {metrics.parent.name}")
+        ax2.set_title("training runs (each on its own held-out pairs)")
         ax2.grid(alpha=0.3)
+        ax2.legend(fontsize=7, loc="lower right")
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=110)
@@ -127,15 +135,20 @@ def plot(history: dict, out: Path, metrics: Path | None = None, batch: int = 2, 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("history")
-    p.add_argument("--metrics", help="a training run's metrics.jsonl for the validation panel")
-    p.add_argument("--batch", type=int, default=2, help="the run's batch size (pairs per step)")
-    p.add_argument("--offset", type=int, default=0, help="pairs seen before the run started")
+    p.add_argument("--metrics", action="append", default=[],
+                   help="a training run's metrics.jsonl for the validation panel (repeatable: one line per run)")
+    p.add_argument("--batch", type=int, default=2, help="the runs' batch size (pairs per step)")
+    p.add_argument("--offset", type=int, action="append", default=[],
+                   help="pairs seen before the run started, one per --metrics in order (default 0)")
     p.add_argument("--mark", type=parse_mark, action="append", default=[],
-                   help="STEP:TEXT, a dotted line at that step of the run on the validation panel (repeatable)")
+                   help="STEP:TEXT, a dotted line at that step of the first run on the validation panel (repeatable)")
     p.add_argument("--fit-from", type=int, help="draw the least-squares line through the evaluations from PAIRS on")
     p.add_argument("--extend-to", type=int, help="draw that line on to PAIRS pairs (a dotted line marks it)")
     p.add_argument("--out", required=True)
     a = p.parse_args(argv)
+    if len(a.offset) > len(a.metrics):
+        p.error(f"{len(a.offset)} --offset values for {len(a.metrics)} --metrics files: give one offset per run")
+    runs = tuple((Path(m), o) for m, o in zip(a.metrics, a.offset + [0] * (len(a.metrics) - len(a.offset))))
     history = json.loads(Path(a.history).read_text())
     fit = None
     if a.fit_from is not None:
@@ -145,8 +158,7 @@ def main(argv=None) -> int:
             p.error(str(e))
         print(f"fit from {a.fit_from} pairs: {fit['n']} evaluations, mean {fit['mean']:.1f}, std {fit['std']:.1f}, "
               f"slope {fit['slope_per_1000']:+.3f} per 1,000 pairs")
-    out = plot(history, Path(a.out), Path(a.metrics) if a.metrics else None, a.batch, a.offset, tuple(a.mark),
-               fit, a.extend_to)
+    out = plot(history, Path(a.out), runs, a.batch, tuple(a.mark), fit, a.extend_to)
     print(f"wrote {out}")
     return 0
 

@@ -88,10 +88,22 @@ def test_learning_curve_plots_history_and_validation(tmp_path):
     metrics = tmp_path / "metrics.jsonl"
     metrics.write_text("\n".join(json.dumps(m) for m in (
         {"step": 10, "loss": 1.0}, {"step": 500, "val_auc5": 0.29}, {"step": 1000, "val_auc5": 0.31})))
+    (tmp_path / "h.json").write_text(json.dumps(hist))
     xs, ys = learning_curve.validation_points(metrics, 2, 2000)
     assert xs == [3000, 4000] and ys == pytest.approx([29.0, 31.0])
-    out = learning_curve.plot(hist, tmp_path / "curve.png", metrics, 2, 2000, ((500, "data changed"),))
+    out = learning_curve.plot(hist, tmp_path / "curve.png", ((metrics, 2000),), 2, ((500, "data changed"),))
     assert out.stat().st_size > 10_000
+    # two runs on the validation panel; offsets pair with --metrics in order, a missing one is 0
+    other = tmp_path / "run_b" / "metrics.jsonl"
+    other.parent.mkdir()
+    other.write_text(json.dumps({"step": 250, "val_auc5": 0.5}))
+    both = tmp_path / "both.png"
+    assert learning_curve.main([str(tmp_path / "h.json"), "--metrics", str(metrics), "--offset", "2000",
+                                "--metrics", str(other), "--out", str(both)]) == 0
+    assert both.stat().st_size > out.stat().st_size // 2
+    with pytest.raises(SystemExit):
+        learning_curve.main([str(tmp_path / "h.json"), "--metrics", str(metrics), "--offset", "1",
+                             "--offset", "2", "--out", str(both)])
     assert learning_curve.parse_mark("2250:mild warps") == (2250, "mild warps")
     with pytest.raises(Exception, match="STEP:TEXT"):
         learning_curve.parse_mark("later:x")
