@@ -97,7 +97,7 @@ def plot(history: dict, out: Path, metrics: tuple[tuple[Path, int], ...] = (), b
         xf = np.array([fit["from_pairs"], x_end], dtype=np.float64)
         ax.plot(xf, fit["intercept"] + fit["slope_per_1000"] * xf / 1e3, "-", color="black", lw=2, alpha=0.6,
                 label=f"fit from {fit['from_pairs']:,} pairs ({fit['n']} evals): "
-                      f"{fit['slope_per_1000']:+.2f} per 1,000")
+                      f"{fit['slope_per_1000']:+.3f} per 1,000")
     if extend_to is not None:
         ax.axvline(extend_to, color="grey", ls=":")
     for key, name, colour in (("sift_auc5", "SIFT", "tab:red"), ("orb_auc5", "ORB", "tab:green")):
