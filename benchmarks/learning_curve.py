@@ -52,6 +52,13 @@ def parse_mark(text: str) -> tuple[int, str]:
         raise argparse.ArgumentTypeError(f"{text!r} is not STEP:TEXT, e.g. 2250:mild warps mixed in") from None
 
 
+def pair_runs(metrics: list[str], offsets: list[int]) -> tuple[tuple[Path, int], ...]:
+    """The --metrics files with their --offset values, in order; runs without one start at 0 pairs."""
+    if len(offsets) > len(metrics):
+        raise ValueError(f"{len(offsets)} --offset values for {len(metrics)} --metrics files: give one offset per run")
+    return tuple((Path(m), o) for m, o in zip(metrics, offsets + [0] * (len(metrics) - len(offsets))))
+
+
 def run_of(phase: dict) -> str:
     """The training run a phase belongs to: the first word of its name ('v8 step 2000' -> 'v8')."""
     return phase["name"].split()[0]
@@ -146,9 +153,10 @@ def main(argv=None) -> int:
     p.add_argument("--extend-to", type=int, help="draw that line on to PAIRS pairs (a dotted line marks it)")
     p.add_argument("--out", required=True)
     a = p.parse_args(argv)
-    if len(a.offset) > len(a.metrics):
-        p.error(f"{len(a.offset)} --offset values for {len(a.metrics)} --metrics files: give one offset per run")
-    runs = tuple((Path(m), o) for m, o in zip(a.metrics, a.offset + [0] * (len(a.metrics) - len(a.offset))))
+    try:
+        runs = pair_runs(a.metrics, a.offset)
+    except ValueError as e:
+        p.error(str(e))
     history = json.loads(Path(a.history).read_text())
     fit = None
     if a.fit_from is not None:

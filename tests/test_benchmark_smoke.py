@@ -94,6 +94,10 @@ def test_learning_curve_plots_history_and_validation(tmp_path):
     out = learning_curve.plot(hist, tmp_path / "curve.png", ((metrics, 2000),), 2, ((500, "data changed"),))
     assert out.stat().st_size > 10_000
     # two runs on the validation panel; offsets pair with --metrics in order, a missing one is 0
+    assert learning_curve.pair_runs(["a/m.jsonl", "b/m.jsonl"], [2000]) == ((Path("a/m.jsonl"), 2000),
+                                                                            (Path("b/m.jsonl"), 0))
+    with pytest.raises(ValueError, match="one offset per run"):
+        learning_curve.pair_runs(["a/m.jsonl"], [1, 2])
     other = tmp_path / "run_b" / "metrics.jsonl"
     other.parent.mkdir()
     other.write_text(json.dumps({"step": 250, "val_auc5": 0.5}))
