@@ -14,7 +14,8 @@ PAIRS` adds the least-squares line through every evaluation from PAIRS pairs on 
 training would give;
 the right one, when --metrics is given, the periodic validation AUC@5 of training runs on their own
 held-out synthetic pairs (`val_auc5` in metrics.jsonl; pairs seen = pairs before the run + step x
-batch). `--metrics PATH` repeats, one line per run, named after the file's folder; `--offset N` gives
+batch). `--metrics PATH` repeats, one line per run, named after the file's folder and drawn in that
+run's colour from the left panel when the folder names it ('lite_v8' -> v8); `--offset N` gives
 each run's pairs before it, in the same order (0 where left out). `--mark STEP:TEXT` draws a dotted
 line at a training step of the first run on that panel (e.g. where the data mix, and with it the
 held-out pairs, changed). Runs validate on different held-out pairs, so compare each line with itself.
@@ -64,6 +65,12 @@ def run_of(phase: dict) -> str:
     return phase["name"].split()[0]
 
 
+def run_of_folder(folder: str, runs: list[str]) -> str | None:
+    """The run a training folder holds ('lite_v8' or 'v8' -> 'v8'), so that its validation line takes the
+    run's colour from the dev panel; None when no run matches (matplotlib then picks the colour)."""
+    return next((r for r in runs if folder == r or folder.endswith("_" + r)), None)
+
+
 def trend(phases: list[dict], from_pairs: int) -> dict:
     """The dev AUC@5 of the phases from `from_pairs` pairs on (`"fit": false` ones left out) ->
     {from_pairs, n, mean, std, slope_per_1000, intercept}: the least-squares line AUC = intercept + slope x pairs."""
@@ -88,10 +95,10 @@ def plot(history: dict, out: Path, metrics: tuple[tuple[Path, int], ...] = (), b
     ax = axes[0, 0]
     runs = list(dict.fromkeys(run_of(p) for p in phases))  # in order of first appearance
     colours = plt.get_cmap("tab10")
-    for r, run in enumerate(runs):
+    colour_of = {run: colours(r % 10) for r, run in enumerate(runs)}
+    for run, c in colour_of.items():
         pts = sorted((p["pairs_seen"], p["dev_auc5"], p.get("shipped", True), p["name"])
                      for p in phases if run_of(p) == run)
-        c = colours(r % 10)
         ax.plot([q[0] for q in pts], [q[1] for q in pts], "-", color=c, lw=1, label=run)
         for x, y, shipped, name in pts:
             ax.plot([x], [y], "o", ms=5, color=c, mfc=c if shipped else "white")
@@ -117,10 +124,9 @@ def plot(history: dict, out: Path, metrics: tuple[tuple[Path, int], ...] = (), b
     ax.legend(fontsize=7, loc="lower right", ncol=2)
     if metrics:
         ax2 = axes[0, 1]
-        val_colours = ("tab:purple", "tab:brown", "tab:olive", "tab:cyan")
-        for i, (path, offset) in enumerate(metrics):
+        for path, offset in metrics:
             vx, vy = validation_points(path, batch, offset)
-            ax2.plot(vx, vy, ".-", color=val_colours[i % len(val_colours)], label=path.parent.name)
+            ax2.plot(vx, vy, ".-", color=colour_of.get(run_of_folder(path.parent.name, runs)), label=path.parent.name)
         first_offset = metrics[0][1]
         for step, label in marks:
             x = first_offset + step * batch

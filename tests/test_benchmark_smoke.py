@@ -98,6 +98,9 @@ def test_learning_curve_plots_history_and_validation(tmp_path):
                                                                             (Path("b/m.jsonl"), 0))
     with pytest.raises(ValueError, match="one offset per run"):
         learning_curve.pair_runs(["a/m.jsonl"], [1, 2])
+    # a run folder takes its run's colour from the dev panel: 'lite_v8' is v8, not v18
+    assert [learning_curve.run_of_folder(f, ["v1", "v8", "v18"]) for f in ("lite_v8", "v18", "lite_v2")] == \
+        ["v8", "v18", None]
     other = tmp_path / "run_b" / "metrics.jsonl"
     other.parent.mkdir()
     other.write_text(json.dumps({"step": 250, "val_auc5": 0.5}))
