@@ -100,6 +100,50 @@ def test_schedule_warmup_and_milestones():
     assert float(f(350)) == pytest.approx(base / 4)
 
 
+def test_fine_lr_scale_scales_only_the_fine_stage_updates():
+    """--fine-lr-scale s: the fine network's and the 1/4-1/2 decoder's updates are s times those of
+    the same optimiser without it (Adam's state is per parameter), every other update is unchanged;
+    the flag reaches TrainConfig, and a run keeps its optimiser layout on resume."""
+    from topicfm_jax.models.topicfm import init_variables
+    from topicfm_jax.training import flags
+    from topicfm_jax.training.resume import check_resumable
+    from topicfm_jax.training.run_config import RunConfig, SetupError
+    from topicfm_jax.training.step import fine_stage_mask, make_optimizer
+
+    params = init_variables(CFG, jax.random.PRNGKey(0))["params"]
+    mask = fine_stage_mask(params)
+    bb = mask["backbone"]
+    assert all(jax.tree.leaves(bb["layer1_outconv2"])) and all(jax.tree.leaves(mask["loftr_fine"]))
+    assert not any(jax.tree.leaves(mask["loftr_coarse"])) and not any(jax.tree.leaves(bb["layer3_outconv2"]))
+    assert not any(jax.tree.leaves(bb["layer1_0"]))  # the encoder also feeds the coarse map
+    leaves, tree = jax.tree.flatten(params)
+    keys = jax.random.split(jax.random.PRNGKey(1), len(leaves))
+    grads = jax.tree.unflatten(tree, [1e-3 * jax.random.normal(k, x.shape) for k, x in zip(keys, leaves)])
+    tc = TrainConfig(lr=1e-3, warmup_steps=0)
+    updates = []
+    for scale in (1.0, 4.0):
+        tx = make_optimizer(dataclasses.replace(tc, fine_lr_scale=scale))
+        state = tx.init(params)
+        for _ in range(2):  # the second step has Adam's moments and the weight decay in it
+            u, state = tx.update(grads, state, params)
+        updates.append(u)
+    for base, scaled, fine in zip(*(jax.tree.leaves(t) for t in (*updates, mask))):
+        np.testing.assert_allclose(np.asarray(scaled), np.asarray(base) * (4.0 if fine else 1.0), rtol=1e-6, atol=1e-12)
+    assert np.abs(np.asarray(jax.tree.leaves(updates[0])[0])).max() > 0
+
+    args = flags.parse_args(["--steps", "3", "--ckpt-dir", "x", "--fine-lr-scale", "4"])
+    assert flags.configs(args)[1].fine_lr_scale == 4.0
+    old = {"model": CFG.to_dict(), "train": {"batch_size": 2}}  # recorded before the field existed: 1
+    run = RunConfig(steps=9, resume=True)
+    check_resumable(old, CFG, TrainConfig(), run, "runs/a")
+    with pytest.raises(SetupError, match="--fine-lr-scale 1, .* --init runs/a for --fine-lr-scale 4"):
+        check_resumable(old, CFG, TrainConfig(fine_lr_scale=4.0), run, "runs/a")
+    scaled = {**old, "train": {"batch_size": 2, "fine_lr_scale": 4.0}}
+    check_resumable(scaled, CFG, TrainConfig(fine_lr_scale=8.0), run, "runs/a")
+    with pytest.raises(SetupError, match="resume it with a scale other than 1"):
+        check_resumable(scaled, CFG, TrainConfig(), run, "runs/a")
+
+
 def _params(state):
     return [np.asarray(x) for x in jax.tree.leaves(jax.device_get(state.params))]
 

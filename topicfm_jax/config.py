@@ -253,7 +253,9 @@ class TrainConfig:
 
     The learning rate is `canonical_lr * batch_size / canonical_bs` unless `lr` is given. The
     schedule warms up linearly from `warmup_ratio * lr` over `warmup_steps`, then multiplies by
-    `gamma` at each milestone (in steps).
+    `gamma` at each milestone (in steps). `fine_lr_scale` multiplies the learning rate (and so the
+    decoupled weight decay) of the fine stage's own parameters (`training.step.FINE_STAGE`): the
+    optimiser is AdamW after a global-norm clip, so loss weights alone do not change their step size.
     """
 
     batch_size: int = 2
@@ -266,6 +268,7 @@ class TrainConfig:
     milestones: tuple[int, ...] = (30_000, 60_000, 90_000, 120_000)
     gamma: float = 0.5
     grad_clip: float = 0.5
+    fine_lr_scale: float = 1.0
     image_hw: tuple[int, int] = (240, 320)
     seed: int = 0
 

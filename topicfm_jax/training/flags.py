@@ -109,6 +109,9 @@ def build_parser(description: str | None = None) -> argparse.ArgumentParser:
                    help=f"linear warm-up steps (default {tc.warmup_steps})")
     p.add_argument("--milestones", type=milestones, default=tc.milestones,
                    help=f"comma-separated steps where the lr halves (default {','.join(map(str, tc.milestones))})")
+    p.add_argument("--fine-lr-scale", type=positive_float, default=tc.fine_lr_scale,
+                   help="multiply the learning rate of the fine stage's own parameters (the fine network and "
+                   f"the backbone's 1/4 and 1/2 decoder levels) by this (default {tc.fine_lr_scale:g})")
     p.add_argument("--seed", type=count, default=tc.seed)
     p.add_argument("--ckpt-dir", required=True)
     p.add_argument("--resume", action="store_true", help="continue from the latest checkpoint in --ckpt-dir")
@@ -180,7 +183,8 @@ def configs(args: argparse.Namespace):
     if args.loss_balance is not None:
         model = model.replace(loss=dataclasses.replace(model.loss, balance=args.loss_balance))
     train = TrainConfig(batch_size=args.batch_size, lr=args.lr, seed=args.seed, image_hw=tuple(args.size),
-                        warmup_steps=args.warmup_steps, milestones=tuple(args.milestones))
+                        warmup_steps=args.warmup_steps, milestones=tuple(args.milestones),
+                        fine_lr_scale=args.fine_lr_scale)
     check_data_flags(args)
     try:
         run = RunConfig(

@@ -48,7 +48,8 @@ def same_model(old, new) -> bool:
 def check_resumable(old_meta: dict | None, model_cfg, train_cfg, run, workdir) -> None:
     """SetupError unless a run folder whose config.json is `old_meta` (None: none written) can go on
     with these settings: the same model config (but for `loss.balance`, a choice of the run like the
-    schedule), and the same global batch (the data position counts global batches). Anything else may
+    schedule), the same global batch (the data position counts global batches), and a fine-stage
+    learning-rate scale on the same side of 1 (the optimiser state's layout). Anything else may
     change between sessions."""
     from topicfm_jax.config import ModelConfig
     from topicfm_jax.training.run_config import SetupError
@@ -60,3 +61,9 @@ def check_resumable(old_meta: dict | None, model_cfg, train_cfg, run, workdir) -
     if old_batch != train_cfg.batch_size:
         raise SetupError(f"{workdir} was trained with --batch-size {old_batch} (global); resume "
                          "with the same global batch size (the data position counts global batches)")
+    old_scale = (old_meta or {}).get("train", {}).get("fine_lr_scale", 1.0)
+    if (old_scale == 1.0) != (train_cfg.fine_lr_scale == 1.0):
+        raise SetupError(f"{workdir} was trained with --fine-lr-scale {old_scale:g}, whose optimiser state "
+                         f"{'has no' if old_scale == 1.0 else 'has a'} fine-stage entry; resume it with a scale "
+                         f"{'of 1' if old_scale == 1.0 else 'other than 1'}, or start a new --ckpt-dir with "
+                         f"--init {workdir} for --fine-lr-scale {train_cfg.fine_lr_scale:g}")

@@ -59,12 +59,34 @@ def learning_rate_schedule(tc: TrainConfig) -> optax.Schedule:
     return schedule
 
 
+# The parameters that only the fine stage uses: the fine network and the backbone's decoder levels
+# below 1/8 (they make the 1/2 map from the 1/8 one; the encoder's layer1/layer2 also feed the coarse map).
+FINE_STAGE = {
+    "networks": ("loftr_fine", "fine_net"),
+    "backbone": ("layer2_outconv", "layer2_outconv2", "layer1_outconv", "layer1_outconv2"),
+}
+
+
+def fine_stage_mask(params) -> Any:
+    """A pytree of bools like `params`: True on the fine stage's own parameters (FINE_STAGE)."""
+    def top(name, sub):
+        if name == "backbone":
+            return {k: jax.tree.map(lambda _, f=k in FINE_STAGE["backbone"]: f, v) for k, v in sub.items()}
+        return jax.tree.map(lambda _, f=name in FINE_STAGE["networks"]: f, sub)
+
+    return {k: top(k, v) for k, v in params.items()}
+
+
 def make_optimizer(tc: TrainConfig) -> optax.GradientTransformation:
-    """Global-norm clipping, then AdamW (decoupled weight decay) on the schedule."""
-    return optax.chain(
-        optax.clip_by_global_norm(tc.grad_clip),
-        optax.adamw(learning_rate_schedule(tc), weight_decay=tc.weight_decay),
-    )
+    """Global-norm clipping, then AdamW (decoupled weight decay) on the schedule; with
+    `tc.fine_lr_scale` != 1 the fine stage's updates are then scaled by it (its own learning rate).
+    The optimiser state has one more (empty) entry then, so `resume.check_resumable` keeps a run on
+    one side of 1."""
+    parts = [optax.clip_by_global_norm(tc.grad_clip),
+             optax.adamw(learning_rate_schedule(tc), weight_decay=tc.weight_decay)]
+    if tc.fine_lr_scale != 1.0:
+        parts.append(optax.masked(optax.scale(tc.fine_lr_scale), fine_stage_mask))
+    return optax.chain(*parts)
 
 
 def create_state(cfg: ModelConfig, tc: TrainConfig, variables=None) -> TrainState:
