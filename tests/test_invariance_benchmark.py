@@ -82,3 +82,33 @@ def test_cli_prints_the_tables_and_writes_json(tmp_path, photo):
     succ = np.asarray(d["results"]["sift"]["success"])
     assert succ.shape == (2, 2) and succ[0, 0] == 100.0
     assert d["shifts"]["sift"][0]["dx"] == 2.0
+
+
+@pytest.mark.slow
+def test_fine_heldout_uses_fixed_pairs_and_prints_a_line_per_model(tmp_path, photo, capsys):
+    """benchmarks/fine_heldout.py: the synthetic pairs are the same on every call (so every model is
+    scored on the same pairs), distinct from one another, with an invertible GT; the CLI scores each
+    model on them and prints its line."""
+    import re
+
+    import cv2
+
+    spec = importlib.util.spec_from_file_location("fine_heldout", ROOT / "benchmarks" / "fine_heldout.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    folder = tmp_path / "photos"
+    folder.mkdir()
+    cv2.imwrite(str(folder / "a.png"), (photo * 255).astype(np.uint8))
+    a, b = (mod.held_out_pairs(str(folder), 2, (128, 160)) for _ in range(2))
+    for x, y in zip(a, b):
+        assert x["image0"].shape == (128, 160) and 0 <= x["image0"].min() and x["image1"].max() <= 1
+        np.testing.assert_array_equal(x["image1"], y["image1"])
+        np.testing.assert_array_equal(x["H_0to1"], y["H_0to1"])
+        assert abs(np.linalg.det(x["H_0to1"])) > 1e-6
+    assert not np.allclose(a[0]["H_0to1"], a[1]["H_0to1"])
+    assert mod.main(["--random-preset", "small", "--photos", str(folder), "--pairs", "2", "--size", "128x160"]) == 0
+    lines = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("RANDOM-small:")]
+    assert len(lines) == 1, lines
+    m = re.search(r"AUC@1/3/5 ([\d.]+) / ([\d.]+) / ([\d.]+), median err", lines[0])
+    assert m and all(0 <= float(v) <= 100 for v in m.groups()), lines[0]
+    assert "shifts: mean ratio" in lines[0]
