@@ -39,14 +39,15 @@ def held_out_pairs(photos: str, n: int, size: tuple[int, int]) -> list[dict]:
     return [src[i] for i in range(n)]
 
 
-def pair_errors(cfg, variables, pairs: list[dict]) -> np.ndarray:
-    """Mean corner error (px) of the RANSAC homography from the network's matches, per pair [n]."""
+def pair_errors(matcher, pairs: list[dict]) -> np.ndarray:
+    """Mean corner error (px) of the RANSAC homography from the network's matches (the matcher's config
+    and variables, at the pairs' own size), per pair [n]."""
     from topicfm_jax.geometry import estimate_homography, homography_corner_error
     from topicfm_jax.inference.network import match
 
     errs = []
     for p in pairs:
-        out = match(variables, cfg, p["image0"][None], p["image1"][None])
+        out = match(matcher.variables, matcher.cfg, p["image0"][None], p["image1"][None])
         v = np.asarray(out.valid[0])
         k0, k1 = np.asarray(out.keypoints0[0])[v], np.asarray(out.keypoints1[0])[v]
         H, _ = estimate_homography(k0, k1, np.asarray(out.confidence[0])[v])
@@ -60,20 +61,6 @@ def finite_mean(values) -> float:
     v = np.asarray(values, np.float64)
     v = v[np.isfinite(v)]
     return float(v.mean()) if v.size else float("nan")
-
-
-def model(weights: str | None, random_preset: str | None):
-    if random_preset is not None:
-        import jax
-
-        from topicfm_jax.config import preset
-        from topicfm_jax.models.topicfm import init_variables
-
-        cfg = preset(random_preset)
-        return cfg, init_variables(cfg, jax.random.PRNGKey(0))
-    from topicfm_jax.checkpoint import load_model
-
-    return load_model(weights)
 
 
 def main(argv=None) -> int:
@@ -91,18 +78,17 @@ def main(argv=None) -> int:
     if not files:
         p.error(f"no photos in {a.photos}")
 
-    from topicfm_jax.evaluation.methods import build_methods
+    from topicfm_jax.evaluation.methods import load_topicfm, topicfm_method
     from topicfm_jax.evaluation.metrics import error_auc
 
     pairs = held_out_pairs(a.photos, a.pairs, size)
     photos = [invariance.read_gray(f) for f in files[:6]]
     models = [(w, None) for w in a.weights] + ([(None, a.random_preset)] if a.random_preset else [])
     for weights, rand in models:
-        cfg, variables = model(weights, rand)
-        errs = pair_errors(cfg, variables, pairs)
+        matcher = load_topicfm(weights, rand)  # loaded once: the network for (a), the method for (b)
+        errs = pair_errors(matcher, pairs)
         auc = error_auc(list(errs), (1, 3, 5))
-        methods, _ = build_methods("topicfm", weights=weights, random_preset=rand)
-        rows = invariance.shift_response(next(iter(methods.values())), photos, SHIFTS, size)
+        rows = invariance.shift_response(topicfm_method(matcher), photos, SHIFTS, size)
         ratio, close = (finite_mean([r[k] for r in rows]) for k in ("ratio", "within_0.5px"))
         close *= 100
         print(f"{weights or 'RANDOM-' + rand}: synthetic AUC@1/3/5 "
