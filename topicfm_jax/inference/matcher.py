@@ -17,10 +17,11 @@ import jax
 import numpy as np
 
 from topicfm_jax.config import COARSE_STRIDE, NETWORK_MULTIPLE, ModelConfig, ResizeConfig, preset
-from topicfm_jax.geometry import CHECK_MODELS, CHECK_PX, check_matches
-from topicfm_jax.inference import scale_search
+from topicfm_jax.geometry import CHECK_PX, check_matches, ransac_check
+from topicfm_jax.inference import scale_search, staged
 from topicfm_jax.inference.network import MatchOutput, compiled_network, variable_avals
 from topicfm_jax.inference.preprocess import common_bucket, pad_stack, prepare_image
+from topicfm_jax.inference.staged import ImageFeatures
 from topicfm_jax.inference.variables import calibrate_batch_stats, prepare_variables, preset_random_variables
 from topicfm_jax.utils.images import InputError
 
@@ -79,20 +80,6 @@ class MatchResult:
         px = CHECK_PX[kind] if ransac_px is None else float(ransac_px)
         M, inl = check_matches(self.keypoints0, self.keypoints1, kind, px)
         return dataclasses.replace(self, inliers=inl, ransac=kind, ransac_px=px, ransac_model=M)
-
-
-def ransac_check(ransac: str | None) -> str | None:
-    """None / "none" -> None (no check); "F" / "f" -> "F"; "H" / "h" -> "H". Raises InputError otherwise.
-
-    F: fundamental matrix (any rigid scene), H: homography (a plane or a pure rotation); both with
-    OpenCV's USAC_MAGSAC, threshold `geometry.CHECK_PX` (F 1.0 px, H 3.0 px in the original images),
-    confidence 0.999, at most 10000 iterations, seed 0. Fewer than 8 (F) / 4 (H) matches: all outliers.
-    """
-    if ransac is None or (isinstance(ransac, str) and ransac.lower() == "none"):
-        return None
-    if isinstance(ransac, str) and ransac.upper() in CHECK_MODELS:
-        return ransac.upper()
-    raise InputError(f"ransac must be 'F', 'H', 'none' or None, got {ransac!r}")
 
 
 class Matcher:
@@ -243,6 +230,58 @@ class Matcher:
         ransac "F" | "H" adds the geometric check (`result.inliers`); default None: none.
         """
         return self.match_batch([(image0, image1)], ransac=ransac, ransac_px=ransac_px)[0]
+
+    # -- features once per image, matching per pair (inference.staged) ----------------------
+    def extract(self, image, name: str = "image") -> ImageFeatures:
+        """Any image -> its backbone features (`staged.ImageFeatures`, on the device), prepared and padded
+        as `__call__` does; match two with `match_features`. Times in `self.last_timing`."""
+        return self.extract_batch([image], [name])[0]
+
+    def extract_batch(self, images, names=None) -> list[ImageFeatures]:
+        """`extract` for several images in one backbone call (padded to their common bucket)."""
+        t0 = time.perf_counter()
+        images = list(images)
+        if not images:
+            raise InputError("extract_batch: no images")
+        names = names or [f"image {i}" for i in range(len(images))]
+        prepped = [self.prepare(im, n) for im, n in zip(images, names)]
+        hb = common_bucket([g.shape for g, _ in prepped], self.bucket)
+        ims, masks = pad_stack([g for g, _ in prepped], hb)
+        t1 = time.perf_counter()
+        exe, compile_s = staged.compiled_extract(self.cfg, self.variables, len(prepped), hb, self._avals)
+        t2 = time.perf_counter()
+        feat_c, feat_f = exe(self.variables, ims, masks)
+        jax.block_until_ready(feat_f)
+        self.last_timing = dict(prepare_s=t1 - t0, compile_s=compile_s, run_s=time.perf_counter() - t2)
+        return [staged.ImageFeatures(feat_c[k:k + 1], feat_f[k:k + 1], masks[k], g.shape, s)
+                for k, (g, s) in enumerate(prepped)]
+
+    def match_features(self, feats0: ImageFeatures, feats1: ImageFeatures, **kw) -> MatchResult:
+        """Match the features of two images (`extract`): the same result as `self(image0, image1, **kw)`."""
+        return self.match_features_batch([(feats0, feats1)], **kw)[0]
+
+    def match_features_batch(self, pairs, *, ransac: str | None = None,
+                             ransac_px: float | None = None) -> list[MatchResult]:
+        """Match B pairs of features in one call of the pair stage. Every image0 must share one bucket,
+        and every image1 another (group pairs by `ImageFeatures.bucket`). ransac as in `match_batch`."""
+        t0 = time.perf_counter()
+        kind = ransac_check(ransac)
+        pairs = list(pairs)
+        if not pairs:
+            return []
+        c0, f0, m0 = staged.stack_features([p[0] for p in pairs], "image0")
+        c1, f1, m1 = staged.stack_features([p[1] for p in pairs], "image1")
+        exe, compile_s = staged.compiled_pair_stage(self.cfg, self.variables, len(pairs), pairs[0][0].bucket,
+                                                    pairs[0][1].bucket, self._avals)
+        t1 = time.perf_counter()
+        out = jax.device_get(exe(self.variables, c0, f0, c1, f1, m0, m1))
+        self.last_timing = dict(compile_s=compile_s, run_s=time.perf_counter() - t1)
+        results = [_result(out, k, a.hw, b.hw, a.scale, b.scale, by_confidence=self.cfg.plus)
+                   for k, (a, b) in enumerate(pairs)]
+        if kind is not None:
+            results = [r.checked(kind, ransac_px) for r in results]
+        self.last_timing["total_s"] = time.perf_counter() - t0
+        return results
 
     def match_scales(self, image0, image1, factors=scale_search.DEFAULT_FACTORS, *, ransac: str | None = "F",
                      ransac_px: float | None = None) -> MatchResult:

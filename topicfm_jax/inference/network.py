@@ -96,18 +96,13 @@ def _valid_hw(mask_c):
     return jnp.stack([rows, cols], axis=-1).astype(jnp.int32) * COARSE_STRIDE
 
 
-def _forward_pass(variables, cfg: ModelConfig, image0, image1, mask0, mask1, intermediates: bool,
-                  mask_backbone: bool):
-    """One pass of the network over a batch, unjitted (see `_forward`)."""
-    vhw0 = vhw1 = None
-    if mask_backbone and mask0 is not None:
-        vhw0, vhw1 = _valid_hw(mask0), _valid_hw(mask1)
-    out = TopicFM(cfg).apply(variables, image0, image1, mask0, mask1, None, vhw0, vhw1, intermediates)
+def match_output(cfg: ModelConfig, out: dict) -> MatchOutput:
+    """The model's inference dict (`TopicFM.match_features`) -> MatchOutput."""
     h0, w0 = out["feat_c0"].shape[1:3]
     h1, w1 = out["feat_c1"].shape[1:3]
-    b = image0.shape[0]
+    b = out["feat_c0"].shape[0]
     k = cfg.coarse.n_samples
-    res = MatchOutput(
+    return MatchOutput(
         keypoints0=out["mkpts0_f"],
         keypoints1=out["mkpts1_f"],
         confidence=out["mconf"],
@@ -120,6 +115,16 @@ def _forward_pass(variables, cfg: ModelConfig, image0, image1, mask0, mask1, int
         covisible_topics=out.get("topk_ids", jnp.zeros((b, k), jnp.int32)),
         covisible_probs=out.get("topk_probs", jnp.zeros((b, k), jnp.float32)),
     )
+
+
+def _forward_pass(variables, cfg: ModelConfig, image0, image1, mask0, mask1, intermediates: bool,
+                  mask_backbone: bool):
+    """One pass of the network over a batch, unjitted (see `_forward`)."""
+    vhw0 = vhw1 = None
+    if mask_backbone and mask0 is not None:
+        vhw0, vhw1 = _valid_hw(mask0), _valid_hw(mask1)
+    out = TopicFM(cfg).apply(variables, image0, image1, mask0, mask1, None, vhw0, vhw1, intermediates)
+    res = match_output(cfg, out)
     return (res, out) if intermediates else (res, None)
 
 
@@ -135,15 +140,24 @@ def _forward(variables, cfg: ModelConfig, image0, image1, mask0, mask1, intermed
     with copies of the last pair, sliced off after). Pairs are independent, so the outputs are
     those of one pass.
     """
-    n, B = pairs_per_pass(cfg), image0.shape[0]
-    if n <= 0 or B <= n:
-        return _forward_pass(variables, cfg, image0, image1, mask0, mask1, intermediates, mask_backbone)
-
-    def one(xs):
+    def one(*xs):
         return _forward_pass(variables, cfg, *xs, intermediates, mask_backbone)
 
-    parts = jax.tree.map(lambda a: to_chunks(a, n, mode="edge"), (image0, image1, mask0, mask1))
-    return jax.tree.map(lambda a: from_chunks(a, B), jax.lax.map(one, parts))
+    return in_passes(one, (image0, image1, mask0, mask1), pairs_per_pass(cfg))
+
+
+def in_passes(fn, args: tuple, n: int):
+    """fn(*args) with the leading (batch) axis of every array in `args` taken n items at a time.
+
+    n <= 0 or n >= B: one call. Else lax.map over chunks of n (the last padded with copies of the
+    last item, sliced off after). Items must be independent (pairs, images), so the outputs are
+    those of one call. None entries of `args` pass through.
+    """
+    B = jax.tree.leaves(args)[0].shape[0]
+    if n <= 0 or B <= n:
+        return fn(*args)
+    parts = jax.tree.map(lambda a: to_chunks(a, n, mode="edge"), args)
+    return jax.tree.map(lambda a: from_chunks(a, B), jax.lax.map(lambda xs: fn(*xs), parts))
 
 
 _MATCH_CORES: dict = {}  # conv library (utils.conv_library.resolve_conv_library) -> `_forward` jitted with its options
@@ -180,7 +194,7 @@ def match(variables, cfg: ModelConfig, image0, image1, mask0=None, mask1=None, r
     res, out = _match_core(cfg)(variables, cfg, im0, im1, m0, m1, bool(return_intermediates), bool(mask_backbone))
     if not return_intermediates:
         return res
-    from topicfm_jax.reference.intermediates import reference_intermediates
+    from topicfm_jax.inference.intermediates import reference_intermediates
 
     return res, reference_intermediates(out)
 
@@ -285,6 +299,7 @@ def clear_compile_cache() -> None:
 
 
 __all__ = [
-    "MatchOutput", "match", "pairs_per_pass", "network_fn", "network_specs", "network_config", "variable_avals",
+    "MatchOutput", "match", "match_output", "in_passes", "pairs_per_pass",
+    "network_fn", "network_specs", "network_config", "variable_avals",
     "BoundedCache", "MAX_COMPILED_BUCKETS", "compiled_network", "compile_count", "clear_compile_cache",
 ]

@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 from einops import rearrange
 
-from topicfm_jax.config import ModelConfig
+from topicfm_jax.config import COARSE_STRIDE, ModelConfig
 from topicfm_jax.models.backbone import FPN
 from topicfm_jax.models.coarse import cell_to_pixel, coarse_matches, dual_softmax, match_buffer
 from topicfm_jax.models.fine import (
@@ -231,12 +231,33 @@ class TopicFM(nn.Module):
 
     # -- inference ------------------------------------------------------------------------
     @policy_method
+    def features(self, image, valid_hw=None):
+        """Backbone on one batch of images (inference): image [B, H, W, 1] -> (feat_c [B, H/8, W/8, C],
+        feat_f [B, H/2, W/2, Cf]). `valid_hw` [B, 2]: real (rows, cols) of padded images (see `FPN`).
+
+        What `__call__` computes per image, so that features made once per image can be matched
+        against many others with `match_features` (`inference.staged`)."""
+        return self.backbone(image.astype(_dtype(self.cfg)), False, valid_hw)
+
+    @policy_method
     def __call__(self, image0, image1, mask0=None, mask1=None, max_matches=None, valid_hw0=None, valid_hw1=None,
                  conf_matrix: bool = True):
         """Inference forward. image0 [B, H0, W0, 1], image1 [B, H1, W1, 1] -> dict of arrays.
 
         mask0/1 [B, H/8, W/8] bool: padding masks as the reference takes them (TopicFormer and
         matching). valid_hw0/1 [B, 2]: also make the backbone ignore the padding (see `FPN`).
+        The backbone (`extract`) followed by `match_features`; see there for the keys.
+        """
+        c0, f0, c1, f1 = self.extract(image0, image1, False, valid_hw0, valid_hw1)
+        return self.match_features(c0, f0, c1, f1, mask0, mask1, max_matches, conf_matrix)
+
+    @policy_method
+    def match_features(self, c0, f0, c1, f1, mask0=None, mask1=None, max_matches=None, conf_matrix: bool = True):
+        """Everything after the backbone: TopicFormer, coarse matching, fine refinement.
+
+        c0/1 [B, h, w, C] coarse and f0/1 [B, 4h, 4w, Cf] fine backbone features (`extract` or
+        `features`); masks as in `__call__`. Keypoints are in the pixels of the network input
+        (8 per coarse cell).
 
         Keys: everything of `coarse` plus feat_c0/1, feat_f0/1 (NHWC), the CoarseMatches fields
         (i_ids, j_ids, valid, mkpts0_c, mkpts1_c, [B, M]; coarse_mconf their confidence), win0/1 and
@@ -246,10 +267,9 @@ class TopicFM(nn.Module):
         coarse-confidence order (descending), the reference's order of the matches.
         """
         cfg = self.cfg
-        c0, f0, c1, f1 = self.extract(image0, image1, False, valid_hw0, valid_hw1)
         hw0_c, hw1_c = c0.shape[1:3], c1.shape[1:3]
         out = self.coarse(c0, c1, mask0, mask1, conf_matrix=conf_matrix)
-        scale_c = image0.shape[1] / hw0_c[0]
+        scale_c = float(COARSE_STRIDE)
         mm = max_matches if max_matches is not None else cfg.match.max_matches
         if conf_matrix:
             cm = match_buffer(out["conf_matrix"], hw0_c, hw1_c, scale_c, cfg.match.thr, cfg.match.border_rm, mm,
@@ -264,7 +284,7 @@ class TopicFM(nn.Module):
             fo = self.fine_on_valid(f0, f1, cm, hw0_c, hw1_c)
         else:
             fo = self.fine_stage(f0, f1, cm.i_ids, cm.j_ids, hw0_c, hw1_c)
-        scale_f = image0.shape[1] / f0.shape[1]
+        scale_f = COARSE_STRIDE * hw0_c[0] / f0.shape[1]
         if cfg.plus:  # both keypoints refined, confidence = fine x coarse
             mk0_f, mk1_f, mconf = refine_both(cm.mkpts0_c, cm.mkpts1_c, cm.confidence, fo, cfg.fine.window, scale_f)
         else:  # the AAAI-23 reference does not refine image0's keypoints
