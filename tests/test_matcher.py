@@ -190,8 +190,8 @@ def test_ransac_keyword_adds_an_inlier_mask(m):
 def test_match_returns_the_reference_intermediates(m):
     """`match(..., return_intermediates=True)`: the parity route, NCHW features, compacted matches; the fine
     stage alone (`fine_at`) at those pairs gives the same fine keypoints."""
+    from topicfm_jax.inference.intermediates import fine_at
     from topicfm_jax.inference.network import match
-    from topicfm_jax.reference.intermediates import fine_at
 
     g0, g1 = m.prepare(A0)[0], m.prepare(A1)[0]  # 192x320: coarse 24x40
     res, inter = match(m.variables, m.cfg, g0, g1, return_intermediates=True)

@@ -339,6 +339,20 @@ CHECK_MAX_ITERS = 10000
 CHECK_MIN_MATCHES = {"F": 8, "H": 4}
 
 
+def ransac_check(ransac: str | None) -> str | None:
+    """None / "none" -> None (no check); "F" / "f" -> "F"; "H" / "h" -> "H". Raises InputError otherwise.
+
+    F: fundamental matrix (any rigid scene), H: homography (a plane or a pure rotation); both with
+    OpenCV's USAC_MAGSAC, threshold `CHECK_PX` (F 1.0 px, H 3.0 px in the original images),
+    confidence 0.999, at most 10000 iterations, seed 0. Fewer than 8 (F) / 4 (H) matches: all outliers.
+    """
+    if ransac is None or (isinstance(ransac, str) and ransac.lower() == "none"):
+        return None
+    if isinstance(ransac, str) and ransac.upper() in CHECK_MODELS:
+        return ransac.upper()
+    raise images.InputError(f"ransac must be 'F', 'H', 'none' or None, got {ransac!r}")
+
+
 def check_matches(
     kpts0: np.ndarray,
     kpts1: np.ndarray,

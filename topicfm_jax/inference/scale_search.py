@@ -21,6 +21,7 @@ import time
 import cv2
 import numpy as np
 
+from topicfm_jax.geometry import ransac_check
 from topicfm_jax.utils.images import InputError
 
 DEFAULT_FACTORS = (1.0, 0.5, 2.0)
@@ -94,8 +95,6 @@ def match_scales(matcher, image0, image1, factors=DEFAULT_FACTORS, *, ransac: st
     keypoints are in the original image coordinates. `matcher.last_timing` (when it has one) becomes
     the sum over the candidates, with total_s the whole search.
     """
-    from topicfm_jax.inference.matcher import ransac_check
-
     factors = check_factors(factors)
     kind = ransac_check(ransac)
     select = ransac_check(select) or kind or "F"

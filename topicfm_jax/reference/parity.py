@@ -4,7 +4,7 @@ A fixture folder holds:
     config.json   {"model_config_lowered": <the reference's lowered yacs model dict>, ...}
     inputs.npz    image0, image1: float32 [1, 1, H, W] in [0, 1]
     outputs.npz   the reference's intermediates (keys as in
-                  `topicfm_jax.reference.intermediates.reference_intermediates`, plus optional forced_* arrays)
+                  `topicfm_jax.inference.intermediates.reference_intermediates`, plus optional forced_* arrays)
     weights       weights_fp16.npz / weights.npz (reference names) or model.ckpt / *.pth
 `run_parity(folder)` returns rows (stage, quantity, max_abs, rel, tol, ok). The generation (AAAI-23 or
 TopicFM+) comes from the config (`from_reference_config`); TopicFM+ also compares the order of the
@@ -223,7 +223,7 @@ def _forced_rows(check: _Checker, variables, cfg, ours, ref, image_h0: int):
     """The fine stage alone at the fixture's forced coarse pairs (`intermediates.fine_at`)."""
     import jax.numpy as jnp
 
-    from topicfm_jax.reference.intermediates import fine_at
+    from topicfm_jax.inference.intermediates import fine_at
 
     hw0_c = ours["feat_c0"].shape[2:]
     hw1_c = ours["feat_c1"].shape[2:]
