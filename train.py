@@ -37,7 +37,7 @@ def main(argv=None) -> int:
     args = flags.parse_args(argv, __doc__)
     try:
         if flags.distributed(args):
-            from topicfm_jax.training.parallel import init_distributed
+            from topicfm_jax.parallel import init_distributed
 
             try:
                 init_distributed(args.coordinator, args.num_processes, args.process_id)  # before any other JAX call

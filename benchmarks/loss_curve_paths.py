@@ -34,9 +34,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from train_throughput import PATHS, parse_paths, with_path  # noqa: E402
 
 from topicfm_jax.data.loader import Loader  # noqa: E402
+from topicfm_jax.parallel import make_mesh, replicate, shard_batch  # noqa: E402
 from topicfm_jax.training import flags  # noqa: E402
 from topicfm_jax.training.loop import build_data  # noqa: E402
-from topicfm_jax.training.parallel import make_mesh, replicate, shard_batch  # noqa: E402
 from topicfm_jax.training.step import create_state, jit_train_step  # noqa: E402
 from topicfm_jax.utils.host_memory import keep_freed_memory  # noqa: E402
 

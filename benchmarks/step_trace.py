@@ -35,7 +35,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import train_throughput as tt  # noqa: E402
 
 from topicfm_jax.config import TrainConfig, preset  # noqa: E402
-from topicfm_jax.training.parallel import make_mesh, shard_batch  # noqa: E402
+from topicfm_jax.parallel import make_mesh, shard_batch  # noqa: E402
 from topicfm_jax.utils.host_memory import keep_freed_memory  # noqa: E402
 
 # trace events that are not XLA ops (the runtime's own spans, Python frames)

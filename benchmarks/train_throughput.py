@@ -40,7 +40,7 @@ from topicfm_jax.data.sources import make_source  # noqa: E402
 from topicfm_jax.data.synthetic import collate  # noqa: E402
 from topicfm_jax.models import conv as conv_module  # noqa: E402
 from topicfm_jax.models.topicfm import TopicFM  # noqa: E402
-from topicfm_jax.training.parallel import make_mesh, replicate, shard_batch  # noqa: E402
+from topicfm_jax.parallel import make_mesh, replicate, shard_batch  # noqa: E402
 from topicfm_jax.training.step import create_state, jit_train_step, loss_and_aux  # noqa: E402
 from topicfm_jax.utils.conv_library import compiler_options  # noqa: E402
 from topicfm_jax.utils.host_memory import keep_freed_memory  # noqa: E402

@@ -123,7 +123,8 @@ def _v2(name):
 @pytest.mark.parametrize("name, n", [("fast_full", 179), ("plus_small", 199)])
 def test_v2_names_both_ways(name, n):
     """Every fixture name maps to a model variable and back; the arrays come back unchanged."""
-    from topicfm_jax.reference.convert import expected_shapes, reference_name
+    from topicfm_jax.reference.convert import reference_name
+    from topicfm_jax.variable_shapes import expected_shapes
 
     folder, cfg = _v2(name)
     sd = read_state_dict(folder / "weights_fp16.npz")

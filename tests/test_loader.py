@@ -8,8 +8,8 @@ import jax
 import numpy as np
 import pytest
 
+from topicfm_jax import parallel
 from topicfm_jax.data.loader import Loader, held_out, training_indices
-from topicfm_jax.training import parallel
 
 
 class Source:

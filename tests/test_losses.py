@@ -25,7 +25,7 @@ from topicfm_jax.losses import (
     topic_loss,
     total_loss,
 )
-from topicfm_jax.training.supervision import CoarseGT, homography_gt
+from topicfm_jax.supervision import CoarseGT, homography_gt
 
 B, L, S, K = 2, 12, 15, 5
 ALPHA = 0.25

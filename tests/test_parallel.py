@@ -10,14 +10,14 @@ import numpy as np
 import pytest
 from conftest import xla_flags
 
-from topicfm_jax.training import parallel
+from topicfm_jax import parallel
 
 REPO = Path(__file__).resolve().parents[1]
 
 EIGHT_DEVICES = textwrap.dedent(
     """
     import jax, numpy as np
-    from topicfm_jax.training import parallel
+    from topicfm_jax import parallel
     from topicfm_jax.data.loader import Loader
 
     assert jax.device_count() == 8, jax.devices()

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from topicfm_jax.training.supervision import (
+from topicfm_jax.supervision import (
     CoarseGT,
     dense_conf_gt,
     depth_pose_gt,

@@ -231,7 +231,7 @@ def test_mask1_marks_cells_made_of_in_photo_pixels_and_gt_respects_it():
     for b in range(4):
         assert m1[b][j[b][valid[b]]].all()
     # without the mask, cells outside the photo would have been matched
-    from topicfm_jax.training.supervision import homography_gt
+    from topicfm_jax.supervision import homography_gt
 
     loose = homography_gt(batch["H_0to1"], gt_hw := (SIZE[0] // 8, SIZE[1] // 8), gt_hw)
     assert int(np.asarray(loose.valid).sum()) > int(valid.sum())

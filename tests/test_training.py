@@ -21,7 +21,7 @@ from topicfm_jax.data.loader import Loader
 from topicfm_jax.data.sources import make_source
 from topicfm_jax.data.synthetic import collate
 from topicfm_jax.models.topic import gumbel_top_k
-from topicfm_jax.training.parallel import make_mesh, replicate, shard_batch
+from topicfm_jax.parallel import make_mesh, replicate, shard_batch
 from topicfm_jax.training.step import create_state, jit_train_step, learning_rate_schedule
 from topicfm_jax.training.validation import held_out_scores
 
@@ -220,7 +220,7 @@ MULTI = textwrap.dedent("""
     from topicfm_jax.config import TrainConfig, preset
     from topicfm_jax.data.sources import make_source
     from topicfm_jax.data.synthetic import collate
-    from topicfm_jax.training.parallel import make_mesh, replicate, shard_batch
+    from topicfm_jax.parallel import make_mesh, replicate, shard_batch
     from topicfm_jax.training.step import create_state, jit_train_step
     cfg, tc = preset("small"), TrainConfig(batch_size=8, lr=1e-3, warmup_steps=1)
     src = make_source("synthetic", size=(64, 96), seed=2, length=8)

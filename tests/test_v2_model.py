@@ -22,7 +22,7 @@ from topicfm_jax.models.attention import full_attention
 from topicfm_jax.models.backbone import FPN
 from topicfm_jax.models.fine import MixerFineNet, dynamic_fine_matching, refine_both
 from topicfm_jax.models.topic import TopicFormer
-from topicfm_jax.reference.convert import expected_shapes
+from topicfm_jax.variable_shapes import expected_shapes
 
 
 def _plus_reference_config(**changes) -> dict:
@@ -262,7 +262,7 @@ def test_forward_train_outputs_for_the_plus_fine_loss():
     """TopicFM+ training: no topic mask in the conf matrix, refined keypoints of both images and the
     fine logits per slot, no AAAI-23 expec_f."""
     from topicfm_jax.models.topicfm import TopicFM, init_variables
-    from topicfm_jax.training.supervision import homography_gt
+    from topicfm_jax.supervision import homography_gt
 
     cfg = preset("plus_small")
     v = init_variables(cfg, jax.random.PRNGKey(0), (64, 64))

@@ -19,7 +19,7 @@ from topicfm_jax.config import ConfigError, LossConfig, TrainConfig, preset
 from topicfm_jax.data.sources import make_source
 from topicfm_jax.models.fine import MixerFineNet, _grid, dynamic_fine_matching
 from topicfm_jax.models.topicfm import init_variables
-from topicfm_jax.training.parallel import make_mesh, replicate, shard_batch
+from topicfm_jax.parallel import make_mesh, replicate, shard_batch
 from topicfm_jax.training.step import (
     create_state,
     detector_temperature,

@@ -275,7 +275,7 @@ def load_model(path: str | Path) -> tuple[ModelConfig, dict]:
 
 
 def _check_fits(cfg: ModelConfig, variables, path: Path) -> None:
-    from topicfm_jax.reference.convert import shape_mismatches
+    from topicfm_jax.variable_shapes import shape_mismatches
 
     bad = shape_mismatches(cfg, variables, what="file")
     if bad:

@@ -27,7 +27,7 @@ from typing import Any, Protocol
 import jax
 import numpy as np
 
-from topicfm_jax.training import parallel
+from topicfm_jax import parallel
 
 
 class Source(Protocol):

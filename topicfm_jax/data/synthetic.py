@@ -475,7 +475,7 @@ def collate(items: Sequence[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
 def synthetic_gt(batch: dict[str, np.ndarray]):
     """Coarse GT (`supervision.CoarseGT`) of a collated batch, from H_0to1 [B, 3, 3] and the masks
     [B, h, w]; image1 cells that are not wholly from inside the photo get no GT."""
-    from topicfm_jax.training.supervision import homography_gt
+    from topicfm_jax.supervision import homography_gt
 
     hw0 = tuple(batch["mask0"].shape[1:])
     hw1 = tuple(batch["mask1"].shape[1:])

@@ -17,7 +17,7 @@ from topicfm_jax.utils.images import InputError
 
 def prepare_variables(cfg: ModelConfig, variables) -> dict:
     """{'params', 'batch_stats'} as float32 device arrays, checked against cfg (InputError names each misfit)."""
-    from topicfm_jax.reference.convert import shape_mismatches
+    from topicfm_jax.variable_shapes import shape_mismatches
 
     if not isinstance(variables, Mapping) or "params" not in variables:
         raise InputError(f"variables: expected a dict with 'params' and 'batch_stats', got {type(variables).__name__}")

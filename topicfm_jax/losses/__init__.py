@@ -32,7 +32,7 @@ from collections.abc import Mapping
 import jax
 import jax.numpy as jnp
 
-from topicfm_jax.training.supervision import CoarseGT, fine_targets
+from topicfm_jax.supervision import CoarseGT, fine_targets
 
 from ..config import FINE_STRIDE, FineConfig, LossConfig
 from .coarse import balanced_mean, coarse_loss, elbo_coarse_loss, gather_gt_conf, safe_mean

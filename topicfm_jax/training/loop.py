@@ -35,7 +35,7 @@ import numpy as np
 
 from topicfm_jax.checkpoint import CheckpointError, OutputExistsError, TrainCheckpoints, check_output_dir, load_model
 from topicfm_jax.config import ModelConfig, TrainConfig
-from topicfm_jax.training.parallel import local_replica, make_mesh, replicate, shard_batch
+from topicfm_jax.parallel import local_replica, make_mesh, replicate, shard_batch
 from topicfm_jax.training.resume import check_resumable, restore_newest_intact, same_model
 from topicfm_jax.training.run_config import RUN_KEY, RunConfig, SetupError
 from topicfm_jax.training.step import create_state, jit_train_step, variables_of

@@ -33,8 +33,8 @@ from topicfm_jax.config import COARSE_STRIDE, LossConfig, ModelConfig, TrainConf
 from topicfm_jax.losses import fine_type_of, fundamental_from_pose, total_loss
 from topicfm_jax.models.fine import DETECTOR_TEMPERATURE
 from topicfm_jax.models.topicfm import TopicFM, init_variables
-from topicfm_jax.training.parallel import batch_sharding, replicated
-from topicfm_jax.training.supervision import CoarseGT, depth_pose_gt, homography_gt
+from topicfm_jax.parallel import batch_sharding, replicated
+from topicfm_jax.supervision import CoarseGT, depth_pose_gt, homography_gt
 from topicfm_jax.utils.conv_library import compiler_options
 
 
