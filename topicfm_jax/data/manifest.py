@@ -202,6 +202,61 @@ def read_manifest(path: str | Path, check_exists: bool = True) -> tuple[list[Pai
     return out, problems
 
 
+@dataclass(frozen=True)
+class MultiviewScene:
+    """A scene of the manifest's `scenes` list (kind "multiview"): a folder of photos and a COLMAP text
+    model of their ground-truth cameras (intrinsics and world-to-camera poses, every image named as
+    its file; COLMAP's pixel convention), positions in `units`."""
+
+    id: str
+    dataset: str
+    images: Path
+    gt_model: Path
+    num_images: int
+    size: tuple[int, int]  # (w, h)
+    units: str = "metres"
+    kind: str = "multiview"
+
+
+def read_scenes(path: str | Path, check_exists: bool = True) -> tuple[list[MultiviewScene], list[EntryProblem]]:
+    """The manifest's `scenes` (none when the key is absent) and the problems of entries that do not parse.
+
+    check_exists: the image folder and the model's cameras.txt / images.txt must exist."""
+    path = Path(path)
+    try:
+        doc = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise ManifestError(f"manifest not found: {path}") from None
+    except json.JSONDecodeError as e:
+        raise ManifestError(f"{path}: invalid JSON: {e}") from None
+    entries = doc.get("scenes", []) if isinstance(doc, dict) else []
+    if not isinstance(entries, list):
+        raise ManifestError(f"{path}: 'scenes' must be a list")
+    out, problems = [], []
+    for i, e in enumerate(entries):
+        sid = e.get("id") if isinstance(e, dict) else None
+        where = f"{path}: scenes[{i}]" + (f" (id {sid!r})" if sid is not None else "")
+        try:
+            if not isinstance(e, dict):
+                raise ManifestError(f"{where}: expected an object")
+            if _get(e, "kind", where) != "multiview":
+                raise ManifestError(f"{where}: kind {e['kind']!r} is not a scene kind (expected 'multiview')")
+            images, gt = path.parent / str(_get(e, "images", where)), path.parent / str(_get(e, "gt_model", where))
+            if check_exists:
+                if not images.is_dir():
+                    raise ManifestError(f"{where}: image folder {images} not found")
+                for f in ("cameras.txt", "images.txt"):
+                    if not (gt / f).is_file():
+                        raise ManifestError(f"{where}: {gt / f} not found (gt_model must be a COLMAP text model)")
+            out.append(MultiviewScene(str(_get(e, "id", where)), str(e.get("dataset", "")), images, gt,
+                                      int(_get(e, "num_images", where)), _size(e, "size", where),
+                                      str(e.get("units", "metres"))))
+        except (ManifestError, TypeError, ValueError) as err:
+            msg = str(err) if isinstance(err, ManifestError) else f"{where}: {err}"
+            problems.append(EntryProblem(None if sid is None else str(sid), "multiview", msg))
+    return out, problems
+
+
 # ----------------------------------------------------------------------------- validation
 
 H_MIN_SINGULAR_RATIO = 1e-8  # smallest / largest singular value of H_0to1 below this: singular

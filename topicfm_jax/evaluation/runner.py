@@ -8,6 +8,7 @@ without the CLI (records, example pairs, skipped pairs).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import re
 import sys
@@ -71,12 +72,13 @@ def description() -> str:
 # ----------------------------------------------------------------------------- inputs
 
 
-def collect_pairs(args) -> tuple[list, list[tuple[str, str]]]:
+def collect_pairs(args, allow_empty: bool = False) -> tuple[list, list[tuple[str, str]]]:
     """Pairs from the manifest, an HPatches folder and a scene-info index, filtered by --select / --limit.
 
     Returns (good pairs, problems): problems are (pair id, message) for the manifest entries that do
     not parse and the pairs that fail `validate_pairs` (images decoded once here); those pairs are
-    left out of the list. Raises SystemExit when no pair is selected at all.
+    left out of the list. Raises SystemExit when no pair is selected at all (unless `allow_empty`: the
+    run has scenes).
     """
     pairs, bad = [], []  # bad: EntryProblem of entries that do not parse
     if args.manifest:
@@ -101,7 +103,7 @@ def collect_pairs(args) -> tuple[list, list[tuple[str, str]]]:
         bad = [b for b in bad if b.id is None or rx.search(b.id)]
     if args.limit is not None:
         pairs = pairs[: args.limit]
-    if not pairs and not bad:
+    if not pairs and not bad and not allow_empty:
         raise SystemExit("no pairs to evaluate: give --manifest, --hpatches or --scene-info "
                          "(check --select / --kinds)")
     problems = [(b.id or "?", b.message) for b in bad]
@@ -109,6 +111,24 @@ def collect_pairs(args) -> tuple[list, list[tuple[str, str]]]:
     for p in pairs:
         problems += [(p.id, msg) for msg in found.get(p.id, [])]
     return [p for p in pairs if p.id not in found], problems
+
+
+def collect_scenes(args) -> tuple[list, list[tuple[str, str]]]:
+    """The manifest's multi-view scenes (`data.manifest.read_scenes`) selected by --kinds / --select, and
+    the problems of the entries that do not parse, as (scene id, message)."""
+    from topicfm_jax.data.manifest import read_scenes
+
+    if not args.manifest or (args.kinds and "multiview" not in args.kinds.split(",")):
+        return [], []
+    try:
+        scenes, bad = read_scenes(args.manifest)
+    except ManifestError as e:
+        raise SystemExit(f"error: {e}") from None
+    if args.select:
+        rx = re.compile(args.select)
+        scenes = [s for s in scenes if rx.search(s.id)]
+        bad = [b for b in bad if b.id is None or rx.search(b.id)]
+    return scenes, [(b.id or "?", b.message) for b in bad]
 
 
 def load_scene_info_pairs(index: str, data_root: str | None, dataset: str) -> list[PosePair]:
@@ -276,6 +296,8 @@ def parse_args(argv=None):
     ap.add_argument("--f-method", default="magsac", choices=sorted(geo.F_METHODS), help="F estimator (WxBS)")
     ap.add_argument("--seed", type=int, default=0, help="cv2.setRNGSeed before every solver call")
     ap.add_argument("--n-examples", type=int, default=6, help="example pairs in match_grid.png")
+    ap.add_argument("--merge-radius", type=float, default=None,
+                    help="multiview scenes: keypoint merge radius in px (default: the sfm protocol's)")
     ap.add_argument("--no-progress", action="store_true")
     ap.add_argument("--strict", action="store_true",
                     help="refuse to run (exit 2) when any pair has a problem, instead of skipping it")
@@ -305,17 +327,50 @@ def main(argv=None, extra_methods: dict | None = None) -> dict:
     """CLI entry; extra_methods ({label: method}) lets tests add methods. Returns the JSON document."""
     args = parse_args(argv)
     keep_freed_memory()  # before the first JAX computation, see topicfm_jax.utils.host_memory
-    pairs, problems = collect_pairs(args)
+    scenes, scene_problems = collect_scenes(args)
+    pairs, problems = collect_pairs(args, allow_empty=bool(scenes))
+    problems += scene_problems
     if problems:
         print(f"{len(problems)} input problem(s); "
-              f"{'refusing (--strict)' if args.strict else 'these pairs are skipped'}:", file=sys.stderr)
+              f"{'refusing (--strict)' if args.strict else 'these pairs and scenes are skipped'}:", file=sys.stderr)
         for pid, msg in problems:
             print(f"  skip {pid}: {msg}", file=sys.stderr)
         if args.strict:
             raise SystemExit(2)
-    if not pairs:
-        print("error: no valid pair left to evaluate", file=sys.stderr)
+    if not pairs and not scenes:
+        print("error: no valid pair or scene left to evaluate", file=sys.stderr)
         raise SystemExit(2)
+    doc = evaluate_pairs_run(args, argv, pairs, problems, extra_methods) if pairs else {}
+    if scenes:
+        doc["multiview"] = evaluate_scenes_run(args, argv, scenes)
+    return doc
+
+
+def evaluate_scenes_run(args, argv, scenes) -> list[dict]:
+    """The multiview kind over `scenes` (`evaluation.multiview`): TopicFM and COLMAP's SIFT, a table on
+    stdout and in multiview.md, records in multiview.json."""
+    from topicfm_jax.evaluation import multiview
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    methods, opts, ransac_px, notes = multiview.build_methods(args)
+    records = []
+    for scene in scenes:
+        records += multiview.evaluate_scene(scene, methods, out, opts, ransac_px)
+    table = multiview.format_table(records)
+    print("\nMulti-view scenes (SfM from scratch; leave-one-out localization recall in %):\n" + table
+          + "".join(f"\nNOTE: {n}" for n in notes))
+    (out / "multiview.md").write_text(table + "\n")
+    path = multiview.write_results(out, records, {"argv": sys.argv if argv is None else list(argv), "notes": notes,
+                                                  "methods": {m.label: m.about for m in methods},
+                                                  "options": dataclasses.asdict(opts), "ransac_px": ransac_px})
+    print(f"wrote {path}, {out / 'multiview.md'}", file=sys.stderr)
+    return records
+
+
+def evaluate_pairs_run(args, argv, pairs, problems, extra_methods) -> dict:
+    """The pair kinds (homography, pose, correspondences): every method on every pair, results.json, tables
+    and pictures in --out."""
     methods, about = build_methods(args.methods, weights=args.weights,
                                    random_preset=args.preset if args.random_weights else None, seed=args.seed,
                                    scale_factors=scale_factors(args.scale_search))

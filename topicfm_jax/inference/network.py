@@ -3,7 +3,7 @@
 `match` takes network-ready images ([B, H, W], [H, W] or the reference's [B, 1, H, W], float32
 in [0, 1], H and W multiples of 16) and returns a `MatchOutput` pytree with a fixed-size match
 buffer (the parity tests use it; `return_intermediates=True` adds the reference's intermediates,
-see `reference/intermediates.py`). `network_fn(cfg)` is the same network as a pure function of one
+see `inference/intermediates.py`). `network_fn(cfg)` is the same network as a pure function of one
 size bucket with padding masks; `compiled_network` AOT-compiles it once per (config, batch, bucket0,
 bucket1, variable avals) and keeps the most recently used (`BoundedCache`). `Matcher` runs it and
 `export.py` serialises it.

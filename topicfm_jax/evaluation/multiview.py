@@ -1,0 +1,308 @@
+"""The multi-view benchmark kind: SfM from scratch and leave-one-out localization on scenes with
+ground-truth cameras (the manifest's `scenes`), TopicFM beside COLMAP's SIFT through the same mapper
+and the same localizer.
+
+Per scene and method:
+- every pair of images is matched once (TopicFM: `sfm.matching`, one backbone pass per image; SIFT:
+  pycolmap's extraction and exhaustive matching, its matches read back as coordinates), giving raw
+  matches per pair; everything after that is the same code for both methods;
+- SfM from scratch: keypoints merged (`sfm.keypoints`), COLMAP database, two-view verification,
+  pycolmap's incremental mapper. Reported: registered images, points, track length, reprojection error
+  and the relative-pose AUC@5/10/20 deg over all image pairs against the ground truth (the error of a
+  pair is max(rotation angle, angle between the translation directions); a pair with an unregistered
+  image counts as failed; scale-free, the IMC-style measure);
+- localization, leave one out: for each image q, the other images are triangulated from their
+  ground-truth poses with the matches among them only, then q is localized from its matches with them
+  (`sfm.localize`). Reported: the recall at (0.25 m, 2 deg), (0.5 m, 5 deg), (5 m, 10 deg) (Aachen's
+  thresholds; positions in the scene's units) and the median position and rotation errors.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from topicfm_jax.evaluation.metrics import error_auc
+from topicfm_jax.geometry import angle_error_rotation
+
+AUC_THRESHOLDS_DEG = (5, 10, 20)
+LOC_THRESHOLDS = ((0.25, 2.0), (0.5, 5.0), (5.0, 10.0))  # (metres, degrees)
+DESCRIPTION = (
+    "- multiview (the manifest's `scenes`: photos + a COLMAP model of ground-truth cameras): every pair "
+    "matched once at the images' own size (TopicFM: longer side <= 1600, never upscaled); SfM from scratch "
+    "(COLMAP incremental mapper): registered images, reprojection error, relative-pose AUC@5/10/20 deg over "
+    "all pairs (unregistered = failed); leave-one-out localization (the others triangulated from their GT "
+    "poses): recall at (0.25 m, 2 deg), (0.5 m, 5 deg), (5 m, 10 deg). SIFT is COLMAP's, through the same "
+    "mapper and localizer.")
+
+
+def world_to_camera(model) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    from topicfm_jax.sfm.colmap import world_to_camera as w2c
+
+    return w2c(model)
+
+
+def relative_pose_errors(est: dict, gt: dict) -> list[float]:
+    """Errors (deg) over all pairs of the ground-truth images: max(rotation, translation direction)
+    of the relative pose, np.inf when either image has no estimated pose."""
+    names = sorted(gt)
+    out = []
+    for i, a in enumerate(names):
+        for b in names[i + 1:]:
+            if a not in est or b not in est:
+                out.append(float("inf"))
+                continue
+            (Re, te), (Rg, tg) = (_relative(P, a, b) for P in (est, gt))
+            n = np.linalg.norm(te) * np.linalg.norm(tg)
+            et = float(np.rad2deg(np.arccos(np.clip(te @ tg / n, -1.0, 1.0)))) if n > 0 else float("inf")
+            out.append(max(angle_error_rotation(Re, Rg), et))
+    return out
+
+
+def _relative(poses: dict, a: str, b: str) -> tuple[np.ndarray, np.ndarray]:
+    Ra, ta = poses[a]
+    Rb, tb = poses[b]
+    R = Rb @ Ra.T
+    return R, tb - R @ ta
+
+
+def localization_error(R: np.ndarray, t: np.ndarray, R_gt: np.ndarray, t_gt: np.ndarray) -> tuple[float, float]:
+    """(camera-centre distance in the model's units, rotation angle in degrees) of a world-to-camera pose."""
+    c, c_gt = -R.T @ t, -R_gt.T @ t_gt
+    return float(np.linalg.norm(c - c_gt)), angle_error_rotation(R, R_gt)
+
+
+def localization_recall(errors: list[tuple[float, float]]) -> dict[str, float]:
+    """Share of queries within each (metres, degrees) threshold of LOC_THRESHOLDS."""
+    e = np.asarray(errors, np.float64).reshape(-1, 2)
+    return {f"{m:g}m_{d:g}deg": float(np.mean((e[:, 0] <= m) & (e[:, 1] <= d))) if len(e) else 0.0
+            for m, d in LOC_THRESHOLDS}
+
+
+# ----------------------------------------------------------------------------- raw matches per method
+
+
+def topicfm_raw_matches(matcher, image_dir: Path, names: list[str], work: Path, weights: str,
+                        progress: bool) -> tuple[dict, dict]:
+    """TopicFM matches of every pair (`sfm.matching`, resumable in work/raw_matches.h5) -> (raw, info)."""
+    from topicfm_jax.sfm.matching import match_pairs
+    from topicfm_jax.sfm.pairs import exhaustive_pairs
+    from topicfm_jax.sfm.reconstruct import load_raw, matcher_settings
+    from topicfm_jax.sfm.store import MAIN_FILE, MatchStore
+
+    pairs = exhaustive_pairs(names)
+    with MatchStore(work / MAIN_FILE, matcher_settings(matcher, weights)) as store:
+        stats = match_pairs(matcher, image_dir, pairs, store, progress=progress, desc="TopicFM pairs")
+        raw = load_raw(store, pairs)
+    return raw, {"matching_s": stats.seconds, "extracted": stats.extracted, "pairs_matched": stats.pairs_matched,
+                 "skipped_images": stats.skipped_images}
+
+
+def sift_raw_matches(image_dir: Path, names: list[str], work: Path) -> tuple[dict, dict]:
+    """COLMAP's SIFT (pycolmap extract_features + match_exhaustive, default options, CPU) -> (raw, info):
+    every pair's (unverified) matches as coordinates in our pixel convention, scores 1."""
+    from topicfm_jax.sfm import colmap
+    from topicfm_jax.sfm.errors import require_pycolmap
+
+    pycolmap = require_pycolmap()
+    t0 = time.perf_counter()
+    db = colmap.new_database(work / "sift.db")
+    with colmap.quiet_logs():
+        pycolmap.extract_features(db, image_dir, image_names=names, camera_mode=colmap.camera_mode("auto"),
+                                  device=pycolmap.Device.cpu)
+        pycolmap.match_exhaustive(db, device=pycolmap.Device.cpu)
+    raw = {}
+    with pycolmap.Database.open(db) as d:
+        ims = {im.image_id: im.name for im in d.read_all_images()}
+        kps = {iid: np.asarray(d.read_keypoints(iid))[:, :2] - colmap.COLMAP_OFFSET for iid in ims}
+        order = {n: i for i, n in enumerate(names)}
+        for i, a in ims.items():
+            for j, b in ims.items():
+                if order[a] >= order[b] or not d.exists_matches(i, j):
+                    continue
+                m = np.asarray(d.read_matches(i, j), np.int64).reshape(-1, 2)
+                raw[(a, b)] = (kps[i][m[:, 0]], kps[j][m[:, 1]], np.ones(len(m), np.float32))
+    return raw, {"matching_s": time.perf_counter() - t0, "extracted": len(ims), "pairs_matched": len(raw)}
+
+
+# ----------------------------------------------------------------------------- the two tasks
+
+
+def sfm_from_scratch(raw: dict, image_dir: Path, names: list[str], gt_model, work: Path, opts) -> dict:
+    """Mapping from scratch on `raw` matches -> record (model stats, AUC, seconds)."""
+    from topicfm_jax.sfm.colmap import model_stats
+    from topicfm_jax.sfm.keypoints import scene_keypoints
+    from topicfm_jax.sfm.reconstruct import build_model
+
+    t0 = time.perf_counter()
+    sk = scene_keypoints(raw, opts.merge_radius, opts.merge_position, opts.min_score)
+    model, secs = build_model(image_dir, names, sk, work, opts)
+    errs = relative_pose_errors(world_to_camera(model) if model is not None else {}, world_to_camera(gt_model))
+    auc = error_auc(errs, AUC_THRESHOLDS_DEG)
+    return {**model_stats(model, len(names)).to_dict(), **{f"pose_{k}": v for k, v in auc.items()},
+            "median_pose_error_deg": float(np.median(errs)), "keypoints": sk.num_keypoints,
+            "verified_pairs": secs["verified_pairs"], "sfm_s": time.perf_counter() - t0}
+
+
+def leave_one_out(raw: dict, image_dir: Path, names: list[str], gt_model, work: Path, opts,
+                  ransac_px: float) -> dict:
+    """Each image localized against the others triangulated from their GT poses -> record."""
+    from topicfm_jax.sfm.colmap import subset_model
+    from topicfm_jax.sfm.keypoints import scene_keypoints
+    from topicfm_jax.sfm.localize import localize
+    from topicfm_jax.sfm.reconstruct import build_model
+
+    t0 = time.perf_counter()
+    gt = world_to_camera(gt_model)
+    cams = {im.name: gt_model.cameras[im.camera_id] for im in gt_model.images.values()}
+    errors, queries = [], []
+    for q in names:
+        others = [n for n in names if n != q]
+        fold = {p: v for p, v in raw.items() if q not in p}
+        sk = scene_keypoints(fold, opts.merge_radius, opts.merge_position, opts.min_score)
+        fold_dir = work / "loo" / q.replace("/", "-")
+        model, _ = build_model(image_dir, others, sk, fold_dir, opts, reference=subset_model(gt_model, set(others)))
+        matches = {}
+        for (a, b), (k0, k1, s) in raw.items():
+            if q in (a, b):
+                sel = s >= opts.min_score
+                matches[b if a == q else a] = (k0[sel], k1[sel]) if a == q else (k1[sel], k0[sel])
+        res = localize(model, cams[q], q, matches, opts.merge_radius, ransac_px)
+        err = (localization_error(res.rotation(), np.asarray(res.tvec), *gt[q]) if res.success
+               else (float("inf"), float("inf")))
+        errors.append(err)
+        queries.append({"name": q, "success": res.success, "num_2d3d": res.num_2d3d, "num_inliers": res.num_inliers,
+                        "error_m": err[0], "error_deg": err[1], "reason": res.reason,
+                        "points3D": int(model.num_points3D()) if model is not None else 0})
+        shutil.rmtree(fold_dir, ignore_errors=True)
+    e = np.asarray(errors, np.float64).reshape(-1, 2)
+    return {**{f"recall_{k}": v for k, v in localization_recall(errors).items()},
+            "median_error_m": float(np.median(e[:, 0])), "median_error_deg": float(np.median(e[:, 1])),
+            "queries": queries, "loo_s": time.perf_counter() - t0}
+
+
+# ----------------------------------------------------------------------------- a run over scenes
+
+
+@dataclasses.dataclass
+class MultiviewMethod:
+    """A method of the multiview kind: label, what it is, and raw(image_dir, names, work) -> (raw, info)."""
+
+    label: str
+    about: str
+    raw_matches: object
+
+
+def build_methods(args) -> tuple[list[MultiviewMethod], object, float, list[str]]:
+    """(methods, SfmOptions, localization RANSAC px, notes) for eval.py's --methods on scenes.
+
+    topicfm: the `sfm` protocol (`sfm.protocols`: longer side <= 1600, never upscaled); sift: COLMAP's;
+    orb has no multi-view run (noted)."""
+    from topicfm_jax.evaluation.methods import load_topicfm
+    from topicfm_jax.sfm.protocols import PROTOCOLS, apply_protocol
+    from topicfm_jax.sfm.reconstruct import SfmOptions
+
+    proto = PROTOCOLS["sfm"]
+    radius = proto.merge_radius if args.merge_radius is None else float(args.merge_radius)
+    opts = SfmOptions(merge_radius=radius)
+    methods, notes = [], []
+    for name in [m.strip() for m in args.methods.split(",") if m.strip()]:
+        if name == "topicfm":
+            if args.random_weights:
+                matcher = load_topicfm(random_preset=args.preset, seed=args.seed)
+                label = f"topicfm[RANDOM-{args.preset}]"
+                weights = f"random:{args.preset}:{args.seed}"
+            elif args.weights:
+                matcher, label, weights = load_topicfm(weights=args.weights), "topicfm", str(args.weights)
+            else:
+                raise SystemExit("method topicfm needs --weights DIR (or --random-weights --preset NAME)")
+            matcher = apply_protocol(matcher, proto)
+            about = (f"TopicFM, weights {weights}, protocol {proto.name} (longer side <= {proto.longer_side}), "
+                     f"merge radius {radius:g} px")
+
+            def raw(image_dir, names, work, m=matcher, w=weights):
+                return topicfm_raw_matches(m, image_dir, names, work, w, progress=not args.no_progress)
+
+            methods.append(MultiviewMethod(label, about, raw))
+        elif name == "sift":
+            methods.append(MultiviewMethod("sift", "COLMAP SIFT (pycolmap extract_features + match_exhaustive, "
+                                           "default options, CPU)", sift_raw_matches))
+        elif name == "orb":
+            notes.append("orb has no multi-view run (scenes: topicfm and sift)")
+        else:
+            raise SystemExit(f"unknown method {name!r}; choose from topicfm, sift, orb")
+    return methods, opts, proto.ransac_px, notes
+
+
+def evaluate_scene(scene, methods: list[MultiviewMethod], out: Path, opts, ransac_px: float) -> list[dict]:
+    """Both tasks for every method on one scene -> one record per method."""
+    from topicfm_jax.sfm.colmap import read_model
+    from topicfm_jax.sfm.reconstruct import list_images
+
+    gt_model = read_model(scene.gt_model)
+    names = [n for n in list_images(scene.images) if gt_model.find_image_with_name(n) is not None]
+    records = []
+    for method in methods:
+        work = out / "multiview" / scene.id.replace("/", "-") / method.label
+        work.mkdir(parents=True, exist_ok=True)
+        raw, info = method.raw_matches(scene.images, names, work)
+        rec = {"id": scene.id, "dataset": scene.dataset, "kind": "multiview", "method": method.label,
+               "images": len(names), **info}
+        rec["sfm"] = sfm_from_scratch(raw, scene.images, names, gt_model, work, opts)
+        rec["localization"] = leave_one_out(raw, scene.images, names, gt_model, work, opts, ransac_px)
+        records.append(rec)
+        print(f"{scene.id} {method.label}: " + summary_line(rec), file=sys.stderr)
+    return records
+
+
+def summary_line(rec: dict) -> str:
+    s, lo = rec["sfm"], rec["localization"]
+    return (f"{s['registered']}/{rec['images']} registered, {s['points3D']} points, "
+            f"track {s['mean_track_length']:.2f}, "
+            f"reproj {s['mean_reprojection_error']:.3f} px, AUC@5/10/20 {100 * s['pose_auc@5']:.1f}/"
+            f"{100 * s['pose_auc@10']:.1f}/{100 * s['pose_auc@20']:.1f}; LOO recall "
+            + "/".join(f"{100 * lo[f'recall_{m:g}m_{d:g}deg']:.1f}" for m, d in LOC_THRESHOLDS)
+            + f", median {lo['median_error_m']:.3f} m {lo['median_error_deg']:.3f} deg")
+
+
+TABLE_COLUMNS = (
+    ("registered", lambda r: f"{r['sfm']['registered']}/{r['images']}"),
+    ("points", lambda r: f"{r['sfm']['points3D']}"),
+    ("track", lambda r: f"{r['sfm']['mean_track_length']:.2f}"),
+    ("reproj px", lambda r: f"{r['sfm']['mean_reprojection_error']:.3f}"),
+    ("AUC@5", lambda r: f"{100 * r['sfm']['pose_auc@5']:.1f}"),
+    ("AUC@10", lambda r: f"{100 * r['sfm']['pose_auc@10']:.1f}"),
+    ("AUC@20", lambda r: f"{100 * r['sfm']['pose_auc@20']:.1f}"),
+    *((f"LOO {m:g}m,{d:g}deg", lambda r, k=f"recall_{m:g}m_{d:g}deg": f"{100 * r['localization'][k]:.1f}")
+      for m, d in LOC_THRESHOLDS),
+    ("median m", lambda r: f"{r['localization']['median_error_m']:.3f}"),
+    ("median deg", lambda r: f"{r['localization']['median_error_deg']:.3f}"),
+    ("match s", lambda r: f"{r['matching_s']:.0f}"),
+)
+
+
+def format_table(records: list[dict]) -> str:
+    """A markdown table: one row per (scene, method)."""
+    head = ["scene", "method", *(c for c, _ in TABLE_COLUMNS)]
+    rows = [[r["id"], r["method"], *(f(r) for _, f in TABLE_COLUMNS)] for r in records]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    lines += ["| " + " | ".join(row) + " |" for row in rows]
+    return "\n".join(lines)
+
+
+def write_results(out: Path, records: list[dict], meta: dict) -> Path:
+    path = out / "multiview.json"
+    path.write_text(json.dumps({"meta": meta, "scenes": records}, indent=1,
+                               default=lambda x: None if x == float("inf") else x).replace("Infinity", "null"))
+    return path
+
+
+__all__ = ["AUC_THRESHOLDS_DEG", "LOC_THRESHOLDS", "DESCRIPTION", "relative_pose_errors", "localization_error",
+           "localization_recall", "topicfm_raw_matches", "sift_raw_matches", "sfm_from_scratch", "leave_one_out",
+           "MultiviewMethod", "evaluate_scene", "summary_line", "format_table", "write_results"]

@@ -1,0 +1,229 @@
+"""COLMAP through pycolmap: a database of our keypoints and matches, geometric verification, incremental
+mapping, triangulation from known poses, reading models, and the statistics of a model.
+
+Keypoints enter COLMAP with +0.5 (COLMAP puts the origin at the top-left corner of the top-left pixel;
+ours, as hloc's, at its centre). pycolmap is imported lazily (`errors.require_pycolmap`).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+
+from topicfm_jax.sfm.errors import SfmInputError, require_pycolmap
+from topicfm_jax.sfm.pairs import Pair, write_pairs
+
+COLMAP_OFFSET = 0.5  # our pixel coordinates + 0.5 = COLMAP's
+CAMERA_MODES = ("auto", "single", "per_image")
+SEED = 0  # pycolmap's RANSAC / mapper seed: runs repeat
+
+
+@contextlib.contextmanager
+def quiet_logs(level: int = 2):
+    """COLMAP's own log lines (glog, on stderr) only from `level` up (2: errors) while inside."""
+    pycolmap = require_pycolmap()
+    old = pycolmap.logging.minloglevel
+    pycolmap.logging.minloglevel = level
+    try:
+        yield
+    finally:
+        pycolmap.logging.minloglevel = old
+
+
+def camera_mode(name: str):
+    pycolmap = require_pycolmap()
+    if name not in CAMERA_MODES:
+        raise SfmInputError(f"--camera-mode must be one of {', '.join(CAMERA_MODES)}, got {name!r}")
+    return {"auto": pycolmap.CameraMode.AUTO, "single": pycolmap.CameraMode.SINGLE,
+            "per_image": pycolmap.CameraMode.PER_IMAGE}[name]
+
+
+def read_model(path: str | Path):
+    """A COLMAP model folder (cameras, images, points3D; .txt or .bin) -> pycolmap.Reconstruction."""
+    pycolmap = require_pycolmap()
+    path = Path(path)
+    if not path.is_dir():
+        raise SfmInputError(f"model folder {path} not found")
+    have = {p.name for p in path.iterdir()}
+    if not any({f"cameras{e}", f"images{e}", f"points3D{e}"} <= have for e in (".bin", ".txt")):
+        raise SfmInputError(f"{path} is not a COLMAP model: expected cameras, images and points3D (.bin or .txt)")
+    try:
+        return pycolmap.Reconstruction(path)
+    except Exception as e:  # noqa: BLE001 - pycolmap raises its own types for damaged files
+        raise SfmInputError(f"cannot read the COLMAP model in {path}: {e}") from None
+
+
+def new_database(path: Path) -> Path:
+    """An empty database file at `path` (an old one is replaced)."""
+    pycolmap = require_pycolmap()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if path.exists():
+        path.unlink()
+    with pycolmap.Database.open(path):
+        pass
+    return path
+
+
+def import_images(db_path: Path, image_dir: Path, names: list[str], mode: str = "auto") -> dict[str, int]:
+    """Add `names` of `image_dir` to the database, cameras from the files (EXIF, else a prior focal of
+    1.2 x the longer side, COLMAP's rule). Returns {name: image_id}."""
+    pycolmap = require_pycolmap()
+    with quiet_logs():
+        pycolmap.import_images(db_path, image_dir, camera_mode(mode), image_names=list(names))
+    return image_ids(db_path)
+
+
+def database_from_model(db_path: Path, model) -> dict[str, int]:
+    """Cameras, rigs, frames and images of a reference model (ids kept) into an empty database; no poses.
+
+    As hloc's triangulation: the images of the database are those of the model. Returns {name: image_id}."""
+    pycolmap = require_pycolmap()
+    with pycolmap.Database.open(db_path) as db:
+        for cam in model.cameras.values():
+            db.write_camera(cam, use_camera_id=True)
+        for rig in model.rigs.values():
+            db.write_rig(rig, use_rig_id=True)
+        for frame in model.frames.values():
+            db.write_frame(frame, use_frame_id=True)
+        for iid, im in model.images.items():
+            db.write_image(pycolmap.Image(name=im.name, camera_id=im.camera_id, image_id=iid), use_image_id=True)
+    return image_ids(db_path)
+
+
+def image_ids(db_path: Path) -> dict[str, int]:
+    pycolmap = require_pycolmap()
+    with pycolmap.Database.open(db_path) as db:
+        return {im.name: int(im.image_id) for im in db.read_all_images()}
+
+
+def write_features_and_matches(db_path: Path, ids: dict[str, int], keypoints: dict[str, np.ndarray],
+                               matches: dict[Pair, np.ndarray]) -> None:
+    """Keypoints (ours, +0.5) of every image in `ids` (none: an empty set) and the index matches of each pair."""
+    pycolmap = require_pycolmap()
+    with pycolmap.Database.open(db_path) as db:
+        for name, iid in ids.items():
+            kp = np.asarray(keypoints.get(name, np.zeros((0, 2))), np.float32).reshape(-1, 2) + COLMAP_OFFSET
+            db.write_keypoints(iid, kp)
+        for (a, b), m in matches.items():
+            if a in ids and b in ids and len(m):
+                db.write_matches(ids[a], ids[b], np.asarray(m, np.uint32).reshape(-1, 2))
+
+
+def verify_matches(db_path: Path, pairs: list[Pair], work_dir: Path, max_error: float = 4.0) -> int:
+    """COLMAP's two-view geometric verification of `pairs` (as hloc: RANSAC up to 20,000 trials, inlier
+    ratio >= 0.1; `max_error` px). Returns the number of verified pairs."""
+    pycolmap = require_pycolmap()
+    pairs_file = write_pairs(Path(work_dir) / "verified_pairs.txt", pairs)
+    opts = pycolmap.TwoViewGeometryOptions()
+    opts.ransac.max_num_trials = 20000
+    opts.ransac.min_inlier_ratio = 0.1
+    opts.ransac.max_error = float(max_error)
+    opts.ransac.random_seed = SEED
+    with quiet_logs():
+        pycolmap.verify_matches(db_path, pairs_file, opts)
+    with pycolmap.Database.open(db_path) as db:
+        return int(db.num_verified_image_pairs())
+
+
+def mapper_options(**overrides):
+    pycolmap = require_pycolmap()
+    opts = pycolmap.IncrementalPipelineOptions()
+    opts.random_seed = SEED
+    opts.mapper.random_seed = SEED
+    opts.triangulation.random_seed = SEED
+    opts.num_threads = -1
+    for k, v in overrides.items():
+        setattr(opts, k, v)
+    return opts
+
+
+def incremental_mapping(db_path: Path, image_dir: Path, out_dir: Path):
+    """pycolmap's incremental mapper -> the largest reconstruction (None when nothing registers)."""
+    pycolmap = require_pycolmap()
+    pycolmap.set_random_seed(SEED)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    with quiet_logs():
+        recs = pycolmap.incremental_mapping(db_path, image_dir, out_dir, options=mapper_options())
+    if not recs:
+        return None
+    return max(recs.values(), key=lambda r: (r.num_reg_images(), r.num_points3D()))
+
+
+def triangulate(model, db_path: Path, image_dir: Path, out_dir: Path):
+    """3D points from the database's verified matches with the poses and intrinsics of `model` fixed."""
+    pycolmap = require_pycolmap()
+    pycolmap.set_random_seed(SEED)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    with quiet_logs():
+        return pycolmap.triangulate_points(model, db_path, image_dir, out_dir, clear_points=True,
+                                           options=mapper_options(), refine_intrinsics=False)
+
+
+def empty_copy(model):
+    """A copy of `model` with every 3D point removed (cameras, poses and names kept)."""
+    pycolmap = require_pycolmap()
+    rec = pycolmap.Reconstruction(model)
+    for pid in list(rec.point3D_ids()):
+        rec.delete_point3D(pid)
+    return rec
+
+
+def subset_model(model, keep: set[str]):
+    """A new model holding only the posed images of `model` named in `keep` (ids, cameras and poses kept),
+    each with a trivial rig and frame, and no 3D points: a reference for `triangulate`."""
+    pycolmap = require_pycolmap()
+    rec = pycolmap.Reconstruction()
+    for im in sorted(model.images.values(), key=lambda im: im.image_id):
+        if im.name not in keep or not im.has_pose:
+            continue
+        if not rec.exists_camera(im.camera_id):
+            rec.add_camera_with_trivial_rig(model.cameras[im.camera_id])
+        rec.add_image_with_trivial_frame(pycolmap.Image(name=im.name, camera_id=im.camera_id, image_id=im.image_id),
+                                         im.cam_from_world())
+    return rec
+
+
+@dataclasses.dataclass
+class ModelStats:
+    registered: int
+    images: int
+    points3D: int
+    observations: int
+    mean_track_length: float
+    mean_reprojection_error: float
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def model_stats(model, total_images: int | None = None) -> ModelStats:
+    if model is None:
+        return ModelStats(0, int(total_images or 0), 0, 0, 0.0, float("nan"))
+    return ModelStats(
+        registered=int(model.num_reg_images()),
+        images=int(total_images if total_images is not None else model.num_images()),
+        points3D=int(model.num_points3D()),
+        observations=int(model.compute_num_observations()),
+        mean_track_length=float(model.compute_mean_track_length()),
+        mean_reprojection_error=float(model.compute_mean_reprojection_error()),
+    )
+
+
+def world_to_camera(model) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """{name: (R [3, 3], t [3])} of the registered images (X_cam = R X_world + t)."""
+    out = {}
+    for im in model.images.values():
+        if im.has_pose:
+            T = im.cam_from_world()
+            out[im.name] = (np.asarray(T.rotation.matrix()), np.asarray(T.translation))
+    return out
+
+
+__all__ = ["COLMAP_OFFSET", "CAMERA_MODES", "SEED", "quiet_logs", "camera_mode", "read_model", "new_database",
+           "import_images", "database_from_model", "image_ids", "write_features_and_matches", "verify_matches",
+           "mapper_options", "incremental_mapping", "triangulate", "empty_copy", "subset_model", "ModelStats",
+           "model_stats", "world_to_camera"]

@@ -1,0 +1,107 @@
+"""hloc's file layout for local features and matches (h5py), so that hloc's triangulation, reconstruction
+and localize_sfm read what this package writes, unchanged.
+
+- `features.h5`: one group per image, named by the image's path relative to the image folder (a '/'
+  in the name makes nested groups), with `keypoints` [N, 2] float32 (x, y) in pixels of the original
+  image, origin at the centre of the top-left pixel (hloc adds 0.5 when it writes COLMAP's
+  coordinates), `scores` [N] float32 and `image_size` [2] (width, height).
+- `matches.h5`: one group per pair, named `names_to_pair(name0, name1)` (each name with '/' made '-',
+  joined by '/'), with `matches0` [N0] int32 (for each keypoint of image0 the index of its match in
+  image1, -1 for none) and `matching_scores0` [N0] float32 (0 where there is no match).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from topicfm_jax.sfm.errors import SfmInputError
+
+
+def names_to_pair(name0: str, name1: str, separator: str = "/") -> str:
+    """hloc's group name of a pair: both names with '/' replaced by '-', joined by `separator`."""
+    return separator.join((name0.replace("/", "-"), name1.replace("/", "-")))
+
+
+def names_to_pair_old(name0: str, name1: str) -> str:
+    """The group name older hloc versions wrote ('_' between the names); read as a fallback."""
+    return names_to_pair(name0, name1, separator="_")
+
+
+def write_features(path: str | Path, keypoints: dict[str, np.ndarray], scores: dict[str, np.ndarray] | None = None,
+                   sizes: dict[str, tuple[int, int]] | None = None) -> Path:
+    """features.h5: {name: keypoints [N, 2]} (+ scores [N], image sizes (W, H)); replaces the file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with h5py.File(path, "w") as f:
+        for name, kp in keypoints.items():
+            g = f.create_group(name)
+            g.create_dataset("keypoints", data=np.asarray(kp, np.float32).reshape(-1, 2))
+            if scores is not None:
+                g.create_dataset("scores", data=np.asarray(scores[name], np.float32).reshape(-1))
+            if sizes is not None:
+                g.create_dataset("image_size", data=np.asarray(sizes[name], np.int32))
+    return path
+
+
+def read_keypoints(path: str | Path, name: str) -> np.ndarray:
+    """keypoints [N, 2] float32 of one image of a features.h5."""
+    with h5py.File(path, "r") as f:
+        if name not in f:
+            raise SfmInputError(f"{path}: no keypoints for image {name!r}")
+        return np.asarray(f[name]["keypoints"], np.float32)
+
+
+def list_images(path: str | Path) -> list[str]:
+    """The image names of a features.h5 (groups that hold `keypoints`, nested names joined by '/')."""
+    names = []
+    with h5py.File(path, "r") as f:
+        f.visititems(lambda n, obj: names.append(n.rsplit("/", 1)[0]) if n.endswith("/keypoints") or
+                     n == "keypoints" else None)
+    return sorted(names)
+
+
+def write_matches(path: str | Path, matches: dict[tuple[str, str], np.ndarray],
+                  scores: dict[tuple[str, str], np.ndarray], num_keypoints: dict[str, int]) -> Path:
+    """matches.h5 from index matches {(name0, name1): [L, 2] int} and their scores [L]; replaces the file.
+
+    Each keypoint of image0 has at most one match (the caller makes matches one-to-one)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with h5py.File(path, "w") as f:
+        for (a, b), m in matches.items():
+            m = np.asarray(m, np.int64).reshape(-1, 2)
+            m0 = np.full(num_keypoints[a], -1, np.int32)
+            s0 = np.zeros(num_keypoints[a], np.float32)
+            m0[m[:, 0]] = m[:, 1]
+            s0[m[:, 0]] = np.asarray(scores[(a, b)], np.float32)
+            g = f.create_group(names_to_pair(a, b))
+            g.create_dataset("matches0", data=m0)
+            g.create_dataset("matching_scores0", data=s0)
+    return path
+
+
+def find_pair(f: h5py.File, name0: str, name1: str) -> tuple[str, bool]:
+    """(group name, reversed) of a pair in an open matches.h5, as hloc looks it up (both orders, old names)."""
+    for key, rev in ((names_to_pair(name0, name1), False), (names_to_pair(name1, name0), True),
+                     (names_to_pair_old(name0, name1), False), (names_to_pair_old(name1, name0), True)):
+        if key in f:
+            return key, rev
+    raise SfmInputError(f"{f.filename}: no matches for the pair ({name0}, {name1}); was it in the pairs list?")
+
+
+def read_matches(path: str | Path, name0: str, name1: str) -> tuple[np.ndarray, np.ndarray]:
+    """(index matches [L, 2] into the keypoints of (name0, name1), scores [L]) of a matches.h5."""
+    with h5py.File(path, "r") as f:
+        key, rev = find_pair(f, name0, name1)
+        m0 = np.asarray(f[key]["matches0"])
+        s0 = np.asarray(f[key]["matching_scores0"], np.float32)
+    idx = np.flatnonzero(m0 >= 0)
+    m = np.stack([idx, m0[idx]], -1)
+    return (m[:, ::-1] if rev else m), s0[idx]
+
+
+__all__ = ["names_to_pair", "names_to_pair_old", "write_features", "read_keypoints", "list_images", "write_matches",
+           "find_pair", "read_matches"]

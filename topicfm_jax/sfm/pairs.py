@@ -1,0 +1,143 @@
+"""Which image pairs to match: exhaustive, sequential, or a pairs file in hloc's format; shards of them;
+and an order of the pairs that keeps each image's features in a bounded cache while they are needed.
+
+A pair is a tuple (name0, name1) of image names (paths relative to the image folder, '/' separated).
+hloc's pairs file holds one pair per line, `name0 name1`, separated by white space.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict, defaultdict
+from pathlib import Path
+
+from topicfm_jax.sfm.errors import SfmInputError
+
+Pair = tuple[str, str]
+
+
+def exhaustive_pairs(names: list[str]) -> list[Pair]:
+    """Every unordered pair once, (names[i], names[j]) for i < j: N (N - 1) / 2 pairs."""
+    return [(a, b) for i, a in enumerate(names) for b in names[i + 1:]]
+
+
+def sequential_pairs(names: list[str], window: int) -> list[Pair]:
+    """Each image with the next `window` images of the list (a video or a walk in capture order)."""
+    if window < 1:
+        raise SfmInputError(f"--sequential needs a window of at least 1 image, got {window}")
+    return [(a, names[j]) for i, a in enumerate(names) for j in range(i + 1, min(len(names), i + 1 + window))]
+
+
+def read_pairs(path: str | Path, known: set[str] | None = None) -> list[Pair]:
+    """Pairs of an hloc pairs file (`name0 name1` per line; blank lines and '#' comments skipped).
+
+    Duplicates (also reversed ones) and self-pairs are dropped, the first occurrence kept. With `known`,
+    a name that is not in it is an error naming the line. An empty file is an error.
+    """
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as e:
+        raise SfmInputError(f"cannot read the pairs file {path}: {e.strerror or e}") from None
+    pairs, seen = [], set()
+    for n, line in enumerate(text.splitlines(), 1):
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        parts = line.split()
+        if len(parts) != 2:
+            raise SfmInputError(f"{path}:{n}: expected 'name0 name1', got {line!r}")
+        a, b = parts
+        for name in parts:
+            if known is not None and name not in known:
+                raise SfmInputError(f"{path}:{n}: image {name!r} is not in the image folder")
+        key = frozenset(parts)
+        if a == b or key in seen:
+            continue
+        seen.add(key)
+        pairs.append((a, b))
+    if not pairs:
+        raise SfmInputError(f"the pairs file {path} holds no pairs (expected 'name0 name1' lines)")
+    return pairs
+
+
+def write_pairs(path: str | Path, pairs: list[Pair]) -> Path:
+    """An hloc pairs file, one `name0 name1` line per pair."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("".join(f"{a} {b}\n" for a, b in pairs))
+    return path
+
+
+def parse_shard(text: str) -> tuple[int, int]:
+    """'I/N' -> (I, N) with 0 <= I < N (the I-th of N shards, counted from 0)."""
+    try:
+        i, n = (int(x) for x in text.split("/"))
+    except ValueError:
+        raise SfmInputError(f"--shard expects I/N (e.g. 0/4: the first of 4 shards), got {text!r}") from None
+    if not (n >= 1 and 0 <= i < n):
+        raise SfmInputError(f"--shard I/N needs 0 <= I < N, got {text!r}")
+    return i, n
+
+
+def shard_pairs(pairs: list[Pair], index: int, count: int) -> list[Pair]:
+    """The `index`-th of `count` disjoint shares of `pairs`, which together cover them.
+
+    Contiguous blocks of the cache-friendly order (`cache_order` of the whole list), so that each shard
+    reads few images: shard k gets pairs [k P / count, (k + 1) P / count).
+    """
+    lo, hi = len(pairs) * index // count, len(pairs) * (index + 1) // count
+    return pairs[lo:hi]
+
+
+def cache_order(pairs: list[Pair], capacity: int) -> list[Pair]:
+    """`pairs` reordered so that an LRU cache of `capacity` images (>= 2) extracts few images again.
+
+    Greedy: next comes a pair whose two images are cached, else one with one image cached (the most
+    recently used first), else the first pair left. With capacity >= the number of images every image
+    is extracted once in any order; this order matters when the cache is smaller than the scene.
+    """
+    if capacity < 2:
+        raise SfmInputError(f"the feature cache must hold at least 2 images, got {capacity}")
+    left = list(pairs)
+    by_image: dict[str, dict[int, None]] = defaultdict(dict)  # name -> pair indices left (ordered)
+    for k, (a, b) in enumerate(left):
+        by_image[a][k] = None
+        by_image[b][k] = None
+    cache: OrderedDict[str, None] = OrderedDict()
+    done, order, first = set(), [], 0
+
+    def take(k: int) -> None:
+        a, b = left[k]
+        done.add(k)
+        order.append(left[k])
+        for name in (a, b):
+            del by_image[name][k]
+            cache[name] = None
+            cache.move_to_end(name)
+        while len(cache) > capacity:
+            cache.popitem(last=False)
+
+    while len(order) < len(left):
+        pick = None
+        recent = list(reversed(cache))
+        for name in recent:  # both images cached
+            pick = next((k for k in by_image[name] if left[k][0] in cache and left[k][1] in cache), None)
+            if pick is not None:
+                break
+        if pick is None:
+            pick = next((next(iter(by_image[n])) for n in recent if by_image[n]), None)
+        if pick is None:
+            while first in done:
+                first += 1
+            pick = first
+        take(pick)
+    return order
+
+
+def pair_images(pairs: list[Pair]) -> list[str]:
+    """The images the pairs use, in order of first use."""
+    return list(dict.fromkeys(n for p in pairs for n in p))
+
+
+__all__ = ["Pair", "exhaustive_pairs", "sequential_pairs", "read_pairs", "write_pairs", "parse_shard", "shard_pairs",
+           "cache_order", "pair_images"]

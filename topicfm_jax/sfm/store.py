@@ -1,0 +1,154 @@
+"""The raw matches of many pairs in one HDF5 file, written pair by pair so that a rerun skips what is done.
+
+One group per pair (named as hloc names pairs, `hloc_files.names_to_pair`) with `keypoints0`,
+`keypoints1` [N, 2] float32 (x, y in pixels of the original images, origin at the centre of the
+top-left pixel) and `scores` [N] float32. A group counts as done once its `done` attribute is set,
+which happens last, after a flush: a run killed mid-write leaves at most one unfinished group,
+which the next run computes again. The file's `settings` attribute (JSON: model, resize, threshold,
+...) must equal the run's, so that matches made with other settings are never mixed in.
+
+Shards: `shard_path(folder, i, n)` names shard i of n; `merge_shards` joins complete shards into
+the folder's main file.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from topicfm_jax.sfm.errors import SfmInputError
+from topicfm_jax.sfm.hloc_files import names_to_pair
+
+MAIN_FILE = "raw_matches.h5"
+
+
+def shard_path(folder: str | Path, index: int, count: int) -> Path:
+    """The raw-match file of shard `index` of `count` in `folder` (the main file when count == 1)."""
+    if count == 1:
+        return Path(folder) / MAIN_FILE
+    return Path(folder) / f"raw_matches.shard-{index}-of-{count}.h5"
+
+
+class MatchStore:
+    """Raw matches of pairs in an HDF5 file (see the module doc). Use as a context manager.
+
+    settings: the run's settings (a JSON-able dict); a file written with other settings is refused
+    with a message naming the keys that differ.
+    """
+
+    def __init__(self, path: str | Path, settings: dict, mode: str = "a"):
+        self.path = Path(path)
+        self.settings = json.loads(json.dumps(settings))
+        if mode != "r":
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            self.file = h5py.File(self.path, mode)
+        except OSError as e:
+            raise SfmInputError(f"cannot open {self.path} ({e}); if a run was killed while writing it, "
+                                "delete it and match again") from None
+        old = self.file.attrs.get("settings")
+        if old is None:
+            if mode == "r":
+                self.file.close()
+                raise SfmInputError(f"{self.path} has no settings: not a raw-match file of this package")
+            self.file.attrs["settings"] = json.dumps(self.settings, sort_keys=True)
+        else:
+            old = json.loads(old)
+            if settings and old != self.settings:
+                self.file.close()
+                diff = sorted(k for k in set(old) | set(self.settings) if old.get(k) != self.settings.get(k))
+                raise SfmInputError(f"{self.path} holds matches made with other settings ({', '.join(diff)} "
+                                    "differ); use another output folder, or delete the file to match again")
+            self.settings = old
+
+    def __enter__(self) -> MatchStore:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        if self.file.id.valid:
+            self.file.close()
+
+    @staticmethod
+    def key(name0: str, name1: str) -> str:
+        return names_to_pair(name0, name1)
+
+    def has(self, name0: str, name1: str) -> bool:
+        """True when the pair (in either order) is done."""
+        for k in (self.key(name0, name1), self.key(name1, name0)):
+            if k in self.file and self.file[k].attrs.get("done", False):
+                return True
+        return False
+
+    def write(self, name0: str, name1: str, keypoints0, keypoints1, scores) -> None:
+        """Store one pair's matches (replacing an unfinished group) and flush."""
+        k = self.key(name0, name1)
+        if k in self.file:
+            del self.file[k]
+        g = self.file.create_group(k)
+        g.create_dataset("keypoints0", data=np.asarray(keypoints0, np.float32).reshape(-1, 2))
+        g.create_dataset("keypoints1", data=np.asarray(keypoints1, np.float32).reshape(-1, 2))
+        g.create_dataset("scores", data=np.asarray(scores, np.float32).reshape(-1))
+        g.attrs["names"] = json.dumps([name0, name1])
+        self.file.flush()
+        g.attrs["done"] = True
+        self.file.flush()
+
+    def read(self, name0: str, name1: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(keypoints in name0 [N, 2], keypoints in name1 [N, 2], scores [N]) of a done pair."""
+        for k, rev in ((self.key(name0, name1), False), (self.key(name1, name0), True)):
+            if k in self.file and self.file[k].attrs.get("done", False):
+                g = self.file[k]
+                k0, k1, s = (np.asarray(g[d]) for d in ("keypoints0", "keypoints1", "scores"))
+                return (k1, k0, s) if rev else (k0, k1, s)
+        raise SfmInputError(f"{self.path}: no matches for the pair ({name0}, {name1})")
+
+    def pairs(self) -> list[tuple[str, str]]:
+        """The done pairs, as (name0, name1) in the order they were written."""
+        out = []
+        for k in self.file:
+            g = self.file[k]
+            if isinstance(g, h5py.Group) and g.attrs.get("done", False):
+                out.append(tuple(json.loads(g.attrs["names"])))
+        return out
+
+
+def merge_shards(folder: str | Path, count: int | None = None) -> tuple[Path, int]:
+    """Join the shard files of `folder` (`raw_matches.shard-I-of-N.h5`) into its `raw_matches.h5`.
+
+    Every shard 0..N-1 must be there with the same settings; pairs already in the main file are kept.
+    Returns (main file, pairs copied). The shard files are left in place (delete them once merged).
+    """
+    folder = Path(folder)
+    found = sorted(folder.glob("raw_matches.shard-*-of-*.h5"))
+    counts = {int(p.stem.rsplit("-of-", 1)[1]) for p in found}
+    if count is None:
+        if len(counts) != 1:
+            raise SfmInputError(f"{folder}: expected the shards of one run (raw_matches.shard-I-of-N.h5), found "
+                                f"{[p.name for p in found] or 'none'}")
+        count = counts.pop()
+    missing = [i for i in range(count) if not shard_path(folder, i, count).exists()]
+    if missing:
+        raise SfmInputError(f"{folder}: shards {missing} of {count} are missing; run them (--shard I/{count}) "
+                            "before merging")
+    copied, settings = 0, None
+    for i in range(count):
+        with MatchStore(shard_path(folder, i, count), {}, mode="r") as shard:
+            if settings is None:
+                settings = shard.settings
+            elif shard.settings != settings:
+                raise SfmInputError(f"{shard.path} was made with other settings than shard 0")
+            with MatchStore(folder / MAIN_FILE, settings) as main:
+                for a, b in shard.pairs():
+                    if not main.has(a, b):
+                        main.write(a, b, *shard.read(a, b))
+                        copied += 1
+    return folder / MAIN_FILE, copied
+
+
+__all__ = ["MAIN_FILE", "shard_path", "MatchStore", "merge_shards"]
