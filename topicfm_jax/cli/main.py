@@ -1,4 +1,5 @@
-"""`topicfm-jax` command line: convert, parity, pack, match."""
+"""`topicfm-jax` command line: convert, parity, pack, match, and the SfM commands (reconstruct, localize,
+match-pairs, merge-shards: `cli.sfm`)."""
 
 from __future__ import annotations
 
@@ -194,6 +195,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="match at these relative scales of image1 against image0 (comma list, e.g. 1,0.5,2: "
                         "for zoomed pairs) and keep the one with the most inliers; default: off")
     m.set_defaults(func=cmd_match)
+
+    from topicfm_jax.cli.sfm import add_commands
+
+    add_commands(sub)
     return p
 
 

@@ -153,9 +153,9 @@ def sfm_from_scratch(raw: dict, image_dir: Path, names: list[str], gt_model, wor
 def leave_one_out(raw: dict, image_dir: Path, names: list[str], gt_model, work: Path, opts,
                   ransac_px: float) -> dict:
     """Each image localized against the others triangulated from their GT poses -> record."""
+    from topicfm_jax.sfm.absolute_pose import localize
     from topicfm_jax.sfm.colmap import subset_model
     from topicfm_jax.sfm.keypoints import scene_keypoints
-    from topicfm_jax.sfm.localize import localize
     from topicfm_jax.sfm.reconstruct import build_model
 
     t0 = time.perf_counter()

@@ -77,7 +77,7 @@ def assign_to_keypoints(points: np.ndarray, keypoints: np.ndarray, radius: float
     if len(points) == 0 or len(keypoints) == 0:
         return np.full(len(points), -1, np.int64)
     r = max(float(radius), 1e-3)
-    dist, idx = cKDTree(np.asarray(keypoints, np.float64)).query(points, distance_upper_bound=r)
+    dist, idx = cKDTree(np.asarray(keypoints, np.float64)).query(points, distance_upper_bound=r * (1 + 1e-9))
     return np.where(np.isfinite(dist) & (dist <= r), idx, -1).astype(np.int64)
 
 

@@ -11,15 +11,15 @@ params...`); poses are written as the visual-localization benchmark's `name qw q
 from __future__ import annotations
 
 import dataclasses
+import json
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
 
-from topicfm_jax.sfm.colmap import COLMAP_OFFSET
+from topicfm_jax.sfm.absolute_pose import QueryResult
 from topicfm_jax.sfm.errors import SfmInputError, require_pycolmap
-from topicfm_jax.sfm.keypoints import assign_to_keypoints
-
-MIN_2D3D = 4  # fewer 2D-3D matches than this: no pose is tried
+from topicfm_jax.sfm.pairs import Pair
 
 
 @dataclasses.dataclass(frozen=True)
@@ -86,86 +86,6 @@ def read_queries(path: str | Path) -> list[Query]:
     return out
 
 
-@dataclasses.dataclass
-class QueryResult:
-    """A query's localization: success, the pose (world to camera: qvec (w, x, y, z), tvec), the 2D-3D
-    matches tried, RANSAC inliers, and the reason of a failure."""
-
-    name: str
-    success: bool
-    qvec: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
-    tvec: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    num_2d3d: int = 0
-    num_inliers: int = 0
-    reason: str = ""
-
-    def rotation(self) -> np.ndarray:
-        w, x, y, z = self.qvec
-        return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                         [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                         [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
-
-
-def correspondences_2d3d(model, matches: dict[str, tuple[np.ndarray, np.ndarray]], radius: float):
-    """(query points [K, 2], 3D points [K, 3], point3D ids [K]) from a query's matches with model images.
-
-    matches: {model image name: (query keypoints [N, 2], model-image keypoints [N, 2])}, our pixel
-    convention. Each model-image keypoint is assigned to the nearest keypoint of that image in the model
-    within `radius` px; those with a 3D point give a 2D-3D match. Equal (query point, 3D point) pairs
-    count once."""
-    by_name = {im.name: im for im in model.images.values() if im.has_pose}
-    q_all, ids_all = [], []
-    for name, (kq, kd) in matches.items():
-        im = by_name.get(name)
-        if im is None or len(kq) == 0:
-            continue
-        pts = im.points2D
-        xy = np.array([p.xy for p in pts], np.float64).reshape(-1, 2) - COLMAP_OFFSET
-        p3d = np.array([p.point3D_id if p.has_point3D() else -1 for p in pts], np.int64)
-        idx = assign_to_keypoints(kd, xy, radius)
-        ok = idx >= 0
-        ok[ok] = p3d[idx[ok]] >= 0
-        q_all.append(np.asarray(kq, np.float64)[ok])
-        ids_all.append(p3d[idx[ok]])
-    if not q_all:
-        return np.zeros((0, 2)), np.zeros((0, 3)), np.zeros(0, np.int64)
-    q, ids = np.concatenate(q_all), np.concatenate(ids_all)
-    _, first = np.unique(np.concatenate([np.round(q, 3), ids[:, None].astype(np.float64)], 1), axis=0,
-                         return_index=True)
-    first = np.sort(first)
-    q, ids = q[first], ids[first]
-    xyz = np.array([model.points3D[int(i)].xyz for i in ids], np.float64).reshape(-1, 3)
-    return q, xyz, ids
-
-
-def estimate_pose(name: str, camera, points2d: np.ndarray, points3d: np.ndarray, ransac_px: float) -> QueryResult:
-    """Absolute pose of one query from 2D-3D matches (our pixel convention for points2d)."""
-    pycolmap = require_pycolmap()
-    n = len(points2d)
-    if n < MIN_2D3D:
-        return QueryResult(name, False, num_2d3d=n, reason=f"{n} 2D-3D matches (at least {MIN_2D3D} needed)")
-    est = pycolmap.AbsolutePoseEstimationOptions()
-    est.ransac.max_error = float(ransac_px)
-    est.ransac.random_seed = 0
-    ref = pycolmap.AbsolutePoseRefinementOptions()
-    ret = pycolmap.estimate_and_refine_absolute_pose(np.asarray(points2d, np.float64) + COLMAP_OFFSET,
-                                                     np.asarray(points3d, np.float64), camera, est, ref)
-    if ret is None:
-        return QueryResult(name, False, num_2d3d=n, reason="no pose: RANSAC found no model")
-    T = ret["cam_from_world"]
-    x, y, z, w = np.asarray(T.rotation.quat, np.float64)
-    inl = int(ret.get("num_inliers", np.sum(ret.get("inlier_mask", []))))
-    return QueryResult(name, True, (float(w), float(x), float(y), float(z)),
-                       tuple(float(v) for v in np.asarray(T.translation)), n, inl)
-
-
-def localize(model, camera, name: str, matches: dict[str, tuple[np.ndarray, np.ndarray]], radius: float,
-             ransac_px: float) -> QueryResult:
-    """One query: its matches with model images -> 2D-3D matches -> pose (see the module doc)."""
-    q, xyz, _ = correspondences_2d3d(model, matches, radius)
-    return estimate_pose(name, camera, q, xyz, ransac_px)
-
-
 def write_poses(path: str | Path, results: list[QueryResult]) -> Path:
     """`name qw qx qy qz tx ty tz` per query, world to camera (a failed query gets the identity pose)."""
     path = Path(path)
@@ -187,5 +107,95 @@ def read_poses(path: str | Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     return out
 
 
-__all__ = ["MIN_2D3D", "Query", "read_queries", "QueryResult", "correspondences_2d3d", "estimate_pose", "localize",
-           "write_poses", "read_poses"]
+
+
+# ----------------------------------------------------------------------------- the localization run
+
+
+def model_image_names(model) -> list[str]:
+    """Names of the model's registered images, in image-id order."""
+    return [im.name for im in sorted(model.images.values(), key=lambda im: im.image_id) if im.has_pose]
+
+
+def covisibility(model) -> dict[str, Counter]:
+    """{image name: Counter(other image name -> 3D points both see)} over the model's registered images."""
+    names = {im.image_id: im.name for im in model.images.values()}
+    co: dict[str, Counter] = {n: Counter() for n in model_image_names(model)}
+    for p in model.points3D.values():
+        ids = sorted({names[e.image_id] for e in p.track.elements})
+        for a in ids:
+            co[a].update(b for b in ids if b != a)
+    return co
+
+
+def global_descriptor(feats) -> np.ndarray:
+    """A retrieval descriptor of an image from its coarse backbone features (`ImageFeatures`): the mean of
+    the L2-normalised features of its real cells, L2-normalised [C]."""
+    f = np.asarray(feats.feat_c[0], np.float32)[feats.mask]
+    f /= np.linalg.norm(f, axis=-1, keepdims=True) + 1e-8
+    d = f.mean(axis=0)
+    return d / (np.linalg.norm(d) + 1e-8)
+
+
+def top_k_pairs(matcher, image_dir: Path, queries: list[Query], model, k: int, progress: bool = True) -> list[Pair]:
+    """Each query with k model images: the most similar one by `global_descriptor` (the anchor), then the
+    anchor's most covisible images (most shared 3D points). Pairs are (model image, query)."""
+    from tqdm import tqdm
+
+    from topicfm_jax.sfm.matching import read_gray
+
+    names = model_image_names(model)
+    co = covisibility(model)
+    bar = tqdm(names + [q.name for q in queries], desc="retrieval", unit="image", disable=not progress)
+    desc = {n: global_descriptor(matcher.extract(read_gray(image_dir, n), n)) for n in bar}
+    db = np.stack([desc[n] for n in names])
+    pairs = []
+    for q in queries:
+        anchor = names[int(np.argmax(db @ desc[q.name]))]
+        chosen = [anchor] + [n for n, _ in co[anchor].most_common() if n != anchor]
+        chosen += [n for n in names if n not in chosen]  # fewer covisible images than k: by model order
+        pairs += [(n, q.name) for n in chosen[:k]]
+    return pairs
+
+
+def localize_queries(matcher, model, image_dir: str | Path, queries: list[Query], pairs: list[Pair], work_dir: Path,
+                     weights: str, radius: float, ransac_px: float, cache_mb: float, batch: int = 1,
+                     progress: bool = True) -> tuple[list[QueryResult], dict]:
+    """Match `pairs` ((model image, query); raw matches in work_dir, resumable), then localize every query.
+
+    Returns (one QueryResult per query, in the order of `queries`; matching statistics)."""
+    from topicfm_jax.sfm.absolute_pose import localize
+    from topicfm_jax.sfm.matching import match_pairs
+    from topicfm_jax.sfm.reconstruct import matcher_settings
+    from topicfm_jax.sfm.store import MAIN_FILE, MatchStore
+
+    image_dir = Path(image_dir)
+    with MatchStore(Path(work_dir) / MAIN_FILE, matcher_settings(matcher, weights)) as store:
+        stats = match_pairs(matcher, image_dir, pairs, store, cache_mb=cache_mb, batch=batch, progress=progress,
+                            desc="query pairs")
+        by_query: dict[str, dict] = {q.name: {} for q in queries}
+        for db_name, q in pairs:
+            if store.has(db_name, q):
+                kd, kq, _ = store.read(db_name, q)
+                by_query[q][db_name] = (kq, kd)
+    results = []
+    for q in queries:
+        if q.name in stats.skipped_images:
+            results.append(QueryResult(q.name, False, reason=f"image not read: {stats.skipped_images[q.name]}"))
+            continue
+        results.append(localize(model, q.camera(), q.name, by_query[q.name], radius, ransac_px))
+    return results, stats.to_dict()
+
+
+def write_log(path: str | Path, results: list[QueryResult], meta: dict) -> Path:
+    """The run's JSON log: every query's success, 2D-3D matches, inliers and, for a failure, the reason."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    failed = [dataclasses.asdict(r) for r in results if not r.success]
+    path.write_text(json.dumps({**meta, "queries": len(results), "localized": len(results) - len(failed),
+                                "failed": failed, "results": [dataclasses.asdict(r) for r in results]}, indent=1))
+    return path
+
+
+__all__ = ["Query", "read_queries", "write_poses", "read_poses", "model_image_names", "covisibility",
+           "global_descriptor", "top_k_pairs", "localize_queries", "write_log"]

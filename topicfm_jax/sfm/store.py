@@ -109,19 +109,20 @@ class MatchStore:
         raise SfmInputError(f"{self.path}: no matches for the pair ({name0}, {name1})")
 
     def pairs(self) -> list[tuple[str, str]]:
-        """The done pairs, as (name0, name1) in the order they were written."""
+        """The done pairs, as (name0, name1), grouped by name0."""
         out = []
-        for k in self.file:
-            g = self.file[k]
-            if isinstance(g, h5py.Group) and g.attrs.get("done", False):
-                out.append(tuple(json.loads(g.attrs["names"])))
+        for first in self.file.values():  # a pair's group is first/second (names_to_pair)
+            for g in first.values():
+                if isinstance(g, h5py.Group) and g.attrs.get("done", False):
+                    out.append(tuple(json.loads(g.attrs["names"])))
         return out
 
 
 def merge_shards(folder: str | Path, count: int | None = None) -> tuple[Path, int]:
     """Join the shard files of `folder` (`raw_matches.shard-I-of-N.h5`) into its `raw_matches.h5`.
 
-    Every shard 0..N-1 must be there with the same settings; pairs already in the main file are kept.
+    Every shard 0..N-1 must be there, complete (all the pairs `match-pairs` gave it), with the same settings;
+    pairs already in the main file are kept.
     Returns (main file, pairs copied). The shard files are left in place (delete them once merged).
     """
     folder = Path(folder)
@@ -139,6 +140,11 @@ def merge_shards(folder: str | Path, count: int | None = None) -> tuple[Path, in
     copied, settings = 0, None
     for i in range(count):
         with MatchStore(shard_path(folder, i, count), {}, mode="r") as shard:
+            want = json.loads(shard.file.attrs.get("shard", "{}")).get("pairs")
+            have = len(shard.pairs())
+            if want is not None and have < want:
+                raise SfmInputError(f"{shard.path} holds {have} of its {want} pairs; rerun that shard (it continues "
+                                    "where it stopped) before merging")
             if settings is None:
                 settings = shard.settings
             elif shard.settings != settings:

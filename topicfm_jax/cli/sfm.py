@@ -1,0 +1,267 @@
+"""`topicfm-jax reconstruct | localize | match-pairs | merge-shards`: SfM and visual localization on TopicFM
+matches (`topicfm_jax.sfm`).
+
+    topicfm-jax reconstruct IMAGES OUT [--exhaustive | --sequential N | --pairs FILE] [--reference-model DIR]
+    topicfm-jax localize MODEL IMAGES QUERIES POSES [--top-k K | --pairs FILE]
+    topicfm-jax match-pairs IMAGES OUT --shard I/N ...   (one share of the pairs; then merge-shards OUT)
+    topicfm-jax merge-shards OUT
+
+Exit codes: 0 ok, 2 a user error (one line saying what to fix; nothing computed is lost: matches are
+on disk and a rerun continues), 1 when `reconstruct` registers no image.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+from topicfm_jax.cli.common import UserError, fail
+
+
+def add_model_options(p: argparse.ArgumentParser) -> None:
+    """The matcher and matching options shared by reconstruct, localize and match-pairs."""
+    from topicfm_jax.sfm.matching import DEFAULT_CACHE_MB
+    from topicfm_jax.sfm.protocols import DEFAULT_PROTOCOL, PROTOCOLS
+
+    p.add_argument("--weights", help="model directory (topicfm-jax convert / train.py); default: shipped weights")
+    p.add_argument("--preset", help="preset of the shipped weights or of --random-weights")
+    p.add_argument("--random-weights", action="store_true", help="random weights (plumbing only)")
+    p.add_argument("--protocol", default=DEFAULT_PROTOCOL, choices=list(PROTOCOLS),
+                   help="named settings: sfm (default: longer side <= 1600, merge 1 px, RANSAC 12 px), aachen, "
+                        "inloc (the paper's localization settings; see topicfm_jax/sfm/protocols.py)")
+    p.add_argument("--resize", type=int, help="longer image side for matching (overrides the protocol's)")
+    p.add_argument("--cache-mb", type=float, default=DEFAULT_CACHE_MB,
+                   help=f"memory for cached image features, MiB (default {DEFAULT_CACHE_MB})")
+    p.add_argument("--batch", type=int, default=1, help="pairs per pair-stage call (default 1; more pays on a GPU)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def add_pair_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--exhaustive", action="store_true", help="every pair of images (the default)")
+    g.add_argument("--sequential", type=int, metavar="N", help="each image with the next N (capture order)")
+    g.add_argument("--pairs", metavar="FILE", help="an hloc pairs file: 'name0 name1' per line")
+
+
+def build_sfm_matcher(args):
+    """(Matcher with the protocol applied, the weights' label, the protocol)."""
+    from topicfm_jax.cli.match import build_matcher
+    from topicfm_jax.sfm.protocols import apply_protocol, get_protocol
+
+    if args.resize is not None and args.resize < 64:
+        raise UserError(f"--resize must be at least 64 (pixels of the longer side), got {args.resize}")
+    if args.batch < 1:
+        raise UserError(f"--batch must be >= 1, got {args.batch}")
+    if args.cache_mb <= 0:
+        raise UserError(f"--cache-mb must be > 0, got {args.cache_mb}")
+    ns = argparse.Namespace(weights=args.weights, preset=args.preset, random_weights=args.random_weights,
+                            threshold=None, max_matches=None, resize=None)
+    matcher, what = build_matcher(ns)
+    proto = get_protocol(args.protocol)
+    if matcher.random_weights:
+        from topicfm_jax.cli.match import RANDOM_WARNING
+
+        print(RANDOM_WARNING, file=sys.stderr)
+    return apply_protocol(matcher, proto, args.resize), what, proto
+
+
+def choose_pairs(args, names: list[str]):
+    from topicfm_jax.sfm.pairs import exhaustive_pairs, read_pairs, sequential_pairs
+
+    if args.pairs:
+        return read_pairs(args.pairs, known=set(names))
+    if args.sequential is not None:
+        return sequential_pairs(names, args.sequential)
+    if len(names) < 2:
+        raise UserError(f"{args.images} holds {len(names)} image; matching needs at least 2")
+    return exhaustive_pairs(names)
+
+
+def _known_errors():
+    from topicfm_jax.checkpoint import CheckpointError
+    from topicfm_jax.config import ConfigError
+    from topicfm_jax.sfm.errors import MissingExtraError, SfmInputError
+    from topicfm_jax.utils.images import InputError
+
+    return (UserError, SfmInputError, MissingExtraError, CheckpointError, ConfigError, InputError)
+
+
+def cmd_reconstruct(args) -> int:
+    try:
+        from topicfm_jax.sfm import colmap
+        from topicfm_jax.sfm.errors import require_pycolmap
+        from topicfm_jax.sfm.reconstruct import SfmOptions, check_images_exist, list_images, reconstruct
+
+        require_pycolmap()  # before any matching
+        image_dir, out = Path(args.images), Path(args.out)
+        reference = None
+        if args.reference_model:
+            reference = colmap.read_model(args.reference_model)
+            names = sorted(im.name for im in reference.images.values())
+            check_images_exist(image_dir, names, f"the reference model {args.reference_model}")
+        else:
+            names = list_images(image_dir)
+        pairs = choose_pairs(args, names)
+        matcher, what, proto = build_sfm_matcher(args)
+        radius = proto.merge_radius if args.merge_radius is None else args.merge_radius
+        if radius < 0:
+            raise UserError(f"--merge-radius must be >= 0 px, got {radius}")
+        opts = SfmOptions(merge_radius=radius, camera_mode=args.camera_mode, cache_mb=args.cache_mb,
+                          batch=args.batch)
+        summary = reconstruct(matcher, image_dir, out, pairs, names, weights=what, opts=opts, reference=reference,
+                              progress=not args.no_progress)
+    except _known_errors() as e:
+        return fail(str(e), "reconstruct")
+    skipped = summary["matching"]["skipped_images"]
+    print(f"{summary['registered']}/{summary['images']} images registered, {summary['points3D']} points, mean track "
+          f"length {summary['mean_track_length']:.2f}, reprojection error {summary['mean_reprojection_error']:.3f} px "
+          f"({summary['seconds']['total']:.0f} s) -> {out}/model, features.h5, matches.h5, summary.json, model.png"
+          + (f"; {len(skipped)} image(s) skipped, see summary.json" if skipped else ""))
+    return 0 if summary["registered"] else 1
+
+
+def cmd_localize(args) -> int:
+    t0 = time.perf_counter()
+    try:
+        from topicfm_jax.sfm import colmap
+        from topicfm_jax.sfm.errors import require_pycolmap
+        from topicfm_jax.sfm.localize import (
+            localize_queries,
+            model_image_names,
+            read_queries,
+            top_k_pairs,
+            write_log,
+            write_poses,
+        )
+        from topicfm_jax.sfm.pairs import read_pairs
+        from topicfm_jax.sfm.reconstruct import check_images_exist
+
+        require_pycolmap()
+        image_dir, poses = Path(args.images), Path(args.poses)
+        model = colmap.read_model(args.model)
+        names = model_image_names(model)
+        if not names:
+            raise UserError(f"the model {args.model} has no registered images")
+        check_images_exist(image_dir, names, f"the model {args.model}")
+        queries = read_queries(args.queries)
+        check_images_exist(image_dir, [q.name for q in queries], f"the query list {args.queries}")
+        if args.top_k is not None and args.top_k < 1:
+            raise UserError(f"--top-k must be >= 1, got {args.top_k}")
+        matcher, what, proto = build_sfm_matcher(args)
+        radius = proto.merge_radius if args.merge_radius is None else args.merge_radius
+        ransac = proto.ransac_px if args.ransac_px is None else args.ransac_px
+        if ransac <= 0:
+            raise UserError(f"--ransac-px must be > 0, got {ransac}")
+        qnames = {q.name for q in queries}
+        if args.pairs:
+            pairs = []
+            for a, b in read_pairs(args.pairs, known=set(names) | qnames):
+                if (a in qnames) == (b in qnames):
+                    raise UserError(f"{args.pairs}: the pair ({a}, {b}) must join a query and a model image")
+                pairs.append((b, a) if a in qnames else (a, b))
+        elif args.top_k is not None:
+            pairs = top_k_pairs(matcher, image_dir, queries, model, args.top_k, progress=not args.no_progress)
+        else:
+            pairs = [(n, q.name) for q in queries for n in names]
+        work = Path(args.work) if args.work else poses.parent / f"{poses.stem}_work"
+        results, stats = localize_queries(matcher, model, image_dir, queries, pairs, work, what, radius, ransac,
+                                          args.cache_mb, args.batch, progress=not args.no_progress)
+        write_poses(poses, results)
+        log = Path(args.log) if args.log else poses.parent / f"{poses.stem}_log.json"
+        write_log(log, results, {"model": str(args.model), "weights": what, "protocol": proto.name,
+                                 "merge_radius": radius, "ransac_px": ransac, "pairs": len(pairs),
+                                 "matching": stats, "seconds": time.perf_counter() - t0})
+    except _known_errors() as e:
+        return fail(str(e), "localize")
+    ok = sum(r.success for r in results)
+    print(f"{ok}/{len(results)} queries localized ({time.perf_counter() - t0:.0f} s) -> {poses}, {log}")
+    return 0
+
+
+def cmd_match_pairs(args) -> int:
+    try:
+        from topicfm_jax.sfm.matching import match_pairs
+        from topicfm_jax.sfm.pairs import cache_order, parse_shard, shard_pairs
+        from topicfm_jax.sfm.reconstruct import list_images, matcher_settings
+        from topicfm_jax.sfm.store import MatchStore, shard_path
+
+        index, count = parse_shard(args.shard)
+        names = list_images(args.images)
+        pairs = choose_pairs(args, names)
+        matcher, what, _ = build_sfm_matcher(args)
+        # every shard orders the same list the same way, then takes its block: disjoint, together complete
+        share = shard_pairs(cache_order(pairs, len(names) + 1), index, count)
+        path = shard_path(args.out, index, count)
+        with MatchStore(path, matcher_settings(matcher, what)) as store:
+            store.file.attrs["shard"] = json.dumps({"index": index, "count": count, "pairs": len(share),
+                                                    "all_pairs": len(pairs)})
+            stats = match_pairs(matcher, Path(args.images), share, store, cache_mb=args.cache_mb, batch=args.batch,
+                                progress=not args.no_progress, desc=f"shard {index}/{count}")
+    except _known_errors() as e:
+        return fail(str(e), "match-pairs")
+    print(f"shard {index}/{count}: {stats.pairs_matched} pairs matched, {stats.pairs_done_before} already done, "
+          f"{stats.pairs_skipped} skipped, {stats.extracted} backbone passes ({stats.seconds:.0f} s) -> {path}")
+    return 0
+
+
+def cmd_merge_shards(args) -> int:
+    try:
+        from topicfm_jax.sfm.store import merge_shards
+
+        path, copied = merge_shards(args.out)
+    except _known_errors() as e:
+        return fail(str(e), "merge-shards")
+    print(f"{copied} pairs merged into {path}; `topicfm-jax reconstruct IMAGES {args.out}` uses them")
+    return 0
+
+
+def add_commands(sub) -> None:
+    r = sub.add_parser("reconstruct", help="SfM: match image pairs, COLMAP incremental mapping (or triangulation)")
+    r.add_argument("images", help="folder of images (searched recursively; names are paths relative to it)")
+    r.add_argument("out", help="output folder: model/, features.h5, matches.h5, summary.json, model.png")
+    add_pair_options(r)
+    r.add_argument("--reference-model", metavar="DIR",
+                   help="COLMAP model (text or binary) with known poses and intrinsics: only triangulate, as "
+                        "hloc's triangulation; the images are the model's")
+    r.add_argument("--merge-radius", type=float, help="merge keypoints closer than this (px; default: protocol's)")
+    r.add_argument("--camera-mode", default="auto", choices=["auto", "single", "per_image"],
+                   help="COLMAP cameras for a reconstruction from scratch (default auto, as hloc)")
+    add_model_options(r)
+    r.set_defaults(func=cmd_reconstruct)
+
+    lo = sub.add_parser("localize", help="localize query images in a model made by `reconstruct`")
+    lo.add_argument("model", help="COLMAP model folder made by `reconstruct` (OUT/model)")
+    lo.add_argument("images", help="image folder holding the model's images and the queries (names relative to it)")
+    lo.add_argument("queries", help="query list: 'name MODEL WIDTH HEIGHT params...' per line "
+                                    "(hloc's queries_with_intrinsics.txt)")
+    lo.add_argument("poses", help="output: 'name qw qx qy qz tx ty tz' per query (world to camera)")
+    g = lo.add_mutually_exclusive_group()
+    g.add_argument("--top-k", type=int, metavar="K",
+                   help="match each query with K model images: the most similar one (global descriptor of the "
+                        "coarse features) and its most covisible images (default: all model images)")
+    g.add_argument("--pairs", metavar="FILE", help="an hloc pairs file of (query, model image) pairs")
+    lo.add_argument("--merge-radius", type=float,
+                    help="px within which a match is assigned to a model keypoint (default: protocol's)")
+    lo.add_argument("--ransac-px", type=float, help="absolute-pose RANSAC threshold (px; default: protocol's)")
+    lo.add_argument("--log", help="JSON log (default: POSES stem + _log.json)")
+    lo.add_argument("--work", help="folder for the query matches (default: POSES stem + _work/; a rerun reuses them)")
+    add_model_options(lo)
+    lo.set_defaults(func=cmd_localize)
+
+    m = sub.add_parser("match-pairs", help="match one shard of the pairs (for many processes or machines)")
+    m.add_argument("images")
+    m.add_argument("out", help="output folder (raw_matches.shard-I-of-N.h5)")
+    add_pair_options(m)
+    m.add_argument("--shard", default="0/1", help="I/N: the I-th (from 0) of N disjoint shares of the pairs")
+    add_model_options(m)
+    m.set_defaults(func=cmd_match_pairs)
+
+    s = sub.add_parser("merge-shards", help="join the shards of match-pairs into OUT/raw_matches.h5")
+    s.add_argument("out")
+    s.set_defaults(func=cmd_merge_shards)
+
+
+__all__ = ["add_commands"]
