@@ -43,6 +43,17 @@ def require_shared(*parts) -> Path:
     return p
 
 
+def require_pycolmap():
+    """The pycolmap module; fails under CI=true when missing (CI installs .[dev], which has .[sfm]), else skips."""
+    try:
+        import pycolmap
+    except ImportError:
+        if os.environ.get("CI", "").lower() == "true":
+            pytest.fail("pycolmap is not installed; CI installs it with .[dev] (the .[sfm] extra)")
+        pytest.skip("pycolmap is not installed (pip install -e '.[sfm]')")
+    return pycolmap
+
+
 def require_torch():
     try:
         import torch  # noqa: F401

@@ -220,3 +220,25 @@ def test_step_trace_sums_ops_by_stage(tmp_path):
         "TopicFormer + dual softmax bwd")
     assert step_trace.stage_of("jit(train_step)/jvp(TopicFM.forward_train)/TopicFM.extract/conv") == "backbone fwd"
     assert "small 64x96 batch 2" in step_trace.fmt(res)
+
+
+@pytest.mark.slow
+def test_sfm_matching_benchmark_runs(tmp_path):
+    """benchmarks/sfm_matching.py on 3 images of the synthetic scene with random small weights: both routes
+    run on the same pairs, the staged one with one backbone pass per image."""
+    from sfm_scene import make_scene
+
+    scene = make_scene(tmp_path / "scene", n=3)
+    out = tmp_path / "sfm.json"
+    cmd = [sys.executable, str(ROOT / "benchmarks" / "sfm_matching.py"), "--images", str(scene["images"]),
+           "--limit", "3", "--resize", "160", "--random-weights", "--preset", "small", "--json", str(out)]
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "staged / one by one" in proc.stdout
+    d = json.loads(out.read_text())
+    staged, pairs = d["routes"]
+    assert (staged["route"], pairs["route"]) == ("staged", "pairs")
+    assert staged["pairs"] == pairs["pairs"] == 3 and staged["backbone_passes"] == 3 and pairs["backbone_passes"] == 6
+    assert staged["matches"] == pairs["matches"] and staged["hw"] == [112, 160]
+    assert d["ratio"] == staged["seconds"] / pairs["seconds"] > 0 and staged["peak_rss_mb"] > 0
+    assert 0 < staged["peak_cache_mb"]

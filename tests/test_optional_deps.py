@@ -66,3 +66,30 @@ def test_builder_tests_skip_without_tfds_but_fail_in_ci():
     ci = subprocess.run([sys.executable, "-c", RUN_BUILDER_TESTS], cwd=ROOT, env={**env, "CI": "true"},
                         capture_output=True, text=True, timeout=300)
     assert ci.returncode != 0 and "CI installs them with .[dev]" in ci.stdout, ci.stdout[-2000:]
+
+
+def test_sfm_is_an_extra_that_dev_includes():
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    assert "pycolmap" not in " ".join(project["dependencies"])
+    extras = project["optional-dependencies"]
+    assert any(r.startswith("pycolmap") for r in extras["sfm"])
+    assert "topicfm-jax[sfm]" in extras["dev"]  # the SfM tests run in CI
+
+
+WITHOUT_PYCOLMAP = """
+import sys
+sys.modules["pycolmap"] = None
+import topicfm_jax.sfm.reconstruct, topicfm_jax.sfm.localize, topicfm_jax.evaluation.multiview  # import fine
+from topicfm_jax.sfm.errors import MissingExtraError, require_pycolmap
+try:
+    require_pycolmap()
+except MissingExtraError as e:
+    print("MESSAGE", e)
+"""
+
+
+def test_sfm_modules_import_without_pycolmap_and_name_the_extra():
+    proc = subprocess.run([sys.executable, "-c", WITHOUT_PYCOLMAP], cwd=ROOT, capture_output=True, text=True,
+                          timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "pip install 'topicfm-jax[sfm]'" in proc.stdout.split("MESSAGE", 1)[1]

@@ -7,6 +7,7 @@ import json
 import h5py
 import numpy as np
 import pytest
+from conftest import require_pycolmap
 
 from topicfm_jax.sfm import hloc_files
 from topicfm_jax.sfm.errors import SfmInputError
@@ -34,7 +35,10 @@ def test_exhaustive_and_sequential_pairs():
     ex = exhaustive_pairs(NAMES)
     assert len(ex) == 21 and len({frozenset(p) for p in ex}) == 21
     seq = sequential_pairs(NAMES, 2)
-    assert seq[:3] == [("im0.jpg", "im1.jpg"), ("im0.jpg", "im2.jpg"), ("im1.jpg", "im2.jpg")]
+    assert seq[:3] == [("im0.jpg", "im1.jpg"), ("im2.jpg", "im0.jpg"), ("im1.jpg", "im2.jpg")]
+    assert {frozenset(p) for p in seq} <= {frozenset(p) for p in ex}
+    firsts = [a for a, _ in ex]
+    assert all(firsts.count(n) == 3 for n in NAMES)  # each image first in half of its 6 pairs
     assert len(seq) == 6 * 2 - 1  # the last image has no successor, the one before it one
     with pytest.raises(SfmInputError, match="at least 1"):
         sequential_pairs(NAMES, 0)
@@ -246,7 +250,7 @@ def test_hloc_layout(tmp_path):
 
 
 def test_query_list_and_poses_files(tmp_path):
-    pytest.importorskip("pycolmap")
+    require_pycolmap()
     from topicfm_jax.sfm.absolute_pose import QueryResult
     from topicfm_jax.sfm.localize import read_poses, read_queries, write_poses
 

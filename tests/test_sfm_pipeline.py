@@ -11,7 +11,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-pycolmap = pytest.importorskip("pycolmap", reason="pycolmap is the .[sfm] extra")
+try:
+    import pycolmap
+except ImportError:
+    if os.environ.get("CI", "").lower() == "true":
+        raise ImportError("pycolmap is not installed; CI installs it with .[dev] (the .[sfm] extra)") from None
+    pytest.skip("pycolmap is not installed (pip install -e '.[sfm]')", allow_module_level=True)
 
 from sfm_scene import make_scene, pose_errors  # noqa: E402
 
@@ -77,9 +82,8 @@ def test_matching_many_pairs_runs_the_backbone_once_per_image_and_resumes(scene,
             assert stats.pairs_matched == len(pairs) == 10 and stats.matches > 10 * 50
             k0, k1, s = store.read(*pairs[3])
             assert len(k0) == len(k1) == len(s) > 50 and np.all(s > 0)
-            direct = real.__self__(gray(scene, 0), gray(scene, 4))
-            r0, r1, rs = store.read(names[0], names[4])
-            np.testing.assert_allclose(r1, direct.keypoints1, atol=1e-3)
+            direct = real.__self__(*(gray(scene, names.index(n)) for n in pairs[3]))
+            np.testing.assert_allclose(k1, direct.keypoints1, atol=1e-3)
         calls.clear()
         with MatchStore(tmp_path / "raw.h5", {"w": 1}) as store:  # a rerun: nothing to do
             again = match_pairs(matcher, scene["images"], pairs, store, progress=False)
@@ -255,7 +259,12 @@ def test_match_pairs_in_two_processes_then_merge(scene, tmp_path):
         k0, k1, s = st.read(scene["names"][0], scene["names"][1])
     m = apply_protocol(Matcher.default(), PROTOCOLS["sfm"], resize=256)
     direct = m(gray(scene, 0), gray(scene, 1))
-    np.testing.assert_allclose(k1, direct.keypoints1, atol=1e-3)
+
+    def rows(a, b):  # the matches as a set (confidence ties may be ordered either way)
+        x = np.round(np.concatenate([a, b], 1), 2)
+        return x[np.lexsort(x.T[::-1])]
+
+    np.testing.assert_allclose(rows(k0, k1), rows(direct.keypoints0, direct.keypoints1), atol=0.011)
 
 
 @pytest.mark.slow

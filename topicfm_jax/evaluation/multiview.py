@@ -192,11 +192,13 @@ def leave_one_out(raw: dict, image_dir: Path, names: list[str], gt_model, work: 
 
 @dataclasses.dataclass
 class MultiviewMethod:
-    """A method of the multiview kind: label, what it is, and raw(image_dir, names, work) -> (raw, info)."""
+    """A method of the multiview kind: label, what it is, raw(image_dir, names, work) -> (raw, info), and
+    the keypoint merge radius its matches need (0 for a detector: its keypoints are shared by every pair)."""
 
     label: str
     about: str
     raw_matches: object
+    merge_radius: float
 
 
 def build_methods(args) -> tuple[list[MultiviewMethod], object, float, list[str]]:
@@ -229,10 +231,11 @@ def build_methods(args) -> tuple[list[MultiviewMethod], object, float, list[str]
             def raw(image_dir, names, work, m=matcher, w=weights):
                 return topicfm_raw_matches(m, image_dir, names, work, w, progress=not args.no_progress)
 
-            methods.append(MultiviewMethod(label, about, raw))
+            methods.append(MultiviewMethod(label, about, raw, radius))
         elif name == "sift":
             methods.append(MultiviewMethod("sift", "COLMAP SIFT (pycolmap extract_features + match_exhaustive, "
-                                           "default options, CPU)", sift_raw_matches))
+                                           "default options, CPU); its own keypoints (merge radius 0)",
+                                           sift_raw_matches, 0.0))
         elif name == "orb":
             notes.append("orb has no multi-view run (scenes: topicfm and sift)")
         else:
@@ -253,9 +256,10 @@ def evaluate_scene(scene, methods: list[MultiviewMethod], out: Path, opts, ransa
         work.mkdir(parents=True, exist_ok=True)
         raw, info = method.raw_matches(scene.images, names, work)
         rec = {"id": scene.id, "dataset": scene.dataset, "kind": "multiview", "method": method.label,
-               "images": len(names), **info}
-        rec["sfm"] = sfm_from_scratch(raw, scene.images, names, gt_model, work, opts)
-        rec["localization"] = leave_one_out(raw, scene.images, names, gt_model, work, opts, ransac_px)
+               "images": len(names), "merge_radius": method.merge_radius, **info}
+        mopts = dataclasses.replace(opts, merge_radius=method.merge_radius)
+        rec["sfm"] = sfm_from_scratch(raw, scene.images, names, gt_model, work, mopts)
+        rec["localization"] = leave_one_out(raw, scene.images, names, gt_model, work, mopts, ransac_px)
         records.append(rec)
         print(f"{scene.id} {method.label}: " + summary_line(rec), file=sys.stderr)
     return records

@@ -16,15 +16,23 @@ Pair = tuple[str, str]
 
 
 def exhaustive_pairs(names: list[str]) -> list[Pair]:
-    """Every unordered pair once, (names[i], names[j]) for i < j: N (N - 1) / 2 pairs."""
-    return [(a, b) for i, a in enumerate(names) for b in names[i + 1:]]
+    """Every unordered pair once: N (N - 1) / 2 pairs, each image first in about half of its pairs.
+
+    For i < j the pair is (names[i], names[j]) when j - i is odd, else (names[j], names[i]). The order
+    inside a pair matters for AAAI-23 TopicFM, which refines the keypoints of the second image only:
+    the first image's keypoints are its coarse grid, the same in every pair, so every image gets
+    keypoints shared by many pairs (long tracks, and exact assignment of a query's matches to them).
+    """
+    return [(a, b) if (j - i) % 2 else (b, a) for i, a in enumerate(names) for j, b in enumerate(names) if j > i]
 
 
 def sequential_pairs(names: list[str], window: int) -> list[Pair]:
-    """Each image with the next `window` images of the list (a video or a walk in capture order)."""
+    """Each image with the next `window` images of the list (a video or a walk in capture order), ordered
+    inside each pair as `exhaustive_pairs` does."""
     if window < 1:
         raise SfmInputError(f"--sequential needs a window of at least 1 image, got {window}")
-    return [(a, names[j]) for i, a in enumerate(names) for j in range(i + 1, min(len(names), i + 1 + window))]
+    return [(a, names[j]) if (j - i) % 2 else (names[j], a)
+            for i, a in enumerate(names) for j in range(i + 1, min(len(names), i + 1 + window))]
 
 
 def read_pairs(path: str | Path, known: set[str] | None = None) -> list[Pair]:
