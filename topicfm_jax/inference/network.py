@@ -89,7 +89,7 @@ def _as_coarse_mask(m, image, name: str):
     return m
 
 
-def _valid_hw(mask_c):
+def valid_hw(mask_c):
     """[B, 2] real (rows, cols) in pixels from a 1/8 mask (padding at the bottom and right)."""
     rows = mask_c.sum(axis=1).max(axis=-1)
     cols = mask_c.sum(axis=2).max(axis=-1)
@@ -122,7 +122,7 @@ def _forward_pass(variables, cfg: ModelConfig, image0, image1, mask0, mask1, int
     """One pass of the network over a batch, unjitted (see `_forward`)."""
     vhw0 = vhw1 = None
     if mask_backbone and mask0 is not None:
-        vhw0, vhw1 = _valid_hw(mask0), _valid_hw(mask1)
+        vhw0, vhw1 = valid_hw(mask0), valid_hw(mask1)
     out = TopicFM(cfg).apply(variables, image0, image1, mask0, mask1, None, vhw0, vhw1, intermediates)
     res = match_output(cfg, out)
     return (res, out) if intermediates else (res, None)
@@ -274,12 +274,19 @@ def compiled_network(cfg: ModelConfig, variables, batch: int, shape0, shape1, av
     shape0, shape1 = tuple(int(x) for x in shape0), tuple(int(x) for x in shape1)
     cfg = network_config(cfg)
     key = (cfg, int(batch), shape0, shape1, avals_key if avals_key is not None else variable_avals(variables))
+    return cached_executable(key, cfg, network_fn(cfg), variables, lambda: network_specs(batch, shape0, shape1))
+
+
+def cached_executable(key: tuple, cfg: ModelConfig, fn, variables, specs):
+    """`fn(variables, *specs())` jitted with cfg's compile options and AOT-compiled, kept in the bounded
+    executable cache under `key`. Returns (executable, seconds spent compiling now: 0.0 on a cache hit).
+    `specs` is called only on a miss (abstract arguments can cost a trace)."""
     exe = _EXECUTABLES.get(key)
     if exe is not None:
         return exe, 0.0
     t = time.perf_counter()
-    jitted = jax.jit(network_fn(cfg), compiler_options=compiler_options(cfg.backbone.conv_library))
-    exe = jitted.lower(variables, *network_specs(batch, shape0, shape1)).compile()
+    jitted = jax.jit(fn, compiler_options=compiler_options(cfg.backbone.conv_library))
+    exe = jitted.lower(variables, *specs()).compile()
     _EXECUTABLES[key] = exe
     _COMPILE_SECONDS[key] = time.perf_counter() - t
     return exe, _COMPILE_SECONDS[key]
@@ -301,5 +308,6 @@ def clear_compile_cache() -> None:
 __all__ = [
     "MatchOutput", "match", "match_output", "in_passes", "pairs_per_pass",
     "network_fn", "network_specs", "network_config", "variable_avals",
-    "BoundedCache", "MAX_COMPILED_BUCKETS", "compiled_network", "compile_count", "clear_compile_cache",
+    "BoundedCache", "MAX_COMPILED_BUCKETS", "compiled_network",
+    "cached_executable", "valid_hw", "compile_count", "clear_compile_cache",
 ]

@@ -15,23 +15,21 @@ kept in `network`'s bounded executable cache.
 from __future__ import annotations
 
 import dataclasses
-import time
 
 import jax
 import numpy as np
 
 from topicfm_jax.config import COARSE_STRIDE, ModelConfig
 from topicfm_jax.inference.network import (
-    _EXECUTABLES,
-    _valid_hw,
+    cached_executable,
     in_passes,
     match_output,
     network_config,
     network_specs,
     pairs_per_pass,
+    valid_hw,
 )
 from topicfm_jax.models.topicfm import TopicFM
-from topicfm_jax.utils.conv_library import compiler_options
 from topicfm_jax.utils.images import InputError
 
 
@@ -67,7 +65,7 @@ def extract_fn(cfg: ModelConfig):
     The backbone of `TopicFM.features`, ignoring the padding outside each mask (as `network_fn`)."""
 
     def f(variables, images, masks):
-        return TopicFM(cfg).apply(variables, images[..., None], _valid_hw(masks), method=TopicFM.features)
+        return TopicFM(cfg).apply(variables, images[..., None], valid_hw(masks), method=TopicFM.features)
 
     return f
 
@@ -88,23 +86,13 @@ def pair_fn(cfg: ModelConfig):
     return f
 
 
-def _compile(key, build, variables, *specs, cfg: ModelConfig):
-    exe = _EXECUTABLES.get(key)
-    if exe is not None:
-        return exe, 0.0
-    t = time.perf_counter()
-    jitted = jax.jit(build, compiler_options=compiler_options(cfg.backbone.conv_library))
-    exe = _EXECUTABLES[key] = jitted.lower(variables, *specs).compile()
-    return exe, time.perf_counter() - t
-
-
 def compiled_extract(cfg: ModelConfig, variables, batch: int, bucket, avals_key: tuple):
     """AOT-compiled `extract_fn(cfg)` for `batch` images of one bucket (H, W). -> (executable, compile s)."""
     cfg = network_config(cfg)
     bucket = tuple(int(x) for x in bucket)
-    specs = network_specs(batch, bucket, bucket)
     key = ("extract", cfg, int(batch), bucket, avals_key)
-    return _compile(key, extract_fn(cfg), variables, specs[0], specs[2], cfg=cfg)
+    return cached_executable(key, cfg, extract_fn(cfg), variables,
+                             lambda: network_specs(batch, bucket, bucket)[0::2])
 
 
 def feature_specs(cfg: ModelConfig, variables, batch: int, bucket) -> tuple:
@@ -117,13 +105,14 @@ def compiled_pair_stage(cfg: ModelConfig, variables, batch: int, bucket0, bucket
     """AOT-compiled `pair_fn(cfg)` for `batch` pairs of buckets (bucket0, bucket1). -> (executable, compile s)."""
     cfg = network_config(cfg)
     bucket0, bucket1 = tuple(int(x) for x in bucket0), tuple(int(x) for x in bucket1)
-    key = ("pair", cfg, int(batch), bucket0, bucket1, avals_key)
-    if key in _EXECUTABLES:
-        return _EXECUTABLES.get(key), 0.0
-    c0, f0 = feature_specs(cfg, variables, batch, bucket0)
-    c1, f1 = feature_specs(cfg, variables, batch, bucket1)
-    m0, m1 = network_specs(batch, bucket0, bucket1)[2:]
-    return _compile(key, pair_fn(cfg), variables, c0, f0, c1, f1, m0, m1, cfg=cfg)
+
+    def specs():
+        c0, f0 = feature_specs(cfg, variables, batch, bucket0)
+        c1, f1 = feature_specs(cfg, variables, batch, bucket1)
+        return (c0, f0, c1, f1, *network_specs(batch, bucket0, bucket1)[2:])
+
+    return cached_executable(("pair", cfg, int(batch), bucket0, bucket1, avals_key), cfg, pair_fn(cfg), variables,
+                             specs)
 
 
 def stack_features(feats: list[ImageFeatures], name: str) -> tuple:
