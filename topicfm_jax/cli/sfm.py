@@ -35,7 +35,7 @@ def add_model_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--resize", type=int, help="longer image side for matching (overrides the protocol's)")
     p.add_argument("--cache-mb", type=float, default=DEFAULT_CACHE_MB,
                    help=f"memory for cached image features, MiB (default {DEFAULT_CACHE_MB})")
-    p.add_argument("--batch", type=int, default=1, help="pairs per pair-stage call (default 1; more pays on a GPU)")
+    p.add_argument("--batch", type=int, help="pairs per pair-stage call (default: 1 on the CPU, 8 on a GPU)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
@@ -53,7 +53,7 @@ def build_sfm_matcher(args):
 
     if args.resize is not None and args.resize < 64:
         raise UserError(f"--resize must be at least 64 (pixels of the longer side), got {args.resize}")
-    if args.batch < 1:
+    if args.batch is not None and args.batch < 1:
         raise UserError(f"--batch must be >= 1, got {args.batch}")
     if args.cache_mb <= 0:
         raise UserError(f"--cache-mb must be > 0, got {args.cache_mb}")

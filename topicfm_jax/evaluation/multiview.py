@@ -30,6 +30,7 @@ import numpy as np
 
 from topicfm_jax.evaluation.metrics import error_auc
 from topicfm_jax.geometry import angle_error_rotation
+from topicfm_jax.sfm.colmap import world_to_camera
 
 AUC_THRESHOLDS_DEG = (5, 10, 20)
 LOC_THRESHOLDS = ((0.25, 2.0), (0.5, 5.0), (5.0, 10.0))  # (metres, degrees)
@@ -40,12 +41,6 @@ DESCRIPTION = (
     "all pairs (unregistered = failed); leave-one-out localization (the others triangulated from their GT "
     "poses): recall at (0.25 m, 2 deg), (0.5 m, 5 deg), (5 m, 10 deg). SIFT is COLMAP's, through the same "
     "mapper and localizer.")
-
-
-def world_to_camera(model) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    from topicfm_jax.sfm.colmap import world_to_camera as w2c
-
-    return w2c(model)
 
 
 def relative_pose_errors(est: dict, gt: dict) -> list[float]:
@@ -301,10 +296,20 @@ def format_table(records: list[dict]) -> str:
 
 
 def write_results(out: Path, records: list[dict], meta: dict) -> Path:
+    """out/multiview.json: {"meta", "scenes": records}; infinite errors (failures) written as null."""
     path = out / "multiview.json"
-    path.write_text(json.dumps({"meta": meta, "scenes": records}, indent=1,
-                               default=lambda x: None if x == float("inf") else x).replace("Infinity", "null"))
+    path.write_text(json.dumps(_finite({"meta": meta, "scenes": records}), indent=1))
     return path
+
+
+def _finite(x):
+    if isinstance(x, dict):
+        return {k: _finite(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_finite(v) for v in x]
+    if isinstance(x, float) and not np.isfinite(x):
+        return None
+    return x
 
 
 __all__ = ["AUC_THRESHOLDS_DEG", "LOC_THRESHOLDS", "DESCRIPTION", "relative_pose_errors", "localization_error",

@@ -159,7 +159,7 @@ def top_k_pairs(matcher, image_dir: Path, queries: list[Query], model, k: int, p
 
 
 def localize_queries(matcher, model, image_dir: str | Path, queries: list[Query], pairs: list[Pair], work_dir: Path,
-                     weights: str, radius: float, ransac_px: float, cache_mb: float, batch: int = 1,
+                     weights: str, radius: float, ransac_px: float, cache_mb: float, batch: int | None = None,
                      progress: bool = True) -> tuple[list[QueryResult], dict]:
     """Match `pairs` ((model image, query); raw matches in work_dir, resumable), then localize every query.
 

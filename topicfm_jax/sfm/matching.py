@@ -23,6 +23,14 @@ from topicfm_jax.sfm.pairs import Pair, cache_order, pair_images
 from topicfm_jax.sfm.store import MatchStore
 
 DEFAULT_CACHE_MB = 2048  # device memory for cached features (a 640x480 image of `lite` holds ~22 MB)
+GPU_BATCH = 8  # pairs per pair-stage call off the CPU (on the CPU pairs go one at a time: no gain from more)
+
+
+def default_batch() -> int:
+    """Pairs per pair-stage call for the running backend: 1 on the CPU, GPU_BATCH elsewhere."""
+    import jax
+
+    return 1 if jax.default_backend() == "cpu" else GPU_BATCH
 
 
 class FeatureCache:
@@ -83,15 +91,17 @@ def read_gray(image_dir: Path, name: str) -> np.ndarray:
 
 
 def match_pairs(matcher, image_dir: str | Path, pairs: list[Pair], store: MatchStore, *,
-                cache_mb: float = DEFAULT_CACHE_MB, batch: int = 1, progress: bool = True,
+                cache_mb: float = DEFAULT_CACHE_MB, batch: int | None = None, progress: bool = True,
                 desc: str = "matching") -> MatchingStats:
     """Match `pairs` of images in `image_dir` with `matcher` (a `Matcher`) into `store` (see the module doc).
 
-    Keypoints go to the store in pixels of the original images. Returns `MatchingStats`.
+    Keypoints go to the store in pixels of the original images. batch None: `default_batch()`.
+    Returns `MatchingStats`.
     """
     from topicfm_jax.utils.images import ImageReadError, InputError
 
     t_start = time.perf_counter()
+    batch = default_batch() if batch is None else max(1, int(batch))
     image_dir = Path(image_dir)
     stats = MatchingStats(pairs_total=len(pairs))
     todo = [p for p in pairs if not store.has(*p)]
@@ -121,8 +131,8 @@ def match_pairs(matcher, image_dir: str | Path, pairs: list[Pair], store: MatchS
         if first is not None:
             todo = cache_order(todo, cache.capacity(cache.get(first).nbytes))
     bar = tqdm(total=len(todo), desc=desc, unit="pair", disable=not progress, file=sys.stderr)
-    for lo in range(0, len(todo), max(1, batch)):
-        chunk = todo[lo:lo + max(1, batch)]
+    for lo in range(0, len(todo), batch):
+        chunk = todo[lo:lo + batch]
         ready = []
         for a, b in chunk:
             fa, fb = features(a), features(b)
@@ -149,4 +159,5 @@ def match_pairs(matcher, image_dir: str | Path, pairs: list[Pair], store: MatchS
     return stats
 
 
-__all__ = ["DEFAULT_CACHE_MB", "FeatureCache", "MatchingStats", "read_gray", "match_pairs"]
+__all__ = ["DEFAULT_CACHE_MB", "GPU_BATCH", "default_batch", "FeatureCache", "MatchingStats", "read_gray",
+           "match_pairs"]

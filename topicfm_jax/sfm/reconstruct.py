@@ -39,7 +39,7 @@ class SfmOptions:
     camera_mode: str = "auto"
     verify_px: float = 4.0  # COLMAP's two-view RANSAC threshold (its default)
     cache_mb: float = DEFAULT_CACHE_MB
-    batch: int = 1  # pairs per pair-stage call
+    batch: int | None = None  # pairs per pair-stage call (None: 1 on the CPU, 8 on a GPU)
 
 
 def list_images(image_dir: str | Path) -> list[str]:
