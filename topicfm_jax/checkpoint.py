@@ -314,10 +314,10 @@ def _abstract(x):
 class TrainCheckpoints:
     """Orbax CheckpointManagers for a training run under DIR.
 
-    DIR/config.json   model + train config (so DIR also loads with `Matcher.from_checkpoint`)
-    DIR/last/<step>/  the last `keep` checkpoints: state (params, batch_stats, opt_state, step,
-                      rng) and `extra` JSON (data-iterator position, metrics)
-    DIR/best/<step>/  the best checkpoint by `best_metric` (higher is better), if one is given
+        DIR/config.json   model + train config (so DIR also loads with `Matcher.from_checkpoint`)
+        DIR/last/<step>/  the last `keep` checkpoints: state (params, batch_stats, opt_state, step,
+                          rng) and `extra` JSON (data-iterator position, metrics)
+        DIR/best/<step>/  the best checkpoint by `best_metric` (higher is better), if one is given
 
     Orbax writes each step to a temporary folder and renames it when complete, so an
     interrupted save leaves the previous checkpoint as the latest loadable one.

@@ -264,8 +264,8 @@ def match_grid(
     cell_height: int = 300,
     path: str | Path | None = None,
 ) -> np.ndarray:
-    """Grid of pictures: pictures[row][col] RGB arrays (None leaves a blank cell), each resized to
-    cell_height (aspect kept) and padded to the widest cell. captions[row][col] (a line or a list of
+    """Grid of pictures: `pictures[row][col]` RGB arrays (None leaves a blank cell), each resized to
+    cell_height (aspect kept) and padded to the widest cell. `captions[row][col]` (a line or a list of
     lines) are written into the resized cells. Returns RGB uint8; writes a PNG when path is given."""
     rows = [list(r) for r in pictures]
     if not rows or not any(p is not None for r in rows for p in r):

@@ -135,7 +135,7 @@ class Matcher:
 
     @classmethod
     def default(cls, preset_name: str | None = None, **kw) -> Matcher:
-        """The weights shipped inside the package (topicfm_jax/weights/<preset>/).
+        """The weights shipped inside the package (`topicfm_jax/weights/<preset>/`).
 
         Raises checkpoint.CheckpointError (saying how to convert or train weights) when none are installed.
         """

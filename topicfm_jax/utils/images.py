@@ -46,7 +46,7 @@ def read_image(path: str | Path, name: str = "image", gray: bool = False) -> np.
 
     gray=True decodes straight to gray (cv2.IMREAD_GRAYSCALE, as the reference's loaders read
     images; for JPEG this differs slightly from converting the RGB picture). Raises ImageReadError
-    "<name>: ..." naming the file when it is missing, not a file, or not decodable.
+    `"<name>: ..."` naming the file when it is missing, not a file, or not decodable.
     """
     p = Path(path)
     if not p.exists():
