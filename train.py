@@ -5,7 +5,7 @@
         --index /data/megadepth/index/scene_info_0.1_0.7 --steps 100000 --batch-size 8 --ckpt-dir runs/md
     python train.py ... --resume            # continue from the latest checkpoint in --ckpt-dir
 
-Several hosts (JAX's multi-controller runtime; see README "Training on several machines"):
+Several hosts (JAX's multi-controller runtime; see docs/training.md, "Several machines"):
     python train.py ... --coordinator HOST:PORT --num-processes N --process-id I
 Run the same command on every host (only --process-id differs); --batch-size is the global batch.
 Each process reads its share of every global batch; process 0 logs, shows the progress bar and

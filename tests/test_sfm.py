@@ -296,3 +296,24 @@ def test_protocols_apply_the_papers_settings():
     many = dataclasses.replace(PROTOCOLS["inloc"], n_samples=64)
     with pytest.raises(SfmInputError, match="K_co = 64 covisible topics, but this model has only 32 topics"):
         apply_protocol(m, many)
+
+
+def test_eval_runs_scenes_only_when_asked(tmp_path):
+    """The multiview kind is opt-in (--kinds multiview): a manifest with scenes still gives a quick pair run."""
+    from topicfm_jax.evaluation.runner import collect_scenes, parse_args
+
+    (tmp_path / "imgs").mkdir()
+    (tmp_path / "gt").mkdir()
+    for f in ("cameras.txt", "images.txt"):
+        (tmp_path / "gt" / f).write_text("")
+    scene = {"id": "s/one", "kind": "multiview", "images": "imgs", "gt_model": "gt", "num_images": 2, "size": [64, 48]}
+    bad = {"id": "s/two", "kind": "multiview", "images": "nowhere", "gt_model": "gt", "num_images": 2,
+           "size": [64, 48]}
+    (tmp_path / "m.json").write_text(json.dumps({"pairs": [], "scenes": [scene, bad]}))
+    m = str(tmp_path / "m.json")
+    assert collect_scenes(parse_args(["--manifest", m])) == ([], [])
+    assert collect_scenes(parse_args(["--manifest", m, "--kinds", "homography,pose"])) == ([], [])
+    scenes, problems = collect_scenes(parse_args(["--manifest", m, "--kinds", "multiview"]))
+    assert [s.id for s in scenes] == ["s/one"] and scenes[0].images == tmp_path / "imgs"
+    assert problems[0][0] == "s/two" and "image folder" in problems[0][1] and "not found" in problems[0][1]
+    assert collect_scenes(parse_args(["--manifest", m, "--kinds", "multiview", "--select", "two"]))[0] == []

@@ -48,7 +48,7 @@ def cmd_parity(args) -> int:
     for f in ("config.json", "inputs.npz", "outputs.npz"):
         if not (folder / f).exists():
             return fail(f"{folder / f} not found: a fixture folder holds config.json, inputs.npz, outputs.npz "
-                         "and weights (see README, 'Parity fixtures')")
+                         "and weights (see docs/checkpoints.md, 'Fixture format')")
     rows = run_parity(folder, args.weights)
     print(format_table(rows))
     bad = [r for r in rows if not r.ok]

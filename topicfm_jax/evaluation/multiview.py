@@ -35,12 +35,12 @@ from topicfm_jax.sfm.colmap import world_to_camera
 AUC_THRESHOLDS_DEG = (5, 10, 20)
 LOC_THRESHOLDS = ((0.25, 2.0), (0.5, 5.0), (5.0, 10.0))  # (metres, degrees)
 DESCRIPTION = (
-    "- multiview (the manifest's `scenes`: photos + a COLMAP model of ground-truth cameras): every pair "
-    "matched once at the images' own size (TopicFM: longer side <= 1600, never upscaled); SfM from scratch "
-    "(COLMAP incremental mapper): registered images, reprojection error, relative-pose AUC@5/10/20 deg over "
-    "all pairs (unregistered = failed); leave-one-out localization (the others triangulated from their GT "
-    "poses): recall at (0.25 m, 2 deg), (0.5 m, 5 deg), (5 m, 10 deg). SIFT is COLMAP's, through the same "
-    "mapper and localizer.")
+    "- multiview (the manifest's `scenes`, only with --kinds multiview: photos + a COLMAP model of ground-truth\n"
+    "  cameras): every pair matched once at the images' own size (TopicFM: the sfm protocol, longer side <= 1600,\n"
+    "  never upscaled). SfM from scratch (COLMAP's incremental mapper): registered images, reprojection error,\n"
+    "  relative-pose AUC@5/10/20 deg over all pairs (an unregistered image fails its pairs). Leave-one-out\n"
+    "  localization (the others triangulated from their GT poses): recall at (0.25 m, 2 deg), (0.5 m, 5 deg),\n"
+    "  (5 m, 10 deg) and median errors. SIFT is COLMAP's, through the same mapper and localizer.")
 
 
 def relative_pose_errors(est: dict, gt: dict) -> list[float]:

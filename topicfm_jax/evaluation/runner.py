@@ -41,13 +41,15 @@ Evaluate TopicFM beside SIFT and ORB on homography, relative-pose and correspond
     python eval.py --random-weights --preset small --manifest ../shared/data/manifest.json --limit 4
     python eval.py --methods sift,orb --manifest ../shared/data/manifest.json --hpatches /data/hpatches
     python eval.py --weights DIR --scene-info indices/scannet_test_1500/test.npz --data-root /data/scannet
+    python eval.py --weights DIR --manifest ../shared/data/manifest.json --kinds multiview --out runs/mv
 
 Every method sees the same protocol-resized images and goes through the same solvers:
 """
 
 OUTPUTS = """\
 Outputs in --out: results.json (per-pair results and summaries), curves_<kind>.png, match_grid.png,
-and the tables on stdout. JSON writes infinite errors as null.
+and the tables on stdout; for --kinds multiview also multiview.json, multiview.md and each scene's
+models and matches under multiview/ (a rerun reuses the matches). JSON writes infinite errors as null.
 
 Bad inputs and interrupted runs:
 - Before matching, every pair is checked (topicfm_jax.data.manifest.validate_pairs): entries that do
@@ -66,7 +68,9 @@ Bad inputs and interrupted runs:
 
 def description() -> str:
     """eval.py --help: usage, each benchmark kind's protocol, outputs and error handling."""
-    return USAGE + "".join(b.description + "\n" for b in registry.BENCHMARKS.values()) + OUTPUTS
+    from topicfm_jax.evaluation.multiview import DESCRIPTION
+
+    return USAGE + "".join(b.description + "\n" for b in registry.BENCHMARKS.values()) + DESCRIPTION + "\n" + OUTPUTS
 
 
 # ----------------------------------------------------------------------------- inputs
@@ -114,12 +118,13 @@ def collect_pairs(args, allow_empty: bool = False) -> tuple[list, list[tuple[str
 
 
 def collect_scenes(args) -> tuple[list, list[tuple[str, str]]]:
-    """The manifest's multi-view scenes (`data.manifest.read_scenes`) selected by --kinds / --select, and
-    the problems of the entries that do not parse, as (scene id, message)."""
+    """The manifest's multi-view scenes (`data.manifest.read_scenes`) when --kinds names multiview (they are
+    opt-in: each takes minutes), filtered by --select, and the problems of the entries that do not parse,
+    as (scene id, message)."""
     from topicfm_jax.data.manifest import read_scenes
 
-    if not args.manifest or (args.kinds and "multiview" not in args.kinds.split(",")):
-        return [], []
+    if not args.manifest or not args.kinds or "multiview" not in args.kinds.split(","):
+        return [], []  # opt-in: a scene takes minutes (--kinds multiview)
     try:
         scenes, bad = read_scenes(args.manifest)
     except ManifestError as e:
@@ -288,7 +293,8 @@ def parse_args(argv=None):
                          "and keeps the one with the most F inliers (Matcher.match_scales); default: off")
     ap.add_argument("--limit", type=int, default=None, help="only the first N pairs (after --select)")
     ap.add_argument("--select", help="regex on pair ids, e.g. 'hpatches|wxbs'")
-    ap.add_argument("--kinds", help=f"comma list of {', '.join(registry.KINDS)}")
+    ap.add_argument("--kinds", help=f"comma list of {', '.join(registry.KINDS)}, multiview (default: the pair kinds; "
+                    "the manifest's multi-view scenes run only when named here)")
     ap.add_argument("--multiple", type=int, default=16,
                     help="floor resized sides to this multiple (default 16, the FPN multiple)")
     ap.add_argument("--max-size", type=int, default=None,
