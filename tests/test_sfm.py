@@ -317,3 +317,7 @@ def test_eval_runs_scenes_only_when_asked(tmp_path):
     assert [s.id for s in scenes] == ["s/one"] and scenes[0].images == tmp_path / "imgs"
     assert problems[0][0] == "s/two" and "image folder" in problems[0][1] and "not found" in problems[0][1]
     assert collect_scenes(parse_args(["--manifest", m, "--kinds", "multiview", "--select", "two"]))[0] == []
+
+
+def test_cache_order_leaves_out_self_pairs():
+    assert cache_order([("a", "a"), ("a", "b"), ("b", "c")], 2) == [("a", "b"), ("b", "c")]

@@ -165,7 +165,7 @@ def cmd_localize(args) -> int:
         elif args.top_k is not None:
             pairs = top_k_pairs(matcher, image_dir, queries, model, args.top_k, progress=not args.no_progress)
         else:
-            pairs = [(n, q.name) for q in queries for n in names]
+            pairs = [(n, q.name) for q in queries for n in names if n != q.name]
         work = Path(args.work) if args.work else poses.parent / f"{poses.stem}_work"
         results, stats = localize_queries(matcher, model, image_dir, queries, pairs, work, what, radius, ransac,
                                           args.cache_mb, args.batch, progress=not args.no_progress)

@@ -151,10 +151,11 @@ def top_k_pairs(matcher, image_dir: Path, queries: list[Query], model, k: int, p
     db = np.stack([desc[n] for n in names])
     pairs = []
     for q in queries:
-        anchor = names[int(np.argmax(db @ desc[q.name]))]
+        others = [k for k, n in enumerate(names) if n != q.name]  # a query that is also a model image
+        anchor = names[others[int(np.argmax(db[others] @ desc[q.name]))]]
         chosen = [anchor] + [n for n, _ in co[anchor].most_common() if n != anchor]
         chosen += [n for n in names if n not in chosen]  # fewer covisible images than k: by model order
-        pairs += [(n, q.name) for n in chosen[:k]]
+        pairs += [(n, q.name) for n in [n for n in chosen if n != q.name][:k]]
     return pairs
 
 

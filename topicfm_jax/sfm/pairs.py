@@ -103,10 +103,11 @@ def cache_order(pairs: list[Pair], capacity: int) -> list[Pair]:
     Greedy: next comes a pair whose two images are cached, else one with one image cached (the most
     recently used first), else the first pair left. With capacity >= the number of images every image
     is extracted once in any order; this order matters when the cache is smaller than the scene.
+    Self-pairs (an image with itself) are left out.
     """
     if capacity < 2:
         raise SfmInputError(f"the feature cache must hold at least 2 images, got {capacity}")
-    left = list(pairs)
+    left = [p for p in pairs if p[0] != p[1]]
     by_image: dict[str, dict[int, None]] = defaultdict(dict)  # name -> pair indices left (ordered)
     for k, (a, b) in enumerate(left):
         by_image[a][k] = None
