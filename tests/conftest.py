@@ -43,24 +43,25 @@ def require_shared(*parts) -> Path:
     return p
 
 
-def require_pycolmap():
-    """The pycolmap module; fails under CI=true when missing (CI installs .[dev], which has .[sfm]), else skips."""
+def require_module(name: str, in_ci: str, locally: str):
+    """The module `name`; when it is missing, fails with `in_ci` under CI=true (CI installs it), else skips
+    with `locally`."""
+    import importlib
+
     try:
-        import pycolmap
+        return importlib.import_module(name)
     except ImportError:
         if os.environ.get("CI", "").lower() == "true":
-            pytest.fail("pycolmap is not installed; CI installs it with .[dev] (the .[sfm] extra)")
-        pytest.skip("pycolmap is not installed (pip install -e '.[sfm]')")
-    return pycolmap
+            pytest.fail(f"{name} is not installed; {in_ci}")
+        pytest.skip(f"{name} not installed ({locally})")
+
+
+def require_pycolmap():
+    return require_module("pycolmap", "CI installs it with .[dev] (the .[sfm] extra)", "pip install -e '.[sfm]'")
 
 
 def require_torch():
-    try:
-        import torch  # noqa: F401
-    except ImportError:
-        if os.environ.get("CI", "").lower() == "true":
-            pytest.fail("torch is not installed; .ci/run installs torch==2.13.0 for the converter tests")
-        pytest.skip("torch not installed (pip install torch==2.13.0)")
+    require_module("torch", ".ci/run installs torch==2.13.0 for the converter tests", "pip install torch==2.13.0")
 
 
 @pytest.fixture

@@ -255,7 +255,8 @@ def test_match_pairs_in_two_processes_then_merge(scene, tmp_path):
                             capture_output=True, text=True, timeout=300)
     assert merged.returncode == 0 and "10 pairs merged" in merged.stdout, merged.stderr
     with MatchStore(out / "raw_matches.h5", {}, mode="r") as st:
-        assert sorted(map(frozenset, st.pairs())) == sorted(map(frozenset, exhaustive_pairs(scene["names"])))
+        assert set(map(frozenset, st.pairs())) == set(map(frozenset, exhaustive_pairs(scene["names"])))
+        assert len(st.pairs()) == 10
         k0, k1, s = st.read(scene["names"][0], scene["names"][1])
     m = apply_protocol(Matcher.default(), PROTOCOLS["sfm"], resize=256)
     direct = m(gray(scene, 0), gray(scene, 1))

@@ -158,16 +158,20 @@ class EntryProblem:
     message: str
 
 
-def read_manifest(path: str | Path, check_exists: bool = True) -> tuple[list[Pair], list[EntryProblem]]:
-    """Like `load_manifest`, but an entry that does not parse is returned as an `EntryProblem`
-    (one per entry) instead of raising. Errors of the file as a whole still raise ManifestError."""
-    path = Path(path)
+def _read_json(path: Path):
     try:
-        doc = json.loads(path.read_text())
+        return json.loads(path.read_text())
     except FileNotFoundError:
         raise ManifestError(f"manifest not found: {path}") from None
     except json.JSONDecodeError as e:
         raise ManifestError(f"{path}: invalid JSON: {e}") from None
+
+
+def read_manifest(path: str | Path, check_exists: bool = True) -> tuple[list[Pair], list[EntryProblem]]:
+    """Like `load_manifest`, but an entry that does not parse is returned as an `EntryProblem`
+    (one per entry) instead of raising. Errors of the file as a whole still raise ManifestError."""
+    path = Path(path)
+    doc = _read_json(path)
     if not isinstance(doc, dict):
         raise ManifestError(f"{path}: top level must be an object")
     conv = doc.get("conventions")
@@ -223,12 +227,7 @@ def read_scenes(path: str | Path, check_exists: bool = True) -> tuple[list[Multi
 
     check_exists: the image folder and the model's cameras.txt / images.txt must exist."""
     path = Path(path)
-    try:
-        doc = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise ManifestError(f"manifest not found: {path}") from None
-    except json.JSONDecodeError as e:
-        raise ManifestError(f"{path}: invalid JSON: {e}") from None
+    doc = _read_json(path)
     entries = doc.get("scenes", []) if isinstance(doc, dict) else []
     if not isinstance(entries, list):
         raise ManifestError(f"{path}: 'scenes' must be a list")

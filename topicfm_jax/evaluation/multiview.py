@@ -28,9 +28,19 @@ from pathlib import Path
 
 import numpy as np
 
+from topicfm_jax.evaluation.methods import load_topicfm
 from topicfm_jax.evaluation.metrics import error_auc
 from topicfm_jax.geometry import angle_error_rotation
-from topicfm_jax.sfm.colmap import world_to_camera
+from topicfm_jax.sfm import colmap
+from topicfm_jax.sfm.absolute_pose import localize
+from topicfm_jax.sfm.colmap import model_stats, read_model, subset_model, world_to_camera
+from topicfm_jax.sfm.errors import require_pycolmap
+from topicfm_jax.sfm.keypoints import scene_keypoints
+from topicfm_jax.sfm.matching import match_pairs
+from topicfm_jax.sfm.pairs import exhaustive_pairs
+from topicfm_jax.sfm.protocols import PROTOCOLS, apply_protocol
+from topicfm_jax.sfm.reconstruct import SfmOptions, build_model, list_images, load_raw, matcher_settings
+from topicfm_jax.sfm.store import MAIN_FILE, MatchStore
 
 AUC_THRESHOLDS_DEG = (5, 10, 20)
 LOC_THRESHOLDS = ((0.25, 2.0), (0.5, 5.0), (5.0, 10.0))  # (metres, degrees)
@@ -86,11 +96,6 @@ def localization_recall(errors: list[tuple[float, float]]) -> dict[str, float]:
 def topicfm_raw_matches(matcher, image_dir: Path, names: list[str], work: Path, weights: str,
                         progress: bool) -> tuple[dict, dict]:
     """TopicFM matches of every pair (`sfm.matching`, resumable in work/raw_matches.h5) -> (raw, info)."""
-    from topicfm_jax.sfm.matching import match_pairs
-    from topicfm_jax.sfm.pairs import exhaustive_pairs
-    from topicfm_jax.sfm.reconstruct import load_raw, matcher_settings
-    from topicfm_jax.sfm.store import MAIN_FILE, MatchStore
-
     pairs = exhaustive_pairs(names)
     with MatchStore(work / MAIN_FILE, matcher_settings(matcher, weights)) as store:
         stats = match_pairs(matcher, image_dir, pairs, store, progress=progress, desc="TopicFM pairs")
@@ -102,9 +107,6 @@ def topicfm_raw_matches(matcher, image_dir: Path, names: list[str], work: Path, 
 def sift_raw_matches(image_dir: Path, names: list[str], work: Path) -> tuple[dict, dict]:
     """COLMAP's SIFT (pycolmap extract_features + match_exhaustive, default options, CPU) -> (raw, info):
     every pair's (unverified) matches as coordinates in our pixel convention, scores 1."""
-    from topicfm_jax.sfm import colmap
-    from topicfm_jax.sfm.errors import require_pycolmap
-
     pycolmap = require_pycolmap()
     t0 = time.perf_counter()
     db = colmap.new_database(work / "sift.db")
@@ -131,10 +133,6 @@ def sift_raw_matches(image_dir: Path, names: list[str], work: Path) -> tuple[dic
 
 def sfm_from_scratch(raw: dict, image_dir: Path, names: list[str], gt_model, work: Path, opts) -> dict:
     """Mapping from scratch on `raw` matches -> record (model stats, AUC, seconds)."""
-    from topicfm_jax.sfm.colmap import model_stats
-    from topicfm_jax.sfm.keypoints import scene_keypoints
-    from topicfm_jax.sfm.reconstruct import build_model
-
     t0 = time.perf_counter()
     sk = scene_keypoints(raw, opts.merge_radius, opts.merge_position, opts.min_score)
     model, secs = build_model(image_dir, names, sk, work, opts)
@@ -148,11 +146,6 @@ def sfm_from_scratch(raw: dict, image_dir: Path, names: list[str], gt_model, wor
 def leave_one_out(raw: dict, image_dir: Path, names: list[str], gt_model, work: Path, opts,
                   ransac_px: float) -> dict:
     """Each image localized against the others triangulated from their GT poses -> record."""
-    from topicfm_jax.sfm.absolute_pose import localize
-    from topicfm_jax.sfm.colmap import subset_model
-    from topicfm_jax.sfm.keypoints import scene_keypoints
-    from topicfm_jax.sfm.reconstruct import build_model
-
     t0 = time.perf_counter()
     gt = world_to_camera(gt_model)
     cams = {im.name: gt_model.cameras[im.camera_id] for im in gt_model.images.values()}
@@ -189,7 +182,6 @@ def leave_one_out(raw: dict, image_dir: Path, names: list[str], gt_model, work: 
 class MultiviewMethod:
     """A method of the multiview kind: label, what it is, raw(image_dir, names, work) -> (raw, info), and
     the keypoint merge radius its matches need (0 for a detector: its keypoints are shared by every pair)."""
-
     label: str
     about: str
     raw_matches: object
@@ -201,10 +193,6 @@ def build_methods(args) -> tuple[list[MultiviewMethod], object, float, list[str]
 
     topicfm: the `sfm` protocol (`sfm.protocols`: longer side <= 1600, never upscaled); sift: COLMAP's;
     orb has no multi-view run (noted)."""
-    from topicfm_jax.evaluation.methods import load_topicfm
-    from topicfm_jax.sfm.protocols import PROTOCOLS, apply_protocol
-    from topicfm_jax.sfm.reconstruct import SfmOptions
-
     proto = PROTOCOLS["sfm"]
     radius = proto.merge_radius if args.merge_radius is None else float(args.merge_radius)
     opts = SfmOptions(merge_radius=radius)
@@ -240,9 +228,6 @@ def build_methods(args) -> tuple[list[MultiviewMethod], object, float, list[str]
 
 def evaluate_scene(scene, methods: list[MultiviewMethod], out: Path, opts, ransac_px: float) -> list[dict]:
     """Both tasks for every method on one scene -> one record per method."""
-    from topicfm_jax.sfm.colmap import read_model
-    from topicfm_jax.sfm.reconstruct import list_images
-
     gt_model = read_model(scene.gt_model)
     names = [n for n in list_images(scene.images) if gt_model.find_image_with_name(n) is not None]
     records = []

@@ -344,7 +344,8 @@ def main(argv=None, extra_methods: dict | None = None) -> dict:
         if args.strict:
             raise SystemExit(2)
     if not pairs and not scenes:
-        print("error: no valid pair or scene left to evaluate", file=sys.stderr)
+        print("error: no valid pair left to evaluate" + (" (and no scene)" if args.kinds and "multiview" in args.kinds
+                                                           else ""), file=sys.stderr)
         raise SystemExit(2)
     doc = evaluate_pairs_run(args, argv, pairs, problems, extra_methods) if pairs else {}
     if scenes:

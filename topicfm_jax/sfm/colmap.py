@@ -129,15 +129,13 @@ def verify_matches(db_path: Path, pairs: list[Pair], work_dir: Path, max_error: 
         return int(db.num_verified_image_pairs())
 
 
-def mapper_options(**overrides):
+def mapper_options():
+    """pycolmap's incremental-pipeline options, seeded (SEED) so that runs repeat."""
     pycolmap = require_pycolmap()
     opts = pycolmap.IncrementalPipelineOptions()
     opts.random_seed = SEED
     opts.mapper.random_seed = SEED
     opts.triangulation.random_seed = SEED
-    opts.num_threads = -1
-    for k, v in overrides.items():
-        setattr(opts, k, v)
     return opts
 
 

@@ -19,7 +19,7 @@ import numpy as np
 
 from topicfm_jax.sfm.absolute_pose import QueryResult
 from topicfm_jax.sfm.errors import SfmInputError, require_pycolmap
-from topicfm_jax.sfm.pairs import Pair
+from topicfm_jax.sfm.pairs import Pair, text_lines
 
 
 @dataclasses.dataclass(frozen=True)
@@ -47,17 +47,9 @@ def read_queries(path: str | Path) -> list[Query]:
     error naming the file and line. An empty file is an error.
     """
     pycolmap = require_pycolmap()
-    path = Path(path)
-    try:
-        lines = path.read_text().splitlines()
-    except OSError as e:
-        raise SfmInputError(f"cannot read the query list {path}: {e.strerror or e}") from None
     out, seen = [], set()
-    for n, line in enumerate(lines, 1):
-        line = line.strip()
-        if not line or line.startswith("#"):
-            continue
-        parts = line.split()
+    for n, parts in text_lines(path, "the query list"):
+        line = " ".join(parts)
         where = f"{path}:{n}"
         if len(parts) < 5:
             raise SfmInputError(f"{where}: expected 'name MODEL WIDTH HEIGHT params...', got {line!r}")
@@ -97,10 +89,8 @@ def write_poses(path: str | Path, results: list[QueryResult]) -> Path:
 def read_poses(path: str | Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """{name: (qvec [4] (w, x, y, z), tvec [3])} of a poses file."""
     out = {}
-    for n, line in enumerate(Path(path).read_text().splitlines(), 1):
-        if not line.strip():
-            continue
-        parts = line.split()
+    for n, parts in text_lines(path, "the poses file"):
+        line = " ".join(parts)
         if len(parts) != 8:
             raise SfmInputError(f"{path}:{n}: expected 'name qw qx qy qz tx ty tz', got {line!r}")
         out[parts[0]] = (np.asarray(parts[1:5], np.float64), np.asarray(parts[5:], np.float64))

@@ -35,25 +35,28 @@ def sequential_pairs(names: list[str], window: int) -> list[Pair]:
             for i, a in enumerate(names) for j in range(i + 1, min(len(names), i + 1 + window))]
 
 
+def text_lines(path: str | Path, what: str) -> list[tuple[int, list[str]]]:
+    """(line number, white-space separated fields) of the lines of a text file that are not blank or '#'
+    comments. SfmInputError naming `what` (e.g. "the pairs file") when the file cannot be read."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as e:
+        raise SfmInputError(f"cannot read {what} {path}: {e.strerror or e}") from None
+    lines = ((n, line.strip()) for n, line in enumerate(text.splitlines(), 1))
+    return [(n, line.split()) for n, line in lines if line and not line.startswith("#")]
+
+
 def read_pairs(path: str | Path, known: set[str] | None = None) -> list[Pair]:
     """Pairs of an hloc pairs file (`name0 name1` per line; blank lines and '#' comments skipped).
 
     Duplicates (also reversed ones) and self-pairs are dropped, the first occurrence kept. With `known`,
     a name that is not in it is an error naming the line. An empty file is an error.
     """
-    path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as e:
-        raise SfmInputError(f"cannot read the pairs file {path}: {e.strerror or e}") from None
     pairs, seen = [], set()
-    for n, line in enumerate(text.splitlines(), 1):
-        line = line.strip()
-        if not line or line.startswith("#"):
-            continue
-        parts = line.split()
+    for n, parts in text_lines(path, "the pairs file"):
         if len(parts) != 2:
-            raise SfmInputError(f"{path}:{n}: expected 'name0 name1', got {line!r}")
+            raise SfmInputError(f"{path}:{n}: expected 'name0 name1', got {' '.join(parts)!r}")
         a, b = parts
         for name in parts:
             if known is not None and name not in known:
@@ -148,5 +151,5 @@ def pair_images(pairs: list[Pair]) -> list[str]:
     return list(dict.fromkeys(n for p in pairs for n in p))
 
 
-__all__ = ["Pair", "exhaustive_pairs", "sequential_pairs", "read_pairs", "write_pairs", "parse_shard", "shard_pairs",
-           "cache_order", "pair_images"]
+__all__ = ["Pair", "exhaustive_pairs", "sequential_pairs", "text_lines", "read_pairs", "write_pairs", "parse_shard",
+           "shard_pairs", "cache_order", "pair_images"]
