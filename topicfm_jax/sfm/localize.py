@@ -19,7 +19,7 @@ import numpy as np
 
 from topicfm_jax.sfm.absolute_pose import QueryResult
 from topicfm_jax.sfm.errors import SfmInputError, require_pycolmap
-from topicfm_jax.sfm.pairs import Pair, text_lines
+from topicfm_jax.sfm.pairs import Pair, text_lines, write_lines
 
 
 @dataclasses.dataclass(frozen=True)
@@ -80,10 +80,7 @@ def read_queries(path: str | Path) -> list[Query]:
 
 def write_poses(path: str | Path, results: list[QueryResult]) -> Path:
     """`name qw qx qy qz tx ty tz` per query, world to camera (a failed query gets the identity pose)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text("".join(f"{r.name} {' '.join(f'{v:.10g}' for v in (*r.qvec, *r.tvec))}\n" for r in results))
-    return path
+    return write_lines(path, (f"{r.name} {' '.join(f'{v:.10g}' for v in (*r.qvec, *r.tvec))}" for r in results))
 
 
 def read_poses(path: str | Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:

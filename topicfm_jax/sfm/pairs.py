@@ -71,12 +71,17 @@ def read_pairs(path: str | Path, known: set[str] | None = None) -> list[Pair]:
     return pairs
 
 
-def write_pairs(path: str | Path, pairs: list[Pair]) -> Path:
-    """An hloc pairs file, one `name0 name1` line per pair."""
+def write_lines(path: str | Path, lines) -> Path:
+    """A text file of `lines` (one per line), its folder made when missing."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text("".join(f"{a} {b}\n" for a, b in pairs))
+    path.write_text("".join(f"{line}\n" for line in lines))
     return path
+
+
+def write_pairs(path: str | Path, pairs: list[Pair]) -> Path:
+    """An hloc pairs file, one `name0 name1` line per pair."""
+    return write_lines(path, (f"{a} {b}" for a, b in pairs))
 
 
 def parse_shard(text: str) -> tuple[int, int]:
@@ -151,5 +156,5 @@ def pair_images(pairs: list[Pair]) -> list[str]:
     return list(dict.fromkeys(n for p in pairs for n in p))
 
 
-__all__ = ["Pair", "exhaustive_pairs", "sequential_pairs", "text_lines", "read_pairs", "write_pairs", "parse_shard",
-           "shard_pairs", "cache_order", "pair_images"]
+__all__ = ["Pair", "exhaustive_pairs", "sequential_pairs", "text_lines", "write_lines", "read_pairs", "write_pairs",
+           "parse_shard", "shard_pairs", "cache_order", "pair_images"]
