@@ -78,17 +78,6 @@ def quat_wxyz(R: np.ndarray) -> np.ndarray:
     return q if q[0] >= 0 else -q
 
 
-def pose_errors(pose: tuple[np.ndarray, np.ndarray], R: np.ndarray, t: np.ndarray) -> tuple[float, float]:
-    """(camera-centre distance, rotation angle in degrees) between a (qvec (w, x, y, z), tvec) pose and (R, t)."""
-    from scipy.spatial.transform import Rotation
-
-    q, tv = pose
-    Re = Rotation.from_quat([q[1], q[2], q[3], q[0]]).as_matrix()
-    dpos = float(np.linalg.norm(-Re.T @ tv + R.T @ t))
-    drot = float(np.rad2deg(np.arccos(np.clip((np.trace(Re.T @ R) - 1) / 2, -1, 1))))
-    return dpos, drot
-
-
 def write_gt_model(folder: Path, names: list[str], K: np.ndarray, hw: tuple[int, int], poses) -> Path:
     """COLMAP text model: one PINHOLE camera per image (principal point + 0.5), world-to-camera poses."""
     folder.mkdir(parents=True, exist_ok=True)

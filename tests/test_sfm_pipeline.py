@@ -18,10 +18,12 @@ except ImportError:
         raise ImportError("pycolmap is not installed; CI installs it with .[dev] (the .[sfm] extra)") from None
     pytest.skip("pycolmap is not installed (pip install -e '.[sfm]')", allow_module_level=True)
 
-from sfm_scene import make_scene, pose_errors  # noqa: E402
+from sfm_scene import make_scene  # noqa: E402
 
 from topicfm_jax import Matcher  # noqa: E402
 from topicfm_jax.cli.main import main as cli  # noqa: E402
+from topicfm_jax.evaluation.multiview import localization_error  # noqa: E402
+from topicfm_jax.sfm.absolute_pose import QueryResult  # noqa: E402
 from topicfm_jax.sfm.localize import read_poses  # noqa: E402
 from topicfm_jax.sfm.matching import match_pairs  # noqa: E402
 from topicfm_jax.sfm.pairs import exhaustive_pairs  # noqa: E402
@@ -190,7 +192,8 @@ def test_localize_queries_against_a_model(scene, tmp_path, capsys):
         got = read_poses(poses)
         assert set(got) == {names[2], "blank.png"}
         R, t = scene["poses"][2]
-        dpos, drot = pose_errors(got[names[2]], R, t)
+        q, tv = got[names[2]]
+        dpos, drot = localization_error(QueryResult(names[2], True, tuple(q)).rotation(), tv, R, t)
         assert dpos < 0.05 and drot < 0.5  # scene units (5 to the walls), degrees
         log = json.loads((tmp_path / "poses_log.json").read_text())
         assert log["localized"] == 1 and [f["name"] for f in log["failed"]] == ["blank.png"]

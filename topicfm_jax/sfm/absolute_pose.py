@@ -33,10 +33,11 @@ class QueryResult:
     reason: str = ""
 
     def rotation(self) -> np.ndarray:
+        """The world-to-camera rotation matrix [3, 3] of qvec."""
+        from scipy.spatial.transform import Rotation
+
         w, x, y, z = self.qvec
-        return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                         [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                         [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+        return Rotation.from_quat([x, y, z, w]).as_matrix()
 
 
 def correspondences_2d3d(model, matches: dict[str, tuple[np.ndarray, np.ndarray]], radius: float):
