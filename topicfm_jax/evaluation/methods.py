@@ -1,4 +1,5 @@
-"""Evaluation methods: the TopicFM wrapper, its loader, and building the methods named by --methods.
+"""Evaluation methods: the TopicFM wrapper, its loader, and building the methods named by --methods
+(TopicFM, OpenCV SIFT and ORB from `evaluation.baselines`, XFeat from `evaluation.xfeat`).
 
 A method is a callable `method(image0, image1) -> dict` (see `evaluation.baselines`): keypoints0/1
 [N, 2] float32 in the pixels of the images passed in and confidence [N] float32 sorted descending.
@@ -11,7 +12,8 @@ import numpy as np
 from topicfm_jax.evaluation import baselines
 from topicfm_jax.evaluation.baselines import Method
 
-METHOD_NAMES = ("topicfm", "sift", "orb")
+XFEAT_NAMES = ("xfeat", "xfeat_lg", "xfeat_star")  # evaluation.xfeat.XFEAT_METHODS (imported lazily: torch)
+METHOD_NAMES = ("topicfm", "sift", "orb", *XFEAT_NAMES)
 
 
 def topicfm_method(matcher, scale_factors=None) -> Method:
@@ -67,7 +69,9 @@ def build_methods(names: str, weights: str | None = None, random_preset: str | N
 
     topicfm needs `weights` (a checkpoint folder) unless `random_preset` names a preset for random
     weights (label topicfm[RANDOM-<preset>], a smoke test only). scale_factors (a tuple, or None):
-    topicfm with scale search over them, label topicfm[scales 1,0.5,2]. Unknown names -> SystemExit."""
+    topicfm with scale search over them, label topicfm[scales 1,0.5,2]. xfeat, xfeat_lg, xfeat_star: the
+    learned baseline (`evaluation.xfeat`, the `.[baselines]` extra; without it `xfeat_methods` prints one line
+    naming the extra and exits 2). Unknown names -> SystemExit."""
     if scale_factors is not None:
         from topicfm_jax.inference.scale_search import check_factors
 
@@ -98,6 +102,22 @@ def build_methods(names: str, weights: str | None = None, random_preset: str | N
                 desc += "; scale search: one match per relative factor, the most F inliers wins"
             methods[label] = topicfm_method(matcher, scale_factors)
             about[label] = desc
+        elif name in XFEAT_NAMES:
+            methods[name], about[name] = xfeat_method(name)
         else:
             raise SystemExit(f"unknown method {name!r}; choose from {', '.join(METHOD_NAMES)}")
     return methods, about
+
+
+def xfeat_method(name: str) -> tuple[Method, str]:
+    """(method, description) of an XFeat method; without the `.[baselines]` extra one line on stderr, exit 2."""
+    import sys
+
+    from topicfm_jax.evaluation import xfeat
+    from topicfm_jax.sfm.errors import MissingExtraError
+
+    try:
+        return xfeat.xfeat_method(name), xfeat.DESCRIPTIONS[name]
+    except MissingExtraError as e:
+        print(f"error: {e}", file=sys.stderr)
+        raise SystemExit(2) from None

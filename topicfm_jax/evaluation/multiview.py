@@ -188,11 +188,16 @@ class MultiviewMethod:
     merge_radius: float
 
 
-def build_methods(args) -> tuple[list[MultiviewMethod], object, float, list[str]]:
+def build_multiview_methods(args) -> tuple[list[MultiviewMethod], object, float, list[str]]:
     """(methods, SfmOptions, localization RANSAC px, notes) for eval.py's --methods on scenes.
 
     topicfm: the `sfm` protocol (`sfm.protocols`: longer side <= 1600, never upscaled); sift: COLMAP's;
+    xfeat, xfeat_lg, xfeat_star: `evaluation.xfeat` at the images' own size (xfeat and xfeat_lg keep their
+    per-image keypoints: merge radius 0; xfeat_star refines image0's side per pair, so it merges as topicfm);
+    --max-size caps the matching size of topicfm and the xfeat methods (SIFT stays at its own);
     orb has no multi-view run (noted)."""
+    from topicfm_jax.evaluation.methods import XFEAT_NAMES, xfeat_method
+
     proto = PROTOCOLS["sfm"]
     radius = proto.merge_radius if args.merge_radius is None else float(args.merge_radius)
     opts = SfmOptions(merge_radius=radius)
@@ -207,8 +212,9 @@ def build_methods(args) -> tuple[list[MultiviewMethod], object, float, list[str]
                 matcher, label, weights = load_topicfm(weights=args.weights), "topicfm", str(args.weights)
             else:
                 raise SystemExit("method topicfm needs --weights DIR (or --random-weights --preset NAME)")
-            matcher = apply_protocol(matcher, proto)
-            about = (f"TopicFM, weights {weights}, protocol {proto.name} (longer side <= {proto.longer_side}), "
+            side = proto.longer_side if args.max_size is None else min(args.max_size, proto.longer_side)
+            matcher = apply_protocol(matcher, proto, resize=side)
+            about = (f"TopicFM, weights {weights}, protocol {proto.name} (longer side <= {side}), "
                      f"merge radius {radius:g} px")
 
             def raw(image_dir, names, work, m=matcher, w=weights):
@@ -219,10 +225,23 @@ def build_methods(args) -> tuple[list[MultiviewMethod], object, float, list[str]
             methods.append(MultiviewMethod("sift", "COLMAP SIFT (pycolmap extract_features + match_exhaustive, "
                                            "default options, CPU); its own keypoints (merge radius 0)",
                                            sift_raw_matches, 0.0))
+        elif name in XFEAT_NAMES:
+            from topicfm_jax.evaluation import xfeat
+
+            _, desc = xfeat_method(name)  # without the baselines extra: one line naming it, exit 2
+            r = radius if name == "xfeat_star" else 0.0
+            size = "the images' own size" if args.max_size is None else f"longer side <= {args.max_size}"
+            about = f"{desc}; at {size}, merge radius {r:g} px"
+
+            def raw(image_dir, names, work, n=name):
+                return xfeat.xfeat_raw_matches(n, image_dir, names, work, args.max_size,
+                                               progress=not args.no_progress)
+
+            methods.append(MultiviewMethod(name, about, raw, r))
         elif name == "orb":
-            notes.append("orb has no multi-view run (scenes: topicfm and sift)")
+            notes.append("orb has no multi-view run (scenes: topicfm, sift and the xfeat methods)")
         else:
-            raise SystemExit(f"unknown method {name!r}; choose from topicfm, sift, orb")
+            raise SystemExit(f"unknown method {name!r}; choose from topicfm, sift, orb, {', '.join(XFEAT_NAMES)}")
     return methods, opts, proto.ransac_px, notes
 
 

@@ -35,13 +35,20 @@ from topicfm_jax.utils import images
 from topicfm_jax.utils.host_memory import keep_freed_memory
 
 USAGE = """\
-Evaluate TopicFM beside SIFT and ORB on homography, relative-pose and correspondence-GT pairs.
+Evaluate TopicFM beside SIFT, ORB and XFeat on homography, relative-pose and correspondence-GT pairs
+and on multi-view scenes.
 
     python eval.py --weights DIR --manifest ../shared/data/manifest.json --out runs/eval
     python eval.py --random-weights --preset small --manifest ../shared/data/manifest.json --limit 4
     python eval.py --methods sift,orb --manifest ../shared/data/manifest.json --hpatches /data/hpatches
     python eval.py --weights DIR --scene-info indices/scannet_test_1500/test.npz --data-root /data/scannet
     python eval.py --weights DIR --manifest ../shared/data/manifest.json --kinds multiview --out runs/mv
+    python eval.py --weights DIR --manifest ../shared/data/manifest.json --methods topicfm,sift,xfeat,xfeat_lg
+
+Methods: topicfm (--weights), OpenCV sift (ratio 0.8) and orb (mutual NN), and XFeat (CVPR 2024, MegaDepth
+weights; the baselines extra, pip install 'topicfm-jax[baselines]'): xfeat (4096 keypoints, mutual NN),
+xfeat_lg (the same keypoints + LighterGlue), xfeat_star (dense at two scales + refinement). On scenes the
+xfeat methods go through the same keypoint, database, mapper and localizer code as SIFT.
 
 Every method sees the same protocol-resized images and goes through the same solvers:
 """
@@ -287,7 +294,9 @@ def parse_args(argv=None):
     ap.add_argument("--scene-info-dataset", default="auto", choices=["auto", "megadepth", "scannet"])
     ap.add_argument("--data-root", help="image root for --scene-info")
     ap.add_argument("--out", default="runs/eval", help="output folder (default runs/eval)")
-    ap.add_argument("--methods", default="topicfm,sift,orb", help="comma list of topicfm, sift, orb")
+    ap.add_argument("--methods", default="topicfm,sift,orb",
+                    help="comma list of topicfm, sift, orb, xfeat, xfeat_lg, xfeat_star (default topicfm,sift,orb; "
+                         "the xfeat ones need the baselines extra: pip install 'topicfm-jax[baselines]')")
     ap.add_argument("--scale-search", metavar="FACTORS",
                     help="TopicFM matches each pair at these relative scales (comma list, e.g. 1,0.5,2) "
                          "and keeps the one with the most F inliers (Matcher.match_scales); default: off")
@@ -298,7 +307,8 @@ def parse_args(argv=None):
     ap.add_argument("--multiple", type=int, default=16,
                     help="floor resized sides to this multiple (default 16, the FPN multiple)")
     ap.add_argument("--max-size", type=int, default=None,
-                    help="cap the longer side after the protocol resize (quick runs; NOT the protocol)")
+                    help="cap the longer side after the protocol resize; on scenes the matching size of topicfm "
+                         "and the xfeat methods (quick runs; NOT the protocol)")
     ap.add_argument("--f-method", default="magsac", choices=sorted(geo.F_METHODS), help="F estimator (WxBS)")
     ap.add_argument("--seed", type=int, default=0, help="cv2.setRNGSeed before every solver call")
     ap.add_argument("--n-examples", type=int, default=6, help="example pairs in match_grid.png")
@@ -354,13 +364,13 @@ def main(argv=None, extra_methods: dict | None = None) -> dict:
 
 
 def evaluate_scenes_run(args, argv, scenes) -> list[dict]:
-    """The multiview kind over `scenes` (`evaluation.multiview`): TopicFM and COLMAP's SIFT, a table on
+    """The multiview kind over `scenes` (`evaluation.multiview`): TopicFM, COLMAP's SIFT and XFeat, a table on
     stdout and in multiview.md, records in multiview.json."""
     from topicfm_jax.evaluation import multiview
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    methods, opts, ransac_px, notes = multiview.build_methods(args)
+    methods, opts, ransac_px, notes = multiview.build_multiview_methods(args)
     records = []
     for scene in scenes:
         records += multiview.evaluate_scene(scene, methods, out, opts, ransac_px)
