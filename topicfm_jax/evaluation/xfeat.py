@@ -13,7 +13,8 @@ in, confidence sorted descending):
   filter threshold 0.1); confidence = its match score;
 - `xfeat_star`: XFeat* (the semi-dense mode): dense descriptors at two scales (0.6x and 1.3x, the 10,000 most
   reliable cells), mutual nearest neighbours, then the fine head's sub-pixel offset of each match; matches
-  whose fine confidence is at most 0.25 are dropped (as XFeat does); confidence = that fine confidence.
+  whose fine confidence is at most 0.25 are dropped (as XFeat does), and so are the few that the offset moves
+  out of the image; confidence = that fine confidence.
 
 XFeat works on the image resized to sides divisible by 32 and scales its keypoints back itself. Gray or RGB
 input (it averages the channels, then normalizes the image: no intensity scale matters).
@@ -118,8 +119,11 @@ def sparse_features(image: np.ndarray) -> dict:
 
 
 def dense_features(image: np.ndarray) -> dict:
-    """XFeat*'s coarse features of one image at two scales (keypoints, descriptors, scales; batch of 1)."""
-    return models()["xfeat"].detectAndComputeDense(_tensor(image), top_k=DENSE_TOP_K, multiscale=True)
+    """XFeat*'s coarse features of one image at two scales (keypoints, descriptors, scales; batch of 1) and
+    image_size (w, h)."""
+    f = models()["xfeat"].detectAndComputeDense(_tensor(image), top_k=DENSE_TOP_K, multiscale=True)
+    h, w = np.asarray(image).shape[:2]
+    return {**f, "image_size": (w, h)}
 
 
 def _as_result(k0, k1, conf) -> dict:
@@ -175,7 +179,14 @@ def match_dense(d0: dict, d1: dict) -> dict:
         conf = torch.softmax(3.0 * logits, dim=-1).max(dim=-1)[0]
         keep = conf > STAR_MIN_FINE_CONF
     refined, conf = refined[keep].cpu().numpy(), conf[keep].cpu().numpy()
-    return _as_result(refined[:, :2], refined[:, 2:], conf)
+    k0, k1 = refined[:, :2], refined[:, 2:]
+    inside = _inside(k0, d0["image_size"]) & _inside(k1, d1["image_size"])  # a refined point can leave the image
+    return _as_result(k0[inside], k1[inside], conf[inside])
+
+
+def _inside(k: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """Keypoints [N, 2] within the image of size (w, h): pixel centres at integers, edges at -0.5 and w - 0.5."""
+    return np.all((k >= -0.5) & (k <= np.asarray(size, np.float32) - 0.5), axis=1)
 
 
 FEATURES = {"xfeat": sparse_features, "xfeat_lg": sparse_features, "xfeat_star": dense_features}
