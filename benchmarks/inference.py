@@ -26,6 +26,18 @@ slot (`match.fine_on_valid_only=False`: the cost of a full buffer, the worst cas
     and if it ran at this machine's large-GEMM rate (`gemm_rate`, measured at start).
 Runs unchanged on CPU and GPU. Prints tables and writes JSON (--json).
 
+    python benchmarks/inference.py --matchers --manifest ../shared/data/manifest.json --json cmp.json
+
+--matchers times whole matchers instead, on the same real pairs resized to each of --sizes (default here
+640x480): TopicFM with the shipped `lite` weights, TopicFM `outdoor` (random weights: its time only, its
+matches mean nothing), XFeat (4096 keypoints, mutual NN), XFeat + LighterGlue and XFeat* (`evaluation.xfeat`,
+the `.[baselines]` extra). A pair's time is one call of the evaluation's method (both images in, matches out:
+TopicFM's padding and transfer, XFeat's feature extraction of both images and its matching). Each run times
+every pair with each matcher in turn (so that all see the same machine load), after --warmup runs (TopicFM
+compiles there). Per matcher: median and p90 ms per pair, mean matches per pair and matches per second
+(mean matches / median time). The pairs: the two photos of topicfm_jax/assets and, with --manifest, its
+homography pairs whose id matches --select (default the five `1-2` pairs of Oxford and HPatches).
+
 The CLI's host-memory setting (`topicfm_jax.utils.host_memory`) is applied first; --no-keep-memory
 leaves glibc malloc as it is.
 
@@ -320,10 +332,113 @@ def batch_scaling(rows: list[dict]) -> list[str]:
     return out
 
 
+MATCHERS = ("topicfm_lite", "topicfm_outdoor", "xfeat", "xfeat_lg", "xfeat_star")
+
+
+def matcher_pairs(manifest: str | None, select: str, size: tuple[int, int]) -> list[tuple[str, np.ndarray, np.ndarray]]:
+    """(id, image0, image1) RGB uint8 at size (W, H): the asset photos and the manifest's selected homography pairs."""
+    import re
+
+    import cv2
+
+    from topicfm_jax.utils.images import read_image
+
+    assets = Path(__file__).resolve().parents[1] / "topicfm_jax" / "assets"
+    paths = [("assets/san_marco", assets / "san_marco_0.jpg", assets / "san_marco_1.jpg")]
+    if manifest:
+        from topicfm_jax.data.manifest import read_manifest
+
+        rx = re.compile(select)
+        paths += [(q.id, q.image0, q.image1) for q in read_manifest(manifest)[0]
+                  if q.kind == "homography" and rx.search(q.id)]
+    return [(pid, *(cv2.resize(read_image(f), size, interpolation=cv2.INTER_AREA) for f in (a, b)))
+            for pid, a, b in paths]
+
+
+def build_matchers(names: list[str]) -> dict:
+    """{name: method(image0, image1) -> dict} (the evaluation's methods; TopicFM at the size given)."""
+    from topicfm_jax.config import ResizeConfig
+    from topicfm_jax.evaluation.methods import topicfm_method
+    from topicfm_jax.inference.matcher import Matcher
+
+    out = {}
+    for name in names:
+        if name == "topicfm_lite":
+            out[name] = topicfm_method(Matcher.default("lite").with_resize(ResizeConfig("none", 0)))
+        elif name == "topicfm_outdoor":
+            out[name] = topicfm_method(Matcher.random("outdoor").with_resize(ResizeConfig("none", 0)))
+        elif name.startswith("xfeat"):
+            from topicfm_jax.evaluation.xfeat import xfeat_method
+
+            out[name] = xfeat_method(name)
+        else:
+            raise SystemExit(f"--matcher-list: unknown matcher {name!r}; choose from {', '.join(MATCHERS)}")
+    return out
+
+
+def compare_matchers(matchers: dict, pairs: list, warmup: int, runs: int) -> dict:
+    """{name: {median_ms, p90_ms, matches, matches_per_s}}: every pair with each matcher in turn, per run."""
+    times = {n: [] for n in matchers}
+    counts = {n: [] for n in matchers}
+    for r in range(warmup + runs):
+        for name, m in matchers.items():
+            for _, im0, im1 in pairs:
+                t = time.perf_counter()
+                res = m(im0, im1)
+                dt = time.perf_counter() - t
+                if r >= warmup:
+                    times[name].append(dt)
+                    counts[name].append(len(res["confidence"]))
+    out = {}
+    for name in matchers:
+        st = stats(times[name], 1)
+        n = float(np.mean(counts[name]))
+        out[name] = {**st, "matches": n, "matches_per_s": n / (st["median_ms"] / 1e3)}
+    return out
+
+
+def fmt_matchers(size: str, res: dict) -> str:
+    head = f"{'matcher':>16} {'size':>9} {'ms/pair med':>11} {'p90':>8} {'matches/pair':>12} {'matches/s':>10}"
+    lines = [head, "-" * len(head)]
+    for name, r in res.items():
+        rate = "(random)" if name == "topicfm_outdoor" else f"{r['matches_per_s']:.0f}"
+        lines.append(f"{name:>16} {size:>9} {r['median_ms']:>11.1f} {r['p90_ms']:>8.1f} {r['matches']:>12.0f} "
+                     f"{rate:>10}")
+    return "\n".join(lines)
+
+
+def main_matchers(a, kept: bool) -> int:
+    """--matchers: whole matchers on the same real pairs (see the module doc)."""
+    names = [n.strip() for n in a.matcher_list.split(",") if n.strip()]
+    matchers = build_matchers(names)
+    dev = jax.devices()[0]
+    env = dict(device=f"{dev.platform}: {dev.device_kind}", jax=jax.__version__, cpu_count=os.cpu_count(),
+               machine=platform.machine(), runs=a.runs, warmup=a.warmup, keep_host_memory=kept)
+    if any(n.startswith("xfeat") for n in names):
+        from topicfm_jax.evaluation.xfeat import models, versions
+
+        env.update(versions(), torch_threads=models()["torch"].get_num_threads())
+    rows = {}
+    for w, h in parse_sizes(a.sizes):
+        pairs = matcher_pairs(a.manifest, a.select, (w, h))
+        print(f"matchers at {w}x{h}: {len(pairs)} pairs ({', '.join(pid for pid, _, _ in pairs)}), {a.runs} runs "
+              f"after {a.warmup} warm-up, {env['device']}, {os.cpu_count()} CPUs", flush=True)
+        res = compare_matchers(matchers, pairs, a.warmup, a.runs)
+        rows[f"{w}x{h}"] = {"pairs": [pid for pid, _, _ in pairs], "matchers": res}
+        print(fmt_matchers(f"{w}x{h}", res))
+        print("topicfm_outdoor has random weights: its time only (its matches mean nothing)")
+    if a.json:
+        Path(a.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(a.json).write_text(json.dumps(dict(env=env, matchers=rows), indent=1))
+        print(f"wrote {a.json}")
+    return 0
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--preset", default="outdoor")
-    p.add_argument("--sizes", default="640x480,896x672,1200x896", help="W x H network sizes, comma separated")
+    p.add_argument("--sizes", default=None,
+                   help="W x H network sizes, comma separated (default 640x480,896x672,1200x896; --matchers 640x480)")
     p.add_argument("--batches", default="1,4")
     p.add_argument("--runs", type=int, default=10)
     p.add_argument("--warmup", type=int, default=2)
@@ -331,11 +446,25 @@ def main(argv=None) -> int:
     p.add_argument("--precision", default="exact", choices=("exact", "fast"), help="precision policy (cfg.precision)")
     p.add_argument("--no-stages", action="store_true", help="skip the per-stage profile")
     p.add_argument("--json", help="write the results here")
-    p.add_argument("--quick", action="store_true", help="smoke test: one small size, batch 1, 2 runs")
+    p.add_argument("--quick", action="store_true",
+                   help="smoke test: one small size, batch 1, 2 runs (--matchers: 320x240, 1 run)")
     p.add_argument("--no-keep-memory", action="store_true",
                    help="leave glibc malloc as it is (see topicfm_jax.utils.host_memory; the CLI keeps freed memory)")
+    p.add_argument("--matchers", action="store_true",
+                   help="time whole matchers (TopicFM lite and outdoor, XFeat, XFeat + LighterGlue, XFeat*) on the "
+                        "same real pairs instead (see above; XFeat needs the baselines extra)")
+    p.add_argument("--matcher-list", default=",".join(MATCHERS),
+                   help=f"--matchers: which (default {','.join(MATCHERS)})")
+    p.add_argument("--manifest", help="--matchers: also the homography pairs of this manifest matching --select")
+    p.add_argument("--select", default=r"^(oxford/\w+|hpatches/\w+)/1-2$", help="--matchers: regex on pair ids")
     a = p.parse_args(argv)
     kept = False if a.no_keep_memory else keep_freed_memory()  # before the first JAX computation
+    if a.matchers:
+        a.sizes = a.sizes or ("320x240" if a.quick else "640x480")
+        if a.quick:
+            a.runs, a.warmup = 1, 1
+        return main_matchers(a, kept)
+    a.sizes = a.sizes or "640x480,896x672,1200x896"
     if a.quick:
         a.sizes, a.runs, a.warmup = "160x128", 2, 1
         if "--batches" not in (argv if argv is not None else sys.argv[1:]):
