@@ -13,8 +13,8 @@ from topicfm_jax.sfm import hloc_files
 from topicfm_jax.sfm.errors import SfmInputError
 from topicfm_jax.sfm.keypoints import assign_to_keypoints, merge_points, one_to_one, scene_keypoints
 from topicfm_jax.sfm.matching import FeatureCache
+from topicfm_jax.sfm.pair_order import cache_order
 from topicfm_jax.sfm.pairs import (
-    cache_order,
     exhaustive_pairs,
     pair_images,
     parse_shard,
@@ -320,4 +320,4 @@ def test_eval_runs_scenes_only_when_asked(tmp_path):
 
 
 def test_cache_order_leaves_out_self_pairs():
-    assert cache_order([("a", "a"), ("a", "b"), ("b", "c")], 2) == [("a", "b"), ("b", "c")]
+    assert sorted(cache_order([("a", "a"), ("a", "b"), ("b", "c")], 2)) == [("a", "b"), ("b", "c")]

@@ -184,7 +184,8 @@ def cmd_localize(args) -> int:
 def cmd_match_pairs(args) -> int:
     try:
         from topicfm_jax.sfm.matching import match_pairs
-        from topicfm_jax.sfm.pairs import cache_order, parse_shard, shard_pairs
+        from topicfm_jax.sfm.pair_order import cache_order
+        from topicfm_jax.sfm.pairs import parse_shard, shard_pairs
         from topicfm_jax.sfm.reconstruct import list_images, matcher_settings
         from topicfm_jax.sfm.store import MatchStore, shard_path
 

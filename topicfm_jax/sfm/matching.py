@@ -2,8 +2,9 @@
 
 `match_pairs(matcher, image_dir, pairs, store)` reads each image once it is first needed, keeps its
 backbone features in a `FeatureCache` bounded in bytes (`cache_mb`), visits the pairs in an order that
-reuses the cache (`pairs.cache_order`), runs the pair stage `batch` pairs at a time (one call of
-`Matcher.match_features_batch` per group of equal buckets; more than 1 pays on a GPU), and writes every
+reuses the cache (`pair_order.cache_order`; the cache evicts the image needed farthest ahead in it), runs
+the pair stage `batch` pairs at a time (one call of `Matcher.match_features_batch` per group of equal
+buckets; more than 1 pays on a GPU), and writes every
 pair to the `MatchStore` as it finishes. Pairs already in the store are skipped, so a rerun continues.
 An image that cannot be read or is too small is skipped with its reason (its pairs too); the run goes on.
 """
@@ -13,13 +14,14 @@ from __future__ import annotations
 import dataclasses
 import sys
 import time
-from collections import OrderedDict
+from collections import Counter, OrderedDict
 from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
 
-from topicfm_jax.sfm.pairs import Pair, cache_order, pair_images
+from topicfm_jax.sfm.pair_order import UseSchedule, cache_order
+from topicfm_jax.sfm.pairs import Pair, pair_images
 from topicfm_jax.sfm.store import MatchStore
 
 DEFAULT_CACHE_MB = 2048  # device memory for cached features (a 640x480 image of `lite` holds ~22 MB)
@@ -34,16 +36,32 @@ def default_batch() -> int:
 
 
 class FeatureCache:
-    """Least-recently-used image features, at most `max_bytes` in all (at least the last two kept)."""
+    """Image features, at most `max_bytes` in all (at least two kept, the image just put among them).
 
-    def __init__(self, max_bytes: int):
+    Over the bound, it evicts the image whose `next_use(name)` is farthest (Belady's rule: `match_pairs`
+    passes the pair order's `UseSchedule.next_use`, never-needed-again images first), least recently
+    used first among equals; without `next_use`, the least recently used. Counts hits and misses.
+    """
+
+    def __init__(self, max_bytes: int, next_use=None):
         self.max_bytes = int(max_bytes)
+        self.next_use = next_use
         self.items: OrderedDict[str, object] = OrderedDict()
         self.bytes = 0
         self.peak_bytes = 0
+        self.hits = 0
+        self.misses = 0
 
     def __contains__(self, name: str) -> bool:
         return name in self.items
+
+    def lookup(self, name: str):
+        """The features of `name` (a hit), or None (a miss): what `match_pairs` asks before extracting."""
+        if name in self.items:
+            self.hits += 1
+            return self.get(name)
+        self.misses += 1
+        return None
 
     def get(self, name: str):
         self.items.move_to_end(name)
@@ -56,7 +74,9 @@ class FeatureCache:
         self.bytes += feats.nbytes
         self.peak_bytes = max(self.peak_bytes, self.bytes)
         while self.bytes > self.max_bytes and len(self.items) > 2:
-            self.bytes -= self.items.popitem(last=False)[1].nbytes
+            others = [n for n in self.items if n != name]  # oldest first
+            gone = others[0] if self.next_use is None else max(others, key=self.next_use)  # max: first of ties
+            self.bytes -= self.items.pop(gone).nbytes
 
     def capacity(self, item_bytes: int) -> int:
         """How many images of `item_bytes` the bound holds (at least 2)."""
@@ -65,7 +85,12 @@ class FeatureCache:
 
 @dataclasses.dataclass
 class MatchingStats:
-    """What a `match_pairs` run did. extracted: backbone passes (images); skipped_images: {name: reason}."""
+    """What a `match_pairs` run did. extracted: backbone passes (images); skipped_images: {name: reason}.
+
+    The feature cache: cache_images (how many images the order was made for), cache_hits and cache_misses
+    (look-ups of an image's features; a miss runs the backbone), images_extracted (distinct images),
+    passes_per_image (extracted / images_extracted) and max_passes_per_image.
+    """
 
     pairs_total: int = 0
     pairs_done_before: int = 0
@@ -77,6 +102,12 @@ class MatchingStats:
     extract_seconds: float = 0.0
     pair_seconds: float = 0.0
     peak_cache_mb: float = 0.0
+    cache_images: int = 0
+    cache_hits: int = 0
+    cache_misses: int = 0
+    images_extracted: int = 0
+    passes_per_image: float = 0.0
+    max_passes_per_image: int = 0
     skipped_images: dict[str, str] = dataclasses.field(default_factory=dict)
 
     def to_dict(self) -> dict:
@@ -106,14 +137,17 @@ def match_pairs(matcher, image_dir: str | Path, pairs: list[Pair], store: MatchS
     stats = MatchingStats(pairs_total=len(pairs))
     todo = [p for p in pairs if not store.has(*p)]
     stats.pairs_done_before = len(pairs) - len(todo)
-    cache = FeatureCache(int(cache_mb * 2**20))
+    schedule = UseSchedule([])
+    cache = FeatureCache(int(cache_mb * 2**20), next_use=lambda n: schedule.next_use(n))
     bad: dict[str, str] = {}
+    passes: Counter[str] = Counter()
 
     def features(name: str):
-        if name in cache:
-            return cache.get(name)
         if name in bad:
             return None
+        feats = cache.lookup(name)
+        if feats is not None:
+            return feats
         t = time.perf_counter()
         try:
             feats = matcher.extract(read_gray(image_dir, name), name)
@@ -123,18 +157,22 @@ def match_pairs(matcher, image_dir: str | Path, pairs: list[Pair], store: MatchS
             return None
         stats.extract_seconds += time.perf_counter() - t
         stats.extracted += 1
+        passes[name] += 1
         cache.put(name, feats)
         return feats
 
     if todo:  # the order needs the size of one image's features
         first = next((n for n in pair_images(todo) if features(n) is not None), None)
         if first is not None:
-            todo = cache_order(todo, cache.capacity(cache.get(first).nbytes))
+            stats.cache_images = cache.capacity(cache.get(first).nbytes)
+            todo = cache_order(todo, stats.cache_images, start=first)
+            schedule = UseSchedule(todo)
     bar = tqdm(total=len(todo), desc=desc, unit="pair", disable=not progress, file=sys.stderr)
     for lo in range(0, len(todo), batch):
         chunk = todo[lo:lo + batch]
         ready = []
-        for a, b in chunk:
+        for i, (a, b) in enumerate(chunk, lo):
+            schedule.advance(i)
             fa, fb = features(a), features(b)
             if fa is None or fb is None:
                 stats.pairs_skipped += 1
@@ -155,6 +193,10 @@ def match_pairs(matcher, image_dir: str | Path, pairs: list[Pair], store: MatchS
     bar.close()
     stats.skipped_images = bad
     stats.peak_cache_mb = cache.peak_bytes / 2**20
+    stats.cache_hits, stats.cache_misses = cache.hits, cache.misses
+    stats.images_extracted = len(passes)
+    stats.passes_per_image = stats.extracted / max(1, len(passes))
+    stats.max_passes_per_image = max(passes.values(), default=0)
     stats.seconds = time.perf_counter() - t_start
     return stats
 

@@ -1,5 +1,5 @@
-"""Which image pairs to match: exhaustive, sequential, or a pairs file in hloc's format; shards of them;
-and an order of the pairs that keeps each image's features in a bounded cache while they are needed.
+"""Which image pairs to match: exhaustive, sequential, or a pairs file in hloc's format; shards of them.
+(The order that keeps each image's features in a bounded cache while they are needed: `pair_order`.)
 
 A pair is a tuple (name0, name1) of image names (paths relative to the image folder, '/' separated).
 hloc's pairs file holds one pair per line, `name0 name1`, separated by white space.
@@ -7,7 +7,6 @@ hloc's pairs file holds one pair per line, `name0 name1`, separated by white spa
 
 from __future__ import annotations
 
-from collections import OrderedDict, defaultdict
 from pathlib import Path
 
 from topicfm_jax.sfm.errors import SfmInputError
@@ -98,57 +97,11 @@ def parse_shard(text: str) -> tuple[int, int]:
 def shard_pairs(pairs: list[Pair], index: int, count: int) -> list[Pair]:
     """The `index`-th of `count` disjoint shares of `pairs`, which together cover them.
 
-    Contiguous blocks of the cache-friendly order (`cache_order` of the whole list), so that each shard
-    reads few images: shard k gets pairs [k P / count, (k + 1) P / count).
+    Contiguous blocks of the cache-friendly order (`pair_order.cache_order` of the whole list), so that each
+    shard reads few images: shard k gets pairs [k P / count, (k + 1) P / count).
     """
     lo, hi = len(pairs) * index // count, len(pairs) * (index + 1) // count
     return pairs[lo:hi]
-
-
-def cache_order(pairs: list[Pair], capacity: int) -> list[Pair]:
-    """`pairs` reordered so that an LRU cache of `capacity` images (>= 2) extracts few images again.
-
-    Greedy: next comes a pair whose two images are cached, else one with one image cached (the most
-    recently used first), else the first pair left. With capacity >= the number of images every image
-    is extracted once in any order; this order matters when the cache is smaller than the scene.
-    Self-pairs (an image with itself) are left out.
-    """
-    if capacity < 2:
-        raise SfmInputError(f"the feature cache must hold at least 2 images, got {capacity}")
-    left = [p for p in pairs if p[0] != p[1]]
-    by_image: dict[str, dict[int, None]] = defaultdict(dict)  # name -> pair indices left (ordered)
-    for k, (a, b) in enumerate(left):
-        by_image[a][k] = None
-        by_image[b][k] = None
-    cache: OrderedDict[str, None] = OrderedDict()
-    done, order, first = set(), [], 0
-
-    def take(k: int) -> None:
-        a, b = left[k]
-        done.add(k)
-        order.append(left[k])
-        for name in (a, b):
-            del by_image[name][k]
-            cache[name] = None
-            cache.move_to_end(name)
-        while len(cache) > capacity:
-            cache.popitem(last=False)
-
-    while len(order) < len(left):
-        pick = None
-        recent = list(reversed(cache))
-        for name in recent:  # both images cached
-            pick = next((k for k in by_image[name] if left[k][0] in cache and left[k][1] in cache), None)
-            if pick is not None:
-                break
-        if pick is None:
-            pick = next((next(iter(by_image[n])) for n in recent if by_image[n]), None)
-        if pick is None:
-            while first in done:
-                first += 1
-            pick = first
-        take(pick)
-    return order
 
 
 def pair_images(pairs: list[Pair]) -> list[str]:
@@ -157,4 +110,4 @@ def pair_images(pairs: list[Pair]) -> list[str]:
 
 
 __all__ = ["Pair", "exhaustive_pairs", "sequential_pairs", "text_lines", "write_lines", "read_pairs", "write_pairs",
-           "parse_shard", "shard_pairs", "cache_order", "pair_images"]
+           "parse_shard", "shard_pairs", "pair_images"]
