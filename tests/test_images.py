@@ -8,6 +8,7 @@ from topicfm_jax.utils import images
 from topicfm_jax.utils.images import (
     ImageReadError,
     InputError,
+    jpeg_cut_short,
     read_image,
     resize_image,
     resize_shape,
@@ -49,6 +50,40 @@ def test_read_image_errors_name_the_argument_and_file(tmp_path):
     with pytest.raises(ImageReadError, match=rf"image: cannot read {junk} as an image"):
         read_image(junk)
     assert issubclass(ImageReadError, OSError)
+
+
+def _jpeg_bytes() -> bytes:
+    from skimage import data
+
+    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(data.astronaut(), cv2.COLOR_RGB2BGR))
+    return buf.tobytes()
+
+
+def test_a_jpeg_cut_short_is_refused_naming_the_file(tmp_path):
+    whole = _jpeg_bytes()
+    # an APP1 (EXIF-like) segment holding a thumbnail with its own end marker, before the image data
+    thumb = b"Exif\x00\x00" + b"\xff\xd8\xff\xd9"
+    with_thumb = whole[:2] + b"\xff\xe1" + (len(thumb) + 2).to_bytes(2, "big") + thumb + whole[2:]
+    for tag, blob in (("plain", whole), ("thumb", with_thumb)):
+        good, cut = tmp_path / f"{tag}.jpg", tmp_path / f"{tag}_half.jpg"
+        good.write_bytes(blob)
+        cut.write_bytes(blob[:len(blob) // 2])
+        assert cv2.imread(str(cut)) is not None  # what OpenCV does alone: a picture, its lower half grey
+        assert read_image(good).shape == (512, 512, 3) and not jpeg_cut_short(good)
+        with pytest.raises(ImageReadError, match=rf"photo: {cut} is an incomplete JPEG \(cut short"):
+            read_image(cut, "photo", gray=True)
+    padded = tmp_path / "padded.jpg"  # data after the end marker (some cameras append it) is fine
+    padded.write_bytes(whole + b"\x00" * 100)
+    np.testing.assert_array_equal(read_image(padded), read_image(tmp_path / "plain.jpg"))
+    for cut_at in (3, 30, len(whole) - 2, len(whole) - 1):  # in the headers, and just before the end
+        (tmp_path / "c.jpg").write_bytes(whole[:cut_at])
+        assert jpeg_cut_short(tmp_path / "c.jpg"), cut_at
+    png = tmp_path / "a.png"
+    cv2.imwrite(str(png), _rgb())
+    png.write_bytes(png.read_bytes()[:-20])
+    assert not jpeg_cut_short(png)  # not a JPEG: OpenCV refuses a cut PNG itself
+    with pytest.raises(ImageReadError, match="cannot read"):
+        read_image(png)
 
 
 # -- lenient converters ---------------------------------------------------------------------------

@@ -4,7 +4,8 @@ Shapes are (H, W) = (rows, cols) everywhere in this module: `resize_shape(h, w, 
 returns (H, W) and `resize_image(image, (H, W))` resizes to it. Keypoints elsewhere are (x, y).
 
 - `read_image(path, name)`: a file -> RGB uint8 [H, W, 3] (or gray uint8 [H, W], as the reference
-  reads images); `ImageReadError` names the file and what is wrong.
+  reads images); `ImageReadError` names the file and what is wrong (also for a JPEG cut short,
+  `jpeg_cut_short`, which OpenCV decodes with its missing part grey).
 - `to_gray_float(image, name)`: the matcher's strict input rules (`INPUT_RANGES`, `input_scale`;
   `InputError`, `InputWarning`) -> float32 [H, W] in [0, 1].
 - `to_gray_uint8(image)`, `to_rgb_uint8(image)`: lenient conversions for drawing and the classical
@@ -46,17 +47,60 @@ def read_image(path: str | Path, name: str = "image", gray: bool = False) -> np.
 
     gray=True decodes straight to gray (cv2.IMREAD_GRAYSCALE, as the reference's loaders read
     images; for JPEG this differs slightly from converting the RGB picture). Raises ImageReadError
-    `"<name>: ..."` naming the file when it is missing, not a file, or not decodable.
+    `"<name>: ..."` naming the file when it is missing, not a file, not decodable, or a JPEG cut short
+    (`jpeg_cut_short`: OpenCV would decode it without a word, the missing part grey).
     """
     p = Path(path)
     if not p.exists():
         raise ImageReadError(f"{name}: file not found: {p}")
     if not p.is_file():
         raise ImageReadError(f"{name}: {p} is not a file")
+    if jpeg_cut_short(p):
+        raise ImageReadError(f"{name}: {p} is an incomplete JPEG (cut short: no end-of-image marker after its "
+                             "image data); copy or download the file again")
     img = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE if gray else cv2.IMREAD_COLOR)
     if img is None:
         raise ImageReadError(f"{name}: cannot read {p} as an image (OpenCV could not decode it); use {READABLE}")
     return img if gray else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+JPEG_SOI, JPEG_EOI, JPEG_SOS = b"\xff\xd8", b"\xff\xd9", 0xDA
+JPEG_STANDALONE = {0x01, *range(0xD0, 0xD8)}  # markers without a length field (TEM, RST0-7)
+
+
+def jpeg_cut_short(path: str | Path) -> bool:
+    """True for a JPEG file with no end-of-image marker (FF D9) after the start of its image data.
+
+    OpenCV's decoder fills a truncated JPEG with grey and returns it. Inside the entropy-coded data a
+    0xFF byte is always followed by 0x00 or a restart marker, so FF D9 there can only be the end; an
+    EXIF thumbnail's own FF D9 comes before the first scan and is skipped. Cheap: the last two bytes
+    first (most files end with FF D9); only a file that does not (trailing data, or cut short) is read
+    through. False for anything that is not a JPEG, or whose markers do not parse (the decoder judges).
+    """
+    with open(path, "rb") as f:
+        if f.read(2) != JPEG_SOI:
+            return False
+        f.seek(0, 2)
+        if f.tell() >= 4:
+            f.seek(-2, 2)
+            if f.read(2) == JPEG_EOI:
+                return False
+        f.seek(0)
+        data = f.read()
+    pos = 2
+    while pos + 4 <= len(data):  # the marker segments before the first scan (start of scan: FF DA)
+        if data[pos] != 0xFF:
+            return False
+        marker = data[pos + 1]
+        if marker == 0xFF:  # fill byte
+            pos += 1
+        elif marker in JPEG_STANDALONE:
+            pos += 2
+        elif marker == JPEG_SOS:
+            return data.find(JPEG_EOI, pos) < 0
+        else:
+            pos += 2 + int.from_bytes(data[pos + 2:pos + 4], "big")
+    return True  # cut short before the image data began
 
 
 # --------------------------------------------------------------------------------------------
@@ -254,6 +298,6 @@ def resize_image(image: np.ndarray, hw: tuple[int, int], interpolation: str = "a
 
 
 __all__ = [
-    "InputError", "InputWarning", "ImageReadError", "read_image", "to_gray_uint8", "to_rgb_uint8",
+    "InputError", "InputWarning", "ImageReadError", "read_image", "jpeg_cut_short", "to_gray_uint8", "to_rgb_uint8",
     "INPUT_RANGES", "input_scale", "to_gray_float", "RESIZE_RULES", "resize_shape", "resize_image",
 ]
