@@ -4,52 +4,11 @@ matcher whose features are 1,000 bytes, so that the cache's bound counts images.
 
 import numpy as np
 import pytest
+from sfm_stand_in import ITEM, Features, StandIn, Store
 
 import topicfm_jax.sfm.matching as matching
 from topicfm_jax.sfm.matching import FeatureCache, match_pairs
 from topicfm_jax.sfm.pair_order import UseSchedule, cache_order, graph_order
-
-ITEM = 1000  # bytes of one image's stand-in features
-
-
-class Features:
-    nbytes = ITEM
-    bucket = (1, 1)
-
-
-class NoMatches:
-    keypoints0 = keypoints1 = np.zeros((0, 2), np.float32)
-    confidence = np.zeros(0, np.float32)
-
-    def __len__(self):
-        return 0
-
-
-class StandIn:
-    """The two calls `match_pairs` makes of a Matcher; records the backbone calls."""
-
-    def __init__(self):
-        self.extracted = []
-
-    def extract(self, image, name="image"):
-        self.extracted.append(name)
-        return Features()
-
-    def match_features_batch(self, items):
-        return [NoMatches() for _ in items]
-
-
-class Store:
-    """The two calls `match_pairs` makes of a MatchStore; records the pairs written."""
-
-    def __init__(self):
-        self.written = []
-
-    def has(self, a, b):
-        return False
-
-    def write(self, a, b, *arrays):
-        self.written.append((a, b))
 
 
 def nearest_pairs(points: np.ndarray, k: int, rng) -> list[tuple[str, str]]:

@@ -7,7 +7,8 @@ matches (`topicfm_jax.sfm`).
     topicfm-jax merge-shards OUT
 
 Exit codes: 0 ok, 2 a user error (one line saying what to fix; nothing computed is lost: matches are
-on disk and a rerun continues), 1 when `reconstruct` registers no image.
+on disk and a rerun continues), 1 when `reconstruct` registers no image, 130 when stopped by Ctrl-C or
+SIGTERM (the first one stops the matching after the pairs in flight; a rerun continues).
 """
 
 from __future__ import annotations
@@ -89,6 +90,17 @@ def _known_errors():
     return (UserError, SfmInputError, MissingExtraError, CheckpointError, ConfigError, InputError)
 
 
+def stopped(e: KeyboardInterrupt, command: str) -> int:
+    """One line for a command stopped by SIGINT (Ctrl-C) or SIGTERM; exit code 130, as train.py."""
+    from topicfm_jax.sfm.stop import EXIT_CODE, MatchingStopped
+
+    msg = str(e) if isinstance(e, MatchingStopped) else (
+        "stopped at once (a second Ctrl-C, or one outside the matching); the pairs matched so far are kept and "
+        "every file written is whole: run the same command again to continue")
+    print(f"topicfm-jax {command}: {msg}", file=sys.stderr)
+    return EXIT_CODE
+
+
 def cmd_reconstruct(args) -> int:
     try:
         from topicfm_jax.sfm import colmap
@@ -115,11 +127,11 @@ def cmd_reconstruct(args) -> int:
                               progress=not args.no_progress)
     except _known_errors() as e:
         return fail(str(e), "reconstruct")
-    skipped = summary["matching"]["skipped_images"]
-    print(f"{summary['registered']}/{summary['images']} images registered, {summary['points3D']} points, mean track "
-          f"length {summary['mean_track_length']:.2f}, reprojection error {summary['mean_reprojection_error']:.3f} px "
-          f"({summary['seconds']['total']:.0f} s) -> {out}/model, features.h5, matches.h5, summary.json, model.png"
-          + (f"; {len(skipped)} image(s) skipped, see summary.json" if skipped else ""))
+    except KeyboardInterrupt as e:
+        return stopped(e, "reconstruct")
+    from topicfm_jax.sfm.summary import result_line
+
+    print(result_line(summary, out))
     return 0 if summary["registered"] else 1
 
 
@@ -176,6 +188,8 @@ def cmd_localize(args) -> int:
                                  "matching": stats, "seconds": time.perf_counter() - t0})
     except _known_errors() as e:
         return fail(str(e), "localize")
+    except KeyboardInterrupt as e:
+        return stopped(e, "localize")
     ok = sum(r.success for r in results)
     print(f"{ok}/{len(results)} queries localized ({time.perf_counter() - t0:.0f} s) -> {poses}, {log}")
     return 0
@@ -203,6 +217,8 @@ def cmd_match_pairs(args) -> int:
                                 progress=not args.no_progress, desc=f"shard {index}/{count}")
     except _known_errors() as e:
         return fail(str(e), "match-pairs")
+    except KeyboardInterrupt as e:
+        return stopped(e, "match-pairs")
     print(f"shard {index}/{count}: {stats.pairs_matched} pairs matched, {stats.pairs_done_before} already done, "
           f"{stats.pairs_skipped} skipped, {stats.extracted} backbone passes ({stats.seconds:.0f} s) -> {path}")
     return 0

@@ -129,6 +129,20 @@ def verify_matches(db_path: Path, pairs: list[Pair], work_dir: Path, max_error: 
         return int(db.num_verified_image_pairs())
 
 
+def verified_image_pairs(db_path: Path) -> list[Pair]:
+    """The (name0, name1) pairs of the database that two-view verification kept (with inlier matches)."""
+    pycolmap = require_pycolmap()
+    with pycolmap.Database.open(db_path) as db:
+        names = {int(im.image_id): im.name for im in db.read_all_images()}
+        pair_ids, geometries = db.read_two_view_geometries()
+    out = []
+    for pid, g in zip(pair_ids, geometries):
+        if len(g.inlier_matches):
+            i, j = pycolmap.pair_id_to_image_pair(pid)
+            out.append((names[int(i)], names[int(j)]))
+    return out
+
+
 def mapper_options():
     """pycolmap's incremental-pipeline options, seeded (SEED) so that runs repeat."""
     pycolmap = require_pycolmap()
@@ -223,5 +237,5 @@ def world_to_camera(model) -> dict[str, tuple[np.ndarray, np.ndarray]]:
 
 __all__ = ["COLMAP_OFFSET", "CAMERA_MODES", "SEED", "quiet_logs", "camera_mode", "read_model", "new_database",
            "import_images", "database_from_model", "image_ids", "write_features_and_matches", "verify_matches",
-           "mapper_options", "incremental_mapping", "triangulate", "empty_copy", "subset_model", "ModelStats",
-           "model_stats", "world_to_camera"]
+           "verified_image_pairs", "mapper_options", "incremental_mapping", "triangulate", "empty_copy",
+           "subset_model", "ModelStats", "model_stats", "world_to_camera"]

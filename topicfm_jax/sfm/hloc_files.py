@@ -18,6 +18,7 @@ import h5py
 import numpy as np
 
 from topicfm_jax.sfm.errors import SfmInputError
+from topicfm_jax.utils.whole_files import written_whole
 
 
 def names_to_pair(name0: str, name1: str, separator: str = "/") -> str:
@@ -32,10 +33,10 @@ def names_to_pair_old(name0: str, name1: str) -> str:
 
 def write_features(path: str | Path, keypoints: dict[str, np.ndarray], scores: dict[str, np.ndarray] | None = None,
                    sizes: dict[str, tuple[int, int]] | None = None) -> Path:
-    """features.h5: {name: keypoints [N, 2]} (+ scores [N], image sizes (W, H)); replaces the file."""
+    """features.h5: {name: keypoints [N, 2]} (+ scores [N], image sizes (W, H)); replaces the file once it
+    is complete (`utils.whole_files`)."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with h5py.File(path, "w") as f:
+    with written_whole(path) as tmp, h5py.File(tmp, "w") as f:
         for name, kp in keypoints.items():
             g = f.create_group(name)
             g.create_dataset("keypoints", data=np.asarray(kp, np.float32).reshape(-1, 2))
@@ -67,10 +68,10 @@ def write_matches(path: str | Path, matches: dict[tuple[str, str], np.ndarray],
                   scores: dict[tuple[str, str], np.ndarray], num_keypoints: dict[str, int]) -> Path:
     """matches.h5 from index matches {(name0, name1): [L, 2] int} and their scores [L]; replaces the file.
 
-    Each keypoint of image0 has at most one match (the caller makes matches one-to-one)."""
+    Each keypoint of image0 has at most one match (the caller makes matches one-to-one). The file is
+    replaced once complete (`utils.whole_files`)."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with h5py.File(path, "w") as f:
+    with written_whole(path) as tmp, h5py.File(tmp, "w") as f:
         for (a, b), m in matches.items():
             m = np.asarray(m, np.int64).reshape(-1, 2)
             m0 = np.full(num_keypoints[a], -1, np.int32)

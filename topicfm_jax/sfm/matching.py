@@ -7,6 +7,7 @@ the pair stage `batch` pairs at a time (one call of `Matcher.match_features_batc
 buckets; more than 1 pays on a GPU), and writes every
 pair to the `MatchStore` as it finishes. Pairs already in the store are skipped, so a rerun continues.
 An image that cannot be read or is too small is skipped with its reason (its pairs too); the run goes on.
+A first SIGINT (Ctrl-C) or SIGTERM stops it after the pairs in flight (`stop.MatchingStopped`).
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from tqdm import tqdm
 
 from topicfm_jax.sfm.pair_order import UseSchedule, cache_order
 from topicfm_jax.sfm.pairs import Pair, pair_images
+from topicfm_jax.sfm.stop import MatchingStopped, StopOnSignal
 from topicfm_jax.sfm.store import MatchStore
 
 DEFAULT_CACHE_MB = 2048  # device memory for cached features (a 640x480 image of `lite` holds ~22 MB)
@@ -161,36 +163,39 @@ def match_pairs(matcher, image_dir: str | Path, pairs: list[Pair], store: MatchS
         cache.put(name, feats)
         return feats
 
-    if todo:  # the order needs the size of one image's features
-        first = next((n for n in pair_images(todo) if features(n) is not None), None)
-        if first is not None:
-            stats.cache_images = cache.capacity(cache.get(first).nbytes)
-            todo = cache_order(todo, stats.cache_images, start=first)
-            schedule = UseSchedule(todo)
-    bar = tqdm(total=len(todo), desc=desc, unit="pair", disable=not progress, file=sys.stderr)
-    for lo in range(0, len(todo), batch):
-        chunk = todo[lo:lo + batch]
-        ready = []
-        for i, (a, b) in enumerate(chunk, lo):
-            schedule.advance(i)
-            fa, fb = features(a), features(b)
-            if fa is None or fb is None:
-                stats.pairs_skipped += 1
-            else:
-                ready.append(((a, b), fa, fb))
-        groups: dict[tuple, list] = {}
-        for item in ready:
-            groups.setdefault((item[1].bucket, item[2].bucket), []).append(item)
-        for items in groups.values():
-            t = time.perf_counter()
-            results = matcher.match_features_batch([(fa, fb) for _, fa, fb in items])
-            stats.pair_seconds += time.perf_counter() - t
-            for ((a, b), _, _), r in zip(items, results):
-                store.write(a, b, r.keypoints0, r.keypoints1, r.confidence)
-                stats.pairs_matched += 1
-                stats.matches += len(r)
-        bar.update(len(chunk))
-    bar.close()
+    with StopOnSignal() as stop:  # a first Ctrl-C / SIGTERM: stop after the pairs in flight
+        if todo:  # the order needs the size of one image's features
+            first = next((n for n in pair_images(todo) if features(n) is not None), None)
+            if first is not None:
+                stats.cache_images = cache.capacity(cache.get(first).nbytes)
+                todo = cache_order(todo, stats.cache_images, start=first)
+                schedule = UseSchedule(todo)
+        bar = tqdm(total=len(todo), desc=desc, unit="pair", disable=not progress, file=sys.stderr)
+        for lo in range(0, len(todo), batch):
+            chunk = todo[lo:lo + batch]
+            ready = []
+            for i, (a, b) in enumerate(chunk, lo):
+                schedule.advance(i)
+                fa, fb = features(a), features(b)
+                if fa is None or fb is None:
+                    stats.pairs_skipped += 1
+                else:
+                    ready.append(((a, b), fa, fb))
+            groups: dict[tuple, list] = {}
+            for item in ready:
+                groups.setdefault((item[1].bucket, item[2].bucket), []).append(item)
+            for items in groups.values():
+                t = time.perf_counter()
+                results = matcher.match_features_batch([(fa, fb) for _, fa, fb in items])
+                stats.pair_seconds += time.perf_counter() - t
+                for ((a, b), _, _), r in zip(items, results):
+                    store.write(a, b, r.keypoints0, r.keypoints1, r.confidence)
+                    stats.pairs_matched += 1
+                    stats.matches += len(r)
+            bar.update(len(chunk))
+            if stop.requested:
+                break
+        bar.close()
     stats.skipped_images = bad
     stats.peak_cache_mb = cache.peak_bytes / 2**20
     stats.cache_hits, stats.cache_misses = cache.hits, cache.misses
@@ -198,6 +203,8 @@ def match_pairs(matcher, image_dir: str | Path, pairs: list[Pair], store: MatchS
     stats.passes_per_image = stats.extracted / max(1, len(passes))
     stats.max_passes_per_image = max(passes.values(), default=0)
     stats.seconds = time.perf_counter() - t_start
+    if stop.requested:
+        raise MatchingStopped(stop.requested, stats.pairs_done_before + stats.pairs_matched, len(pairs), store.path)
     return stats
 
 

@@ -14,7 +14,6 @@ Stages, each timed in `summary.json`:
 from __future__ import annotations
 
 import dataclasses
-import json
 import time
 from pathlib import Path
 
@@ -24,6 +23,8 @@ from topicfm_jax.sfm.keypoints import SceneKeypoints, scene_keypoints
 from topicfm_jax.sfm.matching import DEFAULT_CACHE_MB, match_pairs
 from topicfm_jax.sfm.pairs import Pair
 from topicfm_jax.sfm.store import MAIN_FILE, MatchStore
+from topicfm_jax.sfm.summary import clear_downstream, no_model_reason, write_summary
+from topicfm_jax.utils.whole_files import written_whole
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".ppm", ".pgm", ".webp")
 DEFAULT_MERGE_RADIUS = 2.0  # px, as the paper (after Patch2Pix)
@@ -87,15 +88,17 @@ def build_model(image_dir: Path, names: list[str], sk: SceneKeypoints, work_dir:
                 reference=None) -> tuple[object, dict]:
     """Database of `sk` -> verification -> mapping (or triangulation with `reference`). -> (model, seconds)."""
     t0 = time.perf_counter()
-    db = colmap.new_database(work_dir / "database.db")
-    if reference is None:
-        ids = colmap.import_images(db, image_dir, names, opts.camera_mode)
-    else:
-        ids = colmap.database_from_model(db, reference)
-    pairs = [p for p, m in sk.matches.items() if len(m) and p[0] in ids and p[1] in ids]
-    colmap.write_features_and_matches(db, ids, sk.keypoints, sk.matches)
-    t1 = time.perf_counter()
-    verified = colmap.verify_matches(db, pairs, work_dir, opts.verify_px) if pairs else 0
+    with written_whole(work_dir / "database.db") as db:  # complete and verified, or absent
+        colmap.new_database(db)
+        if reference is None:
+            ids = colmap.import_images(db, image_dir, names, opts.camera_mode)
+        else:
+            ids = colmap.database_from_model(db, reference)
+        pairs = [p for p, m in sk.matches.items() if len(m) and p[0] in ids and p[1] in ids]
+        colmap.write_features_and_matches(db, ids, sk.keypoints, sk.matches)
+        t1 = time.perf_counter()
+        verified = colmap.verify_matches(db, pairs, work_dir, opts.verify_px) if pairs else 0
+    db = work_dir / "database.db"
     t2 = time.perf_counter()
     out = work_dir / "model"
     if reference is None:
@@ -104,8 +107,8 @@ def build_model(image_dir: Path, names: list[str], sk: SceneKeypoints, work_dir:
         model = colmap.triangulate(colmap.empty_copy(reference), db, image_dir, work_dir / "triangulation")
     t3 = time.perf_counter()
     if model is not None:
-        out.mkdir(parents=True, exist_ok=True)
-        model.write(out)
+        with written_whole(out, folder=True) as tmp:
+            model.write(tmp)
     return model, {"database_s": t1 - t0, "verification_s": t2 - t1, "mapping_s": t3 - t2,
                    "verified_pairs": verified}
 
@@ -120,6 +123,7 @@ def reconstruct(matcher, image_dir: str | Path, out_dir: str | Path, pairs: list
         mstats = match_pairs(matcher, image_dir, pairs, store, cache_mb=opts.cache_mb, batch=opts.batch,
                              progress=progress)
         raw = load_raw(store, pairs)
+    clear_downstream(out_dir)  # what follows is made again; a run killed on the way leaves no older files
     t1 = time.perf_counter()
     sk = scene_keypoints(raw, opts.merge_radius, opts.merge_position, opts.min_score)
     write_hloc(out_dir, sk)
@@ -144,7 +148,9 @@ def reconstruct(matcher, image_dir: str | Path, out_dir: str | Path, pairs: list
 
         draw_top_view(model, out_dir / "model.png", title=f"{stats.registered}/{len(names)} images, "
                       f"{stats.points3D} points, reprojection error {stats.mean_reprojection_error:.2f} px")
-    (out_dir / "summary.json").write_text(json.dumps(summary, indent=1))
+    if model is None:
+        summary["no_model"] = no_model_reason(out_dir / "database.db", usable, mstats.skipped_images)
+    write_summary(out_dir / "summary.json", summary)
     return summary
 
 

@@ -1,0 +1,99 @@
+"""What `reconstruct` reports when it ends: summary.json (strict JSON: a number that is not finite, such as
+the reprojection error of an empty model, is null), why no model came out when none did, and the one
+line the command prints (what was written, and the numbers or the reason).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+from topicfm_jax.utils.whole_files import written_whole
+
+OUTPUTS = ("raw_matches.h5", "features.h5", "matches.h5", "database.db", "summary.json", "model.png")
+DOWNSTREAM = ("features.h5", "matches.h5", "database.db", "model", "model.png", "summary.json")  # from raw matches
+
+
+def finite(x):
+    """A copy of a JSON-able value with every float that is NaN or infinite replaced by None (null)."""
+    if isinstance(x, dict):
+        return {k: finite(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [finite(v) for v in x]
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
+
+
+def write_summary(path: str | Path, summary: dict) -> Path:
+    """summary.json (non-finite numbers as null), written whole."""
+    path = Path(path)
+    with written_whole(path) as tmp:
+        tmp.write_text(json.dumps(finite(summary), indent=1, allow_nan=False))
+    return path
+
+
+def clear_downstream(out_dir: Path) -> None:
+    """Remove what an earlier run made from its raw matches (features.h5 ... summary.json, model/), so that a
+    run killed on the way leaves only files of its own, each complete, never a mix with an older run's."""
+    from topicfm_jax.utils.whole_files import remove
+
+    for name in DOWNSTREAM:
+        remove(out_dir / name)
+
+
+def _some(names: list[str], k: int = 3) -> str:
+    more = f" and {len(names) - k} more" if len(names) > k else ""
+    return ", ".join(names[:k]) + more
+
+
+def no_model_reason(db_path: Path, names: list[str], skipped: dict[str, str]) -> dict:
+    """Why the mapper built no model, from the database: {"reason": one sentence, "verified_pairs",
+    "matched_pairs", "images_without_verified_pair"}. names: the images given to COLMAP."""
+    from topicfm_jax.sfm import colmap
+    from topicfm_jax.sfm.errors import require_pycolmap
+
+    pycolmap = require_pycolmap()
+    verified, matched = [], 0
+    if Path(db_path).is_file():
+        verified = colmap.verified_image_pairs(db_path)
+        with pycolmap.Database.open(db_path) as db:
+            matched = int(db.num_matched_image_pairs())
+    seen = {n for p in verified for n in p}
+    alone = [n for n in names if n not in seen]
+    if not names:
+        reason = f"no image could be read ({_some(sorted(skipped))}; see skipped_images)"
+    elif not matched:
+        reason = "no pair of images has matches"
+    elif not verified:
+        reason = f"no pair passed COLMAP's two-view verification (0 of {matched} pairs with matches)"
+    else:
+        reason = (f"COLMAP's mapper found no initial pair among the {len(verified)} verified pairs (of {matched} "
+                  "with matches): too few inliers or too little baseline between the images")
+    if alone and names:
+        reason += f"; {len(alone)} of {len(names)} images without a verified pair: {_some(alone)}"
+    return {"reason": reason, "verified_pairs": len(verified), "matched_pairs": matched,
+            "images_without_verified_pair": alone}
+
+
+def result_line(summary: dict, out_dir: str | Path) -> str:
+    """The line `reconstruct` prints at the end: the model's numbers, or why there is none; what was written."""
+    out = Path(out_dir)
+    written = [n for n in OUTPUTS if (out / n).exists()]
+    skipped = summary["matching"]["skipped_images"]
+    tail = f"; {len(skipped)} image(s) skipped, see summary.json" if skipped else ""
+    secs = f"{summary['seconds']['total']:.0f} s"
+    if summary.get("model") is None:
+        why = summary.get("no_model", {}).get("reason", "the mapper registered no image")
+        return (f"no model: {summary['registered']}/{summary['images']} images registered: {why} ({secs}) -> "
+                f"{out}/{', '.join(written)}{tail}")
+    err = summary["mean_reprojection_error"]
+    err = "n/a" if err is None or not math.isfinite(err) else f"{err:.3f} px"
+    return (f"{summary['registered']}/{summary['images']} images registered, {summary['points3D']} points, mean track "
+            f"length {summary['mean_track_length']:.2f}, reprojection error {err} ({secs}) -> {out}/model, "
+            f"{', '.join(written)}{tail}")
+
+
+__all__ = ["OUTPUTS", "DOWNSTREAM", "finite", "write_summary", "clear_downstream", "no_model_reason",
+           "result_line"]
