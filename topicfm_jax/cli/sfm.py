@@ -2,8 +2,10 @@
 matches (`topicfm_jax.sfm`).
 
     topicfm-jax reconstruct IMAGES OUT [--exhaustive | --sequential N | --pairs FILE] [--reference-model DIR]
+                [--shard auto]   (one share per process of JAX's runtime; process 0 merges and maps)
     topicfm-jax localize MODEL IMAGES QUERIES POSES [--top-k K | --pairs FILE]
-    topicfm-jax match-pairs IMAGES OUT --shard I/N ...   (one share of the pairs; then merge-shards OUT)
+    topicfm-jax match-pairs IMAGES OUT --shard I/N|auto ...   (one share of the pairs; then merge-shards OUT,
+                which process 0 does itself when every share is a process of one JAX runtime)
     topicfm-jax merge-shards OUT
 
 Exit codes: 0 ok, 2 a user error (one line saying what to fix; nothing computed is lost: matches are
@@ -14,12 +16,12 @@ SIGTERM (the first one stops the matching after the pairs in flight; a rerun con
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
 
 from topicfm_jax.cli.common import UserError, fail
+from topicfm_jax.cli.sfm_shards import add_shard_options, finish_shares, match_share, resolve_share
 
 
 def add_model_options(p: argparse.ArgumentParser) -> None:
@@ -108,6 +110,16 @@ def cmd_reconstruct(args) -> int:
         from topicfm_jax.sfm.reconstruct import SfmOptions, check_images_exist, list_images, reconstruct
 
         require_pycolmap()  # before any matching
+        share = None
+        if args.shard is not None:
+            share = resolve_share(args)
+            if not share.together:
+                given = "--shard I/N" if share.source == "--shard" else share.source
+                raise UserError(f"reconstruct --shard needs every share in one JAX runtime, whose processes wait for "
+                                f"each other (--shard auto under srun, mpirun or --coordinator); with {given}, run "
+                                "match-pairs --shard, then merge-shards and reconstruct")
+        elif args.coordinator or args.num_processes is not None or args.process_id is not None:
+            raise UserError("--coordinator, --num-processes and --process-id go with --shard auto")
         image_dir, out = Path(args.images), Path(args.out)
         reference = None
         if args.reference_model:
@@ -123,6 +135,13 @@ def cmd_reconstruct(args) -> int:
             raise UserError(f"--merge-radius must be >= 0 px, got {radius}")
         opts = SfmOptions(merge_radius=radius, camera_mode=args.camera_mode, cache_mb=args.cache_mb,
                           batch=args.batch)
+        if share is not None:
+            line, _ = match_share(args, names, pairs, share, matcher, what)
+            line += finish_shares(share, out, "reconstruct")
+            if share.index:
+                print(line)
+                return 0
+            print(line, file=sys.stderr)
         summary = reconstruct(matcher, image_dir, out, pairs, names, weights=what, opts=opts, reference=reference,
                               progress=not args.no_progress)
     except _known_errors() as e:
@@ -197,30 +216,19 @@ def cmd_localize(args) -> int:
 
 def cmd_match_pairs(args) -> int:
     try:
-        from topicfm_jax.sfm.matching import match_pairs
-        from topicfm_jax.sfm.pair_order import cache_order
-        from topicfm_jax.sfm.pairs import parse_shard, shard_pairs
-        from topicfm_jax.sfm.reconstruct import list_images, matcher_settings
-        from topicfm_jax.sfm.store import MatchStore, shard_path
+        from topicfm_jax.sfm.reconstruct import list_images
 
-        index, count = parse_shard(args.shard)
+        share = resolve_share(args)
         names = list_images(args.images)
         pairs = choose_pairs(args, names)
         matcher, what, _ = build_sfm_matcher(args)
-        # every shard orders the same list the same way, then takes its block: disjoint, together complete
-        share = shard_pairs(cache_order(pairs, len(names) + 1), index, count)
-        path = shard_path(args.out, index, count)
-        with MatchStore(path, matcher_settings(matcher, what)) as store:
-            store.file.attrs["shard"] = json.dumps({"index": index, "count": count, "pairs": len(share),
-                                                    "all_pairs": len(pairs)})
-            stats = match_pairs(matcher, Path(args.images), share, store, cache_mb=args.cache_mb, batch=args.batch,
-                                progress=not args.no_progress, desc=f"shard {index}/{count}")
+        line, _ = match_share(args, names, pairs, share, matcher, what)
+        line += finish_shares(share, args.out, "match-pairs")
     except _known_errors() as e:
         return fail(str(e), "match-pairs")
     except KeyboardInterrupt as e:
         return stopped(e, "match-pairs")
-    print(f"shard {index}/{count}: {stats.pairs_matched} pairs matched, {stats.pairs_done_before} already done, "
-          f"{stats.pairs_skipped} skipped, {stats.extracted} backbone passes ({stats.seconds:.0f} s) -> {path}")
+    print(line)
     return 0
 
 
@@ -247,6 +255,7 @@ def add_commands(sub) -> None:
     r.add_argument("--camera-mode", default="auto", choices=["auto", "single", "per_image"],
                    help="COLMAP cameras for a reconstruction from scratch (default auto, as hloc)")
     add_model_options(r)
+    add_shard_options(r, None)
     r.set_defaults(func=cmd_reconstruct)
 
     lo = sub.add_parser("localize", help="localize query images in a model made by `reconstruct`")
@@ -272,7 +281,7 @@ def add_commands(sub) -> None:
     m.add_argument("images")
     m.add_argument("out", help="output folder (raw_matches.shard-I-of-N.h5)")
     add_pair_options(m)
-    m.add_argument("--shard", default="0/1", help="I/N: the I-th (from 0) of N disjoint shares of the pairs")
+    add_shard_options(m, "0/1")
     add_model_options(m)
     m.set_defaults(func=cmd_match_pairs)
 
