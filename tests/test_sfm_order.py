@@ -104,3 +104,19 @@ def test_cache_order_starts_where_asked_and_keeps_components_together():
     assert comp == sorted(comp, reverse=True)  # one component after the other, not interleaved
     names = graph_order(pairs)
     assert sorted(names) == sorted("abcxyz")
+
+
+def test_cache_order_keeps_every_pair_of_any_graph_and_cache():
+    """Random graphs (sparse to complete, several components), caches from 2 images to the whole scene."""
+    from topicfm_jax.sfm.pairs import exhaustive_pairs
+
+    rng = np.random.default_rng(0)
+    for _ in range(400):
+        n = int(rng.integers(2, 25))
+        every = exhaustive_pairs([f"i{k}" for k in range(n)])
+        pairs = [every[i] for i in rng.choice(len(every), int(rng.integers(1, len(every) + 1)), replace=False)]
+        capacity = int(rng.integers(2, n + 2))
+        order = cache_order(pairs, capacity, start=f"i{rng.integers(n)}")
+        assert sorted(order) == sorted(pairs)
+        if capacity > n:  # everything fits: each image through the backbone once
+            assert lru_passes(order, capacity) == len({m for p in pairs for m in p})

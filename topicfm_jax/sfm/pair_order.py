@@ -60,7 +60,7 @@ def cache_order(pairs: list[Pair], capacity: int, start: str | None = None) -> l
     cache: OrderedDict[str, None] = OrderedDict()  # least recently used first
     stamp: dict[str, int] = {}  # image -> when it was last used
     clock = itertools.count()
-    gain: dict[str, int] = defaultdict(int)  # uncached image -> its pairs left with cached images
+    gain: dict[str, int] = defaultdict(int)  # uncached image -> its pairs left with cached images (> 0)
     heap: list = []
     order: list[Pair] = []
     nxt = 0
@@ -82,12 +82,18 @@ def cache_order(pairs: list[Pair], capacity: int, start: str | None = None) -> l
         while len(cache) > capacity:
             gone, _ = cache.popitem(last=False)
             for p in pending[gone]:
-                if p not in cache:
+                if p in cache:
+                    gain[gone] += 1
+                else:
                     gain[p] -= 1
                     if gain[p]:
                         heapq.heappush(heap, (*key(p), p))
                     else:
                         del gain[p]
+            if gain[gone]:
+                heapq.heappush(heap, (*key(gone), gone))
+            else:
+                del gain[gone]
 
     first = start if start in pending else None
     while len(order) < len(left):
@@ -100,6 +106,8 @@ def cache_order(pairs: list[Pair], capacity: int, start: str | None = None) -> l
             while not pending[walk[nxt]]:
                 nxt += 1
             x = walk[nxt]
+            if x in cache:  # cached, its partners not: one of them comes next (always progress)
+                x = next(iter(pending[x]))
         partners = sorted((p for p in pending[x] if p in cache), key=stamp.__getitem__)
         if not partners:
             touch(x)
