@@ -61,7 +61,8 @@ def require_pycolmap():
 
 
 def require_torch():
-    require_module("torch", ".ci/run installs torch==2.13.0 for the converter tests", "pip install torch==2.13.0")
+    require_module("torch", "CI installs torch==2.13.0 with .[dev] (the .[baselines] extra)",
+                   "pip install torch==2.13.0")
 
 
 @pytest.fixture

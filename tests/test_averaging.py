@@ -32,8 +32,14 @@ def _leaves(tree):
     return [np.asarray(x) for x in jax.tree.leaves(tree)]
 
 
-def test_average_is_the_elementwise_mean_and_checks_shapes():
-    v = variables_of(create_state(CFG, TC))
+@pytest.fixture(scope="module")
+def state():
+    """One train state of the small preset for the whole file (building it is most of each test's time)."""
+    return create_state(CFG, TC)
+
+
+def test_average_is_the_elementwise_mean_and_checks_shapes(state):
+    v = variables_of(state)
     w = jax.tree.map(lambda x: x * 3.0 + 1.0, v)
     avg = average_variables([v, w])
     for a, x, y in zip(_leaves(avg), _leaves(v), _leaves(w), strict=True):
@@ -47,11 +53,11 @@ def test_average_is_the_elementwise_mean_and_checks_shapes():
         average_variables([])
 
 
-def test_pooled_stats_average_the_batches_statistics():
+def test_pooled_stats_average_the_batches_statistics(state):
     """Two batches of one pair each: the first BatchNorm's mean is that of the four images together, its
     variance the mean of the two batches' variances (less than the four images', whose means differ);
     the result depends on neither the old statistics nor the batch order, and params stay."""
-    v = prepare_variables(CFG, variables_of(create_state(CFG, TC)))
+    v = prepare_variables(CFG, variables_of(state))
     (a0, a1), (b0, b1) = _images(0), _images(1)
     a0, a1 = a0 * 0.3, a1 * 0.3  # a dark batch and a bright one
     b0, b1 = 0.6 + 0.4 * b0, 0.6 + 0.4 * b1
@@ -81,8 +87,8 @@ def test_pooled_stats_average_the_batches_statistics():
     assert len(variances) > 10 and all(np.all(np.asarray(x) > 0) for x in variances)
 
 
-def test_pooled_stats_refuse_bad_batches():
-    v = variables_of(create_state(CFG, TC))
+def test_pooled_stats_refuse_bad_batches(state):
+    v = variables_of(state)
     with pytest.raises(ValueError, match="no batches"):
         pooled_batch_stats(CFG, v, [])
     a0, a1 = _images(0, b=2)
@@ -114,9 +120,8 @@ def test_run_batches_draw_training_pairs_only():
 
 
 @pytest.fixture
-def run_folder(tmp_path):
+def run_folder(state, tmp_path):
     """A train.py-like run folder with steps 1 and 2 (step 2: other weights) and its config.json."""
-    state = create_state(CFG, TC)
     ck = TrainCheckpoints(tmp_path / "run", keep=3)
     ck.write_config(run_record(CFG, TC, RUN, "python train.py --preset small"))
     ck.save(state.replace(step=jnp.asarray(1, jnp.int32)), {"loader": {}})

@@ -510,6 +510,7 @@ def test_eval_topicfm_random_weights(synthetic, tmp_path, capsys):
     assert r["size0"] == [160, 128]  # 600x480 capped to 160 on the longer side
 
 
+@pytest.mark.slow  # 6 s or more on 2 cores (issue 41's --durations)
 def test_eval_scale_search_option(synthetic, tmp_path, capsys):
     manifest, _ = synthetic
     base = ["--random-weights", "--preset", "small", "--methods", "topicfm", "--manifest", str(manifest),

@@ -154,6 +154,7 @@ def _train_loss_loops(cfg):
     return jax.jit(fn).lower(st.params).as_text().count("stablehlo.while")
 
 
+@pytest.mark.slow  # 6 s or more on 2 cores (issue 41's --durations)
 def test_training_runs_the_fine_slots_in_one_pass():
     """The train step's fine stage is one pass whatever fine.chunk says (a chunked scan only slows the
     backward there); at inference the chunk still applies (test_model's chunked-fine test)."""

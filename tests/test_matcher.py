@@ -92,6 +92,7 @@ def test_input_kinds_give_the_same_matches(m):
         m(np.zeros((3, 333, 517), np.uint8), A1)  # CHW is not an image layout we guess
 
 
+@pytest.mark.slow  # 6 s or more on 2 cores (issue 41's --durations)
 def test_keypoints_scale_with_an_upscaled_image(m):
     a = scene(192, 320, 3)  # exactly the network size of the small preset: not resized
     up = np.repeat(np.repeat(a, 2, axis=0), 2, axis=1)  # 2x; INTER_LINEAR halving gives back `a` exactly

@@ -121,6 +121,7 @@ def test_eval_methods_label_and_refusal():
         build_methods("topicfm", random_preset="small", scale_factors=(1, 1))
 
 
+@pytest.mark.slow  # 6 s or more on 2 cores (issue 41's --durations)
 def test_cli_scale_search(tmp_path, capsys):
     import json
 

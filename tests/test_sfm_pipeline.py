@@ -49,6 +49,7 @@ def gray(scene, k):
     return cv2.imread(str(scene["images"] / scene["names"][k]), cv2.IMREAD_GRAYSCALE)
 
 
+@pytest.mark.slow  # 6 s or more on 2 cores (issue 41's --durations)
 def test_features_once_per_image_equal_the_pair_route(scene, matcher):
     a, b = gray(scene, 0), gray(scene, 2)
     small = a[:160, :224]  # another size, another bucket
@@ -66,6 +67,7 @@ def test_features_once_per_image_equal_the_pair_route(scene, matcher):
     assert len(batch[1]) > 50
 
 
+@pytest.mark.slow  # 6 s or more on 2 cores (issue 41's --durations)
 def test_matching_many_pairs_runs_the_backbone_once_per_image_and_resumes(scene, matcher, tmp_path):
     names = scene["names"]
     calls = []

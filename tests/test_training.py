@@ -100,6 +100,7 @@ def test_schedule_warmup_and_milestones():
     assert float(f(350)) == pytest.approx(base / 4)
 
 
+@pytest.mark.slow  # 6 s or more on 2 cores (issue 41's --durations)
 def test_fine_lr_scale_scales_only_the_fine_stage_updates():
     """--fine-lr-scale s: the fine network's and the 1/4-1/2 decoder's updates are s times those of
     the same optimiser without it (Adam's state is per parameter), every other update is unchanged;

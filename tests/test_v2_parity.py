@@ -43,6 +43,7 @@ def test_parity_plus_small_npz():
                                   "forced_win0", "forced_win1"])
 
 
+@pytest.mark.slow  # 6 s or more on 2 cores (issue 41's --durations)
 def test_parity_plus_small_lightning_ckpt():
     folder, _ = _fixture("plus_small")
     require_torch()
