@@ -14,7 +14,10 @@ from pathlib import Path
 #   summation order), inside every test's tolerance. XLA_FLAGS from the caller are kept; when they
 #   set the optimisation level themselves, nothing is added.
 # Both are read when JAX starts its backend: set here, before any test imports JAX.
+# - torch's OpenMP threads wait passively (as `evaluation.xfeat` sets when it is first to import torch): with
+#   two xdist workers on two cores, spinning threads made XFeat's convolutions 20x slower. Read when torch loads.
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(Path(tempfile.gettempdir()) / "topicfm_jax_test_cache"))
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 TEST_XLA_FLAGS = ("--xla_backend_optimization_level=0", "--xla_cpu_use_fusion_emitters=false")
 
 

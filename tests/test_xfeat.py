@@ -39,10 +39,10 @@ def xfeat():
 
 @pytest.fixture(scope="module")
 def warped():
-    """A dev photo (Oxford graf 1) at 400x320 and its warp by H."""
+    """A dev photo (Oxford graf 1) at 320x256 and its warp by H."""
     img = read_image(require_shared("data", "homography", "oxford", "graf", "img1.png"))
-    img = cv2.resize(img, (400, 320), interpolation=cv2.INTER_AREA)
-    return img, cv2.warpPerspective(img, H, (400, 320))
+    img = cv2.resize(img, (320, 256), interpolation=cv2.INTER_AREA)
+    return img, cv2.warpPerspective(img, H, (320, 256))
 
 
 @pytest.fixture(scope="module")
@@ -58,7 +58,7 @@ def test_methods_match_a_warped_dev_photo(warped_matches, name):
     assert np.all(np.diff(c) <= 0) and np.all(np.isfinite(c)), "confidence finite, sorted descending"
     assert len(c) > 100
     for k in (k0, k1):
-        assert np.all((k >= -0.5) & (k <= np.array([400, 320]) - 0.5))
+        assert np.all((k >= -0.5) & (k <= np.array([320, 256]) - 0.5))
     err = geo.reprojection_errors(H, k0, k1)  # (x, y) pixels of the images passed in
     assert np.mean(err < 3) > 0.6
     half = len(err) // 2  # the confidence ranks: its better half is at least as accurate as all
@@ -69,13 +69,13 @@ def test_lighterglue_solves_the_warp_within_3_px(warped_matches):
     m = warped_matches["xfeat_lg"]
     H_est, inliers = geo.estimate_homography(m["keypoints0"], m["keypoints1"], m["confidence"], seed=0)
     assert H_est is not None and inliers.sum() > 100
-    assert geo.homography_corner_error(H, H_est, (400, 320)) < 3.0
+    assert geo.homography_corner_error(H, H_est, (320, 256)) < 3.0
 
 
 def test_sparse_methods_share_keypoints_and_mnn_is_mutual(xfeat, warped, warped_matches):
     img0, img1 = warped
     f0, f1 = xfeat.sparse_features(img0), xfeat.sparse_features(img1)
-    assert 0 < len(f0["keypoints"]) <= xfeat.SPARSE_TOP_K and f0["image_size"] == (400, 320)
+    assert 0 < len(f0["keypoints"]) <= xfeat.SPARSE_TOP_K and f0["image_size"] == (320, 256)
     kp0 = f0["keypoints"].numpy()
     for name in ("xfeat", "xfeat_lg"):  # every match of both is a detected keypoint
         d = np.abs(warped_matches[name]["keypoints0"][:, None] - kp0[None]).sum(-1).min(1)
