@@ -11,9 +11,9 @@ import numpy as np
 
 from topicfm_jax.evaluation import baselines
 from topicfm_jax.evaluation.baselines import Method
+from topicfm_jax.evaluation.xfeat import XFEAT_METHODS  # the module imports torch only when a method is built
 
-XFEAT_NAMES = ("xfeat", "xfeat_lg", "xfeat_star")  # evaluation.xfeat.XFEAT_METHODS (imported lazily: torch)
-METHOD_NAMES = ("topicfm", "sift", "orb", *XFEAT_NAMES)
+METHOD_NAMES = ("topicfm", "sift", "orb", *XFEAT_METHODS)
 
 
 def topicfm_method(matcher, scale_factors=None) -> Method:
@@ -70,7 +70,7 @@ def build_methods(names: str, weights: str | None = None, random_preset: str | N
     topicfm needs `weights` (a checkpoint folder) unless `random_preset` names a preset for random
     weights (label topicfm[RANDOM-<preset>], a smoke test only). scale_factors (a tuple, or None):
     topicfm with scale search over them, label topicfm[scales 1,0.5,2]. xfeat, xfeat_lg, xfeat_star: the
-    learned baseline (`evaluation.xfeat`, the `.[baselines]` extra; without it `xfeat_methods` prints one line
+    learned baseline (`evaluation.xfeat`, the `.[baselines]` extra; without it `build_xfeat_method` prints one line
     naming the extra and exits 2). Unknown names -> SystemExit."""
     if scale_factors is not None:
         from topicfm_jax.inference.scale_search import check_factors
@@ -102,14 +102,14 @@ def build_methods(names: str, weights: str | None = None, random_preset: str | N
                 desc += "; scale search: one match per relative factor, the most F inliers wins"
             methods[label] = topicfm_method(matcher, scale_factors)
             about[label] = desc
-        elif name in XFEAT_NAMES:
-            methods[name], about[name] = xfeat_method(name)
+        elif name in XFEAT_METHODS:
+            methods[name], about[name] = build_xfeat_method(name)
         else:
             raise SystemExit(f"unknown method {name!r}; choose from {', '.join(METHOD_NAMES)}")
     return methods, about
 
 
-def xfeat_method(name: str) -> tuple[Method, str]:
+def build_xfeat_method(name: str) -> tuple[Method, str]:
     """(method, description) of an XFeat method; without the `.[baselines]` extra one line on stderr, exit 2."""
     import sys
 

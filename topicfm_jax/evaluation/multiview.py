@@ -196,7 +196,8 @@ def build_multiview_methods(args) -> tuple[list[MultiviewMethod], object, float,
     per-image keypoints: merge radius 0; xfeat_star refines image0's side per pair, so it merges as topicfm);
     --max-size caps the matching size of topicfm and the xfeat methods (SIFT stays at its own);
     orb has no multi-view run (noted)."""
-    from topicfm_jax.evaluation.methods import XFEAT_NAMES, xfeat_method
+    from topicfm_jax.evaluation.methods import build_xfeat_method
+    from topicfm_jax.evaluation.xfeat import XFEAT_METHODS
 
     proto = PROTOCOLS["sfm"]
     radius = proto.merge_radius if args.merge_radius is None else float(args.merge_radius)
@@ -225,10 +226,10 @@ def build_multiview_methods(args) -> tuple[list[MultiviewMethod], object, float,
             methods.append(MultiviewMethod("sift", "COLMAP SIFT (pycolmap extract_features + match_exhaustive, "
                                            "default options, CPU); its own keypoints (merge radius 0)",
                                            sift_raw_matches, 0.0))
-        elif name in XFEAT_NAMES:
+        elif name in XFEAT_METHODS:
             from topicfm_jax.evaluation import xfeat
 
-            _, desc = xfeat_method(name)  # without the baselines extra: one line naming it, exit 2
+            _, desc = build_xfeat_method(name)  # without the baselines extra: one line naming it, exit 2
             r = radius if name == "xfeat_star" else 0.0
             size = "the images' own size" if args.max_size is None else f"longer side <= {args.max_size}"
             about = f"{desc}; at {size}, merge radius {r:g} px"
@@ -241,7 +242,7 @@ def build_multiview_methods(args) -> tuple[list[MultiviewMethod], object, float,
         elif name == "orb":
             notes.append("orb has no multi-view run (scenes: topicfm, sift and the xfeat methods)")
         else:
-            raise SystemExit(f"unknown method {name!r}; choose from topicfm, sift, orb, {', '.join(XFEAT_NAMES)}")
+            raise SystemExit(f"unknown method {name!r}; choose from topicfm, sift, orb, {', '.join(XFEAT_METHODS)}")
     return methods, opts, proto.ransac_px, notes
 
 

@@ -39,9 +39,6 @@ import numpy as np
 from topicfm_jax import geometry as geo
 from topicfm_jax.evaluation.baselines import Method, empty_result
 from topicfm_jax.sfm.errors import MissingExtraError
-from topicfm_jax.sfm.pairs import exhaustive_pairs
-from topicfm_jax.sfm.reconstruct import load_raw
-from topicfm_jax.sfm.store import MAIN_FILE, MatchStore
 from topicfm_jax.utils.images import read_image
 
 XFEAT_METHODS = ("xfeat", "xfeat_lg", "xfeat_star")
@@ -227,6 +224,10 @@ def xfeat_raw_matches(name: str, image_dir: Path, names: list[str], work: Path, 
     images' pixels. Each image's features are computed once (at most `max_size` px on the longer side when
     given, keypoints scaled back); pairs already in work/raw_matches.h5 (same settings) are not recomputed."""
     from tqdm import tqdm
+
+    from topicfm_jax.sfm.pairs import exhaustive_pairs
+    from topicfm_jax.sfm.reconstruct import load_raw
+    from topicfm_jax.sfm.store import MAIN_FILE, MatchStore
 
     require_extra(name)
     features, matcher = FEATURES[name], MATCHERS[name]
