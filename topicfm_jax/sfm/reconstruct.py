@@ -2,13 +2,15 @@
 
 Stages, each timed in `summary.json`:
 1. matching (`matching.match_pairs` into `OUT/raw_matches.h5`; a rerun skips the pairs done);
-2. keypoints (`keypoints.scene_keypoints`, merge radius `merge_radius`) -> `OUT/features.h5`,
+2. keypoints (`keypoints.scene_keypoints`, merge radius `merge_radius`), then the track refinement
+   (`refine.refine_scene`: keypoint adjustment along the tracks, `opts.refine`) -> `OUT/features.h5`,
    `OUT/matches.h5` (hloc's layout, `hloc_files`);
 3. database (`OUT/database.db`: images, our keypoints and matches, COLMAP's two-view verification);
 4. mapping: pycolmap's incremental mapper, or with a reference model (known poses and intrinsics)
-   triangulation only, as hloc's triangulation step -> `OUT/model/` (binary COLMAP model);
+   triangulation only, as hloc's triangulation step; with `--refine ka+ba` then the model's tracks
+   adjusted again and bundle-adjusted (`model_refine`) -> `OUT/model/` (binary COLMAP model);
 5. `OUT/summary.json` (registered / total images, points, mean track length, mean reprojection error,
-   seconds per stage, the matching and merge statistics) and `OUT/model.png` (a top view).
+   seconds per stage, the matching, merge and refinement statistics) and `OUT/model.png` (a top view).
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ from topicfm_jax.sfm.errors import SfmInputError
 from topicfm_jax.sfm.keypoints import SceneKeypoints, scene_keypoints
 from topicfm_jax.sfm.matching import DEFAULT_CACHE_MB, match_pairs
 from topicfm_jax.sfm.pairs import Pair
+from topicfm_jax.sfm.refine import RefineOptions, refine_scene
 from topicfm_jax.sfm.store import MAIN_FILE, MatchStore
 from topicfm_jax.sfm.summary import clear_downstream, no_model_reason, write_summary
 from topicfm_jax.utils.whole_files import written_whole
@@ -41,6 +44,7 @@ class SfmOptions:
     verify_px: float = 4.0  # COLMAP's two-view RANSAC threshold (its default)
     cache_mb: float = DEFAULT_CACHE_MB
     batch: int | None = None  # pairs per pair-stage call (None: 1 on the CPU, 8 on a GPU)
+    refine: RefineOptions = RefineOptions()  # the track refinement (`refine`); mode "none" skips it
 
 
 def list_images(image_dir: str | Path) -> list[str]:
@@ -126,19 +130,33 @@ def reconstruct(matcher, image_dir: str | Path, out_dir: str | Path, pairs: list
     clear_downstream(out_dir)  # what follows is made again; a run killed on the way leaves no older files
     t1 = time.perf_counter()
     sk = scene_keypoints(raw, opts.merge_radius, opts.merge_position, opts.min_score)
+    refinement = {"mode": "none"}
+    if opts.refine.enabled:
+        sk, refinement = refine_scene(sk, image_dir, matcher, opts.refine, opts.cache_mb)
     write_hloc(out_dir, sk)
     t2 = time.perf_counter()
     usable = [n for n in names if n not in mstats.skipped_images]
     model, secs = build_model(image_dir, usable, sk, out_dir, opts, reference)
+    if model is not None and opts.refine.mode == "ka+ba":
+        from topicfm_jax.sfm.model_refine import model_keypoints, refine_model
+
+        model, refinement["model"] = refine_model(model, sk, image_dir, matcher, opts.refine, opts.cache_mb,
+                                                  fixed_poses=reference is not None)
+        write_hloc(out_dir, model_keypoints(model, sk))
+        with written_whole(out_dir / "model", folder=True) as tmp:
+            model.write(tmp)
     stats = colmap.model_stats(model, len(names))
     summary = {
         **stats.to_dict(),
-        "seconds": {"matching": t1 - t0, "keypoints": t2 - t1, **{k: v for k, v in secs.items() if k.endswith("_s")},
+        "seconds": {"matching": t1 - t0, "keypoints": t2 - t1 - refinement.get("seconds", 0.0),
+                    "refinement": refinement.get("seconds", 0.0) + refinement.get("model", {}).get("seconds", 0.0),
+                    **{k: v for k, v in secs.items() if k.endswith("_s")},
                     "total": time.perf_counter() - t0},
         "pairs": len(pairs), "verified_pairs": secs["verified_pairs"],
         "matching": mstats.to_dict(),
         "keypoints": {"raw_observations": sk.raw_keypoints, "merged": sk.num_keypoints,
                       "merge_radius": opts.merge_radius, "merge_position": opts.merge_position},
+        "refinement": refinement,
         "reference_model": reference is not None,
         "options": dataclasses.asdict(opts),
         "model": str(out_dir / "model") if model is not None else None,

@@ -1,0 +1,114 @@
+"""After mapping (`reconstruct --refine ka+ba`): the model's own tracks adjusted again, then COLMAP's bundle
+adjustment with the adjusted keypoints.
+
+The mapper's tracks are the verified ones (each 3D point's observations, outliers left out, tracks
+continued and merged by COLMAP's triangulator), so a second keypoint adjustment (`refine.adjust`, the
+same targets and bound) works on cleaner and longer tracks than the first. Observations that leave their
+track (`RefineOptions.max_cost`, `max_sigma_px`) are deleted from the model; the moved ones replace their
+keypoints; then `pycolmap.bundle_adjustment` refines points, poses and intrinsics (points only for a
+model with known poses, `fixed_poses`), and observations reprojecting beyond COLMAP's mapper limit
+(4 px) or behind a camera are filtered, as the mapper does after its own bundle adjustments.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from topicfm_jax.sfm.colmap import COLMAP_OFFSET, quiet_logs
+from topicfm_jax.sfm.errors import require_pycolmap
+from topicfm_jax.sfm.keypoints import SceneKeypoints
+from topicfm_jax.sfm.refine import DEFAULT_CACHE_MB, DenseMaps, RefineOptions, adjust
+from topicfm_jax.sfm.tracks import Tracks
+
+FILTER_MAX_REPROJ_PX = 4.0  # COLMAP's mapper default (filter_max_reproj_error)
+
+
+def model_tracks(model, scores: dict[str, np.ndarray] | None = None) -> tuple[Tracks, list[int]]:
+    """The 3D points of a pycolmap model as Tracks over its registered images -> (tracks, image ids of
+    tracks.names). An observation's keypoint is its point2D index; its weight the keypoint's score in
+    `scores` ({name: [M]}, e.g. SceneKeypoints.scores), else 1."""
+    images = sorted((im for im in model.images.values() if im.has_pose), key=lambda im: im.image_id)
+    ids = [int(im.image_id) for im in images]
+    names = tuple(im.name for im in images)
+    index = {iid: k for k, iid in enumerate(ids)}
+    img, kp, off = [], [], [0]
+    for pid in sorted(model.point3D_ids()):
+        els = sorted((index[e.image_id], e.point2D_idx) for e in model.points3D[pid].track.elements
+                      if e.image_id in index)
+        img += [i for i, _ in els]
+        kp += [k for _, k in els]
+        off.append(len(img))
+    img, kp = np.asarray(img, np.int32), np.asarray(kp, np.int64)
+    weight = np.ones(len(img), np.float32)
+    if scores:
+        for i, name in enumerate(names):
+            sel = np.flatnonzero(img == i)
+            if name in scores and len(scores[name]):
+                weight[sel] = np.asarray(scores[name], np.float32)[kp[sel]]
+    return Tracks(names, img, kp, weight, np.asarray(off, np.int64)), ids
+
+
+def model_positions(model, tracks: Tracks, ids: list[int]) -> np.ndarray:
+    """[O, 2] the observations' keypoints in our pixel convention."""
+    out = np.zeros((tracks.num_observations, 2), np.float32)
+    for i, iid in enumerate(ids):
+        obs = np.flatnonzero(tracks.image == i)
+        pts = model.images[iid].points2D
+        out[obs] = [np.asarray(pts[int(k)].xy) - COLMAP_OFFSET for k in tracks.keypoint[obs]]
+    return out
+
+
+def refine_model(model, sk: SceneKeypoints, image_dir: str | Path, matcher, opts: RefineOptions,
+                 cache_mb: float = DEFAULT_CACHE_MB, fixed_poses: bool = False) -> tuple[object, dict]:
+    """The second adjustment and the bundle adjustment (module doc), in place -> (model, summary)."""
+    pycolmap = require_pycolmap()
+    t0 = time.perf_counter()
+    tracks, ids = model_tracks(model, sk.scores)
+    start = model_positions(model, tracks, ids)
+    maps = DenseMaps(opts.features, image_dir, matcher, cache_mb)
+    adj = adjust(tracks, start, maps, opts)
+    t1 = time.perf_counter()
+    for i, iid in enumerate(ids):
+        obs = np.flatnonzero(tracks.image == i)
+        pts = model.images[iid].points2D
+        for o in obs[adj.keep[obs] & adj.moved[obs]]:
+            pts[int(tracks.keypoint[o])].xy = adj.positions[o] + COLMAP_OFFSET
+        for o in obs[~adj.keep[obs]]:
+            if pts[int(tracks.keypoint[o])].has_point3D():
+                model.delete_observation(iid, int(tracks.keypoint[o]))
+    ba = pycolmap.BundleAdjustmentOptions()
+    ba.print_summary = False
+    if fixed_poses:
+        ba.refine_rig_from_world = False
+        ba.refine_sensor_from_rig = False
+        ba.refine_focal_length = ba.refine_principal_point = ba.refine_extra_params = False
+    with quiet_logs():
+        pycolmap.bundle_adjustment(model, ba)
+    manager = pycolmap.ObservationManager(model)
+    filtered = manager.filter_all_points3D(FILTER_MAX_REPROJ_PX, 1.5)
+    filtered += manager.filter_observations_with_negative_depth()
+    move = np.linalg.norm(adj.positions - start, axis=1)[adj.moved & adj.keep]
+    summary = {"tracks": tracks.num_tracks, "observations": tracks.num_observations,
+               "adjusted": int(adj.moved.sum()), "left_tracks": int((~adj.keep).sum()),
+               "median_move_px": float(np.median(move)) if len(move) else 0.0,
+               "p95_move_px": float(np.percentile(move, 95)) if len(move) else 0.0,
+               "filtered_observations": int(filtered), "adjust_s": t1 - t0,
+               "bundle_adjustment_s": time.perf_counter() - t1, "seconds": time.perf_counter() - t0}
+    return model, summary
+
+
+def model_keypoints(model, sk: SceneKeypoints) -> SceneKeypoints:
+    """`sk` with the keypoints of the model's registered images taken from the model (its point2D
+    positions: after `refine_model` they are the adjusted ones), for features.h5."""
+    keypoints = dict(sk.keypoints)
+    for im in model.images.values():
+        if im.has_pose and im.name in keypoints and len(im.points2D) == len(keypoints[im.name]):
+            keypoints[im.name] = (np.array([p.xy for p in im.points2D], np.float32).reshape(-1, 2)
+                                  - COLMAP_OFFSET)
+    return SceneKeypoints(keypoints, sk.scores, sk.matches, sk.match_scores, sk.raw_keypoints)
+
+
+__all__ = ["FILTER_MAX_REPROJ_PX", "model_tracks", "model_positions", "refine_model", "model_keypoints"]

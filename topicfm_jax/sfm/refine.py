@@ -1,0 +1,321 @@
+"""Keypoint adjustment (KA): the observations of each track moved to agree in a dense feature map.
+
+A detector-free matcher refines each pair on its own (AAAI-23 TopicFM: image1's keypoint against
+image0's grid centre), so the observations of one 3D point gathered from several pairs disagree by a
+fraction of a pixel to a pixel. Here every track (`tracks.Tracks`) gets one target feature, that of its
+reference observation (the one of largest summed match confidence: usually a grid centre that several
+pairs share), and every other observation moves, within `bound_px`, to where the image's dense map
+matches that target best (`featuremetric.align`). The observations of one image are independent given
+the targets, so the work goes image by image, in two passes over the images: the targets (each sampled
+in its reference's image), then the moves. One image's map at a time is needed; `DenseMaps` keeps as
+many as `cache_mb` allows, so that a scene that fits is read once.
+
+An observation whose feature still differs from its target after the move by more than `max_cost`
+(squared distance of L2-normalised features, 2 - 2 cos) is not the same surface point: it leaves its
+track (its matches are dropped before the geometric verification); the reference and the keypoints
+themselves stay.
+
+Dense maps (`features`):
+- "fine": the backbone's 1/2-resolution map of the matcher (`Matcher.extract(...).feat_f`), the one
+  TopicFM's fine stage refines with; image pixel p is map pixel p / (2 * scale).
+- "image": the image itself, as zero-mean 5x5 patches per pixel (`featuremetric.patch_map`): direct
+  photometric (NCC) alignment at full resolution.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections import OrderedDict
+from pathlib import Path
+
+import numpy as np
+
+from topicfm_jax.sfm.errors import SfmInputError
+from topicfm_jax.sfm.keypoints import SceneKeypoints
+from topicfm_jax.sfm.tracks import Tracks
+
+MODES = ("none", "ka", "ka+ba")
+FEATURES = ("fine", "image")
+DEFAULT_MODE = "ka"
+DEFAULT_BOUND_PX = 4.0  # the fine window's reach: radius 2 fine pixels x stride 2
+DEFAULT_MAX_COST = None  # 2 - 2 cos between an aligned observation and its target: no limit
+DEFAULT_MAX_SIGMA_PX = 0.3  # standard error of an aligned position
+DEFAULT_ITERATIONS = 15
+DEFAULT_CACHE_MB = 2048
+
+
+@dataclasses.dataclass(frozen=True)
+class RefineOptions:
+    """What `refine_keypoints` does (see the module doc).
+
+    mode: "none" (nothing), "ka" (keypoint adjustment before mapping), "ka+ba" (and, after mapping, a
+    second adjustment on the model's tracks with COLMAP's bundle adjustment: `model_refine`);
+    features: the dense map; bound_px: the largest move of an observation; max_sigma_px: observations
+    whose aligned position has a larger standard error leave their track (None: no limit); max_cost:
+    likewise for the featuremetric cost at the end (None: no limit); iterations: Levenberg-Marquardt
+    steps. Pixels are those of the image as it was matched (after the protocol's resize), so that the
+    settings mean the same at every matching size.
+    """
+
+    mode: str = DEFAULT_MODE
+    features: str = "fine"
+    bound_px: float = DEFAULT_BOUND_PX
+    max_cost: float | None = DEFAULT_MAX_COST
+    max_sigma_px: float | None = DEFAULT_MAX_SIGMA_PX
+    iterations: int = DEFAULT_ITERATIONS
+
+    def __post_init__(self):
+        check_options(self)
+
+    @property
+    def enabled(self) -> bool:
+        return self.mode != "none"
+
+
+def check_options(opts: RefineOptions) -> None:
+    """SfmInputError naming the flag of the first bad value."""
+    if opts.mode not in MODES:
+        raise SfmInputError(f"--refine must be one of {', '.join(MODES)}, got {opts.mode!r}")
+    if opts.features not in FEATURES:
+        raise SfmInputError(f"--refine-features must be one of {', '.join(FEATURES)}, got {opts.features!r}")
+    if not opts.bound_px > 0:
+        raise SfmInputError(f"--refine-bound must be > 0 px, got {opts.bound_px}")
+    if opts.max_cost is not None and not opts.max_cost > 0:
+        raise SfmInputError(f"--refine-max-cost must be > 0, got {opts.max_cost}")
+    if opts.max_sigma_px is not None and not opts.max_sigma_px > 0:
+        raise SfmInputError(f"--refine-max-sigma must be > 0 px, got {opts.max_sigma_px}")
+    if opts.iterations < 1:
+        raise SfmInputError(f"refine iterations must be >= 1, got {opts.iterations}")
+
+
+# ----------------------------------------------------------------------------- dense maps
+
+
+class DenseMaps:
+    """Dense maps of the images of `image_dir`, made on demand and kept up to `cache_mb` (least recently
+    used out first; at least one kept). `get(name)` -> (map [h, w, C] on the device, to_map [2]: image
+    pixel (x, y) * to_map = map pixel, stride: pixels of the image as matched per map pixel).
+
+    features "fine" needs `matcher` (a `Matcher`, with the resize rule the matches were made with).
+    """
+
+    def __init__(self, features: str, image_dir: str | Path, matcher=None, cache_mb: float = DEFAULT_CACHE_MB):
+        if features not in FEATURES:
+            raise SfmInputError(f"--refine-features must be one of {', '.join(FEATURES)}, got {features!r}")
+        if features == "fine" and matcher is None:
+            raise ValueError("DenseMaps('fine') needs the matcher")
+        self.features, self.image_dir, self.matcher = features, Path(image_dir), matcher
+        self.max_bytes = int(cache_mb * 2**20)
+        self.items: OrderedDict[str, tuple] = OrderedDict()
+        self.bytes = 0
+        self.made = 0
+        self.seconds = 0.0
+        self.peak_bytes = 0
+
+    def make(self, name: str) -> tuple:
+        from topicfm_jax.sfm.matching import read_gray
+
+        gray = read_gray(self.image_dir, name)
+        if self.features == "fine":
+            feats = self.matcher.extract(gray, name)
+            return feats.feat_f[0], 1.0 / (2.0 * np.asarray(feats.scale, np.float32)), 2.0
+        import jax.numpy as jnp
+
+        from topicfm_jax.sfm.featuremetric import patch_map
+
+        return jnp.asarray(patch_map(gray.astype(np.float32) / 255.0)), np.ones(2, np.float32), 1.0
+
+    def get(self, name: str) -> tuple:
+        if name in self.items:
+            self.items.move_to_end(name)
+            return self.items[name]
+        t = time.perf_counter()
+        item = self.make(name)
+        self.seconds += time.perf_counter() - t
+        self.made += 1
+        self.items[name] = item
+        self.bytes += int(item[0].nbytes)
+        self.peak_bytes = max(self.peak_bytes, self.bytes)
+        while self.bytes > self.max_bytes and len(self.items) > 1:
+            _, old = self.items.popitem(last=False)
+            self.bytes -= int(old[0].nbytes)
+        return item
+
+
+# ----------------------------------------------------------------------------- the adjustment
+
+
+@dataclasses.dataclass
+class Adjustment:
+    """positions [O, 2] after the adjustment (image pixels), cost [O] (featuremetric cost at the end;
+    0 for references), sigma [O] (standard error of the end position, pixels of the image as matched; 0
+    for references),
+    moved [O] bool (observations that were adjusted: not references), keep [O] bool (within max_cost
+    and max_sigma_px)."""
+
+    positions: np.ndarray
+    cost: np.ndarray
+    sigma: np.ndarray
+    moved: np.ndarray
+    keep: np.ndarray
+
+
+def target_features(tracks: Tracks, positions: np.ndarray, maps: DenseMaps, reference: np.ndarray) -> np.ndarray:
+    """[T, C] float32: each track's target, the normalised feature at its reference observation."""
+    from topicfm_jax.sfm.featuremetric import sample_points
+
+    out = None
+    ref_image = tracks.image[reference]
+    for i, name in enumerate(tracks.names):
+        sel = np.flatnonzero(ref_image == i)
+        if len(sel) == 0:
+            continue
+        fmap, to_map, _ = maps.get(name)
+        f = sample_points(fmap, positions[reference[sel]] * to_map)
+        if out is None:
+            out = np.zeros((tracks.num_tracks, f.shape[1]), np.float32)
+        out[sel] = f
+    return out if out is not None else np.zeros((tracks.num_tracks, 0), np.float32)
+
+
+def adjust(tracks: Tracks, positions: np.ndarray, maps: DenseMaps, opts: RefineOptions) -> Adjustment:
+    """Keypoint adjustment of every track's observations (see the module doc).
+
+    positions [O, 2]: the observations' keypoints (image pixels). Images are visited in order for the
+    targets and in reverse order for the moves (the maps cached last are used first)."""
+    import jax.numpy as jnp
+
+    from topicfm_jax.sfm.featuremetric import align, bucket_size
+
+    positions = np.asarray(positions, np.float32).reshape(-1, 2)
+    O = tracks.num_observations
+    new, cost, sigma = positions.copy(), np.zeros(O, np.float32), np.zeros(O, np.float32)
+    moved = np.zeros(O, bool)
+    if tracks.num_tracks == 0:
+        return Adjustment(new, cost, sigma, moved, np.ones(O, bool))
+    reference = tracks.reference()
+    moved[:] = True
+    moved[reference] = False
+    targets = target_features(tracks, positions, maps, reference)
+    track_of = tracks.track_of
+    for i in reversed(range(len(tracks.names))):
+        obs = np.flatnonzero((tracks.image == i) & moved)
+        if len(obs) == 0:
+            continue
+        fmap, to_map, stride = maps.get(tracks.names[i])
+        n, size = len(obs), bucket_size(len(obs))
+        start = np.zeros((size, 2), np.float32)
+        start[:n] = positions[obs] * to_map
+        target = np.zeros((size, targets.shape[1]), np.float32)
+        target[:n] = targets[track_of[obs]]
+        valid = np.zeros(size, bool)
+        valid[:n] = True
+        bound = float(opts.bound_px / stride)
+        xy, _, c1, sig = align(fmap, jnp.asarray(start), jnp.asarray(target), jnp.asarray(valid), bound,
+                               opts.iterations)
+        new[obs] = np.asarray(xy)[:n] / to_map
+        cost[obs] = np.asarray(c1)[:n]
+        sigma[obs] = np.asarray(sig)[:n] * stride
+    keep = np.ones(O, bool)
+    if opts.max_cost is not None:
+        keep &= cost <= opts.max_cost
+    if opts.max_sigma_px is not None:
+        keep &= sigma <= opts.max_sigma_px
+    return Adjustment(new, cost, sigma, moved, keep)
+
+
+# ----------------------------------------------------------------------------- on scene keypoints
+
+
+@dataclasses.dataclass
+class RefineStats:
+    """What the refinement did: seconds in all and for the dense maps, maps made, tracks, observations
+    adjusted, how far they moved (px: median, 95th percentile, max), observations that left their tracks."""
+
+    seconds: float = 0.0
+    map_seconds: float = 0.0
+    maps_made: int = 0
+    peak_map_mb: float = 0.0
+    tracks: int = 0
+    observations: int = 0
+    adjusted: int = 0
+    median_move_px: float = 0.0
+    p95_move_px: float = 0.0
+    max_move_px: float = 0.0
+    left_tracks: int = 0
+    matches_dropped: int = 0
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def observation_positions(tracks: Tracks, keypoints: dict[str, np.ndarray]) -> np.ndarray:
+    """[O, 2] the keypoint of every observation."""
+    out = np.zeros((tracks.num_observations, 2), np.float32)
+    for i, name in enumerate(tracks.names):
+        obs = np.flatnonzero(tracks.image == i)
+        out[obs] = np.asarray(keypoints[name], np.float32)[tracks.keypoint[obs]]
+    return out
+
+
+def apply_adjustment(sk: SceneKeypoints, tracks: Tracks, adj: Adjustment) -> tuple[SceneKeypoints, int]:
+    """A new SceneKeypoints with the adjusted keypoints, and without the matches of observations that left
+    their tracks. -> (scene keypoints, matches dropped)."""
+    keypoints = {n: np.array(k, np.float32, copy=True) for n, k in sk.keypoints.items()}
+    leaving = {}
+    for i, name in enumerate(tracks.names):
+        obs = np.flatnonzero(tracks.image == i)
+        keypoints[name][tracks.keypoint[obs]] = adj.positions[obs]
+        out = np.zeros(len(keypoints[name]), bool)
+        out[tracks.keypoint[obs[~adj.keep[obs]]]] = True
+        leaving[name] = out
+    matches, scores, dropped = {}, {}, 0
+    for (a, b), m in sk.matches.items():
+        keep = ~(leaving[a][m[:, 0]] | leaving[b][m[:, 1]]) if len(m) else np.zeros(0, bool)
+        matches[(a, b)], scores[(a, b)] = m[keep], sk.match_scores[(a, b)][keep]
+        dropped += int(len(m) - keep.sum())
+    return SceneKeypoints(keypoints, dict(sk.scores), matches, scores, sk.raw_keypoints), dropped
+
+
+def refine_keypoints(sk: SceneKeypoints, tracks: Tracks, maps: DenseMaps,
+                     opts: RefineOptions) -> tuple[SceneKeypoints, Adjustment, RefineStats]:
+    """Keypoint adjustment of scene keypoints along their tracks -> (refined scene keypoints, the
+    adjustment, statistics). `tracks` must be those of `sk` (`tracks.scene_tracks(sk)`)."""
+    t0 = time.perf_counter()
+    m0, s0 = maps.made, maps.seconds
+    start = observation_positions(tracks, sk.keypoints)
+    adj = adjust(tracks, start, maps, opts)
+    out, dropped = apply_adjustment(sk, tracks, adj)
+    move = np.linalg.norm(adj.positions - start, axis=1)[adj.moved]
+    stats = RefineStats(
+        seconds=time.perf_counter() - t0, map_seconds=maps.seconds - s0, maps_made=maps.made - m0,
+        peak_map_mb=maps.peak_bytes / 2**20, tracks=tracks.num_tracks, observations=tracks.num_observations,
+        adjusted=int(adj.moved.sum()),
+        median_move_px=float(np.median(move)) if len(move) else 0.0,
+        p95_move_px=float(np.percentile(move, 95)) if len(move) else 0.0,
+        max_move_px=float(move.max()) if len(move) else 0.0,
+        left_tracks=int((~adj.keep).sum()), matches_dropped=dropped)
+    return out, adj, stats
+
+
+__all__ = ["MODES", "FEATURES", "DEFAULT_MODE", "DEFAULT_BOUND_PX", "DEFAULT_MAX_COST", "DEFAULT_ITERATIONS",
+           "DEFAULT_MAX_SIGMA_PX", "DEFAULT_CACHE_MB",
+           "RefineOptions", "check_options", "DenseMaps", "Adjustment", "target_features", "adjust", "RefineStats",
+           "observation_positions", "apply_adjustment", "refine_keypoints", "refine_scene"]
+
+
+def refine_scene(sk: SceneKeypoints, image_dir: str | Path, matcher, opts: RefineOptions,
+                 cache_mb: float = DEFAULT_CACHE_MB) -> tuple[SceneKeypoints, dict]:
+    """Tracks of `sk`, dense maps of its images (`DenseMaps`, `cache_mb`) and `refine_keypoints`: the step
+    between the keypoint merge and the database. -> (refined scene keypoints, a summary: the tracks'
+    numbers and `RefineStats`, seconds including the tracks)."""
+    from topicfm_jax.sfm.tracks import scene_tracks
+
+    t0 = time.perf_counter()
+    tracks = scene_tracks(sk)
+    maps = DenseMaps(opts.features, image_dir, matcher, cache_mb)
+    out, _, stats = refine_keypoints(sk, tracks, maps, opts)
+    summary = {"mode": opts.mode, "features": opts.features, **tracks.to_dict(), **stats.to_dict()}
+    summary["seconds"] = time.perf_counter() - t0
+    return out, summary
