@@ -170,8 +170,10 @@ def test_align_recovers_shifts_of_a_smooth_texture():
 
 
 @pytest.mark.parametrize("kw, flag", [({"mode": "sometimes"}, "--refine"), ({"bound_px": 0.0}, "--refine-bound"),
-                                      ({"bound_px": -1.0}, "--refine-bound"), ({"features": "sift"}, "--refine-features"),
-                                      ({"max_cost": 0.0}, "--refine-max-cost")])
+                                      ({"bound_px": -1.0}, "--refine-bound"),
+                                      ({"features": "sift"}, "--refine-features"),
+                                      ({"max_cost": 0.0}, "--refine-max-cost"),
+                                      ({"max_sigma_px": -0.1}, "--refine-max-sigma")])
 def test_bad_options_name_their_flag(kw, flag):
     with pytest.raises(SfmInputError, match=flag):
         RefineOptions(**kw)

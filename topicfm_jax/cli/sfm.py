@@ -42,6 +42,29 @@ def add_model_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
+def add_refine_options(p: argparse.ArgumentParser, modes: str, default: str) -> None:
+    """The track refinement's flags (`sfm.refine`); values are checked by RefineOptions (one line, exit 2)."""
+    from topicfm_jax.sfm.refine import DEFAULT_BOUND_PX, DEFAULT_MAX_SIGMA_PX
+
+    p.add_argument("--refine", default=default, metavar="MODE",
+                   help=f"track refinement: {modes} (default {default}; see docs/sfm.md)")
+    p.add_argument("--refine-features", default="fine", metavar="NAME",
+                   help="dense map of the refinement: fine (the backbone's 1/2 map, default) or image (5x5 patches)")
+    p.add_argument("--refine-bound", type=float, default=DEFAULT_BOUND_PX, metavar="PX",
+                   help=f"largest move of a keypoint, px of the image as matched (default {DEFAULT_BOUND_PX:g})")
+    p.add_argument("--refine-max-sigma", type=float, default=DEFAULT_MAX_SIGMA_PX, metavar="PX",
+                   help="keypoints whose adjusted position has a larger standard error leave their track (px of "
+                        f"the image as matched; default {DEFAULT_MAX_SIGMA_PX:g})")
+
+
+def refine_options(args):
+    """RefineOptions of the --refine flags (SfmInputError naming the flag of a bad value)."""
+    from topicfm_jax.sfm.refine import RefineOptions
+
+    return RefineOptions(mode=args.refine, features=args.refine_features, bound_px=args.refine_bound,
+                         max_sigma_px=args.refine_max_sigma)
+
+
 def add_pair_options(p: argparse.ArgumentParser) -> None:
     g = p.add_mutually_exclusive_group()
     g.add_argument("--exhaustive", action="store_true", help="every pair of images (the default)")
@@ -134,7 +157,7 @@ def cmd_reconstruct(args) -> int:
         if radius < 0:
             raise UserError(f"--merge-radius must be >= 0 px, got {radius}")
         opts = SfmOptions(merge_radius=radius, camera_mode=args.camera_mode, cache_mb=args.cache_mb,
-                          batch=args.batch)
+                          batch=args.batch, refine=refine_options(args))
         if share is not None:
             line, _ = match_share(args, names, pairs, share, matcher, what)
             line += finish_shares(share, out, "reconstruct")
@@ -181,6 +204,9 @@ def cmd_localize(args) -> int:
         check_images_exist(image_dir, [q.name for q in queries], f"the query list {args.queries}")
         if args.top_k is not None and args.top_k < 1:
             raise UserError(f"--top-k must be >= 1, got {args.top_k}")
+        refine = refine_options(args)
+        if refine.mode == "ka+ba":
+            raise UserError("localize --refine takes none or ka (ka+ba is reconstruct's)")
         matcher, what, proto = build_sfm_matcher(args)
         radius = proto.merge_radius if args.merge_radius is None else args.merge_radius
         ransac = proto.ransac_px if args.ransac_px is None else args.ransac_px
@@ -199,11 +225,13 @@ def cmd_localize(args) -> int:
             pairs = [(n, q.name) for q in queries for n in names if n != q.name]
         work = Path(args.work) if args.work else poses.parent / f"{poses.stem}_work"
         results, stats = localize_queries(matcher, model, image_dir, queries, pairs, work, what, radius, ransac,
-                                          args.cache_mb, args.batch, progress=not args.no_progress)
+                                          args.cache_mb, args.batch, progress=not args.no_progress,
+                                          refine=refine)
         write_poses(poses, results)
         log = Path(args.log) if args.log else poses.parent / f"{poses.stem}_log.json"
         write_log(log, results, {"model": str(args.model), "weights": what, "protocol": proto.name,
                                  "merge_radius": radius, "ransac_px": ransac, "pairs": len(pairs),
+                                 "refine": refine.mode,
                                  "matching": stats, "seconds": time.perf_counter() - t0})
     except _known_errors() as e:
         return fail(str(e), "localize")
@@ -244,6 +272,8 @@ def cmd_merge_shards(args) -> int:
 
 
 def add_commands(sub) -> None:
+    from topicfm_jax.sfm.refine import DEFAULT_MODE as DEFAULT_REFINE
+
     r = sub.add_parser("reconstruct", help="SfM: match image pairs, COLMAP incremental mapping (or triangulation)")
     r.add_argument("images", help="folder of images (searched recursively; names are paths relative to it)")
     r.add_argument("out", help="output folder: model/, features.h5, matches.h5, summary.json, model.png")
@@ -254,6 +284,8 @@ def add_commands(sub) -> None:
     r.add_argument("--merge-radius", type=float, help="merge keypoints closer than this (px; default: protocol's)")
     r.add_argument("--camera-mode", default="auto", choices=["auto", "single", "per_image"],
                    help="COLMAP cameras for a reconstruction from scratch (default auto, as hloc)")
+    add_refine_options(r, "none, ka (keypoint adjustment along the tracks before mapping), ka+ba (and after "
+                       "mapping the model's tracks again with COLMAP's bundle adjustment)", DEFAULT_REFINE)
     add_model_options(r)
     add_shard_options(r, None)
     r.set_defaults(func=cmd_reconstruct)
@@ -274,6 +306,8 @@ def add_commands(sub) -> None:
     lo.add_argument("--ransac-px", type=float, help="absolute-pose RANSAC threshold (px; default: protocol's)")
     lo.add_argument("--log", help="JSON log (default: POSES stem + _log.json)")
     lo.add_argument("--work", help="folder for the query matches (default: POSES stem + _work/; a rerun reuses them)")
+    add_refine_options(lo, "none, ka (each query keypoint adjusted to the model keypoint it matched)",
+                       DEFAULT_REFINE)
     add_model_options(lo)
     lo.set_defaults(func=cmd_localize)
 

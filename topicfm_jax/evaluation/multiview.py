@@ -6,15 +6,17 @@ Per scene and method:
 - every pair of images is matched once (TopicFM: `sfm.matching`, one backbone pass per image; SIFT:
   pycolmap's extraction and exhaustive matching, its matches read back as coordinates), giving raw
   matches per pair; everything after that is the same code for both methods;
-- SfM from scratch: keypoints merged (`sfm.keypoints`), COLMAP database, two-view verification,
-  pycolmap's incremental mapper. Reported: registered images, points, track length, reprojection error
-  and the relative-pose AUC@5/10/20 deg over all image pairs against the ground truth (the error of a
-  pair is max(rotation angle, angle between the translation directions); a pair with an unregistered
-  image counts as failed; scale-free, the IMC-style measure);
+- SfM from scratch: keypoints merged (`sfm.keypoints`), the track refinement of TopicFM's keypoints
+  (`sfm.refine`, each mode of --refine a row of its own, all from the same matches), COLMAP database,
+  two-view verification, pycolmap's incremental mapper. Reported: registered images, points, track length,
+  reprojection error and the relative-pose AUC@1/2/5/10/20 deg over all image pairs against the ground
+  truth (the error of a pair is max(rotation angle, angle between the translation directions); a pair
+  with an unregistered image counts as failed; scale-free, the IMC-style measure);
 - localization, leave one out: for each image q, the other images are triangulated from their
-  ground-truth poses with the matches among them only, then q is localized from its matches with them
-  (`sfm.localize`). Reported: the recall at (0.25 m, 2 deg), (0.5 m, 5 deg), (5 m, 10 deg) (Aachen's
-  thresholds; positions in the scene's units) and the median position and rotation errors.
+  ground-truth poses with the matches among them only (refined as in SfM), then q is localized from its
+  matches with them (`sfm.localize`; with a refinement, q's keypoints adjusted to the model's tracks).
+  Reported: the recall at (0.25 m, 2 deg), (0.5 m, 5 deg), (5 m, 10 deg) (Aachen's thresholds; positions
+  in the scene's units) and the median position and rotation errors.
 """
 
 from __future__ import annotations
@@ -32,7 +34,7 @@ from topicfm_jax.evaluation.methods import load_topicfm
 from topicfm_jax.evaluation.metrics import error_auc
 from topicfm_jax.geometry import angle_error_rotation
 from topicfm_jax.sfm import colmap
-from topicfm_jax.sfm.absolute_pose import localize
+from topicfm_jax.sfm.absolute_pose import QueryRefiner, localize
 from topicfm_jax.sfm.colmap import model_stats, read_model, subset_model, world_to_camera
 from topicfm_jax.sfm.errors import require_pycolmap
 from topicfm_jax.sfm.keypoints import scene_keypoints
@@ -42,15 +44,16 @@ from topicfm_jax.sfm.protocols import PROTOCOLS, apply_protocol
 from topicfm_jax.sfm.reconstruct import SfmOptions, build_model, list_images, load_raw, matcher_settings
 from topicfm_jax.sfm.store import MAIN_FILE, MatchStore
 
-AUC_THRESHOLDS_DEG = (5, 10, 20)
+AUC_THRESHOLDS_DEG = (1, 2, 5, 10, 20)
 LOC_THRESHOLDS = ((0.25, 2.0), (0.5, 5.0), (5.0, 10.0))  # (metres, degrees)
 DESCRIPTION = (
     "- multiview (the manifest's `scenes`, only with --kinds multiview: photos + a COLMAP model of ground-truth\n"
     "  cameras): every pair matched once at the images' own size (TopicFM: the sfm protocol, longer side <= 1600,\n"
     "  never upscaled). SfM from scratch (COLMAP's incremental mapper): registered images, reprojection error,\n"
-    "  relative-pose AUC@5/10/20 deg over all pairs (an unregistered image fails its pairs). Leave-one-out\n"
+    "  relative-pose AUC@1/2/5/10/20 deg over all pairs (an unregistered image fails its pairs). Leave-one-out\n"
     "  localization (the others triangulated from their GT poses): recall at (0.25 m, 2 deg), (0.5 m, 5 deg),\n"
-    "  (5 m, 10 deg) and median errors. SIFT is COLMAP's, through the same mapper and localizer.")
+    "  (5 m, 10 deg) and median errors. SIFT is COLMAP's, through the same mapper and localizer. --refine\n"
+    "  none,ka,ka+ba: TopicFM's track refinement (sfm.refine), each mode a row from the same matches.")
 
 
 def relative_pose_errors(est: dict, gt: dict) -> list[float]:
@@ -131,21 +134,49 @@ def sift_raw_matches(image_dir: Path, names: list[str], work: Path) -> tuple[dic
 # ----------------------------------------------------------------------------- the two tasks
 
 
-def sfm_from_scratch(raw: dict, image_dir: Path, names: list[str], gt_model, work: Path, opts) -> dict:
-    """Mapping from scratch on `raw` matches -> record (model stats, AUC, seconds)."""
+def refined(sk, refiner):
+    """(scene keypoints after the track refinement, its summary) with `refiner` = (DenseMaps, RefineOptions),
+    or (sk, None) without."""
+    if refiner is None or not refiner[1].enabled:
+        return sk, None
+    from topicfm_jax.sfm.refine import refine_scene
+
+    return refine_scene(sk, *refiner)
+
+
+def model_refined(model, sk, refiner, fixed_poses: bool):
+    """`model` after the ka+ba step (`sfm.model_refine`) when the refiner asks for it -> (model, summary)."""
+    if model is None or refiner is None or refiner[1].mode != "ka+ba":
+        return model, None
+    from topicfm_jax.sfm.model_refine import refine_model
+
+    return refine_model(model, sk, *refiner, fixed_poses=fixed_poses)
+
+
+def sfm_from_scratch(raw: dict, image_dir: Path, names: list[str], gt_model, work: Path, opts, refiner=None) -> dict:
+    """Mapping from scratch on `raw` matches (refined with `refiner`: (DenseMaps, RefineOptions)) -> record
+    (model stats, AUC, seconds, the refinement's summary)."""
     t0 = time.perf_counter()
     sk = scene_keypoints(raw, opts.merge_radius, opts.merge_position, opts.min_score)
+    sk, refinement = refined(sk, refiner)
     model, secs = build_model(image_dir, names, sk, work, opts)
+    model, after = model_refined(model, sk, refiner, fixed_poses=False)
     errs = relative_pose_errors(world_to_camera(model) if model is not None else {}, world_to_camera(gt_model))
     auc = error_auc(errs, AUC_THRESHOLDS_DEG)
-    return {**model_stats(model, len(names)).to_dict(), **{f"pose_{k}": v for k, v in auc.items()},
-            "median_pose_error_deg": float(np.median(errs)), "keypoints": sk.num_keypoints,
-            "verified_pairs": secs["verified_pairs"], "sfm_s": time.perf_counter() - t0}
+    rec = {**model_stats(model, len(names)).to_dict(), **{f"pose_{k}": v for k, v in auc.items()},
+           "median_pose_error_deg": float(np.median(errs)), "keypoints": sk.num_keypoints,
+           "verified_pairs": secs["verified_pairs"], "sfm_s": time.perf_counter() - t0}
+    if refinement is not None:
+        rec["refinement"] = {**refinement, **({"model": after} if after else {})}
+        rec["refinement_s"] = refinement["seconds"] + (after["seconds"] if after else 0.0)
+    return rec
 
 
 def leave_one_out(raw: dict, image_dir: Path, names: list[str], gt_model, work: Path, opts,
-                  ransac_px: float) -> dict:
-    """Each image localized against the others triangulated from their GT poses -> record."""
+                  ransac_px: float, refiner=None) -> dict:
+    """Each image localized against the others triangulated from their GT poses -> record. With `refiner`
+    ((DenseMaps, RefineOptions)) each fold's keypoints are refined as in SfM, and each query's keypoints
+    adjusted to the model's tracks."""
     t0 = time.perf_counter()
     gt = world_to_camera(gt_model)
     cams = {im.name: gt_model.cameras[im.camera_id] for im in gt_model.images.values()}
@@ -153,15 +184,17 @@ def leave_one_out(raw: dict, image_dir: Path, names: list[str], gt_model, work: 
     for q in names:
         others = [n for n in names if n != q]
         fold = {p: v for p, v in raw.items() if q not in p}
-        sk = scene_keypoints(fold, opts.merge_radius, opts.merge_position, opts.min_score)
+        sk, _ = refined(scene_keypoints(fold, opts.merge_radius, opts.merge_position, opts.min_score), refiner)
         fold_dir = work / "loo" / q.replace("/", "-")
         model, _ = build_model(image_dir, others, sk, fold_dir, opts, reference=subset_model(gt_model, set(others)))
+        model, _ = model_refined(model, sk, refiner, fixed_poses=True)
         matches = {}
         for (a, b), (k0, k1, s) in raw.items():
             if q in (a, b):
                 sel = s >= opts.min_score
                 matches[b if a == q else a] = (k0[sel], k1[sel]) if a == q else (k1[sel], k0[sel])
-        res = localize(model, cams[q], q, matches, opts.merge_radius, ransac_px)
+        query_refiner = None if refiner is None or not refiner[1].enabled else QueryRefiner(*refiner, q)
+        res = localize(model, cams[q], q, matches, opts.merge_radius, ransac_px, query_refiner)
         err = (localization_error(res.rotation(), np.asarray(res.tvec), *gt[q]) if res.success
                else (float("inf"), float("inf")))
         errors.append(err)
@@ -181,11 +214,13 @@ def leave_one_out(raw: dict, image_dir: Path, names: list[str], gt_model, work: 
 @dataclasses.dataclass
 class MultiviewMethod:
     """A method of the multiview kind: label, what it is, raw(image_dir, names, work) -> (raw, info), and
-    the keypoint merge radius its matches need (0 for a detector: its keypoints are shared by every pair)."""
+    the keypoint merge radius its matches need (0 for a detector: its keypoints are shared by every pair), and
+    for TopicFM the dense maps of the track refinement."""
     label: str
     about: str
     raw_matches: object
     merge_radius: float
+    maps: object = None  # (image_dir) -> refine.DenseMaps for the track refinement (TopicFM only), else None
 
 
 def build_multiview_methods(args) -> tuple[list[MultiviewMethod], object, float, list[str]]:
@@ -221,7 +256,12 @@ def build_multiview_methods(args) -> tuple[list[MultiviewMethod], object, float,
             def raw(image_dir, names, work, m=matcher, w=weights):
                 return topicfm_raw_matches(m, image_dir, names, work, w, progress=not args.no_progress)
 
-            methods.append(MultiviewMethod(label, about, raw, radius))
+            def maps(image_dir, m=matcher):
+                from topicfm_jax.sfm.refine import DenseMaps
+
+                return DenseMaps("fine", image_dir, m)
+
+            methods.append(MultiviewMethod(label, about, raw, radius, maps))
         elif name == "sift":
             methods.append(MultiviewMethod("sift", "COLMAP SIFT (pycolmap extract_features + match_exhaustive, "
                                            "default options, CPU); its own keypoints (merge radius 0)",
@@ -246,8 +286,14 @@ def build_multiview_methods(args) -> tuple[list[MultiviewMethod], object, float,
     return methods, opts, proto.ransac_px, notes
 
 
-def evaluate_scene(scene, methods: list[MultiviewMethod], out: Path, opts, ransac_px: float) -> list[dict]:
-    """Both tasks for every method on one scene -> one record per method."""
+def evaluate_scene(scene, methods: list[MultiviewMethod], out: Path, opts, ransac_px: float,
+                   refine_modes: tuple[str, ...] = ("none",), refine=None) -> list[dict]:
+    """Both tasks for every method on one scene -> one record per method and refinement mode (`refine_modes`
+    of `sfm.refine.MODES`, for the methods that have dense maps; the others "none"). `refine`: the
+    RefineOptions whose mode each row replaces (default: RefineOptions())."""
+    from topicfm_jax.sfm.refine import RefineOptions
+
+    refine = RefineOptions() if refine is None else refine
     gt_model = read_model(scene.gt_model)
     names = [n for n in list_images(scene.images) if gt_model.find_image_with_name(n) is not None]
     records = []
@@ -258,10 +304,15 @@ def evaluate_scene(scene, methods: list[MultiviewMethod], out: Path, opts, ransa
         rec = {"id": scene.id, "dataset": scene.dataset, "kind": "multiview", "method": method.label,
                "images": len(names), "merge_radius": method.merge_radius, **info}
         mopts = dataclasses.replace(opts, merge_radius=method.merge_radius)
-        rec["sfm"] = sfm_from_scratch(raw, scene.images, names, gt_model, work, mopts)
-        rec["localization"] = leave_one_out(raw, scene.images, names, gt_model, work, mopts, ransac_px)
-        records.append(rec)
-        print(f"{scene.id} {method.label}: " + summary_line(rec), file=sys.stderr)
+        for mode in refine_modes if method.maps is not None else ("none",):
+            refiner = None
+            if mode != "none":  # fresh maps: each mode's SfM pays for its own, its folds reuse them
+                refiner = (method.maps(scene.images), dataclasses.replace(refine, mode=mode))
+            r = {**rec, "refine": mode}
+            r["sfm"] = sfm_from_scratch(raw, scene.images, names, gt_model, work, mopts, refiner)
+            r["localization"] = leave_one_out(raw, scene.images, names, gt_model, work, mopts, ransac_px, refiner)
+            records.append(r)
+            print(f"{scene.id} {method.label} refine {mode}: " + summary_line(r), file=sys.stderr)
     return records
 
 
@@ -269,8 +320,10 @@ def summary_line(rec: dict) -> str:
     s, lo = rec["sfm"], rec["localization"]
     return (f"{s['registered']}/{rec['images']} registered, {s['points3D']} points, "
             f"track {s['mean_track_length']:.2f}, "
-            f"reproj {s['mean_reprojection_error']:.3f} px, AUC@5/10/20 {100 * s['pose_auc@5']:.1f}/"
-            f"{100 * s['pose_auc@10']:.1f}/{100 * s['pose_auc@20']:.1f}; LOO recall "
+            f"reproj {s['mean_reprojection_error']:.3f} px, AUC@"
+            + "/".join(f"{t:g}" for t in AUC_THRESHOLDS_DEG) + " "
+            + "/".join(f"{100 * s[f'pose_auc@{t:g}']:.1f}" for t in AUC_THRESHOLDS_DEG)
+            + (f", refinement {s['refinement_s']:.0f} s" if "refinement_s" in s else "") + "; LOO recall "
             + "/".join(f"{100 * lo[f'recall_{m:g}m_{d:g}deg']:.1f}" for m, d in LOC_THRESHOLDS)
             + f", median {lo['median_error_m']:.3f} m {lo['median_error_deg']:.3f} deg")
 
@@ -280,21 +333,20 @@ TABLE_COLUMNS = (
     ("points", lambda r: f"{r['sfm']['points3D']}"),
     ("track", lambda r: f"{r['sfm']['mean_track_length']:.2f}"),
     ("reproj px", lambda r: f"{r['sfm']['mean_reprojection_error']:.3f}"),
-    ("AUC@5", lambda r: f"{100 * r['sfm']['pose_auc@5']:.1f}"),
-    ("AUC@10", lambda r: f"{100 * r['sfm']['pose_auc@10']:.1f}"),
-    ("AUC@20", lambda r: f"{100 * r['sfm']['pose_auc@20']:.1f}"),
+    *((f"AUC@{t:g}", lambda r, k=f"pose_auc@{t:g}": f"{100 * r['sfm'][k]:.1f}") for t in AUC_THRESHOLDS_DEG),
     *((f"LOO {m:g}m,{d:g}deg", lambda r, k=f"recall_{m:g}m_{d:g}deg": f"{100 * r['localization'][k]:.1f}")
       for m, d in LOC_THRESHOLDS),
     ("median m", lambda r: f"{r['localization']['median_error_m']:.3f}"),
     ("median deg", lambda r: f"{r['localization']['median_error_deg']:.3f}"),
     ("match s", lambda r: f"{r['matching_s']:.0f}"),
+    ("refine s", lambda r: f"{r['sfm']['refinement_s']:.0f}" if "refinement_s" in r["sfm"] else "-"),
 )
 
 
 def format_table(records: list[dict]) -> str:
-    """A markdown table: one row per (scene, method)."""
-    head = ["scene", "method", *(c for c, _ in TABLE_COLUMNS)]
-    rows = [[r["id"], r["method"], *(f(r) for _, f in TABLE_COLUMNS)] for r in records]
+    """A markdown table: one row per (scene, method, refinement)."""
+    head = ["scene", "method", "refine", *(c for c, _ in TABLE_COLUMNS)]
+    rows = [[r["id"], r["method"], r.get("refine", "none"), *(f(r) for _, f in TABLE_COLUMNS)] for r in records]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     lines += ["| " + " | ".join(row) + " |" for row in rows]
     return "\n".join(lines)
@@ -318,5 +370,6 @@ def _finite(x):
 
 
 __all__ = ["AUC_THRESHOLDS_DEG", "LOC_THRESHOLDS", "DESCRIPTION", "relative_pose_errors", "localization_error",
-           "localization_recall", "topicfm_raw_matches", "sift_raw_matches", "sfm_from_scratch", "leave_one_out",
+           "localization_recall", "topicfm_raw_matches", "sift_raw_matches", "refined", "model_refined",
+           "sfm_from_scratch", "leave_one_out",
            "MultiviewMethod", "evaluate_scene", "summary_line", "format_table", "write_results"]

@@ -314,12 +314,29 @@ def parse_args(argv=None):
     ap.add_argument("--n-examples", type=int, default=6, help="example pairs in match_grid.png")
     ap.add_argument("--merge-radius", type=float, default=None,
                     help="multiview scenes: keypoint merge radius in px (default: the sfm protocol's)")
+    ap.add_argument("--refine", default=None, metavar="MODES",
+                    help="multiview scenes: comma list of TopicFM's track refinements, each a row from the same "
+                         "matches (none, ka, ka+ba; default: reconstruct's default, ka)")
     ap.add_argument("--no-progress", action="store_true")
     ap.add_argument("--strict", action="store_true",
                     help="refuse to run (exit 2) when any pair has a problem, instead of skipping it")
     ap.add_argument("--restart", action="store_true",
                     help="ignore an earlier results.json in --out (default: continue it, same settings)")
     return ap.parse_args(argv)
+
+
+def refine_modes(text: str | None) -> tuple[str, ...]:
+    """--refine -> the modes in their order (None: the default mode); an unknown one -> SystemExit(2)."""
+    from topicfm_jax.sfm.refine import DEFAULT_MODE, MODES
+
+    if text is None:
+        return (DEFAULT_MODE,)
+    modes = tuple(dict.fromkeys(m.strip() for m in text.split(",") if m.strip()))
+    bad = [m for m in modes if m not in MODES]
+    if bad or not modes:
+        print(f"error: --refine takes a comma list of {', '.join(MODES)}, got {text!r}", file=sys.stderr)
+        raise SystemExit(2)
+    return modes
 
 
 def scale_factors(text: str | None) -> tuple[float, ...] | None:
@@ -372,15 +389,17 @@ def evaluate_scenes_run(args, argv, scenes) -> list[dict]:
     out.mkdir(parents=True, exist_ok=True)
     methods, opts, ransac_px, notes = multiview.build_multiview_methods(args)
     records = []
+    modes = refine_modes(args.refine)
     for scene in scenes:
-        records += multiview.evaluate_scene(scene, methods, out, opts, ransac_px)
+        records += multiview.evaluate_scene(scene, methods, out, opts, ransac_px, modes)
     table = multiview.format_table(records)
     print("\nMulti-view scenes (SfM from scratch; leave-one-out localization recall in %):\n" + table
           + "".join(f"\nNOTE: {n}" for n in notes))
     (out / "multiview.md").write_text(table + "\n")
     path = multiview.write_results(out, records, {"argv": sys.argv if argv is None else list(argv), "notes": notes,
                                                   "methods": {m.label: m.about for m in methods},
-                                                  "options": dataclasses.asdict(opts), "ransac_px": ransac_px})
+                                                  "options": dataclasses.asdict(opts), "ransac_px": ransac_px,
+                                                  "refine": list(modes)})
     print(f"wrote {path}, {out / 'multiview.md'}", file=sys.stderr)
     return records
 

@@ -40,15 +40,16 @@ class QueryResult:
         return Rotation.from_quat([x, y, z, w]).as_matrix()
 
 
-def correspondences_2d3d(model, matches: dict[str, tuple[np.ndarray, np.ndarray]], radius: float):
+def correspondences_2d3d(model, matches: dict[str, tuple[np.ndarray, np.ndarray]], radius: float, refine=None):
     """(query points [K, 2], 3D points [K, 3], point3D ids [K]) from a query's matches with model images.
 
     matches: {model image name: (query keypoints [N, 2], model-image keypoints [N, 2])}, our pixel
     convention. Each model-image keypoint is assigned to the nearest keypoint of that image in the model
-    within `radius` px; those with a 3D point give a 2D-3D match. Equal (query point, 3D point) pairs
-    count once."""
+    within `radius` px; those with a 3D point give a 2D-3D match. `refine` (a `QueryRefiner`) then moves
+    the query points toward the features of the model keypoints they reached, leaving out those whose
+    position stays uncertain. Equal (query point, 3D point) pairs count once."""
     by_name = {im.name: im for im in model.images.values() if im.has_pose}
-    q_all, ids_all = [], []
+    q_all, ids_all, sources = [], [], []
     for name, (kq, kd) in matches.items():
         im = by_name.get(name)
         if im is None or len(kq) == 0:
@@ -61,8 +62,11 @@ def correspondences_2d3d(model, matches: dict[str, tuple[np.ndarray, np.ndarray]
         ok[ok] = p3d[idx[ok]] >= 0
         q_all.append(np.asarray(kq, np.float64)[ok])
         ids_all.append(p3d[idx[ok]])
+        sources.append((name, xy[idx[ok]]))
     if not q_all:
         return np.zeros((0, 2)), np.zeros((0, 3)), np.zeros(0, np.int64)
+    if refine is not None:
+        q_all, ids_all = refine(q_all, ids_all, sources)
     q, ids = np.concatenate(q_all), np.concatenate(ids_all)
     _, first = np.unique(np.concatenate([np.round(q, 3), ids[:, None].astype(np.float64)], 1), axis=0,
                          return_index=True)
@@ -93,11 +97,35 @@ def estimate_pose(name: str, camera, points2d: np.ndarray, points3d: np.ndarray,
                        tuple(float(v) for v in np.asarray(T.translation)), n, inl)
 
 
+@dataclasses.dataclass
+class QueryRefiner:
+    """Keypoint adjustment of one query's points (`refine`): each query point moves, within the bound,
+    toward the feature of the model keypoint it was matched with (a keypoint of a track that the model's
+    own refinement made consistent); points left with an uncertain position are dropped.
+
+    maps: `refine.DenseMaps` of the folder holding the model images and the query; opts:
+    `refine.RefineOptions`; query: the query's image name."""
+
+    maps: object
+    opts: object
+    query: str
+
+    def __call__(self, q_all: list, ids_all: list, sources: list) -> tuple[list, list]:
+        from topicfm_jax.sfm.refine import align_in_image, features_at, within_limits
+
+        targets = np.concatenate([features_at(self.maps, name, xy) for name, xy in sources])
+        q = np.concatenate(q_all)
+        moved, cost, sigma = align_in_image(self.maps, self.query, q, targets, self.opts)
+        keep = within_limits(cost, sigma, self.opts)
+        return [moved[keep].astype(np.float64)], [np.concatenate(ids_all)[keep]]
+
+
 def localize(model, camera, name: str, matches: dict[str, tuple[np.ndarray, np.ndarray]], radius: float,
-             ransac_px: float) -> QueryResult:
-    """One query: its matches with model images -> 2D-3D matches -> pose (see the module doc)."""
-    q, xyz, _ = correspondences_2d3d(model, matches, radius)
+             ransac_px: float, refine: QueryRefiner | None = None) -> QueryResult:
+    """One query: its matches with model images -> 2D-3D matches (refined with `refine`) -> pose (see the
+    module doc)."""
+    q, xyz, _ = correspondences_2d3d(model, matches, radius, refine)
     return estimate_pose(name, camera, q, xyz, ransac_px)
 
 
-__all__ = ["MIN_2D3D", "QueryResult", "correspondences_2d3d", "estimate_pose", "localize"]
+__all__ = ["MIN_2D3D", "QueryResult", "correspondences_2d3d", "estimate_pose", "QueryRefiner", "localize"]

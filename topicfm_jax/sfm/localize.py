@@ -148,11 +148,13 @@ def top_k_pairs(matcher, image_dir: Path, queries: list[Query], model, k: int, p
 
 def localize_queries(matcher, model, image_dir: str | Path, queries: list[Query], pairs: list[Pair], work_dir: Path,
                      weights: str, radius: float, ransac_px: float, cache_mb: float, batch: int | None = None,
-                     progress: bool = True) -> tuple[list[QueryResult], dict]:
-    """Match `pairs` ((model image, query); raw matches in work_dir, resumable), then localize every query.
+                     progress: bool = True, refine=None) -> tuple[list[QueryResult], dict]:
+    """Match `pairs` ((model image, query); raw matches in work_dir, resumable), then localize every query,
+    its keypoints adjusted to the model's with `refine` (`refine.RefineOptions`, mode "ka"; None or "none":
+    as matched).
 
     Returns (one QueryResult per query, in the order of `queries`; matching statistics)."""
-    from topicfm_jax.sfm.absolute_pose import localize
+    from topicfm_jax.sfm.absolute_pose import QueryRefiner, localize
     from topicfm_jax.sfm.matching import match_pairs
     from topicfm_jax.sfm.reconstruct import matcher_settings
     from topicfm_jax.sfm.store import MAIN_FILE, MatchStore
@@ -166,12 +168,18 @@ def localize_queries(matcher, model, image_dir: str | Path, queries: list[Query]
             if store.has(db_name, q):
                 kd, kq, _ = store.read(db_name, q)
                 by_query[q][db_name] = (kq, kd)
+    maps = None
+    if refine is not None and refine.enabled:
+        from topicfm_jax.sfm.refine import DenseMaps
+
+        maps = DenseMaps(refine.features, image_dir, matcher, cache_mb)
     results = []
     for q in queries:
         if q.name in stats.skipped_images:
             results.append(QueryResult(q.name, False, reason=f"image not read: {stats.skipped_images[q.name]}"))
             continue
-        results.append(localize(model, q.camera(), q.name, by_query[q.name], radius, ransac_px))
+        refiner = None if maps is None else QueryRefiner(maps, refine, q.name)
+        results.append(localize(model, q.camera(), q.name, by_query[q.name], radius, ransac_px, refiner))
     return results, stats.to_dict()
 
 

@@ -13,14 +13,13 @@ model with known poses, `fixed_poses`), and observations reprojecting beyond COL
 from __future__ import annotations
 
 import time
-from pathlib import Path
 
 import numpy as np
 
 from topicfm_jax.sfm.colmap import COLMAP_OFFSET, quiet_logs
 from topicfm_jax.sfm.errors import require_pycolmap
 from topicfm_jax.sfm.keypoints import SceneKeypoints
-from topicfm_jax.sfm.refine import DEFAULT_CACHE_MB, DenseMaps, RefineOptions, adjust
+from topicfm_jax.sfm.refine import DenseMaps, RefineOptions, adjust
 from topicfm_jax.sfm.tracks import Tracks
 
 FILTER_MAX_REPROJ_PX = 4.0  # COLMAP's mapper default (filter_max_reproj_error)
@@ -61,14 +60,14 @@ def model_positions(model, tracks: Tracks, ids: list[int]) -> np.ndarray:
     return out
 
 
-def refine_model(model, sk: SceneKeypoints, image_dir: str | Path, matcher, opts: RefineOptions,
-                 cache_mb: float = DEFAULT_CACHE_MB, fixed_poses: bool = False) -> tuple[object, dict]:
-    """The second adjustment and the bundle adjustment (module doc), in place -> (model, summary)."""
+def refine_model(model, sk: SceneKeypoints, maps: DenseMaps, opts: RefineOptions,
+                 fixed_poses: bool = False) -> tuple[object, dict]:
+    """The second adjustment (dense maps `maps`) and the bundle adjustment (module doc), in place ->
+    (model, summary)."""
     pycolmap = require_pycolmap()
     t0 = time.perf_counter()
     tracks, ids = model_tracks(model, sk.scores)
     start = model_positions(model, tracks, ids)
-    maps = DenseMaps(opts.features, image_dir, matcher, cache_mb)
     adj = adjust(tracks, start, maps, opts)
     t1 = time.perf_counter()
     for i, iid in enumerate(ids):

@@ -24,7 +24,7 @@ from topicfm_jax.sfm.errors import SfmInputError
 from topicfm_jax.sfm.keypoints import SceneKeypoints, scene_keypoints
 from topicfm_jax.sfm.matching import DEFAULT_CACHE_MB, match_pairs
 from topicfm_jax.sfm.pairs import Pair
-from topicfm_jax.sfm.refine import RefineOptions, refine_scene
+from topicfm_jax.sfm.refine import DenseMaps, RefineOptions, refine_scene
 from topicfm_jax.sfm.store import MAIN_FILE, MatchStore
 from topicfm_jax.sfm.summary import clear_downstream, no_model_reason, write_summary
 from topicfm_jax.utils.whole_files import written_whole
@@ -130,9 +130,10 @@ def reconstruct(matcher, image_dir: str | Path, out_dir: str | Path, pairs: list
     clear_downstream(out_dir)  # what follows is made again; a run killed on the way leaves no older files
     t1 = time.perf_counter()
     sk = scene_keypoints(raw, opts.merge_radius, opts.merge_position, opts.min_score)
-    refinement = {"mode": "none"}
+    refinement, maps = {"mode": "none"}, None
     if opts.refine.enabled:
-        sk, refinement = refine_scene(sk, image_dir, matcher, opts.refine, opts.cache_mb)
+        maps = DenseMaps(opts.refine.features, image_dir, matcher, opts.cache_mb)
+        sk, refinement = refine_scene(sk, maps, opts.refine)
     write_hloc(out_dir, sk)
     t2 = time.perf_counter()
     usable = [n for n in names if n not in mstats.skipped_images]
@@ -140,8 +141,7 @@ def reconstruct(matcher, image_dir: str | Path, out_dir: str | Path, pairs: list
     if model is not None and opts.refine.mode == "ka+ba":
         from topicfm_jax.sfm.model_refine import model_keypoints, refine_model
 
-        model, refinement["model"] = refine_model(model, sk, image_dir, matcher, opts.refine, opts.cache_mb,
-                                                  fixed_poses=reference is not None)
+        model, refinement["model"] = refine_model(model, sk, maps, opts.refine, fixed_poses=reference is not None)
         write_hloc(out_dir, model_keypoints(model, sk))
         with written_whole(out_dir / "model", folder=True) as tmp:
             model.write(tmp)

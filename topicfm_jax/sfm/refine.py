@@ -161,18 +161,58 @@ class Adjustment:
     keep: np.ndarray
 
 
-def target_features(tracks: Tracks, positions: np.ndarray, maps: DenseMaps, reference: np.ndarray) -> np.ndarray:
-    """[T, C] float32: each track's target, the normalised feature at its reference observation."""
+def features_at(maps: DenseMaps, name: str, points: np.ndarray) -> np.ndarray:
+    """[n, C] float32: the normalised features of image `name` at points [n, 2] (image pixels)."""
     from topicfm_jax.sfm.featuremetric import sample_points
 
+    fmap, to_map, _ = maps.get(name)
+    return sample_points(fmap, np.asarray(points, np.float32).reshape(-1, 2) * to_map)
+
+
+def align_in_image(maps: DenseMaps, name: str, points: np.ndarray, targets: np.ndarray,
+                   opts: RefineOptions) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Points [n, 2] of image `name` (image pixels) moved toward targets [n, C] within opts.bound_px ->
+    (positions [n, 2] image pixels, cost [n], sigma [n] in pixels of the image as matched)."""
+    import jax.numpy as jnp
+
+    from topicfm_jax.sfm.featuremetric import align, bucket_size
+
+    points = np.asarray(points, np.float32).reshape(-1, 2)
+    n = len(points)
+    if n == 0:
+        return points.copy(), np.zeros(0, np.float32), np.zeros(0, np.float32)
+    fmap, to_map, stride = maps.get(name)
+    size = bucket_size(n)
+    start = np.zeros((size, 2), np.float32)
+    start[:n] = points * to_map
+    target = np.zeros((size, targets.shape[1]), np.float32)
+    target[:n] = targets
+    valid = np.zeros(size, bool)
+    valid[:n] = True
+    xy, _, cost, sigma = align(fmap, jnp.asarray(start), jnp.asarray(target), jnp.asarray(valid),
+                               float(opts.bound_px / stride), opts.iterations)
+    return (np.asarray(xy)[:n] / to_map).astype(np.float32), np.asarray(cost)[:n], np.asarray(sigma)[:n] * stride
+
+
+def within_limits(cost: np.ndarray, sigma: np.ndarray, opts: RefineOptions) -> np.ndarray:
+    """[n] bool: cost within opts.max_cost and sigma within opts.max_sigma_px (each limit when set)."""
+    keep = np.ones(len(cost), bool)
+    if opts.max_cost is not None:
+        keep &= cost <= opts.max_cost
+    if opts.max_sigma_px is not None:
+        keep &= sigma <= opts.max_sigma_px
+    return keep
+
+
+def target_features(tracks: Tracks, positions: np.ndarray, maps: DenseMaps, reference: np.ndarray) -> np.ndarray:
+    """[T, C] float32: each track's target, the normalised feature at its reference observation."""
     out = None
     ref_image = tracks.image[reference]
     for i, name in enumerate(tracks.names):
         sel = np.flatnonzero(ref_image == i)
         if len(sel) == 0:
             continue
-        fmap, to_map, _ = maps.get(name)
-        f = sample_points(fmap, positions[reference[sel]] * to_map)
+        f = features_at(maps, name, positions[reference[sel]])
         if out is None:
             out = np.zeros((tracks.num_tracks, f.shape[1]), np.float32)
         out[sel] = f
@@ -184,10 +224,6 @@ def adjust(tracks: Tracks, positions: np.ndarray, maps: DenseMaps, opts: RefineO
 
     positions [O, 2]: the observations' keypoints (image pixels). Images are visited in order for the
     targets and in reverse order for the moves (the maps cached last are used first)."""
-    import jax.numpy as jnp
-
-    from topicfm_jax.sfm.featuremetric import align, bucket_size
-
     positions = np.asarray(positions, np.float32).reshape(-1, 2)
     O = tracks.num_observations
     new, cost, sigma = positions.copy(), np.zeros(O, np.float32), np.zeros(O, np.float32)
@@ -201,28 +237,10 @@ def adjust(tracks: Tracks, positions: np.ndarray, maps: DenseMaps, opts: RefineO
     track_of = tracks.track_of
     for i in reversed(range(len(tracks.names))):
         obs = np.flatnonzero((tracks.image == i) & moved)
-        if len(obs) == 0:
-            continue
-        fmap, to_map, stride = maps.get(tracks.names[i])
-        n, size = len(obs), bucket_size(len(obs))
-        start = np.zeros((size, 2), np.float32)
-        start[:n] = positions[obs] * to_map
-        target = np.zeros((size, targets.shape[1]), np.float32)
-        target[:n] = targets[track_of[obs]]
-        valid = np.zeros(size, bool)
-        valid[:n] = True
-        bound = float(opts.bound_px / stride)
-        xy, _, c1, sig = align(fmap, jnp.asarray(start), jnp.asarray(target), jnp.asarray(valid), bound,
-                               opts.iterations)
-        new[obs] = np.asarray(xy)[:n] / to_map
-        cost[obs] = np.asarray(c1)[:n]
-        sigma[obs] = np.asarray(sig)[:n] * stride
-    keep = np.ones(O, bool)
-    if opts.max_cost is not None:
-        keep &= cost <= opts.max_cost
-    if opts.max_sigma_px is not None:
-        keep &= sigma <= opts.max_sigma_px
-    return Adjustment(new, cost, sigma, moved, keep)
+        if len(obs):
+            new[obs], cost[obs], sigma[obs] = align_in_image(maps, tracks.names[i], positions[obs],
+                                                             targets[track_of[obs]], opts)
+    return Adjustment(new, cost, sigma, moved, within_limits(cost, sigma, opts))
 
 
 # ----------------------------------------------------------------------------- on scene keypoints
@@ -299,23 +317,21 @@ def refine_keypoints(sk: SceneKeypoints, tracks: Tracks, maps: DenseMaps,
     return out, adj, stats
 
 
-__all__ = ["MODES", "FEATURES", "DEFAULT_MODE", "DEFAULT_BOUND_PX", "DEFAULT_MAX_COST", "DEFAULT_ITERATIONS",
-           "DEFAULT_MAX_SIGMA_PX", "DEFAULT_CACHE_MB",
-           "RefineOptions", "check_options", "DenseMaps", "Adjustment", "target_features", "adjust", "RefineStats",
-           "observation_positions", "apply_adjustment", "refine_keypoints", "refine_scene"]
-
-
-def refine_scene(sk: SceneKeypoints, image_dir: str | Path, matcher, opts: RefineOptions,
-                 cache_mb: float = DEFAULT_CACHE_MB) -> tuple[SceneKeypoints, dict]:
-    """Tracks of `sk`, dense maps of its images (`DenseMaps`, `cache_mb`) and `refine_keypoints`: the step
-    between the keypoint merge and the database. -> (refined scene keypoints, a summary: the tracks'
-    numbers and `RefineStats`, seconds including the tracks)."""
+def refine_scene(sk: SceneKeypoints, maps: DenseMaps, opts: RefineOptions) -> tuple[SceneKeypoints, dict]:
+    """Tracks of `sk` and `refine_keypoints` with the dense maps `maps`: the step between the keypoint merge
+    and the database. -> (refined scene keypoints, a summary: the tracks' numbers and `RefineStats`,
+    seconds including the tracks)."""
     from topicfm_jax.sfm.tracks import scene_tracks
 
     t0 = time.perf_counter()
     tracks = scene_tracks(sk)
-    maps = DenseMaps(opts.features, image_dir, matcher, cache_mb)
     out, _, stats = refine_keypoints(sk, tracks, maps, opts)
     summary = {"mode": opts.mode, "features": opts.features, **tracks.to_dict(), **stats.to_dict()}
     summary["seconds"] = time.perf_counter() - t0
     return out, summary
+
+
+__all__ = ["MODES", "FEATURES", "DEFAULT_MODE", "DEFAULT_BOUND_PX", "DEFAULT_MAX_COST", "DEFAULT_MAX_SIGMA_PX",
+           "DEFAULT_ITERATIONS", "DEFAULT_CACHE_MB", "RefineOptions", "check_options", "DenseMaps", "Adjustment",
+           "features_at", "align_in_image", "within_limits", "target_features", "adjust", "RefineStats",
+           "observation_positions", "apply_adjustment", "refine_keypoints", "refine_scene"]

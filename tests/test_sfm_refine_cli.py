@@ -1,0 +1,121 @@
+"""`reconstruct --refine` / `localize --refine` on the synthetic walls, after the network: raw matches projected
+from the scene (`sfm_raw_matches.py`, jittered on image1's side as a detector-free matcher refines it) are put
+in OUT/raw_matches.h5 with the settings the command uses, so that `reconstruct` goes straight to the keypoints."""
+
+import json
+
+import h5py
+import numpy as np
+import pytest
+from conftest import require_pycolmap
+from sfm_raw_matches import cli_settings, write_scene_matches
+from sfm_scene import make_scene
+
+from topicfm_jax.cli.main import main as cli
+from topicfm_jax.sfm.keypoints import scene_keypoints
+from topicfm_jax.sfm.pairs import exhaustive_pairs
+from topicfm_jax.sfm.reconstruct import load_raw, matcher_settings
+from topicfm_jax.sfm.store import MAIN_FILE, MatchStore
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    require_pycolmap()
+    return make_scene(tmp_path_factory.mktemp("scene"), n=4)
+
+
+def argv(scene, out, *extra):
+    return ["reconstruct", str(scene["images"]), str(out), "--no-progress", "--camera-mode", "single", *extra]
+
+
+def jittered_matches(scene, out, args, sigma=0.7, seed=0):
+    """Projected matches with image1's keypoints jittered by `sigma` px -> the raw matches written."""
+    write_scene_matches(scene, out, cli_settings(args))
+    rng = np.random.default_rng(seed)
+    pairs = exhaustive_pairs(scene["names"])
+    with MatchStore(out / MAIN_FILE, {}) as store:
+        raw = load_raw(store, pairs)
+        for (a, b), (k0, k1, s) in raw.items():
+            store.write(a, b, k0, k1 + rng.normal(0, sigma, k1.shape).astype(np.float32), s)
+        return load_raw(store, pairs)
+
+
+def read_features(path):
+    with h5py.File(path) as f:
+        return {n: f[n]["keypoints"][()] for n in f}
+
+
+def read_matches(path):
+    out = {}
+    with h5py.File(path) as f:
+        def visit(name, g):
+            if isinstance(g, h5py.Group) and "matches0" in g:
+                out[name] = g["matches0"][()]
+        f.visititems(visit)
+    return out
+
+
+@pytest.mark.slow  # 11 s: two reconstructions
+def test_refine_none_writes_the_merge_unchanged_and_ka_moves_keypoints(scene, tmp_path, capsys):
+    none, ka = tmp_path / "none", tmp_path / "ka"
+    raw = jittered_matches(scene, none, argv(scene, none, "--refine", "none"))
+    jittered_matches(scene, ka, argv(scene, ka))
+    assert cli(argv(scene, none, "--refine", "none")) == 0
+    assert cli(argv(scene, ka)) == 0  # the default: ka
+    capsys.readouterr()
+    # none: features.h5 holds exactly the keypoint merge of the raw matches, matches.h5 its index matches
+    from topicfm_jax.sfm.hloc_files import names_to_pair
+
+    sk = scene_keypoints(raw, 1.0)
+    feats = read_features(none / "features.h5")
+    assert set(feats) == set(sk.keypoints)
+    for n, k in sk.keypoints.items():
+        np.testing.assert_array_equal(feats[n], k)
+    matches = read_matches(none / "matches.h5")
+    for (a, b), m in sk.matches.items():
+        m0 = matches[names_to_pair(a, b)]
+        assert (m0 >= 0).sum() == len(m)
+        np.testing.assert_array_equal(m0[m[:, 0]], m[:, 1])
+    s_none = json.loads((none / "summary.json").read_text())
+    assert s_none["refinement"] == {"mode": "none"} and s_none["seconds"]["refinement"] == 0.0
+    # ka: the same keypoint sets, some moved (within the bound), and the refinement reported
+    s_ka = json.loads((ka / "summary.json").read_text())
+    r = s_ka["refinement"]
+    assert r["mode"] == "ka" and r["features"] == "fine" and r["tracks"] > 100 and r["maps_made"] == 4
+    assert 0 < r["median_move_px"] <= r["p95_move_px"] <= r["max_move_px"] <= 4.0 + 1e-3
+    assert s_ka["seconds"]["refinement"] > 0 and s_ka["options"]["refine"]["mode"] == "ka"
+    moved = read_features(ka / "features.h5")
+    assert {n: len(k) for n, k in moved.items()} == {n: len(k) for n, k in feats.items()}
+    assert any(np.abs(moved[n] - feats[n]).max() > 0.05 for n in feats)
+    assert s_ka["registered"] == 4 and s_ka["mean_reprojection_error"] < s_none["mean_reprojection_error"]
+
+
+@pytest.mark.parametrize("extra, flag", [(["--refine", "sometimes"], "--refine"),
+                                         (["--refine-bound", "0"], "--refine-bound"),
+                                         (["--refine-bound", "-2"], "--refine-bound"),
+                                         (["--refine-max-sigma", "0"], "--refine-max-sigma"),
+                                         (["--refine-features", "sift"], "--refine-features")])
+def test_bad_refine_flags_get_one_line_naming_the_flag(scene, tmp_path, capsys, extra, flag):
+    code = cli(argv(scene, tmp_path / "o", *extra))
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and flag in err[0], err
+    assert not (tmp_path / "o" / MAIN_FILE).exists()  # refused before any matching
+
+
+def test_localize_refuses_ka_ba(scene, tmp_path, capsys):
+    (tmp_path / "q.txt").write_text("view_0.png PINHOLE 320 240 300 300 160 120\n")
+    code = cli(["localize", str(scene["gt"]), str(scene["images"]), str(tmp_path / "q.txt"), str(tmp_path / "p.txt"),
+                "--refine", "ka+ba"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "--refine" in err[0]
+
+
+def test_settings_of_the_store_do_not_include_the_refinement(scene):
+    """A refinement reuses the raw matches of another (they are made before it): the store's settings are the
+    matcher's only."""
+    from topicfm_jax.cli.main import build_parser
+    from topicfm_jax.cli.sfm import build_sfm_matcher
+
+    a = build_sfm_matcher(build_parser().parse_args(argv(scene, "o", "--refine", "none")))
+    b = build_sfm_matcher(build_parser().parse_args(argv(scene, "o", "--refine", "ka+ba")))
+    assert matcher_settings(a[0], a[1]) == matcher_settings(b[0], b[1])
