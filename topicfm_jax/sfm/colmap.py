@@ -33,6 +33,31 @@ def quiet_logs(level: int = 2):
         pycolmap.logging.minloglevel = old
 
 
+@contextlib.contextmanager
+def captured_stderr():
+    """The process's stderr (file descriptor 2, where COLMAP's C++ code logs) into a temporary file while
+    inside, replayed if the block raises. pycolmap's bundle adjustment logs at INFO whatever glog's
+    minloglevel says."""
+    import os
+    import sys
+    import tempfile
+
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with tempfile.TemporaryFile() as tmp:
+        os.dup2(tmp.fileno(), 2)
+        try:
+            yield
+        except BaseException:
+            os.dup2(saved, 2)
+            tmp.seek(0)
+            sys.stderr.write(tmp.read().decode(errors="replace"))
+            raise
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+
+
 def camera_mode(name: str):
     pycolmap = require_pycolmap()
     if name not in CAMERA_MODES:

@@ -16,7 +16,7 @@ import time
 
 import numpy as np
 
-from topicfm_jax.sfm.colmap import COLMAP_OFFSET, quiet_logs
+from topicfm_jax.sfm.colmap import COLMAP_OFFSET, captured_stderr, quiet_logs
 from topicfm_jax.sfm.errors import require_pycolmap
 from topicfm_jax.sfm.keypoints import SceneKeypoints
 from topicfm_jax.sfm.refine import DenseMaps, RefineOptions, adjust
@@ -84,7 +84,7 @@ def refine_model(model, sk: SceneKeypoints, maps: DenseMaps, opts: RefineOptions
         ba.refine_rig_from_world = False
         ba.refine_sensor_from_rig = False
         ba.refine_focal_length = ba.refine_principal_point = ba.refine_extra_params = False
-    with quiet_logs():
+    with quiet_logs(), captured_stderr():
         pycolmap.bundle_adjustment(model, ba)
     manager = pycolmap.ObservationManager(model)
     filtered = manager.filter_all_points3D(FILTER_MAX_REPROJ_PX, 1.5)

@@ -10,16 +10,18 @@ the targets, so the work goes image by image, in two passes over the images: the
 in its reference's image), then the moves. One image's map at a time is needed; `DenseMaps` keeps as
 many as `cache_mb` allows, so that a scene that fits is read once.
 
-An observation whose feature still differs from its target after the move by more than `max_cost`
-(squared distance of L2-normalised features, 2 - 2 cos) is not the same surface point: it leaves its
-track (its matches are dropped before the geometric verification); the reference and the keypoints
-themselves stay.
+An observation whose aligned position is uncertain leaves its track: the standard error of the position
+(`featuremetric.align`'s sigma: the fit's residual over the map's curvature there) above `max_sigma_px`
+means a flat neighbourhood or a poor fit, where the position is a guess; optionally also a featuremetric
+cost (squared distance of L2-normalised features, 2 - 2 cos) above `max_cost`. Its matches are dropped
+before the geometric verification; the reference and the keypoints themselves stay.
 
 Dense maps (`features`):
-- "fine": the backbone's 1/2-resolution map of the matcher (`Matcher.extract(...).feat_f`), the one
-  TopicFM's fine stage refines with; image pixel p is map pixel p / (2 * scale).
+- "fine" (the default): the backbone's 1/2-resolution map of the matcher (`Matcher.extract(...).feat_f`),
+  the one TopicFM's fine stage refines with; image pixel p is map pixel p / (2 * scale); its pixels as
+  matched are 2 map pixels.
 - "image": the image itself, as zero-mean 5x5 patches per pixel (`featuremetric.patch_map`): direct
-  photometric (NCC) alignment at full resolution.
+  photometric (NCC) alignment at the image's own resolution (its pixels are the image's).
 """
 
 from __future__ import annotations
@@ -40,7 +42,7 @@ FEATURES = ("fine", "image")
 DEFAULT_MODE = "ka"
 DEFAULT_BOUND_PX = 4.0  # the fine window's reach: radius 2 fine pixels x stride 2
 DEFAULT_MAX_COST = None  # 2 - 2 cos between an aligned observation and its target: no limit
-DEFAULT_MAX_SIGMA_PX = 0.3  # standard error of an aligned position
+DEFAULT_MAX_SIGMA_PX = 0.3  # standard error of an aligned position (docs/sfm.md: why 0.3)
 DEFAULT_ITERATIONS = 15
 DEFAULT_CACHE_MB = 2048
 
