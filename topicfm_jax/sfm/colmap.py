@@ -125,17 +125,54 @@ def image_ids(db_path: Path) -> dict[str, int]:
         return {im.name: int(im.image_id) for im in db.read_all_images()}
 
 
+class DatabaseWriter:
+    """Keypoints (ours, +0.5) and index matches into a COLMAP database as they come: a sink of
+    `keypoint_stream` (`image`, `pair`), or fed by `write_features_and_matches`. Images outside `ids`
+    ({name: image_id}) and pairs with one of them or no match are left out; when the `with` block ends,
+    every image of `ids` without keypoints gets an empty set. `matched`: the pairs written, as they came."""
+
+    def __init__(self, db_path: Path, ids: dict[str, int]):
+        self.db_path, self.ids = Path(db_path), ids
+        self.with_keypoints: set[str] = set()
+        self.matched: list[Pair] = []
+        self.db = None
+
+    def __enter__(self) -> DatabaseWriter:
+        self.db = require_pycolmap().Database.open(self.db_path)
+        return self
+
+    def __exit__(self, exc_type, *exc) -> None:
+        try:
+            if exc_type is None:
+                for name in self.ids:
+                    if name not in self.with_keypoints:
+                        self.image(name, np.zeros((0, 2), np.float32), None)
+        finally:
+            self.db.close()
+
+    def image(self, name: str, keypoints: np.ndarray, scores=None) -> None:
+        if name in self.ids:
+            self.db.write_keypoints(self.ids[name], np.asarray(keypoints, np.float32).reshape(-1, 2) + COLMAP_OFFSET)
+            self.with_keypoints.add(name)
+
+    def pair(self, pair: Pair, matches: np.ndarray, scores=None) -> None:
+        a, b = pair
+        if a in self.ids and b in self.ids and len(matches):
+            self.db.write_matches(self.ids[a], self.ids[b], np.asarray(matches, np.uint32).reshape(-1, 2))
+            self.matched.append((a, b))
+
+
 def write_features_and_matches(db_path: Path, ids: dict[str, int], keypoints: dict[str, np.ndarray],
-                               matches: dict[Pair, np.ndarray]) -> None:
-    """Keypoints (ours, +0.5) of every image in `ids` (none: an empty set) and the index matches of each pair."""
-    pycolmap = require_pycolmap()
-    with pycolmap.Database.open(db_path) as db:
-        for name, iid in ids.items():
-            kp = np.asarray(keypoints.get(name, np.zeros((0, 2))), np.float32).reshape(-1, 2) + COLMAP_OFFSET
-            db.write_keypoints(iid, kp)
-        for (a, b), m in matches.items():
-            if a in ids and b in ids and len(m):
-                db.write_matches(ids[a], ids[b], np.asarray(m, np.uint32).reshape(-1, 2))
+                               matches: dict[Pair, np.ndarray]) -> list[Pair]:
+    """Keypoints (ours, +0.5) of every image in `ids` (none: an empty set) and the index matches of each pair.
+    Returns the pairs written (both images in `ids`, matches left), in the order of `matches`."""
+    with DatabaseWriter(db_path, ids) as w:
+        for name in ids:
+            if name in keypoints:
+                w.image(name, keypoints[name])
+        for pair, m in matches.items():
+            w.pair(pair, m)
+    return w.matched
 
 
 def verify_matches(db_path: Path, pairs: list[Pair], work_dir: Path, max_error: float = 4.0) -> int:
@@ -260,7 +297,8 @@ def world_to_camera(model) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     return out
 
 
-__all__ = ["COLMAP_OFFSET", "CAMERA_MODES", "SEED", "quiet_logs", "camera_mode", "read_model", "new_database",
-           "import_images", "database_from_model", "image_ids", "write_features_and_matches", "verify_matches",
-           "verified_image_pairs", "mapper_options", "incremental_mapping", "triangulate", "empty_copy",
-           "subset_model", "ModelStats", "model_stats", "world_to_camera"]
+__all__ = ["COLMAP_OFFSET", "CAMERA_MODES", "SEED", "quiet_logs", "captured_stderr", "camera_mode", "read_model",
+           "new_database",
+           "import_images", "database_from_model", "image_ids", "DatabaseWriter", "write_features_and_matches",
+           "verify_matches", "verified_image_pairs", "mapper_options", "incremental_mapping", "triangulate",
+           "empty_copy", "subset_model", "ModelStats", "model_stats", "world_to_camera"]

@@ -12,6 +12,7 @@ and localize_sfm read what this package writes, unchanged.
 
 from __future__ import annotations
 
+import contextlib
 from pathlib import Path
 
 import h5py
@@ -31,20 +32,98 @@ def names_to_pair_old(name0: str, name1: str) -> str:
     return names_to_pair(name0, name1, separator="_")
 
 
+class WholeH5:
+    """An HDF5 file written group by group and put in place whole when the `with` block ends without an
+    error (`utils.whole_files`; after an error, or a kill, the target stays as it was). Flushed every
+    `flush_every` groups, so that what is written leaves memory as it comes."""
+
+    def __init__(self, path: str | Path, flush_every: int = 256):
+        self.path = Path(path)
+        self.flush_every = int(flush_every)
+        self.count = 0
+        self._stack = contextlib.ExitStack()
+        self.file = None
+
+    def __enter__(self):
+        tmp = self._stack.enter_context(written_whole(self.path))
+        self.file = self._stack.enter_context(h5py.File(tmp, "w"))
+        return self
+
+    def __exit__(self, *exc):
+        return self._stack.__exit__(*exc)
+
+    def written(self) -> None:
+        self.count += 1
+        if self.count % self.flush_every == 0:
+            self.file.flush()
+
+
+class FeaturesWriter(WholeH5):
+    """features.h5 written image by image (`add`), hloc's layout (module doc)."""
+
+    def add(self, name: str, keypoints: np.ndarray, scores: np.ndarray | None = None,
+            size: tuple[int, int] | None = None) -> None:
+        g = self.file.create_group(name)
+        g.create_dataset("keypoints", data=np.asarray(keypoints, np.float32).reshape(-1, 2))
+        if scores is not None:
+            g.create_dataset("scores", data=np.asarray(scores, np.float32).reshape(-1))
+        if size is not None:
+            g.create_dataset("image_size", data=np.asarray(size, np.int32))
+        self.written()
+
+
+class MatchesWriter(WholeH5):
+    """matches.h5 written pair by pair (`add`), hloc's layout (module doc)."""
+
+    def add(self, name0: str, name1: str, matches: np.ndarray, scores: np.ndarray, num_keypoints0: int) -> None:
+        """Index matches [L, 2] into the keypoints of (name0, name1) with their scores [L]; each keypoint of
+        name0 has at most one match (the caller makes matches one-to-one)."""
+        m = np.asarray(matches, np.int64).reshape(-1, 2)
+        m0 = np.full(int(num_keypoints0), -1, np.int32)
+        s0 = np.zeros(int(num_keypoints0), np.float32)
+        m0[m[:, 0]] = m[:, 1]
+        s0[m[:, 0]] = np.asarray(scores, np.float32).reshape(-1)
+        g = self.file.create_group(names_to_pair(name0, name1))
+        g.create_dataset("matches0", data=m0)
+        g.create_dataset("matching_scores0", data=s0)
+        self.written()
+
+
+class SceneFiles:
+    """features.h5 and matches.h5 of a folder written together as the keypoints come out: a sink of
+    `keypoint_stream` (`image`, then the pairs of images already given: `pair`); each file whole once the
+    `with` block ends (`WholeH5`)."""
+
+    def __init__(self, folder: str | Path):
+        self.folder = Path(folder)
+        self.counts: dict[str, int] = {}
+        self._stack = contextlib.ExitStack()
+
+    def __enter__(self) -> SceneFiles:
+        self.features = self._stack.enter_context(FeaturesWriter(self.folder / "features.h5"))
+        self.matches = self._stack.enter_context(MatchesWriter(self.folder / "matches.h5"))
+        return self
+
+    def __exit__(self, *exc):
+        return self._stack.__exit__(*exc)
+
+    def image(self, name: str, keypoints: np.ndarray, scores: np.ndarray | None = None,
+              size: tuple[int, int] | None = None) -> None:
+        self.features.add(name, keypoints, scores, size)
+        self.counts[name] = len(keypoints)
+
+    def pair(self, pair: tuple[str, str], matches: np.ndarray, scores: np.ndarray) -> None:
+        self.matches.add(pair[0], pair[1], matches, scores, self.counts[pair[0]])
+
+
 def write_features(path: str | Path, keypoints: dict[str, np.ndarray], scores: dict[str, np.ndarray] | None = None,
                    sizes: dict[str, tuple[int, int]] | None = None) -> Path:
     """features.h5: {name: keypoints [N, 2]} (+ scores [N], image sizes (W, H)); replaces the file once it
     is complete (`utils.whole_files`)."""
-    path = Path(path)
-    with written_whole(path) as tmp, h5py.File(tmp, "w") as f:
+    with FeaturesWriter(path) as w:
         for name, kp in keypoints.items():
-            g = f.create_group(name)
-            g.create_dataset("keypoints", data=np.asarray(kp, np.float32).reshape(-1, 2))
-            if scores is not None:
-                g.create_dataset("scores", data=np.asarray(scores[name], np.float32).reshape(-1))
-            if sizes is not None:
-                g.create_dataset("image_size", data=np.asarray(sizes[name], np.int32))
-    return path
+            w.add(name, kp, None if scores is None else scores[name], None if sizes is None else sizes[name])
+    return Path(path)
 
 
 def read_keypoints(path: str | Path, name: str) -> np.ndarray:
@@ -70,18 +149,10 @@ def write_matches(path: str | Path, matches: dict[tuple[str, str], np.ndarray],
 
     Each keypoint of image0 has at most one match (the caller makes matches one-to-one). The file is
     replaced once complete (`utils.whole_files`)."""
-    path = Path(path)
-    with written_whole(path) as tmp, h5py.File(tmp, "w") as f:
+    with MatchesWriter(path) as w:
         for (a, b), m in matches.items():
-            m = np.asarray(m, np.int64).reshape(-1, 2)
-            m0 = np.full(num_keypoints[a], -1, np.int32)
-            s0 = np.zeros(num_keypoints[a], np.float32)
-            m0[m[:, 0]] = m[:, 1]
-            s0[m[:, 0]] = np.asarray(scores[(a, b)], np.float32)
-            g = f.create_group(names_to_pair(a, b))
-            g.create_dataset("matches0", data=m0)
-            g.create_dataset("matching_scores0", data=s0)
-    return path
+            w.add(a, b, m, scores[(a, b)], num_keypoints[a])
+    return Path(path)
 
 
 def find_pair(f: h5py.File, name0: str, name1: str) -> tuple[str, bool]:
@@ -104,5 +175,5 @@ def read_matches(path: str | Path, name0: str, name1: str) -> tuple[np.ndarray, 
     return (m[:, ::-1] if rev else m), s0[idx]
 
 
-__all__ = ["names_to_pair", "names_to_pair_old", "write_features", "read_keypoints", "list_images", "write_matches",
-           "find_pair", "read_matches"]
+__all__ = ["names_to_pair", "names_to_pair_old", "WholeH5", "FeaturesWriter", "MatchesWriter", "SceneFiles",
+           "write_features", "read_keypoints", "list_images", "write_matches", "find_pair", "read_matches"]

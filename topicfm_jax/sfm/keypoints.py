@@ -24,6 +24,41 @@ from topicfm_jax.sfm.pairs import Pair
 POSITIONS = ("mean", "seed")
 
 
+def greedy_clusters(points: np.ndarray, weights: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """The greedy clustering of `merge_points` on distinct points [K, 2] -> (cluster [K], seeds [M]).
+
+    Strongest first (stable on ties), every point not yet in a cluster seeds one, which takes every point
+    within `radius` of it that is in none; clusters are numbered in the order their seeds come. Points
+    with no other within `radius` can only seed their own cluster, so the point-by-point walk runs over
+    the others only (the pairs within `radius` from one `cKDTree.query_pairs`)."""
+    n = len(points)
+    order = np.argsort(-np.asarray(weights), kind="stable")
+    owner = np.arange(n, dtype=np.int64)  # each point's seed; a point alone is its own
+    close = cKDTree(points).query_pairs(radius, output_type="ndarray")
+    if len(close):
+        a = np.concatenate([close[:, 0], close[:, 1]])
+        b = np.concatenate([close[:, 1], close[:, 0]])
+        by_a = np.argsort(a, kind="stable")
+        a, b = a[by_a], b[by_a]
+        start = np.searchsorted(a, np.arange(n + 1))
+        linked = np.zeros(n, bool)
+        linked[a] = True
+        owner[linked] = -1
+        for k in order[linked[order]].tolist():
+            if owner[k] >= 0:
+                continue
+            owner[k] = k
+            near = b[start[k]:start[k + 1]]
+            owner[near[owner[near] < 0]] = k
+    rank = np.empty(n, np.int64)
+    rank[order] = np.arange(n)
+    seeds = np.flatnonzero(owner == np.arange(n))
+    seeds = seeds[np.argsort(rank[seeds])]
+    number = np.empty(n, np.int64)
+    number[seeds] = np.arange(len(seeds))
+    return number[owner], seeds
+
+
 def merge_points(points: np.ndarray, weights: np.ndarray, radius: float, position: str = "mean"):
     """Cluster points [K, 2] with weights [K]: (centres [M, 2] float32, weights [M], assignment [K] int64).
 
@@ -41,20 +76,11 @@ def merge_points(points: np.ndarray, weights: np.ndarray, radius: float, positio
     w = np.bincount(inv, weights, minlength=len(uniq))
     if radius <= 0:
         return uniq.astype(np.float32), w.astype(np.float32), inv.astype(np.int64)
-    order = np.argsort(-w, kind="stable")
-    neighbours = cKDTree(uniq).query_ball_point(uniq[order], radius)
-    cluster = np.full(len(uniq), -1, np.int64)
-    seeds = []
-    for k, near in zip(order, neighbours):
-        if cluster[k] >= 0:
-            continue
-        near = np.asarray(near, np.int64)
-        cluster[near[cluster[near] < 0]] = len(seeds)
-        seeds.append(k)
+    cluster, seeds = greedy_clusters(uniq, w, radius)
     n = len(seeds)
     wc = np.bincount(cluster, w, minlength=n)
     if position == "seed":
-        centres = uniq[np.asarray(seeds)]
+        centres = uniq[seeds]
     else:
         centres = np.stack([np.bincount(cluster, w * uniq[:, d], minlength=n) for d in (0, 1)], -1) / wc[:, None]
     return centres.astype(np.float32), wc.astype(np.float32), cluster[inv]
@@ -136,4 +162,5 @@ def scene_keypoints(raw: dict[Pair, tuple[np.ndarray, np.ndarray, np.ndarray]], 
     return SceneKeypoints(keypoints, scores, matches, match_scores, raw_keypoints=n_raw)
 
 
-__all__ = ["POSITIONS", "merge_points", "one_to_one", "assign_to_keypoints", "SceneKeypoints", "scene_keypoints"]
+__all__ = ["POSITIONS", "greedy_clusters", "merge_points", "one_to_one", "assign_to_keypoints", "SceneKeypoints",
+           "scene_keypoints"]

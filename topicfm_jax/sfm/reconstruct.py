@@ -2,10 +2,13 @@
 
 Stages, each timed in `summary.json`:
 1. matching (`matching.match_pairs` into `OUT/raw_matches.h5`; a rerun skips the pairs done);
-2. keypoints (`keypoints.scene_keypoints`, merge radius `merge_radius`), then the track refinement
-   (`refine.refine_scene`: keypoint adjustment along the tracks, `opts.refine`) -> `OUT/features.h5`,
-   `OUT/matches.h5` (hloc's layout, `hloc_files`);
-3. database (`OUT/database.db`: images, our keypoints and matches, COLMAP's two-view verification);
+2. keypoints: the merge of `keypoints.scene_keypoints` (merge radius `merge_radius`), read from the store
+   image by image (`keypoint_stream`); with `opts.refine` (ka, ka+ba) the scene's keypoints and matches
+   are then held in memory for the track refinement (`refine.refine_scene`: keypoint adjustment along the
+   tracks) -> `OUT/features.h5`, `OUT/matches.h5` (hloc's layout, `hloc_files`);
+3. database (`OUT/database.db`: images, our keypoints and matches, COLMAP's two-view verification). With
+   refine "none", stages 2 and 3 are one stream: each image's keypoints and each pair's matches go to
+   features.h5, matches.h5 and the database as the merge gives them, and nothing of the scene is held;
 4. mapping: pycolmap's incremental mapper, or with a reference model (known poses and intrinsics)
    triangulation only, as hloc's triangulation step; with `--refine ka+ba` then the model's tracks
    adjusted again and bundle-adjusted (`model_refine`) -> `OUT/model/` (binary COLMAP model);
@@ -15,13 +18,15 @@ Stages, each timed in `summary.json`:
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import time
 from pathlib import Path
 
 from topicfm_jax.sfm import colmap, hloc_files
 from topicfm_jax.sfm.errors import SfmInputError
-from topicfm_jax.sfm.keypoints import SceneKeypoints, scene_keypoints
+from topicfm_jax.sfm.keypoint_stream import MergeStats, TimedSink, replay, stream_keypoints, streamed_scene_keypoints
+from topicfm_jax.sfm.keypoints import SceneKeypoints
 from topicfm_jax.sfm.matching import DEFAULT_CACHE_MB, match_pairs
 from topicfm_jax.sfm.pairs import Pair
 from topicfm_jax.sfm.refine import DenseMaps, RefineOptions, refine_scene
@@ -31,6 +36,7 @@ from topicfm_jax.utils.whole_files import written_whole
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".ppm", ".pgm", ".webp")
 DEFAULT_MERGE_RADIUS = 2.0  # px, as the paper (after Patch2Pix)
+PENDING_FILE = ".merge_pending.h5"  # the merge's waiting assignments beyond memory (deleted when it ends)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -88,33 +94,71 @@ def write_hloc(out_dir: Path, sk: SceneKeypoints, sizes: dict[str, tuple[int, in
     return feats, matches
 
 
-def build_model(image_dir: Path, names: list[str], sk: SceneKeypoints, work_dir: Path, opts: SfmOptions,
-                reference=None) -> tuple[object, dict]:
-    """Database of `sk` -> verification -> mapping (or triangulation with `reference`). -> (model, seconds)."""
+@dataclasses.dataclass
+class StreamedMerge:
+    """The keypoint merge read from the raw-match store image by image (`keypoint_stream`), as the source of
+    `build_model`: calling it with the sinks hands them every image and pair as they come out."""
+
+    store: MatchStore
+    pairs: list[Pair]  # the pairs the store holds, in the order of the pair list
+    opts: SfmOptions
+    spill_path: Path
+
+    def __call__(self, sinks) -> MergeStats:
+        o = self.opts
+        return stream_keypoints(self.store, self.pairs, o.merge_radius, sinks, o.merge_position, o.min_score,
+                                spill_path=self.spill_path)
+
+
+def build_model(image_dir: Path, names: list[str], sk: SceneKeypoints | StreamedMerge, work_dir: Path,
+                opts: SfmOptions, reference=None, files: bool = False) -> tuple[object, dict]:
+    """Database of `sk` -> verification -> mapping (or triangulation with `reference`). -> (model, seconds).
+
+    sk: scene keypoints in memory, or a `StreamedMerge`, whose images and pairs go to the database (and
+    with `files` to work_dir's features.h5 and matches.h5) as the merge gives them; the merge's statistics
+    are then under "merge" of the result, its seconds under "keypoints_s" and the files' under "files_s"."""
     t0 = time.perf_counter()
+    merge, files_s = None, 0.0
     with written_whole(work_dir / "database.db") as db:  # complete and verified, or absent
         colmap.new_database(db)
         if reference is None:
             ids = colmap.import_images(db, image_dir, names, opts.camera_mode)
         else:
             ids = colmap.database_from_model(db, reference)
-        pairs = [p for p, m in sk.matches.items() if len(m) and p[0] in ids and p[1] in ids]
-        colmap.write_features_and_matches(db, ids, sk.keypoints, sk.matches)
+        t_ids = time.perf_counter() - t0
+        with contextlib.ExitStack() as stack:
+            writer = stack.enter_context(colmap.DatabaseWriter(db, ids))
+            sinks = [TimedSink(writer)]
+            if files:
+                sinks.append(TimedSink(stack.enter_context(hloc_files.SceneFiles(work_dir))))
+            if isinstance(sk, SceneKeypoints):
+                replay(sk, sinks)
+                order = list(sk.matches)
+            else:
+                merge = sk(sinks)
+                order = sk.pairs
+        if files:
+            files_s = sinks[1].seconds
+        matched = set(writer.matched)
+        pairs = [p for p in order if p in matched]  # the pair list's order, whatever order they came in
         t1 = time.perf_counter()
         verified = colmap.verify_matches(db, pairs, work_dir, opts.verify_px) if pairs else 0
     db = work_dir / "database.db"
     t2 = time.perf_counter()
-    out = work_dir / "model"
+    model_dir = work_dir / "model"
     if reference is None:
         model = colmap.incremental_mapping(db, image_dir, work_dir / "mapper")
     else:
         model = colmap.triangulate(colmap.empty_copy(reference), db, image_dir, work_dir / "triangulation")
     t3 = time.perf_counter()
     if model is not None:
-        with written_whole(out, folder=True) as tmp:
+        with written_whole(model_dir, folder=True) as tmp:
             model.write(tmp)
-    return model, {"database_s": t1 - t0, "verification_s": t2 - t1, "mapping_s": t3 - t2,
-                   "verified_pairs": verified}
+    out = {"database_s": t_ids + sinks[0].seconds, "verification_s": t2 - t1, "mapping_s": t3 - t2,
+           "verified_pairs": verified}
+    if merge is not None:
+        out.update(merge=merge.to_dict(), keypoints_s=merge.read_seconds + merge.merge_seconds, files_s=files_s)
+    return model, out
 
 
 def reconstruct(matcher, image_dir: str | Path, out_dir: str | Path, pairs: list[Pair], names: list[str], *,
@@ -126,18 +170,25 @@ def reconstruct(matcher, image_dir: str | Path, out_dir: str | Path, pairs: list
     with MatchStore(out_dir / MAIN_FILE, matcher_settings(matcher, weights)) as store:
         mstats = match_pairs(matcher, image_dir, pairs, store, cache_mb=opts.cache_mb, batch=opts.batch,
                              progress=progress)
-        raw = load_raw(store, pairs)
-    clear_downstream(out_dir)  # what follows is made again; a run killed on the way leaves no older files
-    t1 = time.perf_counter()
-    sk = scene_keypoints(raw, opts.merge_radius, opts.merge_position, opts.min_score)
-    refinement, maps = {"mode": "none"}, None
-    if opts.refine.enabled:
-        maps = DenseMaps(opts.refine.features, image_dir, matcher, opts.cache_mb)
-        sk, refinement = refine_scene(sk, maps, opts.refine)
-    write_hloc(out_dir, sk)
-    t2 = time.perf_counter()
-    usable = [n for n in names if n not in mstats.skipped_images]
-    model, secs = build_model(image_dir, usable, sk, out_dir, opts, reference)
+        clear_downstream(out_dir)  # what follows is made again; a run killed on the way leaves no older files
+        t1 = time.perf_counter()
+        merge = StreamedMerge(store, [p for p in pairs if store.has(*p)], opts, out_dir / PENDING_FILE)
+        usable = [n for n in names if n not in mstats.skipped_images]
+        refinement, maps = {"mode": "none"}, None
+        if opts.refine.enabled:  # the refinement works on the whole scene's keypoints and matches in memory
+            sk, mstats_merge = streamed_scene_keypoints(store, merge.pairs, opts.merge_radius, opts.merge_position,
+                                                        opts.min_score, spill_path=merge.spill_path)
+            t_merge = time.perf_counter() - t1
+            maps = DenseMaps(opts.refine.features, image_dir, matcher, opts.cache_mb)
+            sk, refinement = refine_scene(sk, maps, opts.refine)
+            t = time.perf_counter()
+            write_hloc(out_dir, sk)
+            t2 = time.perf_counter()
+            model, secs = build_model(image_dir, usable, sk, out_dir, opts, reference)
+            secs.update(merge=mstats_merge.to_dict(), keypoints_s=t_merge, files_s=t2 - t)
+        else:  # streamed: features.h5, matches.h5 and the database written as the merge gives them
+            model, secs = build_model(image_dir, usable, merge, out_dir, opts, reference, files=True)
+            sk = None
     if model is not None and opts.refine.mode == "ka+ba":
         from topicfm_jax.sfm.model_refine import model_keypoints, refine_model
 
@@ -146,16 +197,19 @@ def reconstruct(matcher, image_dir: str | Path, out_dir: str | Path, pairs: list
         with written_whole(out_dir / "model", folder=True) as tmp:
             model.write(tmp)
     stats = colmap.model_stats(model, len(names))
+    m = secs.pop("merge")
     summary = {
         **stats.to_dict(),
-        "seconds": {"matching": t1 - t0, "keypoints": t2 - t1 - refinement.get("seconds", 0.0),
+        "seconds": {"matching": t1 - t0, "keypoints": secs.pop("keypoints_s"), "files": secs.pop("files_s"),
                     "refinement": refinement.get("seconds", 0.0) + refinement.get("model", {}).get("seconds", 0.0),
                     **{k: v for k, v in secs.items() if k.endswith("_s")},
                     "total": time.perf_counter() - t0},
         "pairs": len(pairs), "verified_pairs": secs["verified_pairs"],
         "matching": mstats.to_dict(),
-        "keypoints": {"raw_observations": sk.raw_keypoints, "merged": sk.num_keypoints,
-                      "merge_radius": opts.merge_radius, "merge_position": opts.merge_position},
+        "keypoints": {"raw_observations": m["raw_observations"], "merged": m["merged"],
+                      "merge_radius": opts.merge_radius, "merge_position": opts.merge_position,
+                      "largest_share": m["largest_share"], "peak_pending_pairs": m["peak_pending_pairs"],
+                      "peak_pending_mb": m["peak_pending_mb"], "spilled_mb": m["spilled_mb"]},
         "refinement": refinement,
         "reference_model": reference is not None,
         "options": dataclasses.asdict(opts),
@@ -172,5 +226,5 @@ def reconstruct(matcher, image_dir: str | Path, out_dir: str | Path, pairs: list
     return summary
 
 
-__all__ = ["IMAGE_SUFFIXES", "DEFAULT_MERGE_RADIUS", "SfmOptions", "list_images", "check_images_exist",
-           "matcher_settings", "load_raw", "write_hloc", "build_model", "reconstruct"]
+__all__ = ["IMAGE_SUFFIXES", "DEFAULT_MERGE_RADIUS", "PENDING_FILE", "SfmOptions", "list_images", "check_images_exist",
+           "matcher_settings", "load_raw", "write_hloc", "StreamedMerge", "build_model", "reconstruct"]

@@ -7,6 +7,12 @@ which happens last, after a flush: a run killed mid-write leaves at most one unf
 which the next run computes again. The file's `settings` attribute (JSON: model, resize, threshold,
 ...) must equal the run's, so that matches made with other settings are never mixed in.
 
+`keypoints0` and `scores` are stored compressed (gzip level 1 after the byte shuffle, one chunk per
+dataset), `keypoints1` as they are: measured on the dev scenes' real matches (`benchmarks/sfm_store.py`),
+image0's keypoints (its coarse grid, AAAI-23 TopicFM) shrink 2.5x and the scores 1.5x, image1's refined
+keypoints by 8% only; the file is about 37% smaller, for 2-4 ms more a pair to write and 0.3-0.5 ms
+to read (a pair takes 0.4-6 s to match on the CPU). Files written without compression read the same.
+
 Shards: `shard_path(folder, i, n)` names shard i of n; `merge_shards` joins complete shards into
 the folder's main file.
 """
@@ -23,6 +29,15 @@ from topicfm_jax.sfm.errors import SfmInputError
 from topicfm_jax.sfm.hloc_files import names_to_pair
 
 MAIN_FILE = "raw_matches.h5"
+COMPRESSED = ("keypoints0", "scores")  # gzip 1 + shuffle (module doc); keypoints1 stays contiguous
+COMPRESSION = {"compression": "gzip", "compression_opts": 1, "shuffle": True}
+
+
+def write_dataset(group, name: str, data: np.ndarray, compress: bool):
+    """One dataset of `group`: compressed in one chunk when `compress` and not empty, else contiguous."""
+    if compress and data.size:
+        return group.create_dataset(name, data=data, chunks=data.shape, **COMPRESSION)
+    return group.create_dataset(name, data=data)
 
 
 def shard_path(folder: str | Path, index: int, count: int) -> Path:
@@ -36,11 +51,13 @@ class MatchStore:
     """Raw matches of pairs in an HDF5 file (see the module doc). Use as a context manager.
 
     settings: the run's settings (a JSON-able dict); a file written with other settings is refused
-    with a message naming the keys that differ.
+    with a message naming the keys that differ. compress: store new pairs' `COMPRESSED` datasets
+    compressed (the default; False writes them contiguous, as files of earlier versions).
     """
 
-    def __init__(self, path: str | Path, settings: dict, mode: str = "a"):
+    def __init__(self, path: str | Path, settings: dict, mode: str = "a", compress: bool = True):
         self.path = Path(path)
+        self.compress = compress  # COMPRESSED datasets of new pairs gzip-compressed (module doc)
         self.settings = json.loads(json.dumps(settings))
         if mode != "r":
             self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -91,22 +108,34 @@ class MatchStore:
         if k in self.file:
             del self.file[k]
         g = self.file.create_group(k)
-        g.create_dataset("keypoints0", data=np.asarray(keypoints0, np.float32).reshape(-1, 2))
-        g.create_dataset("keypoints1", data=np.asarray(keypoints1, np.float32).reshape(-1, 2))
-        g.create_dataset("scores", data=np.asarray(scores, np.float32).reshape(-1))
+        data = {"keypoints0": np.asarray(keypoints0, np.float32).reshape(-1, 2),
+                "keypoints1": np.asarray(keypoints1, np.float32).reshape(-1, 2),
+                "scores": np.asarray(scores, np.float32).reshape(-1)}
+        for name, d in data.items():
+            write_dataset(g, name, d, self.compress and name in COMPRESSED)
         g.attrs["names"] = json.dumps([name0, name1])
         self.file.flush()
         g.attrs["done"] = True
         self.file.flush()
 
-    def read(self, name0: str, name1: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(keypoints in name0 [N, 2], keypoints in name1 [N, 2], scores [N]) of a done pair."""
+    def group(self, name0: str, name1: str) -> tuple[h5py.Group, bool]:
+        """(the group of a done pair, whether it is stored as (name1, name0))."""
         for k, rev in ((self.key(name0, name1), False), (self.key(name1, name0), True)):
             if k in self.file and self.file[k].attrs.get("done", False):
-                g = self.file[k]
-                k0, k1, s = (np.asarray(g[d]) for d in ("keypoints0", "keypoints1", "scores"))
-                return (k1, k0, s) if rev else (k0, k1, s)
+                return self.file[k], rev
         raise SfmInputError(f"{self.path}: no matches for the pair ({name0}, {name1})")
+
+    def read(self, name0: str, name1: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(keypoints in name0 [N, 2], keypoints in name1 [N, 2], scores [N]) of a done pair."""
+        g, rev = self.group(name0, name1)
+        k0, k1, s = (np.asarray(g[d]) for d in ("keypoints0", "keypoints1", "scores"))
+        return (k1, k0, s) if rev else (k0, k1, s)
+
+    def read_side(self, name0: str, name1: str, side: int) -> tuple[np.ndarray, np.ndarray]:
+        """(keypoints [N, 2] of the pair's image `side` (0: name0, 1: name1), scores [N]) of a done pair:
+        what the keypoint merge of one image reads."""
+        g, rev = self.group(name0, name1)
+        return np.asarray(g[f"keypoints{side ^ int(rev)}"]), np.asarray(g["scores"])
 
     def pairs(self) -> list[tuple[str, str]]:
         """The done pairs, as (name0, name1), grouped by name0."""
@@ -157,4 +186,4 @@ def merge_shards(folder: str | Path, count: int | None = None) -> tuple[Path, in
     return folder / MAIN_FILE, copied
 
 
-__all__ = ["MAIN_FILE", "shard_path", "MatchStore", "merge_shards"]
+__all__ = ["MAIN_FILE", "COMPRESSED", "COMPRESSION", "write_dataset", "shard_path", "MatchStore", "merge_shards"]
