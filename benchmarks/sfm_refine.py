@@ -9,9 +9,11 @@ In one process, on the images' exhaustive pairs, with the `sfm` protocol (or --r
 programs are compiled on one pair and on a dense map of one image (not timed); then the whole scene is
 matched into a fresh store (`sfm.matching.match_pairs`, timed), the keypoints merged (`sfm.keypoints`,
 timed apart) and refined (`sfm.refine.refine_scene` with fresh dense maps: the tracks, one backbone pass
-per image for its map, the alignment; timed, with the maps' share apart). Printed: both times, their
-ratio, and how far the keypoints moved (median, 95th percentile) with the observations that left their
-tracks. Run it with nothing else on the machine.
+per image for its map, the alignment; timed, with the maps' share apart); with `--refine ka+ba` (the
+default) the refined keypoints are then mapped (COLMAP, timed apart, not refinement) and the model's
+tracks adjusted again and bundle-adjusted (`sfm.model_refine`, timed as refinement). Printed: both
+times, their ratio, and how far the keypoints moved (median, 95th percentile) with the observations that
+left their tracks. Run it with nothing else on the machine.
 """
 
 from __future__ import annotations
@@ -41,7 +43,7 @@ def run(args) -> dict:
     from topicfm_jax.sfm.matching import match_pairs, read_gray
     from topicfm_jax.sfm.pairs import exhaustive_pairs
     from topicfm_jax.sfm.protocols import PROTOCOLS
-    from topicfm_jax.sfm.reconstruct import list_images, load_raw
+    from topicfm_jax.sfm.reconstruct import SfmOptions, build_model, list_images, load_raw
     from topicfm_jax.sfm.refine import DenseMaps, RefineOptions, align_in_image, features_at, refine_scene
     from topicfm_jax.sfm.store import MatchStore
     from topicfm_jax.utils.host_memory import keep_freed_memory
@@ -51,7 +53,7 @@ def run(args) -> dict:
     names = list_images(image_dir)[: args.limit]
     pairs = exhaustive_pairs(names)
     m = build_matcher(args)
-    opts = RefineOptions()
+    opts = RefineOptions(mode=args.refine)
     t = time.perf_counter()  # compile: the backbone, the pair stage, the alignment's first bucket
     a, b = m.extract(read_gray(image_dir, names[0])), m.extract(read_gray(image_dir, names[1]))
     m.match_features(a, b)
@@ -69,10 +71,24 @@ def run(args) -> dict:
     radius = PROTOCOLS["sfm"].merge_radius
     sk = scene_keypoints(raw, radius)
     merge_s = time.perf_counter() - t
-    _, summary = refine_scene(sk, DenseMaps(opts.features, image_dir, m), opts)
+    maps = DenseMaps(opts.features, image_dir, m)
+    refined, summary = refine_scene(sk, maps, opts)
+    refinement_s, mapping_s, model = summary["seconds"], None, None
+    if opts.mode == "ka+ba":
+        from topicfm_jax.sfm.model_refine import refine_model
+
+        with tempfile.TemporaryDirectory() as tmp:
+            t = time.perf_counter()
+            built, _ = build_model(image_dir, names, refined, Path(tmp), SfmOptions(merge_radius=radius))
+            mapping_s = time.perf_counter() - t
+        if built is not None:
+            _, model = refine_model(built, refined, maps, opts)
+            refinement_s += model["seconds"]
     return {"images": len(names), "pairs": len(pairs), "matches": stats.matches, "compile_s": compile_s,
-            "matching_s": matching_s, "merge_s": merge_s, "refinement_s": summary["seconds"],
-            "refinement_maps_s": summary["map_seconds"], "ratio": summary["seconds"] / matching_s,
+            "matching_s": matching_s, "merge_s": merge_s, "refinement_s": refinement_s, "mode": opts.mode,
+            "refinement_ka_s": summary["seconds"], "refinement_model_s": model["seconds"] if model else None,
+            "mapping_s": mapping_s, "model_refinement": model,
+            "refinement_maps_s": summary["map_seconds"], "ratio": refinement_s / matching_s,
             "refinement": summary, "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
             "resize": args.resize, "options": {"bound_px": opts.bound_px, "max_sigma_px": opts.max_sigma_px}}
 
@@ -84,14 +100,23 @@ def main(argv=None) -> int:
     ap.add_argument("--resize", type=int, help="longer side for matching (default: the sfm protocol's)")
     ap.add_argument("--preset", help="preset of the shipped weights or of --random-weights")
     ap.add_argument("--random-weights", action="store_true", help="random weights (smoke test only)")
+    ap.add_argument("--refine", default=None, help="refinement mode: ka or ka+ba (default: reconstruct's)")
     ap.add_argument("--json", help="write the numbers here")
     args = ap.parse_args(argv)
+    from topicfm_jax.sfm.refine import DEFAULT_MODE
+
+    args.refine = args.refine or DEFAULT_MODE
+    if args.refine not in ("ka", "ka+ba"):
+        ap.error(f"--refine must be ka or ka+ba, got {args.refine!r}")
     d = run(args)
     r = d["refinement"]
     print(f"{d['images']} images, {d['pairs']} pairs, {d['matches']} matches (compile {d['compile_s']:.1f} s, "
           "not counted)")
-    print(f"matching {d['matching_s']:.1f} s; merge {d['merge_s']:.1f} s; refinement {d['refinement_s']:.1f} s "
-          f"(dense maps {d['refinement_maps_s']:.1f} s, {r['maps_made']} images)")
+    model = (f", the model step {d['refinement_model_s']:.1f} s; mapping {d['mapping_s']:.1f} s not counted"
+             if d["refinement_model_s"] is not None else "")
+    print(f"matching {d['matching_s']:.1f} s; merge {d['merge_s']:.1f} s; refinement ({d['mode']}) "
+          f"{d['refinement_s']:.1f} s (keypoint adjustment {d['refinement_ka_s']:.1f} s with dense maps "
+          f"{d['refinement_maps_s']:.1f} s for {r['maps_made']} images{model})")
     print(f"refinement / matching = {d['ratio']:.3f}; {r['tracks']} tracks, {r['adjusted']} observations adjusted, "
           f"moved median {r['median_move_px']:.2f} px, 95th percentile {r['p95_move_px']:.2f} px; "
           f"{r['left_tracks']} left their tracks; peak RSS {d['peak_rss_mb']:.0f} MB")

@@ -244,19 +244,21 @@ def test_sfm_matching_benchmark_runs(tmp_path):
     assert 0 < staged["peak_cache_mb"]
 
 
-@pytest.mark.slow  # ~14 s: a subprocess that loads the model and compiles
+@pytest.mark.slow  # ~25 s: a subprocess that loads the model, compiles, matches and maps
 def test_sfm_refine_benchmark_runs(tmp_path):
-    """benchmarks/sfm_refine.py on 3 images of the synthetic scene with the shipped weights at 160 px: matching
-    and refinement timed on the same scene, a map per image."""
+    """benchmarks/sfm_refine.py on 4 images of the synthetic scene with the shipped weights at their own size
+    (320 px): matching and refinement (ka+ba) timed on the same scene, a map per image."""
     from sfm_scene import make_scene
 
-    scene = make_scene(tmp_path / "scene", n=3)
+    scene = make_scene(tmp_path / "scene", n=4)
     out = tmp_path / "refine.json"
     cmd = [sys.executable, str(ROOT / "benchmarks" / "sfm_refine.py"), "--images", str(scene["images"]),
-           "--resize", "160", "--json", str(out)]
+           "--json", str(out)]
     proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "refinement / matching" in proc.stdout
     d = json.loads(out.read_text())
-    assert d["pairs"] == 3 and d["matching_s"] > 0 and d["refinement"]["maps_made"] == 3
+    assert d["pairs"] == 6 and d["matching_s"] > 0 and d["refinement"]["maps_made"] == 4
     assert d["ratio"] == d["refinement_s"] / d["matching_s"] and d["refinement_s"] >= d["refinement_maps_s"] > 0
+    assert d["mode"] == "ka+ba" and d["mapping_s"] > 0 and d["refinement_model_s"] > 0
+    assert d["refinement_s"] == d["refinement_ka_s"] + d["refinement_model_s"]

@@ -55,13 +55,15 @@ def read_matches(path):
     return out
 
 
-@pytest.mark.slow  # 11 s: two reconstructions
+@pytest.mark.slow  # ~16 s: three reconstructions
 def test_refine_none_writes_the_merge_unchanged_and_ka_moves_keypoints(scene, tmp_path, capsys):
-    none, ka = tmp_path / "none", tmp_path / "ka"
+    none, ka, kaba = tmp_path / "none", tmp_path / "ka", tmp_path / "kaba"
     raw = jittered_matches(scene, none, argv(scene, none, "--refine", "none"))
     jittered_matches(scene, ka, argv(scene, ka))
+    jittered_matches(scene, kaba, argv(scene, kaba))
     assert cli(argv(scene, none, "--refine", "none")) == 0
-    assert cli(argv(scene, ka)) == 0  # the default: ka
+    assert cli(argv(scene, ka, "--refine", "ka")) == 0
+    assert cli(argv(scene, kaba)) == 0  # the default: ka+ba
     capsys.readouterr()
     # none: features.h5 holds exactly the keypoint merge of the raw matches, matches.h5 its index matches
     from topicfm_jax.sfm.hloc_files import names_to_pair
@@ -88,6 +90,18 @@ def test_refine_none_writes_the_merge_unchanged_and_ka_moves_keypoints(scene, tm
     assert {n: len(k) for n, k in moved.items()} == {n: len(k) for n, k in feats.items()}
     assert any(np.abs(moved[n] - feats[n]).max() > 0.05 for n in feats)
     assert s_ka["registered"] == 4 and s_ka["mean_reprojection_error"] < s_none["mean_reprojection_error"]
+    # ka+ba: the model step reported, and the model's keypoints are those of features.h5 (+0.5)
+    s_kaba = json.loads((kaba / "summary.json").read_text())
+    m = s_kaba["refinement"]["model"]
+    assert s_kaba["refinement"]["mode"] == "ka+ba" and m["tracks"] > 100 and m["bundle_adjustment_s"] > 0
+    assert s_kaba["seconds"]["refinement"] > s_kaba["refinement"]["seconds"]
+    import pycolmap
+
+    model = pycolmap.Reconstruction(kaba / "model")
+    final = read_features(kaba / "features.h5")
+    for im in model.images.values():
+        np.testing.assert_allclose(np.array([p.xy for p in im.points2D]), final[im.name] + 0.5, atol=1e-4)
+    assert s_kaba["registered"] == 4 and s_kaba["mean_reprojection_error"] <= s_ka["mean_reprojection_error"] + 0.02
 
 
 @pytest.mark.parametrize("extra, flag", [(["--refine", "sometimes"], "--refine"),

@@ -272,7 +272,7 @@ def cmd_merge_shards(args) -> int:
 
 
 def add_commands(sub) -> None:
-    from topicfm_jax.sfm.refine import DEFAULT_MODE as DEFAULT_REFINE
+    from topicfm_jax.sfm.refine import DEFAULT_MODE, DEFAULT_QUERY_MODE
 
     r = sub.add_parser("reconstruct", help="SfM: match image pairs, COLMAP incremental mapping (or triangulation)")
     r.add_argument("images", help="folder of images (searched recursively; names are paths relative to it)")
@@ -285,7 +285,7 @@ def add_commands(sub) -> None:
     r.add_argument("--camera-mode", default="auto", choices=["auto", "single", "per_image"],
                    help="COLMAP cameras for a reconstruction from scratch (default auto, as hloc)")
     add_refine_options(r, "none, ka (keypoint adjustment along the tracks before mapping), ka+ba (and after "
-                       "mapping the model's tracks again with COLMAP's bundle adjustment)", DEFAULT_REFINE)
+                       "mapping the model's tracks again with COLMAP's bundle adjustment)", DEFAULT_MODE)
     add_model_options(r)
     add_shard_options(r, None)
     r.set_defaults(func=cmd_reconstruct)
@@ -307,7 +307,7 @@ def add_commands(sub) -> None:
     lo.add_argument("--log", help="JSON log (default: POSES stem + _log.json)")
     lo.add_argument("--work", help="folder for the query matches (default: POSES stem + _work/; a rerun reuses them)")
     add_refine_options(lo, "none, ka (each query keypoint adjusted to the model keypoint it matched)",
-                       DEFAULT_REFINE)
+                       DEFAULT_QUERY_MODE)
     add_model_options(lo)
     lo.set_defaults(func=cmd_localize)
 

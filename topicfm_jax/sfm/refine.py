@@ -39,7 +39,8 @@ from topicfm_jax.sfm.tracks import Tracks
 
 MODES = ("none", "ka", "ka+ba")
 FEATURES = ("fine", "image")
-DEFAULT_MODE = "ka"
+DEFAULT_MODE = "ka+ba"  # the best on both dev scenes (docs/sfm.md)
+DEFAULT_QUERY_MODE = "ka"  # localize: each query keypoint adjusted to the model keypoint it matched
 DEFAULT_BOUND_PX = 4.0  # the fine window's reach: radius 2 fine pixels x stride 2
 DEFAULT_MAX_COST = None  # 2 - 2 cos between an aligned observation and its target: no limit
 DEFAULT_MAX_SIGMA_PX = 0.3  # standard error of an aligned position (docs/sfm.md: why 0.3)
@@ -333,7 +334,7 @@ def refine_scene(sk: SceneKeypoints, maps: DenseMaps, opts: RefineOptions) -> tu
     return out, summary
 
 
-__all__ = ["MODES", "FEATURES", "DEFAULT_MODE", "DEFAULT_BOUND_PX", "DEFAULT_MAX_COST", "DEFAULT_MAX_SIGMA_PX",
-           "DEFAULT_ITERATIONS", "DEFAULT_CACHE_MB", "RefineOptions", "check_options", "DenseMaps", "Adjustment",
-           "features_at", "align_in_image", "within_limits", "target_features", "adjust", "RefineStats",
-           "observation_positions", "apply_adjustment", "refine_keypoints", "refine_scene"]
+__all__ = ["MODES", "FEATURES", "DEFAULT_MODE", "DEFAULT_QUERY_MODE", "DEFAULT_BOUND_PX", "DEFAULT_MAX_COST",
+           "DEFAULT_MAX_SIGMA_PX", "DEFAULT_ITERATIONS", "DEFAULT_CACHE_MB", "RefineOptions", "check_options",
+           "DenseMaps", "Adjustment", "features_at", "align_in_image", "within_limits", "target_features", "adjust",
+           "RefineStats", "observation_positions", "apply_adjustment", "refine_keypoints", "refine_scene"]
