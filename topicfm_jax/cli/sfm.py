@@ -190,12 +190,17 @@ def cmd_localize(args) -> int:
             write_log,
             write_poses,
         )
+        from topicfm_jax.sfm.matching import FeatureCache
+        from topicfm_jax.sfm.model_files import BinaryModel, is_binary_model
         from topicfm_jax.sfm.pairs import read_pairs
         from topicfm_jax.sfm.reconstruct import check_images_exist
 
         require_pycolmap()
         image_dir, poses = Path(args.images), Path(args.poses)
-        model = colmap.read_model(args.model)
+        if args.top_k is None and is_binary_model(args.model):  # read in parts: a model too large to load whole
+            model = BinaryModel(args.model)
+        else:  # the retrieval's covisibility reads the whole model
+            model = colmap.read_model(args.model)
         names = model_image_names(model)
         if not names:
             raise UserError(f"the model {args.model} has no registered images")
@@ -213,6 +218,8 @@ def cmd_localize(args) -> int:
         if ransac <= 0:
             raise UserError(f"--ransac-px must be > 0, got {ransac}")
         qnames = {q.name for q in queries}
+        work = Path(args.work) if args.work else poses.parent / f"{poses.stem}_work"
+        cache = FeatureCache(int(args.cache_mb * 2**20))  # the retrieval's features, for the matching
         if args.pairs:
             pairs = []
             for a, b in read_pairs(args.pairs, known=set(names) | qnames):
@@ -220,13 +227,13 @@ def cmd_localize(args) -> int:
                     raise UserError(f"{args.pairs}: the pair ({a}, {b}) must join a query and a model image")
                 pairs.append((b, a) if a in qnames else (a, b))
         elif args.top_k is not None:
-            pairs = top_k_pairs(matcher, image_dir, queries, model, args.top_k, progress=not args.no_progress)
+            pairs = top_k_pairs(matcher, image_dir, queries, model, args.top_k, progress=not args.no_progress,
+                                work_dir=work, cache=cache)
         else:
             pairs = [(n, q.name) for q in queries for n in names if n != q.name]
-        work = Path(args.work) if args.work else poses.parent / f"{poses.stem}_work"
         results, stats = localize_queries(matcher, model, image_dir, queries, pairs, work, what, radius, ransac,
                                           args.cache_mb, args.batch, progress=not args.no_progress,
-                                          refine=refine)
+                                          refine=refine, poses=poses, cache=cache)
         write_poses(poses, results)
         log = Path(args.log) if args.log else poses.parent / f"{poses.stem}_log.json"
         write_log(log, results, {"model": str(args.model), "weights": what, "protocol": proto.name,
@@ -238,7 +245,9 @@ def cmd_localize(args) -> int:
     except KeyboardInterrupt as e:
         return stopped(e, "localize")
     ok = sum(r.success for r in results)
-    print(f"{ok}/{len(results)} queries localized ({time.perf_counter() - t0:.0f} s) -> {poses}, {log}")
+    files = ", ".join(Path(f).name for f in stats["localization"]["hloc_files"])
+    print(f"{ok}/{len(results)} queries localized ({time.perf_counter() - t0:.0f} s) -> {poses}, {log}; hloc's "
+          f"files: {files}")
     return 0
 
 

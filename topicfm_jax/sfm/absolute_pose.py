@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from topicfm_jax.sfm.colmap import COLMAP_OFFSET
 from topicfm_jax.sfm.errors import require_pycolmap
@@ -22,7 +23,7 @@ MIN_2D3D = 4  # fewer 2D-3D matches than this: no pose is tried
 @dataclasses.dataclass
 class QueryResult:
     """A query's localization: success, the pose (world to camera: qvec (w, x, y, z), tvec), the 2D-3D
-    matches tried, RANSAC inliers, and the reason of a failure."""
+    matches tried, RANSAC inliers, the reason of a failure, and the model images it used."""
 
     name: str
     success: bool
@@ -31,6 +32,7 @@ class QueryResult:
     num_2d3d: int = 0
     num_inliers: int = 0
     reason: str = ""
+    pairs_used: list[str] = dataclasses.field(default_factory=list)  # model images whose matches reached 3D points
 
     def rotation(self) -> np.ndarray:
         """The world-to-camera rotation matrix [3, 3] of qvec."""
@@ -40,24 +42,96 @@ class QueryResult:
         return Rotation.from_quat([x, y, z, w]).as_matrix()
 
 
-def correspondences_2d3d(model, matches: dict[str, tuple[np.ndarray, np.ndarray]], radius: float, refine=None):
+class ModelIndex:
+    """What localization reads of a model: its registered images' keypoints (our pixel convention) with their
+    3D point ids and a k-d tree of them, made when an image is first asked for and kept for the
+    `cache_images` images used last, and the 3D points' positions by id.
+
+    model: a pycolmap.Reconstruction, or a `model_files.BinaryModel` (a binary model folder read in parts,
+    for models too large to load whole). Both give the same numbers for the same model."""
+
+    def __init__(self, model, cache_images: int = 256):
+        from collections import OrderedDict
+
+        self.model = model
+        self.binary = hasattr(model, "points2D")  # model_files.BinaryModel
+        self.cache_images = max(1, int(cache_images))
+        self.cache: OrderedDict[str, tuple] = OrderedDict()
+        self.made = 0
+        if self.binary:
+            self.registered = model.names()
+        else:
+            images = sorted((im for im in model.images.values() if im.has_pose), key=lambda im: im.image_id)
+            self.by_name = {im.name: im for im in images}
+            self.registered = list(self.by_name)
+        self.known = set(self.registered)
+
+    def __contains__(self, name: str) -> bool:
+        return name in self.known
+
+    @property
+    def num_points3D(self) -> int:
+        return int(self.model.num_points3D if self.binary else self.model.num_points3D())
+
+    def image(self, name: str) -> tuple[np.ndarray, np.ndarray, cKDTree]:
+        """(keypoints [M, 2] float64, point3D ids [M] int64 (-1: none), k-d tree of the keypoints) of a
+        registered image."""
+        if name in self.cache:
+            self.cache.move_to_end(name)
+            return self.cache[name]
+        if self.binary:
+            xy, p3d = self.model.points2D(name)
+            xy = xy - COLMAP_OFFSET
+        else:
+            pts = self.by_name[name].points2D
+            xy = np.array([p.xy for p in pts], np.float64).reshape(-1, 2) - COLMAP_OFFSET
+            p3d = np.array([p.point3D_id if p.has_point3D() else -1 for p in pts], np.int64)
+        item = (xy, p3d, cKDTree(xy) if len(xy) else None)
+        self.made += 1
+        self.cache[name] = item
+        while len(self.cache) > self.cache_images:
+            self.cache.popitem(last=False)
+        return item
+
+    def xyz(self, ids: np.ndarray) -> np.ndarray:
+        """[K, 3] float64 positions of the 3D points `ids`."""
+        if self.binary:
+            return self.model.xyz(ids)
+        return np.array([self.model.points3D[int(i)].xyz for i in ids], np.float64).reshape(-1, 3)
+
+
+def assign_to_model(index: ModelIndex, matches: dict[str, tuple[np.ndarray, np.ndarray]],
+                    radius: float) -> dict[str, np.ndarray]:
+    """{model image name: [N] index of the model keypoint each of its matched keypoints is assigned to (the
+    nearest within `radius` px, else -1)} for the registered images among `matches` (see
+    `correspondences_2d3d`)."""
+    out = {}
+    for name, (kq, kd) in matches.items():
+        if name not in index or len(kq) == 0:
+            continue
+        xy, _, tree = index.image(name)
+        out[name] = assign_to_keypoints(kd, xy, radius, tree)
+    return out
+
+
+def correspondences_2d3d(model, matches: dict[str, tuple[np.ndarray, np.ndarray]], radius: float, refine=None,
+                         index: ModelIndex | None = None, assigned: dict[str, np.ndarray] | None = None):
     """(query points [K, 2], 3D points [K, 3], point3D ids [K]) from a query's matches with model images.
 
     matches: {model image name: (query keypoints [N, 2], model-image keypoints [N, 2])}, our pixel
     convention. Each model-image keypoint is assigned to the nearest keypoint of that image in the model
     within `radius` px; those with a 3D point give a 2D-3D match. `refine` (a `QueryRefiner`) then moves
     the query points toward the features of the model keypoints they reached, leaving out those whose
-    position stays uncertain. Equal (query point, 3D point) pairs count once."""
-    by_name = {im.name: im for im in model.images.values() if im.has_pose}
+    position stays uncertain. Equal (query point, 3D point) pairs count once. index: the model's
+    `ModelIndex` (made here when None); assigned: `assign_to_model`'s result, when already known."""
+    index = ModelIndex(model) if index is None else index
+    assigned = assign_to_model(index, matches, radius) if assigned is None else assigned
     q_all, ids_all, sources = [], [], []
-    for name, (kq, kd) in matches.items():
-        im = by_name.get(name)
-        if im is None or len(kq) == 0:
+    for name, (kq, _) in matches.items():
+        if name not in assigned:
             continue
-        pts = im.points2D
-        xy = np.array([p.xy for p in pts], np.float64).reshape(-1, 2) - COLMAP_OFFSET
-        p3d = np.array([p.point3D_id if p.has_point3D() else -1 for p in pts], np.int64)
-        idx = assign_to_keypoints(kd, xy, radius)
+        xy, p3d, _ = index.image(name)
+        idx = assigned[name]
         ok = idx >= 0
         ok[ok] = p3d[idx[ok]] >= 0
         q_all.append(np.asarray(kq, np.float64)[ok])
@@ -72,8 +146,7 @@ def correspondences_2d3d(model, matches: dict[str, tuple[np.ndarray, np.ndarray]
                          return_index=True)
     first = np.sort(first)
     q, ids = q[first], ids[first]
-    xyz = np.array([model.points3D[int(i)].xyz for i in ids], np.float64).reshape(-1, 3)
-    return q, xyz, ids
+    return q, index.xyz(ids), ids
 
 
 def estimate_pose(name: str, camera, points2d: np.ndarray, points3d: np.ndarray, ransac_px: float) -> QueryResult:
@@ -121,11 +194,18 @@ class QueryRefiner:
 
 
 def localize(model, camera, name: str, matches: dict[str, tuple[np.ndarray, np.ndarray]], radius: float,
-             ransac_px: float, refine: QueryRefiner | None = None) -> QueryResult:
+             ransac_px: float, refine: QueryRefiner | None = None, index: ModelIndex | None = None,
+             assigned: dict[str, np.ndarray] | None = None) -> QueryResult:
     """One query: its matches with model images -> 2D-3D matches (refined with `refine`) -> pose (see the
-    module doc)."""
-    q, xyz, _ = correspondences_2d3d(model, matches, radius, refine)
-    return estimate_pose(name, camera, q, xyz, ransac_px)
+    module doc). index, assigned: as `correspondences_2d3d`. The result names the model images whose
+    matches reached 3D points (`pairs_used`)."""
+    index = ModelIndex(model) if index is None else index
+    assigned = assign_to_model(index, matches, radius) if assigned is None else assigned
+    q, xyz, _ = correspondences_2d3d(model, matches, radius, refine, index, assigned)
+    res = estimate_pose(name, camera, q, xyz, ransac_px)
+    res.pairs_used = [n for n, idx in assigned.items() if np.any(index.image(n)[1][idx[idx >= 0]] >= 0)]
+    return res
 
 
-__all__ = ["MIN_2D3D", "QueryResult", "correspondences_2d3d", "estimate_pose", "QueryRefiner", "localize"]
+__all__ = ["MIN_2D3D", "QueryResult", "ModelIndex", "assign_to_model", "correspondences_2d3d", "estimate_pose",
+           "QueryRefiner", "localize"]

@@ -7,7 +7,9 @@ and localize_sfm read what this package writes, unchanged.
   coordinates), `scores` [N] float32 and `image_size` [2] (width, height).
 - `matches.h5`: one group per pair, named `names_to_pair(name0, name1)` (each name with '/' made '-',
   joined by '/'), with `matches0` [N0] int32 (for each keypoint of image0 the index of its match in
-  image1, -1 for none) and `matching_scores0` [N0] float32 (0 where there is no match).
+  image1, -1 for none) and `matching_scores0` [N0] float32 (0 where there is no match). Both are stored
+  compressed (gzip level 1 after the byte shuffle; h5py and hloc read them as any dataset): a pair has as
+  many entries as image0 has keypoints, most of them -1 and 0 (measured: `benchmarks/sfm_store.py`).
 """
 
 from __future__ import annotations
@@ -20,6 +22,8 @@ import numpy as np
 
 from topicfm_jax.sfm.errors import SfmInputError
 from topicfm_jax.utils.whole_files import written_whole
+
+MATCHES_COMPRESSION = {"compression": "gzip", "compression_opts": 1, "shuffle": True}
 
 
 def names_to_pair(name0: str, name1: str, separator: str = "/") -> str:
@@ -84,8 +88,11 @@ class MatchesWriter(WholeH5):
         m0[m[:, 0]] = m[:, 1]
         s0[m[:, 0]] = np.asarray(scores, np.float32).reshape(-1)
         g = self.file.create_group(names_to_pair(name0, name1))
-        g.create_dataset("matches0", data=m0)
-        g.create_dataset("matching_scores0", data=s0)
+        for name, data in (("matches0", m0), ("matching_scores0", s0)):
+            if len(data):  # compressed: mostly -1 and 0 (module doc)
+                g.create_dataset(name, data=data, chunks=data.shape, **MATCHES_COMPRESSION)
+            else:
+                g.create_dataset(name, data=data)
         self.written()
 
 
@@ -175,5 +182,6 @@ def read_matches(path: str | Path, name0: str, name1: str) -> tuple[np.ndarray, 
     return (m[:, ::-1] if rev else m), s0[idx]
 
 
-__all__ = ["names_to_pair", "names_to_pair_old", "WholeH5", "FeaturesWriter", "MatchesWriter", "SceneFiles",
-           "write_features", "read_keypoints", "list_images", "write_matches", "find_pair", "read_matches"]
+__all__ = ["MATCHES_COMPRESSION", "names_to_pair", "names_to_pair_old", "WholeH5", "FeaturesWriter", "MatchesWriter",
+           "SceneFiles", "write_features", "read_keypoints", "list_images", "write_matches", "find_pair",
+           "read_matches"]

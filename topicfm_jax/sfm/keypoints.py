@@ -95,15 +95,18 @@ def one_to_one(idx0: np.ndarray, idx1: np.ndarray, scores: np.ndarray) -> np.nda
     return np.sort(keep[np.sort(first1)])
 
 
-def assign_to_keypoints(points: np.ndarray, keypoints: np.ndarray, radius: float) -> np.ndarray:
+def assign_to_keypoints(points: np.ndarray, keypoints: np.ndarray, radius: float,
+                        tree: cKDTree | None = None) -> np.ndarray:
     """For each point [K, 2] the index of the nearest of `keypoints` [M, 2] within `radius` px, else -1.
 
-    radius 0 still accepts positions equal to float32 rounding (1e-3 px)."""
+    radius 0 still accepts positions equal to float32 rounding (1e-3 px). tree: `cKDTree` of the keypoints
+    (float64), when already made."""
     points = np.asarray(points, np.float64).reshape(-1, 2)
     if len(points) == 0 or len(keypoints) == 0:
         return np.full(len(points), -1, np.int64)
     r = max(float(radius), 1e-3)
-    dist, idx = cKDTree(np.asarray(keypoints, np.float64)).query(points, distance_upper_bound=r * (1 + 1e-9))
+    tree = cKDTree(np.asarray(keypoints, np.float64)) if tree is None else tree
+    dist, idx = tree.query(points, distance_upper_bound=r * (1 + 1e-9))
     return np.where(np.isfinite(dist) & (dist <= r), idx, -1).astype(np.int64)
 
 

@@ -10,16 +10,20 @@ params...`); poses are written as the visual-localization benchmark's `name qw q
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 from collections import Counter
 from pathlib import Path
 
+import h5py
 import numpy as np
 
 from topicfm_jax.sfm.absolute_pose import QueryResult
 from topicfm_jax.sfm.errors import SfmInputError, require_pycolmap
 from topicfm_jax.sfm.pairs import Pair, text_lines, write_lines
+
+DESCRIPTORS_FILE = "descriptors.h5"  # retrieval descriptors of a localize run's work folder (`top_k_pairs`)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -100,7 +104,12 @@ def read_poses(path: str | Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
 
 
 def model_image_names(model) -> list[str]:
-    """Names of the model's registered images, in image-id order."""
+    """Names of the model's registered images (a pycolmap.Reconstruction or a `model_files.BinaryModel`), in
+    image-id order."""
+    from topicfm_jax.sfm.model_files import BinaryModel
+
+    if isinstance(model, BinaryModel):
+        return model.names()
     return [im.name for im in sorted(model.images.values(), key=lambda im: im.image_id) if im.has_pose]
 
 
@@ -124,17 +133,38 @@ def global_descriptor(feats) -> np.ndarray:
     return d / (np.linalg.norm(d) + 1e-8)
 
 
-def top_k_pairs(matcher, image_dir: Path, queries: list[Query], model, k: int, progress: bool = True) -> list[Pair]:
+def top_k_pairs(matcher, image_dir: Path, queries: list[Query], model, k: int, progress: bool = True,
+                work_dir: str | Path | None = None, cache=None) -> list[Pair]:
     """Each query with k model images: the most similar one by `global_descriptor` (the anchor), then the
-    anchor's most covisible images (most shared 3D points). Pairs are (model image, query)."""
+    anchor's most covisible images (most shared 3D points). Pairs are (model image, query).
+
+    work_dir: descriptors are kept in work_dir/DESCRIPTORS_FILE as they are made, and read from it by a
+    rerun (no backbone pass); cache: a `matching.FeatureCache` the extracted features are put in, so that
+    the matching that follows finds those it still holds."""
     from tqdm import tqdm
 
     from topicfm_jax.sfm.matching import read_gray
 
     names = model_image_names(model)
     co = covisibility(model)
-    bar = tqdm(names + [q.name for q in queries], desc="retrieval", unit="image", disable=not progress)
-    desc = {n: global_descriptor(matcher.extract(read_gray(image_dir, n), n)) for n in bar}
+    desc = {}
+    with contextlib.ExitStack() as stack:
+        known = None
+        if work_dir is not None:
+            Path(work_dir).mkdir(parents=True, exist_ok=True)
+            known = stack.enter_context(h5py.File(Path(work_dir) / DESCRIPTORS_FILE, "a"))
+        bar = tqdm(names + [q.name for q in queries], desc="retrieval", unit="image", disable=not progress)
+        for n in bar:
+            if known is not None and n in known:
+                desc[n] = known[n][()]
+                continue
+            feats = matcher.extract(read_gray(image_dir, n), n)
+            desc[n] = global_descriptor(feats)
+            if cache is not None:
+                cache.put(n, feats)
+            if known is not None:
+                known.create_dataset(n, data=desc[n])
+                known.flush()
     db = np.stack([desc[n] for n in names])
     pairs = []
     for q in queries:
@@ -146,41 +176,91 @@ def top_k_pairs(matcher, image_dir: Path, queries: list[Query], model, k: int, p
     return pairs
 
 
+def query_order(queries: list[Query], pairs: list[Pair]) -> list[Query]:
+    """The queries in the order they are localized: along the pair graph (reverse Cuthill-McKee), so that
+    consecutive queries share model images (whose keypoints `absolute_pose.ModelIndex` keeps); queries
+    without pairs last, in list order."""
+    from topicfm_jax.sfm.pair_order import graph_order
+
+    by_name = {q.name: q for q in queries}
+    walk = [by_name[n] for n in (graph_order(pairs) if pairs else []) if n in by_name]
+    seen = {q.name for q in walk}
+    return walk + [q for q in queries if q.name not in seen]
+
+
 def localize_queries(matcher, model, image_dir: str | Path, queries: list[Query], pairs: list[Pair], work_dir: Path,
                      weights: str, radius: float, ransac_px: float, cache_mb: float, batch: int | None = None,
-                     progress: bool = True, refine=None) -> tuple[list[QueryResult], dict]:
+                     progress: bool = True, refine=None, poses: str | Path | None = None,
+                     cache=None) -> tuple[list[QueryResult], dict]:
     """Match `pairs` ((model image, query); raw matches in work_dir, resumable), then localize every query,
     its keypoints adjusted to the model's with `refine` (`refine.RefineOptions`, mode "ka"; None or "none":
     as matched).
 
-    Returns (one QueryResult per query, in the order of `queries`; matching statistics)."""
-    from topicfm_jax.sfm.absolute_pose import QueryRefiner, localize
+    model: a pycolmap.Reconstruction, a `model_files.BinaryModel` or an `absolute_pose.ModelIndex`. The
+    queries go one at a time, in `query_order`, each reading its own pairs' matches from the store; each
+    finished query is kept in work_dir's `query_record.QueryRecord`, which a rerun continues. With `poses`
+    (the poses file's path), hloc's files of the queries are written beside it (`write_hloc_files`, prefix
+    the poses file's path without its suffix). cache: as `matching.match_pairs`.
+
+    Returns (one QueryResult per query, in the order of `queries`; the matching's statistics with the
+    localization's under "localization")."""
+    import time
+
+    from topicfm_jax.sfm.absolute_pose import ModelIndex, QueryRefiner, assign_to_model, localize
     from topicfm_jax.sfm.matching import match_pairs
+    from topicfm_jax.sfm.query_record import QUERIES_FILE, QueryRecord, query_matches, write_hloc_files
     from topicfm_jax.sfm.reconstruct import matcher_settings
     from topicfm_jax.sfm.store import MAIN_FILE, MatchStore
 
-    image_dir = Path(image_dir)
-    with MatchStore(Path(work_dir) / MAIN_FILE, matcher_settings(matcher, weights)) as store:
-        stats = match_pairs(matcher, image_dir, pairs, store, cache_mb=cache_mb, batch=batch, progress=progress,
-                            desc="query pairs")
-        by_query: dict[str, dict] = {q.name: {} for q in queries}
-        for db_name, q in pairs:
-            if store.has(db_name, q):
-                kd, kq, _ = store.read(db_name, q)
-                by_query[q][db_name] = (kq, kd)
+    t0 = time.perf_counter()
+    image_dir, work_dir = Path(image_dir), Path(work_dir)
+    index = model if isinstance(model, ModelIndex) else ModelIndex(model)
+    settings = matcher_settings(matcher, weights)
     maps = None
     if refine is not None and refine.enabled:
         from topicfm_jax.sfm.refine import DenseMaps
 
         maps = DenseMaps(refine.features, image_dir, matcher, cache_mb)
-    results = []
-    for q in queries:
-        if q.name in stats.skipped_images:
-            results.append(QueryResult(q.name, False, reason=f"image not read: {stats.skipped_images[q.name]}"))
-            continue
-        refiner = None if maps is None else QueryRefiner(maps, refine, q.name)
-        results.append(localize(model, q.camera(), q.name, by_query[q.name], radius, ransac_px, refiner))
-    return results, stats.to_dict()
+    record_settings = {"matches": settings, "radius": float(radius), "ransac_px": float(ransac_px),
+                       "refine": dataclasses.asdict(refine) if maps is not None else None,
+                       "model": {"images": len(index.registered), "points3D": index.num_points3D}}
+    with MatchStore(work_dir / MAIN_FILE, settings) as store, \
+            QueryRecord(work_dir / QUERIES_FILE, record_settings) as record:
+        stats = match_pairs(matcher, image_dir, pairs, store, cache_mb=cache_mb, batch=batch, progress=progress,
+                            desc="query pairs", cache=cache)
+        t1 = time.perf_counter()
+        of_query: dict[str, list[str]] = {q.name: [] for q in queries}
+        for db_name, q in pairs:
+            if q in of_query and store.has(db_name, q):
+                of_query[q].append(db_name)
+        results, before = {}, 0
+        for q in query_order(queries, pairs):
+            if q.name in stats.skipped_images:
+                results[q.name] = QueryResult(q.name, False, reason=f"image not read: {stats.skipped_images[q.name]}")
+                continue
+            if record.has(q.name, of_query[q.name]):
+                results[q.name] = record.result(q.name)
+                before += 1
+                continue
+            raw = {}
+            for db_name in of_query[q.name]:  # this query's matches only
+                kd, kq, s = store.read(db_name, q.name)
+                raw[db_name] = (kq, kd, s)
+            assigned = assign_to_model(index, {n: (kq, kd) for n, (kq, kd, _) in raw.items()}, radius)
+            refiner = None if maps is None else QueryRefiner(maps, refine, q.name)
+            res = localize(None, q.camera(), q.name, {n: (kq, kd) for n, (kq, kd, _) in raw.items()}, radius,
+                           ransac_px, refiner, index, assigned)
+            record.write(res, query_matches(raw, assigned, radius), of_query[q.name])
+            results[q.name] = res
+        t2 = time.perf_counter()
+        files = write_hloc_files(record, index, [q.name for q in queries], Path(poses).with_suffix("")) \
+            if poses is not None else ()
+    out = stats.to_dict()
+    out["localization"] = {"queries": len(queries), "done_before": before, "seconds": t2 - t1,
+                           "hloc_files_s": time.perf_counter() - t2, "model_images_read": index.made,
+                           "record_restarted": record.restarted, "hloc_files": [str(f) for f in files],
+                           "total_s": time.perf_counter() - t0}
+    return [results[q.name] for q in queries], out
 
 
 def write_log(path: str | Path, results: list[QueryResult], meta: dict) -> Path:
@@ -193,5 +273,5 @@ def write_log(path: str | Path, results: list[QueryResult], meta: dict) -> Path:
     return path
 
 
-__all__ = ["Query", "read_queries", "write_poses", "read_poses", "model_image_names", "covisibility",
-           "global_descriptor", "top_k_pairs", "localize_queries", "write_log"]
+__all__ = ["DESCRIPTORS_FILE", "Query", "read_queries", "write_poses", "read_poses", "model_image_names",
+           "covisibility", "global_descriptor", "top_k_pairs", "query_order", "localize_queries", "write_log"]

@@ -125,11 +125,12 @@ def read_gray(image_dir: Path, name: str) -> np.ndarray:
 
 def match_pairs(matcher, image_dir: str | Path, pairs: list[Pair], store: MatchStore, *,
                 cache_mb: float = DEFAULT_CACHE_MB, batch: int | None = None, progress: bool = True,
-                desc: str = "matching") -> MatchingStats:
+                desc: str = "matching", cache: FeatureCache | None = None) -> MatchingStats:
     """Match `pairs` of images in `image_dir` with `matcher` (a `Matcher`) into `store` (see the module doc).
 
-    Keypoints go to the store in pixels of the original images. batch None: `default_batch()`.
-    Returns `MatchingStats`.
+    Keypoints go to the store in pixels of the original images. batch None: `default_batch()`. cache: a
+    `FeatureCache` already holding some images' features (e.g. those a retrieval extracted), used instead
+    of a new one of `cache_mb`. Returns `MatchingStats`.
     """
     from topicfm_jax.utils.images import ImageReadError, InputError
 
@@ -140,7 +141,9 @@ def match_pairs(matcher, image_dir: str | Path, pairs: list[Pair], store: MatchS
     todo = [p for p in pairs if not store.has(*p)]
     stats.pairs_done_before = len(pairs) - len(todo)
     schedule = UseSchedule([])
-    cache = FeatureCache(int(cache_mb * 2**20), next_use=lambda n: schedule.next_use(n))
+    if cache is None:
+        cache = FeatureCache(int(cache_mb * 2**20))
+    cache.next_use = lambda n: schedule.next_use(n)
     bad: dict[str, str] = {}
     passes: Counter[str] = Counter()
 
