@@ -196,3 +196,15 @@ def test_fine_maps_of_the_shipped_model_bring_keypoints_back(scene):
     # the default limit on the standard error keeps most of these (textured, exact) observations
     kept = RefineOptions().max_sigma_px >= adj.sigma[adj.moved]
     assert kept.mean() > 0.5
+
+
+def test_follow_keypoints_keeps_matches_on_the_keypoints_they_matched():
+    from topicfm_jax.sfm.refine import follow_keypoints
+
+    before = np.array([[10.0, 10.0], [20.0, 10.0], [30.0, 30.0]], np.float32)
+    after = before + np.array([[0.8, -0.6], [0.0, 0.0], [-1.5, 0.4]], np.float32)  # as a refinement moved them
+    points = np.array([[10.0, 10.0], [20.4, 10.2], [30.0, 30.0], [50.0, 50.0]], np.float32)
+    out = follow_keypoints(points, before, after, radius=1.0)
+    np.testing.assert_array_equal(out[:3], after)  # each onto its keypoint's new place
+    np.testing.assert_array_equal(out[3], points[3])  # near no keypoint: stays
+    assert follow_keypoints(np.zeros((0, 2)), before, after, 1.0).shape == (0, 2)

@@ -39,9 +39,11 @@ from topicfm_jax.sfm.colmap import model_stats, read_model, subset_model, world_
 from topicfm_jax.sfm.errors import require_pycolmap
 from topicfm_jax.sfm.keypoints import scene_keypoints
 from topicfm_jax.sfm.matching import match_pairs
+from topicfm_jax.sfm.model_refine import model_keypoints
 from topicfm_jax.sfm.pairs import exhaustive_pairs
 from topicfm_jax.sfm.protocols import PROTOCOLS, apply_protocol
 from topicfm_jax.sfm.reconstruct import SfmOptions, build_model, list_images, load_raw, matcher_settings
+from topicfm_jax.sfm.refine import follow_keypoints
 from topicfm_jax.sfm.store import MAIN_FILE, MatchStore
 
 AUC_THRESHOLDS_DEG = (1, 2, 5, 10, 20)
@@ -184,15 +186,20 @@ def leave_one_out(raw: dict, image_dir: Path, names: list[str], gt_model, work: 
     for q in names:
         others = [n for n in names if n != q]
         fold = {p: v for p, v in raw.items() if q not in p}
-        sk, _ = refined(scene_keypoints(fold, opts.merge_radius, opts.merge_position, opts.min_score), refiner)
+        merged = scene_keypoints(fold, opts.merge_radius, opts.merge_position, opts.min_score)
+        sk, _ = refined(merged, refiner)
         fold_dir = work / "loo" / q.replace("/", "-")
         model, _ = build_model(image_dir, others, sk, fold_dir, opts, reference=subset_model(gt_model, set(others)))
         model, _ = model_refined(model, sk, refiner, fixed_poses=True)
+        moved = model_keypoints(model, sk).keypoints if model is not None and sk is not merged else None
         matches = {}
         for (a, b), (k0, k1, s) in raw.items():
             if q in (a, b):
                 sel = s >= opts.min_score
-                matches[b if a == q else a] = (k0[sel], k1[sel]) if a == q else (k1[sel], k0[sel])
+                other, (kq, kd) = (b, (k0[sel], k1[sel])) if a == q else (a, (k1[sel], k0[sel]))
+                if moved is not None and other in moved:  # on the keypoints they matched, where they are now
+                    kd = follow_keypoints(kd, merged.keypoints[other], moved[other], opts.merge_radius)
+                matches[other] = (kq, kd)
         query_refiner = None if refiner is None or not refiner[1].enabled else QueryRefiner(*refiner, q)
         res = localize(model, cams[q], q, matches, opts.merge_radius, ransac_px, query_refiner)
         err = (localization_error(res.rotation(), np.asarray(res.tvec), *gt[q]) if res.success

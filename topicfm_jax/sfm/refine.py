@@ -320,6 +320,20 @@ def refine_keypoints(sk: SceneKeypoints, tracks: Tracks, maps: DenseMaps,
     return out, adj, stats
 
 
+def follow_keypoints(points: np.ndarray, before: np.ndarray, after: np.ndarray, radius: float) -> np.ndarray:
+    """Points [n, 2] found at keypoints `before` [M, 2] (each the nearest within `radius` px, as
+    localization assigns matches) moved as those keypoints were moved by the refinement (`after` [M, 2]);
+    points near no keypoint stay. A query's matches with a model image were made where that image's
+    keypoints were before the refinement; this keeps them on the same keypoints after it."""
+    from topicfm_jax.sfm.keypoints import assign_to_keypoints
+
+    points = np.asarray(points, np.float32).reshape(-1, 2)
+    idx = assign_to_keypoints(points, before, radius)
+    out = points.copy()
+    out[idx >= 0] = np.asarray(after, np.float32)[idx[idx >= 0]]
+    return out
+
+
 def refine_scene(sk: SceneKeypoints, maps: DenseMaps, opts: RefineOptions) -> tuple[SceneKeypoints, dict]:
     """Tracks of `sk` and `refine_keypoints` with the dense maps `maps`: the step between the keypoint merge
     and the database. -> (refined scene keypoints, a summary: the tracks' numbers and `RefineStats`,
@@ -337,4 +351,5 @@ def refine_scene(sk: SceneKeypoints, maps: DenseMaps, opts: RefineOptions) -> tu
 __all__ = ["MODES", "FEATURES", "DEFAULT_MODE", "DEFAULT_QUERY_MODE", "DEFAULT_BOUND_PX", "DEFAULT_MAX_COST",
            "DEFAULT_MAX_SIGMA_PX", "DEFAULT_ITERATIONS", "DEFAULT_CACHE_MB", "RefineOptions", "check_options",
            "DenseMaps", "Adjustment", "features_at", "align_in_image", "within_limits", "target_features", "adjust",
-           "RefineStats", "observation_positions", "apply_adjustment", "refine_keypoints", "refine_scene"]
+           "RefineStats", "observation_positions", "apply_adjustment", "refine_keypoints", "follow_keypoints",
+           "refine_scene"]
