@@ -50,11 +50,10 @@ _sample_jit = jax.jit(sample)
 
 
 def sample_points(fmap: jax.Array, xy: np.ndarray) -> np.ndarray:
-    """`sample` at host points xy [n, 2] -> host [n, C] (padded to `bucket_size`: one compilation per bucket)."""
-    n = len(xy)
-    pad = np.zeros((bucket_size(n), 2), np.float32)
-    pad[:n] = xy
-    return np.asarray(_sample_jit(fmap, jnp.asarray(pad)))[:n]
+    """`sample` at host points xy [n, 2] -> host [n, C], in `chunks`."""
+    xy = np.asarray(xy, np.float32).reshape(-1, 2)
+    out = [np.asarray(_sample_jit(fmap, jnp.asarray(c)))[:k] for c, k in chunks(xy)]
+    return np.concatenate(out) if out else np.zeros((0, fmap.shape[-1]), np.float32)
 
 
 def _project(xy: jax.Array, start: jax.Array, bound: float) -> jax.Array:
@@ -130,9 +129,23 @@ def patch_map(image: np.ndarray, radius: int = 2, spacing: int = 1) -> np.ndarra
     return m - m.mean(-1, keepdims=True)
 
 
-def bucket_size(n: int, smallest: int = 1024) -> int:
-    """The padded point count for n points: a power of two, at least `smallest` (fewer compilations)."""
-    return max(smallest, 1 << max(0, int(n - 1).bit_length()))
+CHUNK = 8192  # points per call of the jitted functions, at most
+SMALLEST = 1024  # the smallest padded chunk
 
 
-__all__ = ["bilinear", "normalized", "sample", "sample_points", "align", "patch_map", "bucket_size"]
+def chunks(*arrays: np.ndarray):
+    """Yield ((each array's rows lo:lo + CHUNK, zero-padded to a power of two of SMALLEST to CHUNK rows),
+    number of real rows) over the rows the arrays share: a few programs per map shape, whatever the count."""
+    n = len(arrays[0])
+    for lo in range(0, n, CHUNK):
+        k = min(CHUNK, n - lo)
+        size = min(CHUNK, max(SMALLEST, 1 << (k - 1).bit_length()))
+        padded = []
+        for a in arrays:
+            p = np.zeros((size, *a.shape[1:]), a.dtype)
+            p[:k] = a[lo:lo + k]
+            padded.append(p)
+        yield (*padded, k) if len(arrays) > 1 else (padded[0], k)
+
+
+__all__ = ["bilinear", "normalized", "sample", "sample_points", "align", "patch_map", "CHUNK", "SMALLEST", "chunks"]

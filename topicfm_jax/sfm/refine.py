@@ -178,23 +178,20 @@ def align_in_image(maps: DenseMaps, name: str, points: np.ndarray, targets: np.n
     (positions [n, 2] image pixels, cost [n], sigma [n] in pixels of the image as matched)."""
     import jax.numpy as jnp
 
-    from topicfm_jax.sfm.featuremetric import align, bucket_size
+    from topicfm_jax.sfm.featuremetric import align, chunks
 
     points = np.asarray(points, np.float32).reshape(-1, 2)
-    n = len(points)
-    if n == 0:
+    if len(points) == 0:
         return points.copy(), np.zeros(0, np.float32), np.zeros(0, np.float32)
     fmap, to_map, stride = maps.get(name)
-    size = bucket_size(n)
-    start = np.zeros((size, 2), np.float32)
-    start[:n] = points * to_map
-    target = np.zeros((size, targets.shape[1]), np.float32)
-    target[:n] = targets
-    valid = np.zeros(size, bool)
-    valid[:n] = True
-    xy, _, cost, sigma = align(fmap, jnp.asarray(start), jnp.asarray(target), jnp.asarray(valid),
-                               float(opts.bound_px / stride), opts.iterations)
-    return (np.asarray(xy)[:n] / to_map).astype(np.float32), np.asarray(cost)[:n], np.asarray(sigma)[:n] * stride
+    out = []
+    for start, target, k in chunks(points * to_map, np.asarray(targets, np.float32)):
+        valid = np.arange(len(start)) < k
+        xy, _, cost, sigma = align(fmap, jnp.asarray(start), jnp.asarray(target), jnp.asarray(valid),
+                                   float(opts.bound_px / stride), opts.iterations)
+        out.append((np.asarray(xy)[:k] / to_map, np.asarray(cost)[:k], np.asarray(sigma)[:k] * stride))
+    return (np.concatenate([o[0] for o in out]).astype(np.float32), np.concatenate([o[1] for o in out]),
+            np.concatenate([o[2] for o in out]))
 
 
 def within_limits(cost: np.ndarray, sigma: np.ndarray, opts: RefineOptions) -> np.ndarray:
