@@ -288,16 +288,24 @@ def test_eval_multiview_kind(scene, tmp_path):
     (root / "manifest.json").write_text(json.dumps(manifest))
     doc = eval_main(["--weights", str(ROOT / "topicfm_jax/weights/lite"), "--manifest", str(root / "manifest.json"),
                      "--kinds", "multiview", "--methods", "topicfm,sift,orb", "--out", str(tmp_path / "ev"),
-                     "--no-progress"])
-    recs = {r["method"]: r for r in doc["multiview"]}
-    assert set(recs) == {"topicfm", "sift"}
-    t = recs["topicfm"]
-    assert t["extracted"] == 5 and t["sfm"]["registered"] == 5 and 0 <= t["sfm"]["pose_auc@5"] <= 1
-    assert t["sfm"]["pose_auc@20"] > 0.3
-    lo = t["localization"]
-    assert len(lo["queries"]) == 5 and lo["recall_5m_10deg"] >= 0.8 and lo["median_error_deg"] < 1.0
-    assert recs["sift"]["sfm"]["registered"] >= 2
+                     "--refine", "none,ka+ba", "--no-progress"])
+    recs = {(r["method"], r["refine"]): r for r in doc["multiview"]}
+    assert set(recs) == {("topicfm", "none"), ("topicfm", "ka+ba"), ("sift", "none")}  # SIFT: no refinement
+    for mode in ("none", "ka+ba"):
+        t = recs[("topicfm", mode)]
+        assert t["extracted"] == 5 and t["sfm"]["registered"] == 5
+        assert 0 <= t["sfm"]["pose_auc@1"] <= t["sfm"]["pose_auc@2"] <= t["sfm"]["pose_auc@5"] <= 1
+        assert t["sfm"]["pose_auc@20"] > 0.3
+        lo = t["localization"]
+        assert len(lo["queries"]) == 5 and lo["recall_5m_10deg"] >= 0.8 and lo["median_error_deg"] < 1.0
+    assert "refinement_s" not in recs[("topicfm", "none")]["sfm"]
+    refined = recs[("topicfm", "ka+ba")]["sfm"]
+    assert refined["refinement_s"] > 0 and refined["refinement"]["mode"] == "ka+ba" and "model" in refined["refinement"]
+    assert recs[("sift", "none")]["sfm"]["registered"] >= 2
     table = (tmp_path / "ev" / "multiview.md").read_text()
-    assert "synthetic/book | topicfm | 5/5" in table
+    assert "synthetic/book | topicfm | none | 5/5" in table and "synthetic/book | topicfm | ka+ba | 5/5" in table
+    assert "| AUC@1 | AUC@2 | AUC@5 |" in table
     saved = json.loads((tmp_path / "ev" / "multiview.json").read_text())
-    assert [r["method"] for r in saved["scenes"]] == ["topicfm", "sift"]
+    assert [(r["method"], r["refine"]) for r in saved["scenes"]] == [("topicfm", "none"), ("topicfm", "ka+ba"),
+                                                                     ("sift", "none")]
+    assert saved["meta"]["refine"] == ["none", "ka+ba"]
