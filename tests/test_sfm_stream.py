@@ -212,3 +212,32 @@ def test_reconstruct_refine_none_streams_the_merge_into_the_files_and_database(r
         for (a, b), m in ref.matches.items():
             np.testing.assert_array_equal(db.read_matches(ids[a], ids[b]), m)
     assert (out / "model").is_dir() and not (out / ".merge_pending.h5").exists()
+
+
+@pytest.mark.slow  # two subprocesses and a reconstruction
+def test_a_run_killed_while_the_merge_streams_leaves_no_file_of_its_own_and_the_rerun_makes_them(tmp_path, capsys):
+    """--refine none writes features.h5, matches.h5 and the database together as the merge streams: killed
+    after the third dataset of matches.h5, none of the three is under its final name; the rerun writes all."""
+    import subprocess
+    import sys
+
+    require_pycolmap()
+    from sfm_raw_matches import cli_settings, write_scene_matches
+    from sfm_scene import make_scene
+    from test_sfm_reliability import KILLER, subprocess_env
+
+    scene = make_scene(tmp_path / "scene", n=4)
+    out = tmp_path / "out"
+    argv = ["reconstruct", str(scene["images"]), str(out), "--no-progress", "--camera-mode", "single",
+            "--refine", "none"]
+    write_scene_matches(scene, out, cli_settings(argv))
+    killed = subprocess.run([sys.executable, "-c", KILLER, "matches", *argv], env=subprocess_env(),
+                            capture_output=True, text=True, timeout=300)
+    assert killed.returncode == -9, killed.stderr[-2000:]
+    assert [n for n in ("features.h5", "matches.h5", "database.db", "model") if (out / n).exists()] == []
+    assert (out / ".matches.h5.partial").exists() and (out / ".features.h5.partial").exists()
+    assert cli(argv) == 0
+    assert capsys.readouterr().out.startswith("4/4 images registered")
+    assert not list(out.glob(".*.partial")) and not (out / ".merge_pending.h5").exists()
+    with h5py.File(out / "features.h5", "r") as f:
+        assert len(f) == 4

@@ -197,7 +197,8 @@ def test_eval_multiview_xfeat_lg_registers_a_dev_scene(xfeat, tmp_path):
     assert len(lo["queries"]) == 8 and lo["recall_5m_10deg"] >= 0.75
     saved = json.loads((tmp_path / "multiview.json").read_text())
     assert "LighterGlue" in saved["meta"]["methods"]["xfeat_lg"]
-    assert "strecha/herz_jesu_p8 | xfeat_lg | 8/8" in (tmp_path / "multiview.md").read_text()
+    # a baseline's keypoints are not refined: its row's refine column says so
+    assert "strecha/herz_jesu_p8 | xfeat_lg | none | 8/8" in (tmp_path / "multiview.md").read_text()
 
 
 def test_baselines_is_an_extra_that_dev_includes():

@@ -157,7 +157,9 @@ def cmd_reconstruct(args) -> int:
         if radius < 0:
             raise UserError(f"--merge-radius must be >= 0 px, got {radius}")
         opts = SfmOptions(merge_radius=radius, camera_mode=args.camera_mode, cache_mb=args.cache_mb,
-                          batch=args.batch, refine=refine_options(args))
+                          batch=args.batch, refine=refine_options(args), triangulation_ba=not args.no_triangulation_ba)
+        if args.no_triangulation_ba and reference is None:
+            raise UserError("--no-triangulation-ba goes with --reference-model (it is the triangulation's)")
         if share is not None:
             line, _ = match_share(args, names, pairs, share, matcher, what)
             line += finish_shares(share, out, "reconstruct")
@@ -290,6 +292,10 @@ def add_commands(sub) -> None:
     r.add_argument("--reference-model", metavar="DIR",
                    help="COLMAP model (text or binary) with known poses and intrinsics: only triangulate, as "
                         "hloc's triangulation; the images are the model's")
+    r.add_argument("--no-triangulation-ba", action="store_true",
+                   help="with --reference-model: leave the points as triangulated, without COLMAP's bundle "
+                        "adjustment of them (which holds most of the memory and time of a large scene's "
+                        "triangulation; docs/sfm.md)")
     r.add_argument("--merge-radius", type=float, help="merge keypoints closer than this (px; default: protocol's)")
     r.add_argument("--camera-mode", default="auto", choices=["auto", "single", "per_image"],
                    help="COLMAP cameras for a reconstruction from scratch (default auto, as hloc)")

@@ -227,14 +227,21 @@ def incremental_mapping(db_path: Path, image_dir: Path, out_dir: Path):
     return max(recs.values(), key=lambda r: (r.num_reg_images(), r.num_points3D()))
 
 
-def triangulate(model, db_path: Path, image_dir: Path, out_dir: Path):
-    """3D points from the database's verified matches with the poses and intrinsics of `model` fixed."""
+def triangulate(model, db_path: Path, image_dir: Path, out_dir: Path, bundle_adjust: bool = True):
+    """3D points from the database's verified matches with the poses and intrinsics of `model` fixed.
+
+    COLMAP's point triangulator then bundle-adjusts the points (poses fixed), merging and completing tracks,
+    up to 5 rounds; bundle_adjust=False leaves the points as triangulated (at TopicFM's keypoint density
+    that adjustment holds most of the triangulation's memory and time: `benchmarks/sfm_scale.py`)."""
     pycolmap = require_pycolmap()
     pycolmap.set_random_seed(SEED)
     out_dir.mkdir(parents=True, exist_ok=True)
+    opts = mapper_options()
+    if not bundle_adjust:
+        opts.ba_global_max_refinements = 0
     with quiet_logs():
         return pycolmap.triangulate_points(model, db_path, image_dir, out_dir, clear_points=True,
-                                           options=mapper_options(), refine_intrinsics=False)
+                                           options=opts, refine_intrinsics=False)
 
 
 def empty_copy(model):

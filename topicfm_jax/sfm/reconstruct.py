@@ -51,6 +51,7 @@ class SfmOptions:
     cache_mb: float = DEFAULT_CACHE_MB
     batch: int | None = None  # pairs per pair-stage call (None: 1 on the CPU, 8 on a GPU)
     refine: RefineOptions = RefineOptions()  # the track refinement (`refine`); mode "none" skips it
+    triangulation_ba: bool = True  # with a reference model: COLMAP's adjustment of the points (`colmap.triangulate`)
 
 
 def list_images(image_dir: str | Path) -> list[str]:
@@ -149,7 +150,8 @@ def build_model(image_dir: Path, names: list[str], sk: SceneKeypoints | Streamed
     if reference is None:
         model = colmap.incremental_mapping(db, image_dir, work_dir / "mapper")
     else:
-        model = colmap.triangulate(colmap.empty_copy(reference), db, image_dir, work_dir / "triangulation")
+        model = colmap.triangulate(colmap.empty_copy(reference), db, image_dir, work_dir / "triangulation",
+                                   opts.triangulation_ba)
     t3 = time.perf_counter()
     if model is not None:
         with written_whole(model_dir, folder=True) as tmp:

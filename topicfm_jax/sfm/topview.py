@@ -41,9 +41,12 @@ def draw_top_view(model, path: str | Path, title: str = "", seed: int = 0) -> Pa
     centres = np.array([im.projection_center() for im in ims]).reshape(-1, 3)
     ups = np.array([-im.cam_from_world().rotation.matrix()[1] for im in ims]).reshape(-1, 3)
     looks = np.array([im.viewing_direction() for im in ims]).reshape(-1, 3)
-    pts = np.array([p.xyz for p in model.points3D.values()]).reshape(-1, 3)
-    if len(pts) > MAX_POINTS:
-        pts = pts[np.random.default_rng(seed).choice(len(pts), MAX_POINTS, replace=False)]
+    if model.num_points3D() > MAX_POINTS:  # the subset first: a large model's points are never all copied out
+        ids = np.fromiter(model.points3D.keys(), np.int64, model.num_points3D())  # the order of .values()
+        ids = ids[np.random.default_rng(seed).choice(len(ids), MAX_POINTS, replace=False)]
+        pts = np.array([model.points3D[int(i)].xyz for i in ids]).reshape(-1, 3)
+    else:
+        pts = np.array([p.xyz for p in model.points3D.values()]).reshape(-1, 3)
     fig, ax = plt.subplots(figsize=(8, 8), dpi=110)
     if len(ims):
         axes = view_axes(centres, ups, pts)

@@ -1,0 +1,84 @@
+"""The simulation of `benchmarks/sfm_scale.py` at N = 50: a synthetic street, raw matches in TopicFM's pattern
+written into the stores as if matched, then `reconstruct` against the known poses (streamed merge, files,
+database, COLMAP's verification and triangulation with its bundle adjustment, reconstruct's default) and
+`localize` of synthetic queries: every image triangulated, every query within 0.25 m and 2 degrees."""
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import require_pycolmap
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def sfm_scale():
+    require_pycolmap()
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import sfm_scale
+
+    return sfm_scale
+
+
+def test_synthetic_matches_follow_topicfms_pattern(sfm_scale):
+    scene = sfm_scale.Street(200, 5, seed=3)
+    names = {n for p in scene.pairs for n in p}
+    assert names == set(scene.names) and len(set(map(frozenset, scene.pairs))) == len(scene.pairs)
+    firsts = {n: 0 for n in scene.names}
+    for a, _ in scene.pairs:
+        firsts[a] += 1
+    counts = {n: sum(n in p for p in scene.pairs) for n in scene.names}
+    # each image with its 20 most covisible (fewer where fewer images see its facade: at the street's ends)
+    assert np.median(list(counts.values())) >= sfm_scale.PAIRS_PER_IMAGE and min(counts.values()) >= 5
+    assert np.mean([firsts[n] / counts[n] for n in scene.names]) == pytest.approx(0.5, abs=0.1)
+    assert all(a.startswith("db/") and b.startswith("query/") for a, b in scene.query_pairs)
+    rng = np.random.default_rng(0)
+    a, b = scene.pairs[len(scene.pairs) // 2]
+    k0, k1, s = scene.pair_matches(a, b, rng)
+    assert 1350 <= len(s) <= 1650 and k0.dtype == k1.dtype == s.dtype == np.float32
+    assert np.all(k0 % sfm_scale.CELL == 0)  # image0: the coarse grid
+    assert np.all((s >= 0.2) & (s <= 1.0))
+    # image1: the projection of the facade point image0 sees there, 0.5 px of noise, 10-20% outliers
+    X, hit = sfm_scale.back_project(*scene.pose(a), k0.astype(np.float64))
+    uv, seen = sfm_scale.project(*scene.pose(b), X)
+    assert hit.all() and seen.all()
+    err = np.linalg.norm(k1 - uv, axis=1)
+    inlier = err < 3.0
+    assert 0.78 <= inlier.mean() <= 0.92
+    assert np.sqrt(np.mean(err[inlier] ** 2)) == pytest.approx(0.5 * np.sqrt(2), rel=0.1)
+
+
+@pytest.mark.slow  # ~60 s on 2 cores: COLMAP's verification and triangulation of 415 pairs
+def test_fifty_images_all_triangulated_and_every_query_localized(sfm_scale, tmp_path):
+    r = sfm_scale.run_size(50, 20, tmp_path, seed=0, triangulation_ba=True)
+    assert r["registered"] == 50 and r["triangulated_images"] == 50 and r["registration_ok"]
+    assert r["localized"] == r["queries"] == 20 and r["localization_ok"]
+    assert r["median_point_error_m"] < 0.01 and r["mean_reprojection_error"] < 1.0
+    assert r["median_query_error"][0] < 0.02 and r["median_query_error"][1] < 0.1  # m, deg
+    stages = r["stages"]
+    for stage in ("merge + files + database", "verification (COLMAP)", "triangulation (COLMAP)", "localization"):
+        assert stages[stage]["seconds"] > 0 and stages[stage]["peak_rss_mb"] > 0, stage
+    assert r["peak_rss_mb"] == max(s["peak_rss_mb"] for s in stages.values())
+    k = r["keypoints"]
+    assert k["raw_observations"] == 2 * r["raw_matches"] and 0 < k["merged"] < k["raw_observations"]
+    assert 0 < k["peak_pending_pairs"] < r["pairs"] // 2  # the merge's order: a band of the street waits
+
+
+def test_no_triangulation_ba_goes_with_a_reference_model(tmp_path, capsys):
+    """--no-triangulation-ba is the triangulation's: without --reference-model, one line naming it and exit 2,
+    before any matching."""
+    require_pycolmap()
+    import cv2
+
+    from topicfm_jax.cli.main import main as cli
+
+    images = tmp_path / "images"
+    images.mkdir()
+    for k in range(2):
+        cv2.imwrite(str(images / f"{k}.png"), np.zeros((64, 64), np.uint8))
+    code = cli(["reconstruct", str(images), str(tmp_path / "out"), "--no-triangulation-ba", "--no-progress"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "--no-triangulation-ba" in err[0] and "--reference-model" in err[0]
+    assert not (tmp_path / "out" / "raw_matches.h5").exists()
