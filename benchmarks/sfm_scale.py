@@ -332,7 +332,8 @@ def watch_reconstruct(stages: Stages, stop_after: str | None = None):
     from topicfm_jax.sfm import colmap, reconstruct
 
     real = {"verify": colmap.verify_matches, "triangulate": colmap.triangulate,
-            "merge": reconstruct.StreamedMerge.__call__}
+            "blocks": reconstruct.triangulate_in_blocks, "merge": reconstruct.StreamedMerge.__call__}
+    stage = "triangulation (COLMAP)"  # in blocks: COLMAP's block by block and the model written as they come
 
     def verify(*a, **k):
         stages.start("verification (COLMAP)")
@@ -340,13 +341,18 @@ def watch_reconstruct(stages: Stages, stop_after: str | None = None):
         stages.start("reconstruct: rest")
         return out
 
-    def triangulate(*a, **k):
-        if stop_after == "verification":
-            raise StopAfter(stop_after)
-        stages.start("triangulation (COLMAP)")
-        out = real["triangulate"](*a, **k)
-        stages.start("reconstruct: rest")
-        return out
+    def triangulating(which):
+        def run(*a, **k):
+            if stages.current is not None and stages.current[0] == stage:  # a block of triangulate_in_blocks
+                return real[which](*a, **k)
+            if stop_after == "verification":
+                raise StopAfter(stop_after)
+            stages.start(stage)
+            out = real[which](*a, **k)
+            stages.start("reconstruct: rest")
+            return out
+
+        return run
 
     def merge(self, sinks):
         stages.start("merge + files + database")
@@ -354,11 +360,12 @@ def watch_reconstruct(stages: Stages, stop_after: str | None = None):
         stages.start("reconstruct: rest")
         return out
 
-    colmap.verify_matches, colmap.triangulate, reconstruct.StreamedMerge.__call__ = verify, triangulate, merge
+    colmap.verify_matches, colmap.triangulate = verify, triangulating("triangulate")
+    reconstruct.triangulate_in_blocks, reconstruct.StreamedMerge.__call__ = triangulating("blocks"), merge
 
     def undo():
         colmap.verify_matches, colmap.triangulate = real["verify"], real["triangulate"]
-        reconstruct.StreamedMerge.__call__ = real["merge"]
+        reconstruct.triangulate_in_blocks, reconstruct.StreamedMerge.__call__ = real["blocks"], real["merge"]
 
     return undo
 
@@ -367,13 +374,16 @@ def watch_reconstruct(stages: Stages, stop_after: str | None = None):
 
 
 def run_size(images: int, queries: int, work: Path, seed: int = 0, progress: bool = False,
-             triangulation_ba: bool = False, stop_after: str | None = None) -> dict:
+             triangulation_ba: bool = False, stop_after: str | None = None, triangulation_block: int | None = None
+             ) -> dict:
     """The whole run of one size in this process -> its numbers (module doc). stop_after "verification": no
-    triangulation and no localization (for a size whose triangulation does not fit the machine)."""
+    triangulation and no localization. triangulation_block: images per block of the triangulation (None:
+    reconstruct's default; 0: the whole model at once, COLMAP's memory growing with the scene)."""
     stages = Stages()
     stages.start("setup (imports, matcher)")
     from topicfm_jax import Matcher
-    from topicfm_jax.sfm import colmap
+    from topicfm_jax.sfm.block_triangulation import DEFAULT_BLOCK_IMAGES
+    from topicfm_jax.sfm.model_files import BinaryModel
     from topicfm_jax.sfm.protocols import PROTOCOLS, apply_protocol
     from topicfm_jax.sfm.reconstruct import SfmOptions, matcher_settings, reconstruct
     from topicfm_jax.sfm.refine import RefineOptions
@@ -395,8 +405,9 @@ def run_size(images: int, queries: int, work: Path, seed: int = 0, progress: boo
 
     stages.start("reconstruct: rest")
     undo = watch_reconstruct(stages, stop_after)
+    block = DEFAULT_BLOCK_IMAGES if triangulation_block is None else triangulation_block
     opts = SfmOptions(merge_radius=proto.merge_radius, batch=1, refine=RefineOptions(mode="none"),
-                      triangulation_ba=triangulation_ba)
+                      triangulation_ba=triangulation_ba, triangulation_block=block)
     try:
         summary = reconstruct(matcher, image_dir, out, scene.pairs, scene.names, weights="shipped", opts=opts,
                               reference=scene.reference_model(), progress=progress)
@@ -409,16 +420,17 @@ def run_size(images: int, queries: int, work: Path, seed: int = 0, progress: boo
     loc_summary = localize_scene(scene, matcher, out / "model", image_dir, loc, proto, progress)
     stages.stop()
 
-    model = colmap.read_model(out / "model")
-    per_image = {im.name: im.num_points3D for im in model.images.values()}
-    triangulated = sum(per_image.get(n, 0) >= MIN_TRIANGULATED for n in scene.names)
+    model = BinaryModel(out / "model")  # in parts: a model of this size does not fit in memory whole
+    seen = {n: model.points2D(n)[1] for n in scene.names if n in model.images}
+    triangulated = sum(int((ids >= 0).sum()) >= MIN_TRIANGULATED for ids in seen.values())
     errors = loc_summary.pop("errors")
     within = [e is not None and e[0] <= TARGET_M and e[1] <= TARGET_DEG for e in errors]
-    point_err = facade_error(model)
+    point_err = facade_error(model, np.unique(np.concatenate([ids[ids >= 0] for ids in seen.values()] or [[]])))
+    del seen
     rows = stages.rows
     return {
-        "triangulation_ba": triangulation_ba, "images": images, "pairs": len(scene.pairs), "queries": queries,
-        "query_pairs": len(scene.query_pairs),
+        "triangulation_ba": triangulation_ba, "triangulation_blocks": summary["triangulation_blocks"],
+        "images": images, "pairs": len(scene.pairs), "queries": queries, "query_pairs": len(scene.query_pairs),
         "raw_matches": db_matches, "query_raw_matches": q_matches,
         "registered": summary["registered"], "triangulated_images": int(triangulated),
         "points3D": summary["points3D"], "observations": summary["observations"],
@@ -454,12 +466,11 @@ def stopped_early(scene: Street, stages: Stages, db_matches: int, q_matches: int
             "registration_ok": None, "localization_ok": None}
 
 
-def facade_error(model, sample: int = 100_000) -> float:
-    """Median distance (m, across the street) of the model's 3D points (a random `sample` of them) from the
-    facade they lie on."""
-    ids = np.fromiter(model.points3D.keys(), np.int64, model.num_points3D())
-    ids = np.random.default_rng(0).permutation(ids)[:sample]
-    xyz = np.array([model.points3D[int(i)].xyz for i in ids]).reshape(-1, 3)
+def facade_error(model, ids: np.ndarray, sample: int = 100_000) -> float:
+    """Median distance (m, across the street) of the 3D points `ids` of the model (`model_files.BinaryModel`; a
+    random `sample` of them) from the facade they lie on."""
+    ids = np.random.default_rng(0).permutation(np.asarray(ids, np.int64))[:sample]
+    xyz = model.xyz(ids).reshape(-1, 3)
     if not len(xyz):
         return float("nan")
     return float(np.median(np.abs(np.abs(xyz[:, 0]) - (HALF_WIDTH + relief(xyz[:, 1], xyz[:, 2])))))
@@ -538,7 +549,10 @@ def describe(r: dict) -> str:
         return (f"N={r['images']}: {r['pairs']} pairs, {r['raw_matches']:,} raw matches, "
                 f"{r['keypoints']['merged']:,} keypoints, {r['verified_pairs']} verified pairs; stopped after the "
                 f"{r['stopped_after']} (no triangulation, no localization); peak RSS {r['peak_rss_mb']:,.0f} MB")
-    return (f"N={r['images']}: {r['pairs']} pairs, {r['raw_matches']:,} raw matches; "
+    b = r.get("triangulation_blocks")
+    how = (f"triangulated in {b['blocks']} blocks of {b['block_images']} images (<= {b['largest_block_with_margin']} "
+           "with the margin)" if b else "triangulated whole")
+    return (f"N={r['images']}: {r['pairs']} pairs, {r['raw_matches']:,} raw matches, {how}; "
             f"{r['registered']}/{r['images']} registered, {r['triangulated_images']} triangulated "
             f"(>= {MIN_TRIANGULATED} observations), {r['points3D']:,} points, "
             f"reprojection {r['mean_reprojection_error']:.3f} px, points {1000 * r['median_point_error_m']:.1f} mm "
@@ -562,6 +576,8 @@ def main(argv=None) -> int:
     p.add_argument("--triangulation-ba", choices=("on", "off"), default="off",
                    help="COLMAP's bundle adjustment of the triangulated points (reconstruct's default: on; "
                         "default here: off, see the module doc)")
+    p.add_argument("--triangulation-block", type=int, metavar="N",
+                   help="images per block of the triangulation (default: reconstruct's; 0: the whole model at once)")
     p.add_argument("--stop-after", choices=("verification",),
                    help="end a size after COLMAP's verification (no triangulation, no localization)")
     p.add_argument("--report", nargs="+", metavar="JSON", help="print the table of earlier runs' --json files")
@@ -584,7 +600,7 @@ def main(argv=None) -> int:
         with tempfile.TemporaryDirectory(prefix="sfm_scale_") as tmp:
             work = Path(args.work) if args.work else Path(tmp)
             r = run_size(args.images, q, work, args.seed, args.progress, args.triangulation_ba == "on",
-                         args.stop_after)
+                         args.stop_after, args.triangulation_block)
         results = [r]
     else:
         results = []
@@ -593,6 +609,8 @@ def main(argv=None) -> int:
                 out = Path(tmp) / "r.json"
                 cmd = [sys.executable, __file__, "--images", str(n), "--json", str(out), "--seed", str(args.seed),
                        "--triangulation-ba", args.triangulation_ba]
+                if args.triangulation_block is not None:
+                    cmd += ["--triangulation-block", str(args.triangulation_block)]
                 if args.work:
                     cmd += ["--work", str(Path(args.work) / str(n))]
                 proc = subprocess.run(cmd, env=dict(os.environ))

@@ -100,6 +100,12 @@ def test_match_pairs_auto_in_a_slurm_array_task_and_the_refusals(scene, tmp_path
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1 and "reconstruct --shard needs every share in one JAX runtime" in err[0]
     assert f"with {SLURM_ARRAY}, run match-pairs --shard, then merge-shards and reconstruct" in err[0]
+    q = tmp_path / "q.txt"
+    code = cli(["localize", str(scene["gt"]), str(scene["images"]), str(q), str(tmp_path / "p.txt"), "--shard",
+                "auto", "--no-progress"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "localize --shard needs every share in one JAX runtime" in err[0]
+    assert "merge-shards WORK and localize with --work WORK" in err[0] and not (tmp_path / "p.txt").exists()
 
 
 # ----------------------------------------------------------------------------- 2 processes, JAX's runtime
@@ -177,3 +183,29 @@ def test_reconstruct_auto_in_two_processes_of_an_srun_step(scene, tmp_path):
     assert len(o0.strip().splitlines()) == 1 and o0.startswith("4/4 images registered"), o0
     assert done_pairs(out / "raw_matches.h5") == {frozenset(p) for p in exhaustive_pairs(scene["names"])}
     assert (out / "model").is_dir()
+
+    # localize --shard auto against that model, joined by flags: each process matches its share of the query
+    # pairs into the work folder, process 0 merges them and localizes
+    images = tmp_path / "images"
+    images.mkdir()
+    for n in scene["names"]:
+        (images / n).write_bytes((scene["images"] / n).read_bytes())
+    (images / "query.png").write_bytes((scene["images"] / scene["names"][2]).read_bytes())
+    K, (h, w) = scene["K"], scene["hw"]
+    queries = tmp_path / "queries.txt"
+    queries.write_text(f"query.png PINHOLE {w} {h} {K[0, 0]} {K[1, 1]} {K[0, 2] + 0.5} {K[1, 2] + 0.5}\n")
+    poses, work, port = tmp_path / "poses.txt", tmp_path / "poses_work", free_port()
+
+    def loc(i):
+        return [sys.executable, "-m", "topicfm_jax.cli", "localize", str(out / "model"), str(images), str(queries),
+                str(poses), "--shard", "auto", "--resize", "192", "--no-progress", "--coordinator",
+                f"127.0.0.1:{port}", "--num-processes", "2", "--process-id", str(i)]
+
+    (r0, o0, e0), (r1, o1, e1) = run_two(loc, lambda i: {}, tmp_path)
+    assert r0 == 0 and r1 == 0, (e0[-3000:], e1[-3000:])
+    assert len(o1.strip().splitlines()) == 1 and "process 0 merges the shards and localizes the queries" in o1
+    assert "all 2 shards done, 4 pairs merged" in e0 and o0.startswith("1/1 queries localized"), (o0, e0[-2000:])
+    a, b = done_pairs(shard_path(work, 0, 2)), done_pairs(shard_path(work, 1, 2))
+    assert a and b and not a & b and a | b == done_pairs(work / "raw_matches.h5")
+    assert done_pairs(work / "raw_matches.h5") == {frozenset((n, "query.png")) for n in scene["names"]}
+    assert poses.read_text().split()[0] == "query.png"

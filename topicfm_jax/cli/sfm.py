@@ -3,7 +3,7 @@ matches (`topicfm_jax.sfm`).
 
     topicfm-jax reconstruct IMAGES OUT [--exhaustive | --sequential N | --pairs FILE] [--reference-model DIR]
                 [--shard auto]   (one share per process of JAX's runtime; process 0 merges and maps)
-    topicfm-jax localize MODEL IMAGES QUERIES POSES [--top-k K | --pairs FILE]
+    topicfm-jax localize MODEL IMAGES QUERIES POSES [--top-k K | --pairs FILE] [--shard auto]   (process 0 localizes)
     topicfm-jax match-pairs IMAGES OUT --shard I/N|auto ...   (one share of the pairs; then merge-shards OUT,
                 which process 0 does itself when every share is a process of one JAX runtime)
     topicfm-jax merge-shards OUT
@@ -126,6 +126,21 @@ def stopped(e: KeyboardInterrupt, command: str) -> int:
     return EXIT_CODE
 
 
+def joined_share(args, command: str, instead: str):
+    """This process's share when `command` runs with --shard (every share a process of one JAX runtime, which
+    wait for each other), else None; --shard I/N or a SLURM array: one line saying what to run `instead`."""
+    if args.shard is None:
+        if args.coordinator or args.num_processes is not None or args.process_id is not None:
+            raise UserError("--coordinator, --num-processes and --process-id go with --shard auto")
+        return None
+    share = resolve_share(args)
+    if not share.together:
+        given = "--shard I/N" if share.source == "--shard" else share.source
+        raise UserError(f"{command} --shard needs every share in one JAX runtime, whose processes wait for each "
+                        f"other (--shard auto under srun, mpirun or --coordinator); with {given}, run {instead}")
+    return share
+
+
 def cmd_reconstruct(args) -> int:
     try:
         from topicfm_jax.sfm import colmap
@@ -133,16 +148,7 @@ def cmd_reconstruct(args) -> int:
         from topicfm_jax.sfm.reconstruct import SfmOptions, check_images_exist, list_images, reconstruct
 
         require_pycolmap()  # before any matching
-        share = None
-        if args.shard is not None:
-            share = resolve_share(args)
-            if not share.together:
-                given = "--shard I/N" if share.source == "--shard" else share.source
-                raise UserError(f"reconstruct --shard needs every share in one JAX runtime, whose processes wait for "
-                                f"each other (--shard auto under srun, mpirun or --coordinator); with {given}, run "
-                                "match-pairs --shard, then merge-shards and reconstruct")
-        elif args.coordinator or args.num_processes is not None or args.process_id is not None:
-            raise UserError("--coordinator, --num-processes and --process-id go with --shard auto")
+        share = joined_share(args, "reconstruct", "match-pairs --shard, then merge-shards and reconstruct")
         image_dir, out = Path(args.images), Path(args.out)
         reference = None
         if args.reference_model:
@@ -157,9 +163,13 @@ def cmd_reconstruct(args) -> int:
         if radius < 0:
             raise UserError(f"--merge-radius must be >= 0 px, got {radius}")
         opts = SfmOptions(merge_radius=radius, camera_mode=args.camera_mode, cache_mb=args.cache_mb,
-                          batch=args.batch, refine=refine_options(args), triangulation_ba=not args.no_triangulation_ba)
+                          batch=args.batch, refine=refine_options(args), triangulation_ba=not args.no_triangulation_ba,
+                          triangulation_block=args.triangulation_block)
         if args.no_triangulation_ba and reference is None:
             raise UserError("--no-triangulation-ba goes with --reference-model (it is the triangulation's)")
+        if args.triangulation_block < 0:
+            raise UserError(f"--triangulation-block must be >= 0 images (0: never in blocks), got "
+                            f"{args.triangulation_block}")
         if share is not None:
             line, _ = match_share(args, names, pairs, share, matcher, what)
             line += finish_shares(share, out, "reconstruct")
@@ -198,6 +208,8 @@ def cmd_localize(args) -> int:
         from topicfm_jax.sfm.reconstruct import check_images_exist
 
         require_pycolmap()
+        share = joined_share(args, "localize", "match-pairs --shard on the query pairs into the work folder, then "
+                             "merge-shards WORK and localize with --work WORK")
         image_dir, poses = Path(args.images), Path(args.poses)
         if args.top_k is None and is_binary_model(args.model):  # read in parts: a model too large to load whole
             model = BinaryModel(args.model)
@@ -233,6 +245,13 @@ def cmd_localize(args) -> int:
                                 work_dir=work, cache=cache)
         else:
             pairs = [(n, q.name) for q in queries for n in names if n != q.name]
+        if share is not None:  # each process matches its share into the work folder; process 0 localizes
+            line, _ = match_share(args, names + sorted(qnames), pairs, share, matcher, what, folder=work)
+            line += finish_shares(share, work, "localize")
+            if share.index:
+                print(line)
+                return 0
+            print(line, file=sys.stderr)
         results, stats = localize_queries(matcher, model, image_dir, queries, pairs, work, what, radius, ransac,
                                           args.cache_mb, args.batch, progress=not args.no_progress,
                                           refine=refine, poses=poses, cache=cache)
@@ -283,6 +302,7 @@ def cmd_merge_shards(args) -> int:
 
 
 def add_commands(sub) -> None:
+    from topicfm_jax.sfm.block_triangulation import DEFAULT_BLOCK_IMAGES
     from topicfm_jax.sfm.refine import DEFAULT_MODE, DEFAULT_QUERY_MODE
 
     r = sub.add_parser("reconstruct", help="SfM: match image pairs, COLMAP incremental mapping (or triangulation)")
@@ -296,6 +316,10 @@ def add_commands(sub) -> None:
                    help="with --reference-model: leave the points as triangulated, without COLMAP's bundle "
                         "adjustment of them (which holds most of the memory and time of a large scene's "
                         "triangulation; docs/sfm.md)")
+    r.add_argument("--triangulation-block", type=int, default=DEFAULT_BLOCK_IMAGES, metavar="N",
+                   help="with --reference-model of more than N images: triangulate N images at a time, so that "
+                        f"memory is bounded by a block (default {DEFAULT_BLOCK_IMAGES}, about 2 GB at TopicFM's "
+                        "density; 0: the whole model at once; docs/sfm.md)")
     r.add_argument("--merge-radius", type=float, help="merge keypoints closer than this (px; default: protocol's)")
     r.add_argument("--camera-mode", default="auto", choices=["auto", "single", "per_image"],
                    help="COLMAP cameras for a reconstruction from scratch (default auto, as hloc)")
@@ -324,6 +348,7 @@ def add_commands(sub) -> None:
     add_refine_options(lo, "none, ka (each query keypoint adjusted to the model keypoint it matched)",
                        DEFAULT_QUERY_MODE)
     add_model_options(lo)
+    add_shard_options(lo, None)
     lo.set_defaults(func=cmd_localize)
 
     m = sub.add_parser("match-pairs", help="match one shard of the pairs (for many processes or machines)")

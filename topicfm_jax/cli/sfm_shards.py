@@ -1,4 +1,4 @@
-"""The share of the pairs one process matches, for `match-pairs` and `reconstruct` (`--shard I/N | auto`):
+"""The share of the pairs one process matches, for `match-pairs`, `reconstruct` and `localize` (`--shard I/N | auto`):
 the options, matching the share into its shard file, and, when every share is a process of one JAX
 runtime, waiting for all and merging the shards (process 0)."""
 
@@ -29,8 +29,9 @@ def resolve_share(args):
                          process_id=args.process_id)
 
 
-def match_share(args, names, pairs, share, matcher, what):
-    """Match this process's share of `pairs` into OUT/raw_matches.shard-I-of-N.h5. -> (the line to print, path)."""
+def match_share(args, names, pairs, share, matcher, what, folder=None):
+    """Match this process's share of `pairs` into FOLDER/raw_matches.shard-I-of-N.h5 (FOLDER: args.out unless
+    given; localize's: its work folder). -> (the line to print, path)."""
     from topicfm_jax.sfm.matching import match_pairs
     from topicfm_jax.sfm.pair_order import cache_order
     from topicfm_jax.sfm.pairs import shard_pairs
@@ -40,7 +41,7 @@ def match_share(args, names, pairs, share, matcher, what):
     index, count = share.index, share.count
     # every shard orders the same list the same way, then takes its block: disjoint, together complete
     mine = shard_pairs(cache_order(pairs, len(names) + 1), index, count)
-    path = shard_path(args.out, index, count)
+    path = shard_path(args.out if folder is None else folder, index, count)
     with MatchStore(path, matcher_settings(matcher, what)) as store:
         store.file.attrs["shard"] = json.dumps({"index": index, "count": count, "pairs": len(mine),
                                                 "all_pairs": len(pairs)})
@@ -65,7 +66,8 @@ def finish_shares(share, out, command: str) -> str:
             path, copied = merge_shards(out, share.count)
             note = f"; all {share.count} shards done, {copied} pairs merged into {path}"
         else:
-            note = "; process 0 merges the shards" + (" and builds the model" if command == "reconstruct" else "")
+            then = {"reconstruct": " and builds the model", "localize": " and localizes the queries"}
+            note = "; process 0 merges the shards" + then.get(command, "")
     if share.joined:
         leave()
     return note

@@ -24,6 +24,7 @@ import time
 from pathlib import Path
 
 from topicfm_jax.sfm import colmap, hloc_files
+from topicfm_jax.sfm.block_triangulation import DEFAULT_BLOCK_IMAGES, triangulate_in_blocks
 from topicfm_jax.sfm.errors import SfmInputError
 from topicfm_jax.sfm.keypoint_stream import MergeStats, TimedSink, replay, stream_keypoints, streamed_scene_keypoints
 from topicfm_jax.sfm.keypoints import SceneKeypoints
@@ -52,6 +53,9 @@ class SfmOptions:
     batch: int | None = None  # pairs per pair-stage call (None: 1 on the CPU, 8 on a GPU)
     refine: RefineOptions = RefineOptions()  # the track refinement (`refine`); mode "none" skips it
     triangulation_ba: bool = True  # with a reference model: COLMAP's adjustment of the points (`colmap.triangulate`)
+    # with a reference model of more images than this: triangulated in blocks of this many (`block_triangulation`;
+    # 0: never)
+    triangulation_block: int = DEFAULT_BLOCK_IMAGES
 
 
 def list_images(image_dir: str | Path) -> list[str]:
@@ -147,17 +151,24 @@ def build_model(image_dir: Path, names: list[str], sk: SceneKeypoints | Streamed
     db = work_dir / "database.db"
     t2 = time.perf_counter()
     model_dir = work_dir / "model"
+    blocked = None
     if reference is None:
         model = colmap.incremental_mapping(db, image_dir, work_dir / "mapper")
+    elif 0 < opts.triangulation_block < reference.num_reg_images():
+        with written_whole(model_dir, folder=True) as tmp:  # written block by block; the model is light
+            model, blocked = triangulate_in_blocks(reference, db, image_dir, work_dir / "triangulation", tmp, pairs,
+                                                   opts.triangulation_block, opts.triangulation_ba)
     else:
         model = colmap.triangulate(colmap.empty_copy(reference), db, image_dir, work_dir / "triangulation",
                                    opts.triangulation_ba)
     t3 = time.perf_counter()
-    if model is not None:
+    if model is not None and blocked is None:
         with written_whole(model_dir, folder=True) as tmp:
             model.write(tmp)
     out = {"database_s": t_ids + sinks[0].seconds, "verification_s": t2 - t1, "mapping_s": t3 - t2,
            "verified_pairs": verified}
+    if blocked is not None:
+        out["blocks"] = blocked
     if merge is not None:
         out.update(merge=merge.to_dict(), keypoints_s=merge.read_seconds + merge.merge_seconds, files_s=files_s)
     return model, out
@@ -191,14 +202,20 @@ def reconstruct(matcher, image_dir: str | Path, out_dir: str | Path, pairs: list
         else:  # streamed: features.h5, matches.h5 and the database written as the merge gives them
             model, secs = build_model(image_dir, usable, merge, out_dir, opts, reference, files=True)
             sk = None
+    blocked = secs.pop("blocks", None)  # the model in memory is then light (poses, a sample of the points)
     if model is not None and opts.refine.mode == "ka+ba":
         from topicfm_jax.sfm.model_refine import model_keypoints, refine_model
 
+        if blocked is not None:  # the model step adjusts the whole model's tracks
+            model, blocked = colmap.read_model(out_dir / "model"), None
         model, refinement["model"] = refine_model(model, sk, maps, opts.refine, fixed_poses=reference is not None)
         write_hloc(out_dir, model_keypoints(model, sk))
         with written_whole(out_dir / "model", folder=True) as tmp:
             model.write(tmp)
     stats = colmap.model_stats(model, len(names))
+    if blocked is not None:
+        stats = colmap.ModelStats(blocked["registered"], len(names), blocked["points3D"], blocked["observations"],
+                                  blocked["mean_track_length"], blocked["mean_reprojection_error"])
     m = secs.pop("merge")
     summary = {
         **stats.to_dict(),
@@ -214,6 +231,7 @@ def reconstruct(matcher, image_dir: str | Path, out_dir: str | Path, pairs: list
                       "peak_pending_mb": m["peak_pending_mb"], "spilled_mb": m["spilled_mb"]},
         "refinement": refinement,
         "reference_model": reference is not None,
+        "triangulation_blocks": blocked,
         "options": dataclasses.asdict(opts),
         "model": str(out_dir / "model") if model is not None else None,
     }
