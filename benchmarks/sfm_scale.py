@@ -312,15 +312,16 @@ class Stages:
             self.clear_refs.write_text("5")
         else:
             self.sampled = rss_mb("VmRSS")
-        self.current = (name, time.perf_counter())
+        self.current = (name, time.perf_counter(), time.process_time())
 
     def stop(self) -> None:
         if self.current is None:
             return
-        name, t = self.current
+        name, t, cpu = self.current
         peak = rss_mb("VmHWM") if self.sampler is None else self.sampled
-        row = self.rows.setdefault(name, {"seconds": 0.0, "peak_rss_mb": 0.0})
+        row = self.rows.setdefault(name, {"seconds": 0.0, "cpu_seconds": 0.0, "peak_rss_mb": 0.0})
         row["seconds"] += time.perf_counter() - t
+        row["cpu_seconds"] += time.process_time() - cpu  # all the process's threads: less sensitive to other jobs
         row["peak_rss_mb"] = max(row["peak_rss_mb"], peak)
         self.current = None
 
@@ -519,6 +520,13 @@ def table(results: list[dict]) -> str:
                      f"{r['peak_rss_mb']:,.0f} ({r['colmap_peak_rss_mb']:,.0f}) | " +
                      " | ".join(f"{st[s]['seconds']:.1f}" if s in st else "-" for s in STAGE_ORDER) + " |")
     lines.append("")
+    lines.append("| N | " + " | ".join(f"{s} CPU s" for s in STAGE_ORDER) + " |")
+    lines.append("| " + " | ".join(["---"] * (1 + len(STAGE_ORDER))) + " |")
+    for r in results:
+        st = r["stages"]
+        cpu = [f"{st[s]['cpu_seconds']:.1f}" if "cpu_seconds" in st.get(s, {}) else "-" for s in STAGE_ORDER]
+        lines.append(f"| {r['images']:,} | " + " | ".join(cpu) + " |")
+    lines.append("")
     lines.append("| N | " + " | ".join(f"{s} MB" for s in STAGE_ORDER) + " |")
     lines.append("| " + " | ".join(["---"] * (1 + len(STAGE_ORDER))) + " |")
     for r in results:
@@ -535,9 +543,10 @@ def ratios(results: list[dict]) -> str:
         if small in by and large in by:
             a, b = by[small], by[large]
             pr = b["pairs"] / a["pairs"]
-            per = ", ".join(f"{s} {b['stages'][s]['seconds'] / max(a['stages'][s]['seconds'], 1e-9):.2f}"
-                            for s in STAGE_ORDER if s in a["stages"] and s in b["stages"])
-            out.append(f"{large}/{small}: pairs x{pr:.2f}; seconds x: {per}")
+            for key in ("seconds", "cpu_seconds"):
+                common = [s for s in STAGE_ORDER if key in a["stages"].get(s, {}) and key in b["stages"].get(s, {})]
+                per = ", ".join(f"{s} {b['stages'][s][key] / max(a['stages'][s][key], 1e-9):.2f}" for s in common)
+                out.append(f"{large}/{small}: pairs x{pr:.2f}; {key.replace('_', ' ')} x: {per}")
     if 500 in by and 6697 in by:
         out.append(f"peak RSS 6697 / 500: {by[6697]['peak_rss_mb'] / by[500]['peak_rss_mb']:.2f} (target <= 2); "
                    f"6697: {by[6697]['peak_rss_mb'] / 1000:.2f} GB (target <= 4)")

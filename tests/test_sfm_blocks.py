@@ -132,6 +132,28 @@ def test_reconstruct_in_blocks_against_the_whole_triangulation(street, tmp_path)
     assert got.num_points3D() == pytest.approx(whole.num_points3D(), rel=0.1)
     assert got.compute_num_observations() == pytest.approx(whole.compute_num_observations(), rel=0.2)
     assert got.compute_mean_reprojection_error() < 1.2 * whole.compute_mean_reprojection_error()
+    # COLMAP's verification in chunks of pairs (colmap.VERIFY_CHUNK) gives the geometries of one call
+    import contextlib
+    import shutil
+    import sqlite3
+
+    def geometries(path):
+        with contextlib.closing(sqlite3.connect(path)) as con:
+            return {r[0]: r[1:] for r in con.execute("SELECT pair_id, rows, data, config, F, E, H "
+                                                      "FROM two_view_geometries")}
+
+    assert len(scene.pairs) < colmap.VERIFY_CHUNK  # reconstruct's was one call
+    shutil.copy(out / "database.db", tmp_path / "chunked.db")
+    with contextlib.closing(sqlite3.connect(tmp_path / "chunked.db")) as con:
+        con.execute("DELETE FROM two_view_geometries")
+        con.commit()
+    colmap_chunk, colmap.VERIFY_CHUNK = colmap.VERIFY_CHUNK, 37
+    try:
+        verified = [tuple(line.split()) for line in (out / "verified_pairs.txt").read_text().splitlines()]
+        colmap.verify_matches(tmp_path / "chunked.db", verified, tmp_path, opts.verify_px)
+    finally:
+        colmap.VERIFY_CHUNK = colmap_chunk
+    assert geometries(tmp_path / "chunked.db") == geometries(out / "database.db")
     xyz = np.array([p.xyz for p in got.points3D.values()])
     off = np.abs(np.abs(xyz[:, 0]) - (street.HALF_WIDTH + street.relief(xyz[:, 1], xyz[:, 2])))
     assert np.median(off) < 0.01  # m: the points lie on the facades

@@ -175,18 +175,33 @@ def write_features_and_matches(db_path: Path, ids: dict[str, int], keypoints: di
     return w.matched
 
 
+VERIFY_CHUNK = 2000  # pairs per call of COLMAP's verification, whose memory grows with the pairs of a call
+
+
 def verify_matches(db_path: Path, pairs: list[Pair], work_dir: Path, max_error: float = 4.0) -> int:
     """COLMAP's two-view geometric verification of `pairs` (as hloc: RANSAC up to 20,000 trials, inlier
-    ratio >= 0.1; `max_error` px). Returns the number of verified pairs."""
+    ratio >= 0.1; `max_error` px). Returns the number of verified pairs.
+
+    The pairs go to COLMAP VERIFY_CHUNK at a time, in their order (the merge's: neighbours together), so
+    that its memory stays that of a chunk (in one call it grows by some 40 MB per 1,000 pairs of TopicFM's
+    density; in chunks by some 15: `benchmarks/sfm_scale.py`). Each pair is verified on its own: the
+    chunks give the same geometries as one call (`tests/test_sfm_blocks.py`)."""
     pycolmap = require_pycolmap()
-    pairs_file = write_pairs(Path(work_dir) / "verified_pairs.txt", pairs)
+    work_dir = Path(work_dir)
+    write_pairs(work_dir / "verified_pairs.txt", pairs)
     opts = pycolmap.TwoViewGeometryOptions()
     opts.ransac.max_num_trials = 20000
     opts.ransac.min_inlier_ratio = 0.1
     opts.ransac.max_error = float(max_error)
     opts.ransac.random_seed = SEED
-    with quiet_logs():
-        pycolmap.verify_matches(db_path, pairs_file, opts)
+    chunk_file = work_dir / ".verify_chunk.txt"
+    try:
+        for k in range(0, len(pairs), VERIFY_CHUNK):
+            write_pairs(chunk_file, pairs[k:k + VERIFY_CHUNK])
+            with quiet_logs():
+                pycolmap.verify_matches(db_path, chunk_file, opts)
+    finally:
+        chunk_file.unlink(missing_ok=True)
     with pycolmap.Database.open(db_path) as db:
         return int(db.num_verified_image_pairs())
 
