@@ -36,7 +36,6 @@ from topicfm_jax.sfm.model_files import IMAGE_HEAD, POINT2D, BinaryModel
 from topicfm_jax.sfm.pairs import Pair
 
 DEFAULT_BLOCK_IMAGES = 500  # images of a block: about 2 GB at TopicFM's density (module doc)
-MAX_IMAGES = 2147483647  # COLMAP's pair id: MAX_IMAGES * smaller image id + larger
 NO_POINT = np.uint64(2**64 - 1)  # a point2D without a 3D point, in images.bin
 POINT3D = np.dtype([("id", "<u8"), ("xyz", "<f8", 3), ("rgb", "u1", 3), ("error", "<f8"), ("length", "<u8")])
 TRACK_ELEMENT = np.dtype([("image_id", "<u4"), ("point2D_idx", "<u4")])
@@ -63,8 +62,8 @@ def block_database(db_path: Path, out_path: Path, sub_model) -> None:
         con.executemany("INSERT INTO ids VALUES (?)", [(i,) for i in ids])
         con.execute("INSERT INTO keypoints SELECT * FROM whole.keypoints WHERE image_id IN (SELECT id FROM ids)")
         con.execute(f"INSERT INTO two_view_geometries SELECT * FROM whole.two_view_geometries "
-                    f"WHERE pair_id / {MAX_IMAGES} IN (SELECT id FROM ids) "
-                    f"AND pair_id % {MAX_IMAGES} IN (SELECT id FROM ids)")
+                    f"WHERE pair_id / {colmap.MAX_IMAGES} IN (SELECT id FROM ids) "
+                    f"AND pair_id % {colmap.MAX_IMAGES} IN (SELECT id FROM ids)")
         con.commit()
         con.execute("DETACH DATABASE whole")
 

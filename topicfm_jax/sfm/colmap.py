@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import sqlite3
 from pathlib import Path
 
 import numpy as np
@@ -175,33 +176,80 @@ def write_features_and_matches(db_path: Path, ids: dict[str, int], keypoints: di
     return w.matched
 
 
-VERIFY_CHUNK = 2000  # pairs per call of COLMAP's verification, whose memory grows with the pairs of a call
+VERIFY_CHUNK = 2000  # pairs per call of COLMAP's verification (`verify_matches`)
+MAX_IMAGES = 2147483647  # COLMAP's pair id: MAX_IMAGES * smaller image id + larger
+
+
+def chunk_database(db_path: Path, out_path: Path, names: set[str], pair_ids: list[int]) -> None:
+    """A database holding what COLMAP's verification of some pairs reads: every camera and rig, the images
+    `names` with their frames and keypoints, and the matches of `pair_ids`."""
+    new_database(out_path)
+    with contextlib.closing(sqlite3.connect(out_path)) as con:
+        con.execute("ATTACH DATABASE ? AS whole", (str(db_path),))
+        con.execute("CREATE TEMP TABLE wanted (name TEXT PRIMARY KEY)")
+        con.executemany("INSERT INTO wanted VALUES (?)", [(n,) for n in names])
+        con.execute("CREATE TEMP TABLE ids AS SELECT image_id AS id FROM whole.images WHERE name IN "
+                    "(SELECT name FROM wanted)")
+        con.execute("CREATE TEMP TABLE pairs (id INTEGER PRIMARY KEY)")
+        con.executemany("INSERT INTO pairs VALUES (?)", [(int(i),) for i in pair_ids])
+        for table in ("cameras", "rigs", "rig_sensors"):
+            con.execute(f"INSERT INTO {table} SELECT * FROM whole.{table}")
+        con.execute("INSERT INTO images SELECT * FROM whole.images WHERE image_id IN (SELECT id FROM ids)")
+        con.execute("CREATE TEMP TABLE fids AS SELECT DISTINCT frame_id AS id FROM whole.frame_data "
+                    "WHERE data_id IN (SELECT id FROM ids) AND sensor_type = 0")  # 0: a camera's image
+        con.execute("INSERT INTO frames SELECT * FROM whole.frames WHERE frame_id IN (SELECT id FROM fids)")
+        con.execute("INSERT INTO frame_data SELECT * FROM whole.frame_data WHERE frame_id IN (SELECT id FROM fids)")
+        con.execute("INSERT INTO keypoints SELECT * FROM whole.keypoints WHERE image_id IN (SELECT id FROM ids)")
+        con.execute("INSERT INTO matches SELECT * FROM whole.matches WHERE pair_id IN (SELECT id FROM pairs)")
+        con.commit()
+        con.execute("DETACH DATABASE whole")
+
+
+def copy_geometries(chunk_path: Path, db_path: Path) -> None:
+    """The two-view geometries of a chunk's database into the whole database (image ids are the same)."""
+    with contextlib.closing(sqlite3.connect(db_path)) as con:
+        con.execute("ATTACH DATABASE ? AS chunk", (str(chunk_path),))
+        con.execute("INSERT OR REPLACE INTO two_view_geometries SELECT * FROM chunk.two_view_geometries")
+        con.commit()
+        con.execute("DETACH DATABASE chunk")
 
 
 def verify_matches(db_path: Path, pairs: list[Pair], work_dir: Path, max_error: float = 4.0) -> int:
     """COLMAP's two-view geometric verification of `pairs` (as hloc: RANSAC up to 20,000 trials, inlier
     ratio >= 0.1; `max_error` px). Returns the number of verified pairs.
 
-    The pairs go to COLMAP VERIFY_CHUNK at a time, in their order (the merge's: neighbours together), so
-    that its memory stays that of a chunk (in one call it grows by some 40 MB per 1,000 pairs of TopicFM's
-    density; in chunks by some 15: `benchmarks/sfm_scale.py`). Each pair is verified on its own: the
-    chunks give the same geometries as one call (`tests/test_sfm_blocks.py`)."""
+    COLMAP's verification reads the keypoints of every image of the database it is given, whatever pairs
+    it verifies (some 2.5 GB at 6,697 images of TopicFM's density: `benchmarks/sfm_scale.py`). Beyond
+    VERIFY_CHUNK pairs, they go to it VERIFY_CHUNK at a time, in their order (the merge's: neighbours
+    together), each chunk on a database of its own holding only its images and matches
+    (`chunk_database`), its geometries copied back: memory is a chunk's, not the scene's. Each pair is
+    verified on its own: the chunks give the same geometries as one call (`tests/test_sfm_blocks.py`)."""
     pycolmap = require_pycolmap()
     work_dir = Path(work_dir)
-    write_pairs(work_dir / "verified_pairs.txt", pairs)
+    pairs_file = write_pairs(work_dir / "verified_pairs.txt", pairs)
     opts = pycolmap.TwoViewGeometryOptions()
     opts.ransac.max_num_trials = 20000
     opts.ransac.min_inlier_ratio = 0.1
     opts.ransac.max_error = float(max_error)
     opts.ransac.random_seed = SEED
-    chunk_file = work_dir / ".verify_chunk.txt"
-    try:
-        for k in range(0, len(pairs), VERIFY_CHUNK):
-            write_pairs(chunk_file, pairs[k:k + VERIFY_CHUNK])
-            with quiet_logs():
-                pycolmap.verify_matches(db_path, chunk_file, opts)
-    finally:
-        chunk_file.unlink(missing_ok=True)
+    if len(pairs) <= VERIFY_CHUNK:
+        with quiet_logs():
+            pycolmap.verify_matches(db_path, pairs_file, opts)
+    else:
+        ids = image_ids(db_path)
+        chunk_file, chunk_db = work_dir / ".verify_chunk.txt", work_dir / ".verify_chunk.db"
+        try:
+            for k in range(0, len(pairs), VERIFY_CHUNK):
+                chunk = pairs[k:k + VERIFY_CHUNK]
+                pair_ids = [MAX_IMAGES * min(ids[a], ids[b]) + max(ids[a], ids[b]) for a, b in chunk]
+                chunk_database(db_path, chunk_db, {n for p in chunk for n in p}, pair_ids)
+                write_pairs(chunk_file, chunk)
+                with quiet_logs():
+                    pycolmap.verify_matches(chunk_db, chunk_file, opts)
+                copy_geometries(chunk_db, db_path)
+        finally:
+            chunk_file.unlink(missing_ok=True)
+            chunk_db.unlink(missing_ok=True)
     with pycolmap.Database.open(db_path) as db:
         return int(db.num_verified_image_pairs())
 
