@@ -50,7 +50,8 @@ def test_the_model_writer_writes_what_pycolmap_reads(tmp_path):
     track = np.zeros(5, TRACK_ELEMENT)
     track["image_id"] = [5, 9, 5, 9, 9]
     track["point2D_idx"] = [0, 1, 2, 0, 1]
-    # point 7: (5, 0), (9, 1); point 8: (5, 2), (9, 0); point 11: (9, 1) again would be inconsistent, so:
+    # point 7: (5, 0), (9, 1); point 8: (5, 2), (9, 0); before them a block that kept no point
+    w.points(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0), track[:0], np.zeros(0, np.int64))  # a block
     w.points(np.array([7, 8]), np.array([[0.0, 1.0, 5.0], [1.0, -1.0, 6.0]]), np.array([0.25, 0.5]), track[:4],
              np.array([2, 2]))
     w.close()

@@ -106,6 +106,8 @@ class ModelWriter:
         """3D points ids [P], xyz [P, 3], error [P] with their tracks: `track` [O] (TRACK_ELEMENT), point by
         point in the order of `ids`, `lengths` [P] elements each."""
         lengths = np.asarray(lengths, np.int64)
+        if not len(ids):  # a block without points
+            return
         head = np.zeros(len(ids), POINT3D)
         head["id"], head["xyz"], head["error"], head["length"] = ids, xyz, error, lengths
         size = POINT3D.itemsize + TRACK_ELEMENT.itemsize * lengths
