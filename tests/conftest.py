@@ -26,8 +26,27 @@ def xla_flags(*flags: str) -> str:
     return " ".join([os.environ.get("XLA_FLAGS", ""), *flags]).strip()
 
 
+# The SfM refinement's featuremetric alignment (`sfm.featuremetric.align`: a 15-step loop of gathers and 2x2
+# solves per point) is the exception: under those flags it runs 10-40x slower (0.7 s instead of 0.02 s for
+# 1,024 points, 5 s instead of 0.4 s for 8,192) and compiles no faster, which made it most of the SfM tests'
+# time. In this process it is the same function compiled with XLA's default level and emitters (jax.jit's
+# compiler_options, for that computation alone). Subprocesses (CLI runs, documentation examples) keep the
+# flags as they are.
+XLA_DEFAULT_OPTIONS = {"xla_backend_optimization_level": 2, "xla_cpu_use_fusion_emitters": True}
+
+
+def _align_with_xla_defaults() -> None:
+    import jax
+
+    from topicfm_jax.sfm import featuremetric
+
+    featuremetric.align = jax.jit(featuremetric.align.__wrapped__, static_argnames=("iterations",),
+                                  compiler_options=XLA_DEFAULT_OPTIONS)
+
+
 if "--xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = xla_flags(*TEST_XLA_FLAGS)
+    _align_with_xla_defaults()  # before any test module imports `align`
 
 
 import pytest  # noqa: E402

@@ -262,25 +262,3 @@ def test_sfm_refine_benchmark_runs(tmp_path):
     assert d["ratio"] == d["refinement_s"] / d["matching_s"] and d["refinement_s"] >= d["refinement_maps_s"] > 0
     assert d["mode"] == "ka+ba" and d["mapping_s"] > 0 and d["refinement_model_s"] > 0
     assert d["refinement_s"] == d["refinement_ka_s"] + d["refinement_model_s"]
-
-
-@pytest.mark.slow  # ~30 s: a subprocess that loads the matcher and runs COLMAP's verification and triangulation
-def test_sfm_scale_benchmark_runs(tmp_path):
-    """benchmarks/sfm_scale.py at 12 images and 4 queries: one size in the process, the stage table printed,
-    the JSON's stages timed and measured, the targets met (exit status 0)."""
-    out = tmp_path / "scale.json"
-    cmd = [sys.executable, str(ROOT / "benchmarks" / "sfm_scale.py"), "--images", "12", "--queries", "4",
-           "--json", str(out)]
-    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    assert "| N | pairs | queries (pairs) | peak RSS MB (COLMAP's stages) |" in proc.stdout
-    assert "N=12:" in proc.stdout and "4/4 queries within 0.25 m / 2.0 deg" in proc.stdout
-    (r,) = json.loads(out.read_text())["results"]
-    assert r["images"] == 12 and r["registered"] == 12 and r["pairs"] >= 12 * 5 and r["query_pairs"] > 4
-    assert r["triangulation_ba"] is False and r["registration_ok"] and r["localization_ok"]
-    stages = r["stages"]
-    assert set(stages) >= {"merge + files + database", "verification (COLMAP)", "triangulation (COLMAP)",
-                           "localization"}
-    assert all(s["seconds"] > 0 and s["peak_rss_mb"] > 0 for s in stages.values())
-    assert r["colmap_peak_rss_mb"] == max(stages["verification (COLMAP)"]["peak_rss_mb"],
-                                          stages["triangulation (COLMAP)"]["peak_rss_mb"])

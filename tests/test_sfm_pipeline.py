@@ -2,8 +2,11 @@
 `match-pairs` shards in two processes, and eval.py's multiview kind, on a small synthetic scene
 (`sfm_scene.py`) with the shipped weights."""
 
+import contextlib
+import io
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -41,6 +44,22 @@ def scene(tmp_path_factory):
 @pytest.fixture(scope="module")
 def matcher():
     return apply_protocol(Matcher.default(), PROTOCOLS["sfm"])
+
+
+@pytest.fixture(scope="module")
+def from_scratch(scene, tmp_path_factory):
+    """`reconstruct` of the scene from scratch (the network's matching of its 10 pairs, mapping) -> (OUT, exit
+    status, stdout). Its OUT/raw_matches.h5 (matcher settings only: the camera mode and a reference model are not
+    in them) is copied into the runs after it that need the same pairs, which then find them done."""
+    out = tmp_path_factory.mktemp("from_scratch") / "sfm"
+    with contextlib.redirect_stdout(io.StringIO()) as stdout:
+        code = cli(["reconstruct", str(scene["images"]), str(out), "--no-progress", "--camera-mode", "single"])
+    return out, code, stdout.getvalue()
+
+
+def copy_raw_matches(run, out):
+    out.mkdir(parents=True)
+    shutil.copyfile(run / "raw_matches.h5", out / "raw_matches.h5")
 
 
 def gray(scene, k):
@@ -130,10 +149,9 @@ def relative_rotation_errors(model, scene):
 
 
 @pytest.mark.slow
-def test_reconstruct_from_scratch_and_from_a_reference_model(scene, tmp_path, capsys):
-    out = tmp_path / "sfm"
-    assert cli(["reconstruct", str(scene["images"]), str(out), "--no-progress", "--camera-mode", "single"]) == 0
-    line = capsys.readouterr().out
+def test_reconstruct_from_scratch_and_from_a_reference_model(scene, from_scratch, tmp_path):
+    out, code, line = from_scratch
+    assert code == 0
     assert "5/5 images registered" in line
     summary = json.loads((out / "summary.json").read_text())
     assert summary["registered"] == summary["images"] == 5 and summary["points3D"] > 500
@@ -150,8 +168,9 @@ def test_reconstruct_from_scratch_and_from_a_reference_model(scene, tmp_path, ca
         kp = f[im.name]["keypoints"][()]
     xy = np.array([p.xy for p in im.points2D])
     np.testing.assert_allclose(xy, kp + 0.5, atol=1e-4)
-    # with the ground-truth model: triangulation only, poses and intrinsics kept
+    # with the ground-truth model: triangulation only, poses and intrinsics kept (on the same raw matches)
     tri = tmp_path / "tri"
+    copy_raw_matches(out, tri)
     assert cli(["reconstruct", str(scene["images"]), str(tri), "--reference-model", str(scene["gt"]),
                 "--no-progress"]) == 0
     t = pycolmap.Reconstruction(tri / "model")
@@ -170,12 +189,13 @@ def write_subset_model(scene, keep, folder):
 
 
 @pytest.mark.slow
-def test_localize_queries_against_a_model(scene, tmp_path, capsys):
+def test_localize_queries_against_a_model(scene, from_scratch, tmp_path, capsys):
     import cv2
 
     names = scene["names"]
     ref = write_subset_model(scene, names[:2] + names[3:], tmp_path / "ref")
     out = tmp_path / "sfm"
+    copy_raw_matches(from_scratch[0], out)  # the model's pairs are among them: no matching before the mapping
     assert cli(["reconstruct", str(scene["images"]), str(out), "--reference-model", str(ref), "--no-progress"]) == 0
     images = tmp_path / "images"
     images.mkdir()

@@ -6,9 +6,12 @@ Most of it runs after the network: raw matches projected from the synthetic scen
 are put in OUT/raw_matches.h5 with the settings the command uses, so `reconstruct` finds every pair done.
 """
 
+import contextlib
+import io
 import json
 import os
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -68,11 +71,21 @@ def test_no_model_says_what_was_written_and_why(scene, tmp_path, capsys):
     assert summary["no_model"]["images_without_verified_pair"] == scene["names"]
 
 
-def test_a_model_line_names_the_files_and_json_stays_strict(scene, tmp_path, capsys):
-    out = tmp_path / "out"
+@pytest.fixture(scope="module")
+def finished_run(scene, tmp_path_factory):
+    """A finished `reconstruct` of the scene's projected matches -> (OUT, exit status, stdout); tests that need
+    such a run in their folder copy OUT."""
+    out = tmp_path_factory.mktemp("finished") / "out"
     write_scene_matches(scene, out, cli_settings(argv(scene, out)))
-    assert cli(argv(scene, out)) == 0
-    line = capsys.readouterr().out.strip()
+    with contextlib.redirect_stdout(io.StringIO()) as stdout:
+        code = cli(argv(scene, out))
+    return out, code, stdout.getvalue()
+
+
+def test_a_model_line_names_the_files_and_json_stays_strict(finished_run):
+    out, code, stdout = finished_run
+    assert code == 0
+    line = stdout.strip()
     assert re.match(r"4/4 images registered, \d+ points, mean track length [\d.]+, reprojection error [\d.]+ px", line)
     assert line.endswith("features.h5, matches.h5, database.db, summary.json, model.png"), line
     summary = strict_json(out / "summary.json")
@@ -151,14 +164,14 @@ def subprocess_env():
 
 @pytest.mark.slow
 @pytest.mark.parametrize("stage", ["features", "matches", "database"])
-def test_a_run_killed_in_a_stage_leaves_no_half_file_and_the_rerun_redoes_it(scene, tmp_path, stage, capsys):
+def test_a_run_killed_in_a_stage_leaves_no_half_file_and_the_rerun_redoes_it(scene, finished_run, tmp_path, stage,
+                                                                             capsys):
     import h5py
     import pycolmap
 
     out = tmp_path / "out"
-    write_scene_matches(scene, out, cli_settings(argv(scene, out)))
-    assert cli(argv(scene, out)) == 0  # a finished run first: its files must not mix with the killed run's
-    capsys.readouterr()
+    assert finished_run[1] == 0
+    shutil.copytree(finished_run[0], out)  # a finished run first: its files must not mix with the killed run's
     killed = subprocess.run([sys.executable, "-c", KILLER, stage, *argv(scene, out)], env=subprocess_env(),
                             capture_output=True, text=True, timeout=300)
     assert killed.returncode == -signal.SIGKILL, killed.stderr[-2000:]

@@ -1,8 +1,11 @@
-"""The simulation of `benchmarks/sfm_scale.py` at N = 50: a synthetic street, raw matches in TopicFM's pattern
-written into the stores as if matched, then `reconstruct` against the known poses (streamed merge, files,
-database, COLMAP's verification and triangulation with its bundle adjustment, reconstruct's default) and
-`localize` of synthetic queries: every image triangulated, every query within 0.25 m and 2 degrees."""
+"""The simulation of `benchmarks/sfm_scale.py` at N = 50, through its command line: a synthetic street, raw
+matches in TopicFM's pattern written into the stores as if matched, then `reconstruct` against the known poses
+(streamed merge, files, database, COLMAP's verification and triangulation with its bundle adjustment,
+reconstruct's default) and `localize` of synthetic queries: every image triangulated, every query within
+0.25 m and 2 degrees; the stage table and the JSON of the run."""
 
+import inspect
+import json
 import sys
 from pathlib import Path
 
@@ -51,19 +54,53 @@ def test_synthetic_matches_follow_topicfms_pattern(sfm_scale):
 
 
 @pytest.mark.slow  # ~60 s on 2 cores: COLMAP's verification and triangulation of 415 pairs
-def test_fifty_images_all_triangulated_and_every_query_localized(sfm_scale, tmp_path):
-    r = sfm_scale.run_size(50, 20, tmp_path, seed=0, triangulation_ba=True)
+def test_fifty_images_all_triangulated_and_every_query_localized(sfm_scale, tmp_path, capsys):
+    """The benchmark's command line at N = 50 (one size in the process, as `--images` runs it), with
+    reconstruct's default bundle adjustment of the triangulation: the stage table printed, the JSON's stages
+    timed and measured, the targets met (exit status 0), and the numbers of every stage."""
+    out = tmp_path / "scale.json"
+    code = sfm_scale.main(["--images", "50", "--queries", "20", "--triangulation-ba", "on", "--json", str(out),
+                           "--work", str(tmp_path / "work")])
+    stdout = capsys.readouterr().out
+    assert code == 0, stdout[-3000:]
+    assert "| N | pairs | queries (pairs) | peak RSS MB (COLMAP's stages) |" in stdout
+    assert "N=50:" in stdout and "20/20 queries within 0.25 m / 2.0 deg" in stdout
+    (r,) = json.loads(out.read_text())["results"]
+    assert r["images"] == 50 and r["pairs"] >= 50 * 5 and r["query_pairs"] > 20 and r["triangulation_ba"] is True
     assert r["registered"] == 50 and r["triangulated_images"] == 50 and r["registration_ok"]
     assert r["localized"] == r["queries"] == 20 and r["localization_ok"]
     assert r["median_point_error_m"] < 0.01 and r["mean_reprojection_error"] < 1.0
     assert r["median_query_error"][0] < 0.02 and r["median_query_error"][1] < 0.1  # m, deg
     stages = r["stages"]
-    for stage in ("merge + files + database", "verification (COLMAP)", "triangulation (COLMAP)", "localization"):
-        assert stages[stage]["seconds"] > 0 and stages[stage]["peak_rss_mb"] > 0, stage
+    assert set(stages) >= {"merge + files + database", "verification (COLMAP)", "triangulation (COLMAP)",
+                           "localization"}
+    assert all(s["seconds"] > 0 and s["peak_rss_mb"] > 0 for s in stages.values()), stages
     assert r["peak_rss_mb"] == max(s["peak_rss_mb"] for s in stages.values())
+    assert r["colmap_peak_rss_mb"] == max(stages["verification (COLMAP)"]["peak_rss_mb"],
+                                          stages["triangulation (COLMAP)"]["peak_rss_mb"])
     k = r["keypoints"]
     assert k["raw_observations"] == 2 * r["raw_matches"] and 0 < k["merged"] < k["raw_observations"]
     assert 0 < k["peak_pending_pairs"] < r["pairs"] // 2  # the merge's order: a band of the street waits
+
+
+def test_the_benchmarks_triangulation_ba_is_off_unless_asked(sfm_scale, monkeypatch, tmp_path):
+    """`--images N` runs `run_size` in this process with the bundle adjustment of the triangulation off by
+    default (the module doc: the scale runs leave it out) and on with `--triangulation-ba on`."""
+    seen = []
+
+    class Stop(Exception):
+        pass
+
+    def run_size(*args, **kwargs):
+        seen.append(inspect.signature(real).bind(*args, **kwargs).arguments)
+        raise Stop  # nothing is run
+
+    real = sfm_scale.run_size
+    monkeypatch.setattr(sfm_scale, "run_size", run_size)
+    for extra in ([], ["--triangulation-ba", "on"]):
+        with pytest.raises(Stop):
+            sfm_scale.main(["--images", "12", "--queries", "4", "--work", str(tmp_path), *extra])
+    assert [(a["images"], a["queries"], a["triangulation_ba"]) for a in seen] == [(12, 4, False), (12, 4, True)]
 
 
 def test_no_triangulation_ba_goes_with_a_reference_model(tmp_path, capsys):
