@@ -324,6 +324,9 @@ class Stages:
         row["cpu_seconds"] += time.process_time() - cpu  # all the process's threads: less sensitive to other jobs
         row["peak_rss_mb"] = max(row["peak_rss_mb"], peak)
         self.current = None
+        # a long run's numbers survive its being cut off
+        print(f"  stage {name}: {row['seconds']:.1f} s, {row['cpu_seconds']:.1f} CPU s, "
+              f"peak {row['peak_rss_mb']:,.0f} MB (so far)", file=sys.stderr, flush=True)
 
 
 def watch_reconstruct(stages: Stages, stop_after: str | None = None):

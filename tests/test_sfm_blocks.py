@@ -74,6 +74,46 @@ def test_the_model_writer_writes_what_pycolmap_reads(tmp_path):
         assert struct.unpack("<Q", f.read(8))[0] == 2
 
 
+
+def test_the_model_read_in_parts_reads_what_was_written_across_chunk_borders(tmp_path, monkeypatch):
+    """`model_files.BinaryModel` reads images.bin image by image and points3D.bin in chunks: with chunks of
+    97 bytes every record is cut somewhere, and the ids, positions and keypoints are still pycolmap's; a
+    points3D.bin cut short is refused with its name."""
+    pycolmap = require_pycolmap()
+    from topicfm_jax.sfm import model_files
+    from topicfm_jax.sfm.errors import SfmInputError
+
+    ref = two_view_model()
+    rng = np.random.default_rng(0)
+    n = 300
+    lengths = rng.integers(1, 3, n)  # tracks of 1 or 2 views
+    ids = rng.permutation(np.arange(10, 10 + 3 * n, 3))
+    xyz = rng.normal(size=(n, 3))
+    track = np.zeros(int(lengths.sum()), TRACK_ELEMENT)
+    track["image_id"] = [iid for ln in lengths for iid in (5, 9)[:ln]]
+    track["point2D_idx"] = np.repeat(np.arange(n), lengths)[:len(track)]
+    w = ModelWriter(tmp_path / "m", ref)
+    for iid in (5, 9):
+        T = ref.images[iid].cam_from_world()
+        x, y, z, qw = T.rotation.quat
+        pid = np.where(lengths >= (1 if iid == 5 else 2), ids, -1)
+        w.image(iid, (qw, x, y, z), T.translation, 3, f"v{iid}.png", rng.uniform(0, 400, (n, 2)), pid)
+    w.points(ids, xyz, rng.uniform(0, 1, n), track, lengths)
+    w.close()
+    monkeypatch.setattr(model_files, "READ_CHUNK", 97)
+    got, rec = model_files.BinaryModel(tmp_path / "m"), pycolmap.Reconstruction(tmp_path / "m")
+    assert got.names() == ["v5.png", "v9.png"] and got.num_points3D == rec.num_points3D() == n
+    np.testing.assert_array_equal(got.xyz(ids[::-1]), np.array([rec.points3D[int(i)].xyz for i in ids[::-1]]))
+    for iid in (5, 9):
+        xy, p3d = got.points2D(f"v{iid}.png")
+        pts = rec.images[iid].points2D
+        np.testing.assert_array_equal(xy, [p.xy for p in pts])
+        np.testing.assert_array_equal(p3d, [p.point3D_id if p.has_point3D() else -1 for p in pts])
+    data = (tmp_path / "m" / "points3D.bin").read_bytes()
+    (tmp_path / "m" / "points3D.bin").write_bytes(data[:len(data) // 2])
+    with pytest.raises(SfmInputError, match="points3D.bin is cut short"):
+        _ = model_files.BinaryModel(tmp_path / "m").num_points3D
+
 @pytest.fixture(scope="module")
 def street(tmp_path_factory):
     require_pycolmap()

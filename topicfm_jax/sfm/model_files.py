@@ -2,9 +2,11 @@
 
 pycolmap loads every image's keypoints (points2D, 24 bytes each) and every 3D point with its track; for
 a TopicFM model at Aachen's scale (6,697 images of ~23,000 keypoints) that is some 9 GB. `BinaryModel`
-maps `images.bin` into memory (the pages an image's keypoints sit on are read when that image is asked
-for: `points2D`) after one pass over its headers, and reads `points3D.bin` once for the 3D points'
-ids and positions (32 bytes a point), not their tracks.
+passes once over the headers of `images.bin`, then reads an image's keypoints from the file when that
+image is asked for (`points2D`), and reads `points3D.bin` once, in chunks, for the 3D points' ids and
+positions (32 bytes a point), not their tracks. Nothing is memory-mapped: the pages of a mapped file stay
+in the process's resident memory once touched, and a localization that visits every image of a 3.7 GB
+images.bin would hold all of it.
 
 The files are COLMAP's binary model format (little-endian): images.bin holds the registered images, each
 as image_id uint32, qvec (w, x, y, z) and tvec float64, camera_id uint32, a NUL-terminated name, the
@@ -26,7 +28,8 @@ from topicfm_jax.sfm.errors import SfmInputError
 POINT2D = np.dtype([("x", "<f8"), ("y", "<f8"), ("point3D_id", "<u8")])
 IMAGE_HEAD = struct.Struct("<I7dI")  # image_id, qvec, tvec, camera_id
 POINT3D_HEAD = 51  # bytes before a point's track: id, xyz, rgb, error, track length
-POINTS_CHUNK = 1 << 16  # records gathered at once (an index array of 32 bytes each: 16 MB)
+READ_CHUNK = 1 << 24  # bytes of points3D.bin read at once
+NAME_MAX = 4096  # bytes of an image name, at most
 
 
 @dataclasses.dataclass(frozen=True)
@@ -53,31 +56,33 @@ class BinaryModel:
         self.folder = Path(folder)
         if not is_binary_model(self.folder):
             raise SfmInputError(f"{self.folder} holds no binary COLMAP model (images.bin, points3D.bin)")
-        path = self.folder / "images.bin"
-        self.images_bin = np.memmap(path, np.uint8, mode="r") if path.stat().st_size else np.zeros(0, np.uint8)
+        self.images_path = self.folder / "images.bin"
         self.images: dict[str, ImageEntry] = {}
         self._ids = self._xyz = None
         try:
-            self._scan_images()
+            with open(self.images_path, "rb") as f:
+                self._scan_images(f, self.images_path.stat().st_size)
         except (struct.error, ValueError, UnicodeDecodeError) as e:
-            raise SfmInputError(f"cannot read {path}: {e} (not a COLMAP binary model, or cut short)") from None
+            raise SfmInputError(f"cannot read {self.images_path}: {e} (not a COLMAP binary model, or cut "
+                                "short)") from None
 
-    def _scan_images(self) -> None:
-        buf = memoryview(self.images_bin)
-        (count,) = struct.unpack_from("<Q", buf, 0)
+    def _scan_images(self, f, size: int) -> None:
+        if size == 0:
+            return
+        (count,) = struct.unpack("<Q", f.read(8))
         off = 8
         for _ in range(count):
-            iid, *pose, cid = IMAGE_HEAD.unpack_from(buf, off)
-            off += IMAGE_HEAD.size
-            end = bytes(buf[off:off + 4096]).index(b"\0")
-            name = bytes(buf[off:off + end]).decode()
-            off += end + 1
-            (n,) = struct.unpack_from("<Q", buf, off)
-            off += 8
+            f.seek(off)
+            head = f.read(IMAGE_HEAD.size + NAME_MAX + 8)
+            iid, *pose, cid = IMAGE_HEAD.unpack_from(head, 0)
+            end = head.index(b"\0", IMAGE_HEAD.size)
+            name = head[IMAGE_HEAD.size:end].decode()
+            (n,) = struct.unpack_from("<Q", head, end + 1)
+            off += end + 1 + 8
             self.images[name] = ImageEntry(int(iid), int(cid), tuple(pose[:4]), tuple(pose[4:]), off, int(n))
             off += POINT2D.itemsize * n
-        if off != len(self.images_bin):
-            raise ValueError(f"{len(self.images_bin) - off} bytes left after {count} images")
+        if off != size:
+            raise ValueError(f"{size - off} bytes left after {count} images")
 
     def names(self) -> list[str]:
         """The registered images' names, in image-id order."""
@@ -86,26 +91,37 @@ class BinaryModel:
     def points2D(self, name: str) -> tuple[np.ndarray, np.ndarray]:
         """(xy [M, 2] float64 in COLMAP's pixel convention, point3D ids [M] int64, -1 for none) of an image."""
         e = self.images[name]
-        p = np.frombuffer(self.images_bin, POINT2D, e.num_points2D, e.offset)
+        p = np.fromfile(self.images_path, POINT2D, e.num_points2D, offset=e.offset)
+        if len(p) != e.num_points2D:
+            raise SfmInputError(f"{self.images_path} is cut short in the keypoints of {name}")
         return np.stack([p["x"], p["y"]], -1), p["point3D_id"].astype(np.int64)
 
     def _read_points(self) -> None:
         path = self.folder / "points3D.bin"
-        data = np.memmap(path, np.uint8, mode="r") if path.stat().st_size else np.zeros(8, np.uint8)
-        buf = memoryview(data)
-        (count,) = struct.unpack_from("<Q", buf, 0)
-        starts = np.empty(count, np.int64)
-        off, length = 8, struct.Struct("<Q")
-        for k in range(count):  # the records' starts (each track's length says where the next one is)
-            starts[k] = off
-            off += POINT3D_HEAD + 8 * length.unpack_from(buf, off + POINT3D_HEAD - 8)[0]
-        ids = np.empty(count, np.int64)
-        xyz = np.empty((count, 3), np.float64)
-        for lo in range(0, count, POINTS_CHUNK):  # gather the fixed fields of a chunk of records
-            s = starts[lo:lo + POINTS_CHUNK]
-            raw = np.asarray(data)[s[:, None] + np.arange(32)]
-            ids[lo:lo + len(s)] = raw[:, :8].copy().view("<u8")[:, 0].astype(np.int64)
-            xyz[lo:lo + len(s)] = raw[:, 8:32].copy().view("<f8")
+        with open(path, "rb") as f:
+            head = f.read(8)
+            count = struct.unpack("<Q", head)[0] if len(head) == 8 else 0
+            ids = np.empty(count, np.int64)
+            xyz = np.empty((count, 3), np.float64)
+            k, buf, length = 0, b"", struct.Struct("<Q")
+            while k < count:  # a chunk of the file at a time; a record cut by the chunk's end waits for the next
+                more = f.read(READ_CHUNK)
+                if not more:
+                    raise SfmInputError(f"{path} is cut short after {k} of {count} 3D points")
+                buf += more
+                starts, off = [], 0
+                while k + len(starts) < count and off + POINT3D_HEAD <= len(buf):
+                    end = off + POINT3D_HEAD + 8 * length.unpack_from(buf, off + POINT3D_HEAD - 8)[0]
+                    if end > len(buf):
+                        break
+                    starts.append(off)
+                    off = end
+                if starts:  # the fixed fields (id, xyz) of the chunk's whole records, gathered at once
+                    raw = np.frombuffer(buf, np.uint8)[np.asarray(starts)[:, None] + np.arange(32)]
+                    ids[k:k + len(starts)] = raw[:, :8].copy().view("<u8")[:, 0].astype(np.int64)
+                    xyz[k:k + len(starts)] = raw[:, 8:32].copy().view("<f8")
+                    k += len(starts)
+                buf = buf[off:]
         order = np.argsort(ids)
         self._ids, self._xyz = ids[order], xyz[order]
 
