@@ -542,14 +542,14 @@ def table(results: list[dict]) -> str:
 def ratios(results: list[dict]) -> str:
     by = {r["images"]: r for r in results}
     out = []
-    for small, large in ((500, 2000), (2000, 6697)):
-        if small in by and large in by:
-            a, b = by[small], by[large]
-            pr = b["pairs"] / a["pairs"]
-            for key in ("seconds", "cpu_seconds"):
-                common = [s for s in STAGE_ORDER if key in a["stages"].get(s, {}) and key in b["stages"].get(s, {})]
-                per = ", ".join(f"{s} {b['stages'][s][key] / max(a['stages'][s][key], 1e-9):.2f}" for s in common)
-                out.append(f"{large}/{small}: pairs x{pr:.2f}; {key.replace('_', ' ')} x: {per}")
+    sizes = sorted(by)
+    for small, large in zip(sizes, sizes[1:]):  # each size against the next smaller one run
+        a, b = by[small], by[large]
+        pr = b["pairs"] / a["pairs"]
+        for key in ("seconds", "cpu_seconds"):
+            common = [s for s in STAGE_ORDER if key in a["stages"].get(s, {}) and key in b["stages"].get(s, {})]
+            per = ", ".join(f"{s} {b['stages'][s][key] / max(a['stages'][s][key], 1e-9):.2f}" for s in common)
+            out.append(f"{large}/{small}: pairs x{pr:.2f}; {key.replace('_', ' ')} x: {per}")
     if 500 in by and 6697 in by:
         out.append(f"peak RSS 6697 / 500: {by[6697]['peak_rss_mb'] / by[500]['peak_rss_mb']:.2f} (target <= 2); "
                    f"6697: {by[6697]['peak_rss_mb'] / 1000:.2f} GB (target <= 4)")

@@ -119,3 +119,25 @@ def test_no_triangulation_ba_goes_with_a_reference_model(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1 and "--no-triangulation-ba" in err[0] and "--reference-model" in err[0]
     assert not (tmp_path / "out" / "raw_matches.h5").exists()
+
+
+def test_the_report_compares_each_size_with_the_next_smaller_one_run(sfm_scale, tmp_path, capsys):
+    """--report reads earlier runs' JSON files: the stage tables, and the ratios of each size to the next
+    smaller size among them (here 500 and 6,697 without 2,000), with the peak memory against its targets."""
+    def run(n, pairs, secs, peak):
+        stages = {s: {"seconds": secs, "cpu_seconds": 2 * secs, "peak_rss_mb": peak} for s in sfm_scale.STAGE_ORDER}
+        return {"images": n, "pairs": pairs, "queries": 1, "query_pairs": 50, "stages": stages,
+                "peak_rss_mb": peak, "colmap_peak_rss_mb": peak, "stopped_after": "verification", "raw_matches": 1,
+                "keypoints": {"merged": 1}, "verified_pairs": pairs, "registration_ok": None,
+                "localization_ok": None}
+
+    files = []
+    for n, pairs, secs, peak in ((500, 6000, 10.0, 1500.0), (6697, 78000, 150.0, 2700.0)):
+        files.append(tmp_path / f"{n}.json")
+        files[-1].write_text(json.dumps({"results": [run(n, pairs, secs, peak)]}))
+    assert sfm_scale.main(["--report", *map(str, files)]) == 0
+    out = capsys.readouterr().out
+    assert "6697/500: pairs x13.00; seconds x: setup (imports, matcher) 15.00," in out
+    assert "6697/500: pairs x13.00; cpu seconds x:" in out
+    assert "peak RSS 6697 / 500: 1.80 (target <= 2); 6697: 2.70 GB (target <= 4)" in out
+    assert "| 6,697 | 78,000 | 1 (50) | 2,700 (2,700) |" in out
