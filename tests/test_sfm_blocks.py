@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 from conftest import require_pycolmap
 
-from topicfm_jax.sfm.block_triangulation import TRACK_ELEMENT, ModelWriter, blocks
+from topicfm_jax.sfm.block_triangulation import ModelWriter, blocks
+from topicfm_jax.sfm.model_files import TRACK_ELEMENT
 
 ROOT = Path(__file__).resolve().parents[1]
 

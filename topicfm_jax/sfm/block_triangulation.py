@@ -32,13 +32,10 @@ import numpy as np
 from topicfm_jax.sfm import colmap
 from topicfm_jax.sfm.errors import require_pycolmap
 from topicfm_jax.sfm.keypoint_stream import merge_order
-from topicfm_jax.sfm.model_files import IMAGE_HEAD, POINT2D, BinaryModel
+from topicfm_jax.sfm.model_files import IMAGE_HEAD, NO_POINT, POINT2D, POINT3D, TRACK_ELEMENT, BinaryModel
 from topicfm_jax.sfm.pairs import Pair
 
 DEFAULT_BLOCK_IMAGES = 500  # images of a block: about 2 GB at TopicFM's density (module doc)
-NO_POINT = np.uint64(2**64 - 1)  # a point2D without a 3D point, in images.bin
-POINT3D = np.dtype([("id", "<u8"), ("xyz", "<f8", 3), ("rgb", "u1", 3), ("error", "<f8"), ("length", "<u8")])
-TRACK_ELEMENT = np.dtype([("image_id", "<u4"), ("point2D_idx", "<u4")])
 SAMPLE_POINTS = 20_000  # 3D points the light model keeps (the top view's)
 
 

@@ -26,8 +26,10 @@ import numpy as np
 from topicfm_jax.sfm.errors import SfmInputError
 
 POINT2D = np.dtype([("x", "<f8"), ("y", "<f8"), ("point3D_id", "<u8")])
+NO_POINT = np.uint64(2**64 - 1)  # a point2D without a 3D point, in images.bin
 IMAGE_HEAD = struct.Struct("<I7dI")  # image_id, qvec, tvec, camera_id
-POINT3D_HEAD = 51  # bytes before a point's track: id, xyz, rgb, error, track length
+POINT3D = np.dtype([("id", "<u8"), ("xyz", "<f8", 3), ("rgb", "u1", 3), ("error", "<f8"), ("length", "<u8")])
+TRACK_ELEMENT = np.dtype([("image_id", "<u4"), ("point2D_idx", "<u4")])  # a point's track, after its POINT3D
 READ_CHUNK = 1 << 24  # bytes of points3D.bin read at once
 NAME_MAX = 4096  # bytes of an image name, at most
 
@@ -110,16 +112,18 @@ class BinaryModel:
                     raise SfmInputError(f"{path} is cut short after {k} of {count} 3D points")
                 buf += more
                 starts, off = [], 0
-                while k + len(starts) < count and off + POINT3D_HEAD <= len(buf):
-                    end = off + POINT3D_HEAD + 8 * length.unpack_from(buf, off + POINT3D_HEAD - 8)[0]
+                while k + len(starts) < count and off + POINT3D.itemsize <= len(buf):
+                    n = length.unpack_from(buf, off + POINT3D.fields["length"][1])[0]
+                    end = off + POINT3D.itemsize + TRACK_ELEMENT.itemsize * n
                     if end > len(buf):
                         break
                     starts.append(off)
                     off = end
-                if starts:  # the fixed fields (id, xyz) of the chunk's whole records, gathered at once
-                    raw = np.frombuffer(buf, np.uint8)[np.asarray(starts)[:, None] + np.arange(32)]
-                    ids[k:k + len(starts)] = raw[:, :8].copy().view("<u8")[:, 0].astype(np.int64)
-                    xyz[k:k + len(starts)] = raw[:, 8:32].copy().view("<f8")
+                if starts:  # the fixed fields of the chunk's whole records, gathered at once
+                    raw = np.frombuffer(buf, np.uint8)[np.asarray(starts)[:, None] + np.arange(POINT3D.itemsize)]
+                    rec = raw.view(POINT3D)[:, 0]
+                    ids[k:k + len(starts)] = rec["id"].astype(np.int64)
+                    xyz[k:k + len(starts)] = rec["xyz"]
                     k += len(starts)
                 buf = buf[off:]
         order = np.argsort(ids)
@@ -145,4 +149,5 @@ class BinaryModel:
         return self._xyz[at]
 
 
-__all__ = ["POINT2D", "ImageEntry", "is_binary_model", "BinaryModel"]
+__all__ = ["POINT2D", "NO_POINT", "IMAGE_HEAD", "POINT3D", "TRACK_ELEMENT", "ImageEntry", "is_binary_model",
+           "BinaryModel"]
