@@ -123,6 +123,52 @@ def test_observations_far_from_their_reference_leave_the_track(scene):
     assert stats.matches_dropped > 0
 
 
+@pytest.mark.parametrize("uncertain", ["stay", "leave"])
+def test_uncertain_observations_stay_where_matched_or_leave_their_track(scene, uncertain):
+    sk, _, _ = scene_keypoints_of(scene, points=200, seed=5)
+    tracks = scene_tracks(sk)
+    maps = DenseMaps("image", scene["images"])
+    free = refine_keypoints(sk, tracks, maps, RefineOptions(features="image", max_sigma_px=None))[1]
+    limit = float(np.median(free.sigma[free.moved]))  # about half the adjusted observations are uncertain
+    out, adj, stats = refine_keypoints(sk, tracks, maps, RefineOptions(features="image", max_sigma_px=limit,
+                                                                       uncertain=uncertain))
+    np.testing.assert_array_equal(adj.uncertain, adj.moved & (free.sigma > limit))
+    assert 0.3 < adj.uncertain.sum() / adj.moved.sum() < 0.7 and stats.uncertain == int(adj.uncertain.sum())
+    start = np.concatenate([sk.keypoints[n][tracks.keypoint[tracks.image == i]] for i, n in enumerate(tracks.names)])
+    end = np.concatenate([out.keypoints[n][tracks.keypoint[tracks.image == i]] for i, n in enumerate(tracks.names)])
+    order = np.concatenate([np.flatnonzero(tracks.image == i) for i in range(len(tracks.names))])
+    start[order], end[order] = start.copy(), end.copy()  # back in observation order
+    settled = adj.moved & ~adj.uncertain
+    np.testing.assert_array_equal(end[settled], free.positions[settled])  # the others move as without a limit
+    if uncertain == "stay":  # where they were matched, in their tracks, every match kept
+        np.testing.assert_array_equal(end[adj.uncertain], start[adj.uncertain])
+        assert adj.keep.all() and stats.left_tracks == 0 and stats.matches_dropped == 0
+        for pair, m in sk.matches.items():
+            np.testing.assert_array_equal(out.matches[pair], m)
+    else:  # they leave: their matches dropped
+        np.testing.assert_array_equal(adj.keep, ~adj.uncertain)
+        assert stats.left_tracks == int(adj.uncertain.sum()) and stats.matches_dropped > 0
+    moved = np.linalg.norm(adj.positions - start, axis=1)[settled]
+    assert stats.median_move_px == pytest.approx(float(np.median(moved)))  # over the observations moved
+
+
+def test_settle_applies_each_limit():
+    from topicfm_jax.sfm.refine import settle
+
+    start = np.zeros((4, 2), np.float32)
+    aligned = np.ones((4, 2), np.float32)
+    cost = np.array([0.1, 0.1, 0.9, 0.9], np.float32)
+    sigma = np.array([0.1, 0.5, 0.1, 0.5], np.float32)
+    for uncertain, keep in [("stay", [True, True, False, False]), ("leave", [True, False, False, False])]:
+        pos, k, u = settle(start, aligned, cost, sigma, RefineOptions(max_cost=0.5, max_sigma_px=0.3,
+                                                                      uncertain=uncertain))
+        np.testing.assert_array_equal(u, [False, True, False, True])
+        np.testing.assert_array_equal(k, keep)
+        np.testing.assert_array_equal(pos[:, 0], [1, 0, 1, 0] if uncertain == "stay" else [1, 1, 1, 1])
+    pos, k, u = settle(start, aligned, cost, sigma, RefineOptions(max_sigma_px=None))
+    assert k.all() and not u.any() and (pos == 1).all()
+
+
 def test_tracks_of_one_image_and_keypoints_without_matches_are_left_alone(scene):
     names = scene["names"]
     rng = np.random.default_rng(3)
@@ -173,7 +219,8 @@ def test_align_recovers_shifts_of_a_smooth_texture():
                                       ({"bound_px": -1.0}, "--refine-bound"),
                                       ({"features": "sift"}, "--refine-features"),
                                       ({"max_cost": 0.0}, "--refine-max-cost"),
-                                      ({"max_sigma_px": -0.1}, "--refine-max-sigma")])
+                                      ({"max_sigma_px": -0.1}, "--refine-max-sigma"),
+                                      ({"uncertain": "sometimes"}, "--refine-uncertain")])
 def test_bad_options_name_their_flag(kw, flag):
     with pytest.raises(SfmInputError, match=flag):
         RefineOptions(**kw)

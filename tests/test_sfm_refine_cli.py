@@ -108,6 +108,7 @@ def test_refine_none_writes_the_merge_unchanged_and_ka_moves_keypoints(scene, tm
                                          (["--refine-bound", "0"], "--refine-bound"),
                                          (["--refine-bound", "-2"], "--refine-bound"),
                                          (["--refine-max-sigma", "0"], "--refine-max-sigma"),
+                                         (["--refine-uncertain", "maybe"], "--refine-uncertain"),
                                          (["--refine-features", "sift"], "--refine-features")])
 def test_bad_refine_flags_get_one_line_naming_the_flag(scene, tmp_path, capsys, extra, flag):
     code = cli(argv(scene, tmp_path / "o", *extra))

@@ -44,7 +44,7 @@ def add_model_options(p: argparse.ArgumentParser) -> None:
 
 def add_refine_options(p: argparse.ArgumentParser, modes: str, default: str) -> None:
     """The track refinement's flags (`sfm.refine`); values are checked by RefineOptions (one line, exit 2)."""
-    from topicfm_jax.sfm.refine import DEFAULT_BOUND_PX, DEFAULT_MAX_SIGMA_PX
+    from topicfm_jax.sfm.refine import DEFAULT_BOUND_PX, DEFAULT_MAX_SIGMA_PX, DEFAULT_UNCERTAIN
 
     p.add_argument("--refine", default=default, metavar="MODE",
                    help=f"track refinement: {modes} (default {default}; see docs/sfm.md)")
@@ -53,8 +53,11 @@ def add_refine_options(p: argparse.ArgumentParser, modes: str, default: str) -> 
     p.add_argument("--refine-bound", type=float, default=DEFAULT_BOUND_PX, metavar="PX",
                    help=f"largest move of a keypoint, px of the image as matched (default {DEFAULT_BOUND_PX:g})")
     p.add_argument("--refine-max-sigma", type=float, default=DEFAULT_MAX_SIGMA_PX, metavar="PX",
-                   help="keypoints whose adjusted position has a larger standard error leave their track (px of "
-                        f"the image as matched; default {DEFAULT_MAX_SIGMA_PX:g})")
+                   help="a keypoint whose adjusted position has a larger standard error is uncertain (px of the "
+                        f"image as matched; default {DEFAULT_MAX_SIGMA_PX:g})")
+    p.add_argument("--refine-uncertain", default=DEFAULT_UNCERTAIN, metavar="WHAT",
+                   help="what an uncertain keypoint does: stay (where it was matched, in its track) or leave "
+                        f"(its track; a query keypoint: the pose's input) (default {DEFAULT_UNCERTAIN})")
 
 
 def refine_options(args):
@@ -62,7 +65,7 @@ def refine_options(args):
     from topicfm_jax.sfm.refine import RefineOptions
 
     return RefineOptions(mode=args.refine, features=args.refine_features, bound_px=args.refine_bound,
-                         max_sigma_px=args.refine_max_sigma)
+                         max_sigma_px=args.refine_max_sigma, uncertain=args.refine_uncertain)
 
 
 def add_pair_options(p: argparse.ArgumentParser) -> None:

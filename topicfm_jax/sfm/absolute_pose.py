@@ -121,8 +121,8 @@ def correspondences_2d3d(model, matches: dict[str, tuple[np.ndarray, np.ndarray]
     matches: {model image name: (query keypoints [N, 2], model-image keypoints [N, 2])}, our pixel
     convention. Each model-image keypoint is assigned to the nearest keypoint of that image in the model
     within `radius` px; those with a 3D point give a 2D-3D match. `refine` (a `QueryRefiner`) then moves
-    the query points toward the features of the model keypoints they reached, leaving out those whose
-    position stays uncertain. Equal (query point, 3D point) pairs count once. index: the model's
+    the query points toward the features of the model keypoints they reached (see `QueryRefiner` for those
+    whose aligned position is uncertain). Equal (query point, 3D point) pairs count once. index: the model's
     `ModelIndex` (made here when None); assigned: `assign_to_model`'s result, when already known."""
     index = ModelIndex(model) if index is None else index
     assigned = assign_to_model(index, matches, radius) if assigned is None else assigned
@@ -174,7 +174,8 @@ def estimate_pose(name: str, camera, points2d: np.ndarray, points3d: np.ndarray,
 class QueryRefiner:
     """Keypoint adjustment of one query's points (`refine`): each query point moves, within the bound,
     toward the feature of the model keypoint it was matched with (a keypoint of a track that the model's
-    own refinement made consistent); points left with an uncertain position are dropped.
+    own refinement made consistent); a point whose aligned position is uncertain stays where it was matched
+    (`RefineOptions.uncertain` "stay") or is dropped ("leave"), as is one whose cost ends above max_cost.
 
     maps: `refine.DenseMaps` of the folder holding the model images and the query; opts:
     `refine.RefineOptions`; query: the query's image name."""
@@ -184,12 +185,12 @@ class QueryRefiner:
     query: str
 
     def __call__(self, q_all: list, ids_all: list, sources: list) -> tuple[list, list]:
-        from topicfm_jax.sfm.refine import align_in_image, features_at, within_limits
+        from topicfm_jax.sfm.refine import align_in_image, features_at, settle
 
         targets = np.concatenate([features_at(self.maps, name, xy) for name, xy in sources])
         q = np.concatenate(q_all)
-        moved, cost, sigma = align_in_image(self.maps, self.query, q, targets, self.opts)
-        keep = within_limits(cost, sigma, self.opts)
+        aligned, cost, sigma = align_in_image(self.maps, self.query, q, targets, self.opts)
+        moved, keep, _ = settle(q, aligned, cost, sigma, self.opts)
         return [moved[keep].astype(np.float64)], [np.concatenate(ids_all)[keep]]
 
 

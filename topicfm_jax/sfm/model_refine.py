@@ -4,9 +4,10 @@ adjustment with the adjusted keypoints.
 The mapper's tracks are the verified ones (each 3D point's observations, outliers left out, tracks
 continued and merged by COLMAP's triangulator), so a second keypoint adjustment (`refine.adjust`, the
 same targets and bound) works on cleaner and longer tracks than the first. Observations that leave their
-track (`RefineOptions.max_cost`, `max_sigma_px`) are deleted from the model; the moved ones replace their
-keypoints; then `pycolmap.bundle_adjustment` refines points, poses and intrinsics (points only for a
-model with known poses, `fixed_poses`), and observations reprojecting beyond COLMAP's mapper limit
+track (`RefineOptions.max_cost`; `max_sigma_px` with `uncertain="leave"`) are deleted from the model; the
+moved ones replace their keypoints (uncertain ones with "stay" keep theirs); then
+`pycolmap.bundle_adjustment` refines points, poses and intrinsics (points only for a model with known
+poses, `fixed_poses`), and observations reprojecting beyond COLMAP's mapper limit
 (4 px) or behind a camera are filtered, as the mapper does after its own bundle adjustments.
 """
 
@@ -73,7 +74,7 @@ def refine_model(model, sk: SceneKeypoints, maps: DenseMaps, opts: RefineOptions
     for i, iid in enumerate(ids):
         obs = np.flatnonzero(tracks.image == i)
         pts = model.images[iid].points2D
-        for o in obs[adj.keep[obs] & adj.moved[obs]]:
+        for o in obs[adj.keep[obs] & adj.moved[obs] & ~adj.uncertain[obs]]:
             pts[int(tracks.keypoint[o])].xy = adj.positions[o] + COLMAP_OFFSET
         for o in obs[~adj.keep[obs]]:
             if pts[int(tracks.keypoint[o])].has_point3D():
@@ -89,9 +90,10 @@ def refine_model(model, sk: SceneKeypoints, maps: DenseMaps, opts: RefineOptions
     manager = pycolmap.ObservationManager(model)
     filtered = manager.filter_all_points3D(FILTER_MAX_REPROJ_PX, 1.5)
     filtered += manager.filter_observations_with_negative_depth()
-    move = np.linalg.norm(adj.positions - start, axis=1)[adj.moved & adj.keep]
+    move = np.linalg.norm(adj.positions - start, axis=1)[adj.moved & adj.keep & ~adj.uncertain]
     summary = {"tracks": tracks.num_tracks, "observations": tracks.num_observations,
-               "adjusted": int(adj.moved.sum()), "left_tracks": int((~adj.keep).sum()),
+               "adjusted": int(adj.moved.sum()), "uncertain": int(adj.uncertain.sum()),
+               "left_tracks": int((~adj.keep).sum()),
                "median_move_px": float(np.median(move)) if len(move) else 0.0,
                "p95_move_px": float(np.percentile(move, 95)) if len(move) else 0.0,
                "filtered_observations": int(filtered), "adjust_s": t1 - t0,

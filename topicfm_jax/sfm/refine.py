@@ -10,11 +10,13 @@ the targets, so the work goes image by image, in two passes over the images: the
 in its reference's image), then the moves. One image's map at a time is needed; `DenseMaps` keeps as
 many as `cache_mb` allows, so that a scene that fits is read once.
 
-An observation whose aligned position is uncertain leaves its track: the standard error of the position
+An observation whose aligned position is uncertain is not moved: the standard error of the position
 (`featuremetric.align`'s sigma: the fit's residual over the map's curvature there) above `max_sigma_px`
-means a flat neighbourhood or a poor fit, where the position is a guess; optionally also a featuremetric
-cost (squared distance of L2-normalised features, 2 - 2 cos) above `max_cost`. Its matches are dropped
-before the geometric verification; the reference and the keypoints themselves stay.
+means a flat neighbourhood or a poor fit, where the aligned position is a guess. With `uncertain="stay"`
+(the default) it keeps the position it was matched at and stays in its track; with "leave" it leaves
+the track. An observation whose featuremetric cost (squared distance of L2-normalised features, 2 - 2 cos)
+ends above `max_cost` (no limit by default) is taken for a wrong match and leaves its track. Leaving means
+its matches are dropped before the geometric verification; the reference and the keypoints themselves stay.
 
 Dense maps (`features`):
 - "fine" (the default): the backbone's 1/2-resolution map of the matcher (`Matcher.extract(...).feat_f`),
@@ -39,11 +41,13 @@ from topicfm_jax.sfm.tracks import Tracks
 
 MODES = ("none", "ka", "ka+ba")
 FEATURES = ("fine", "image")
+UNCERTAIN = ("stay", "leave")  # what an observation with an uncertain aligned position does
 DEFAULT_MODE = "ka+ba"  # the best on both dev scenes (docs/sfm.md)
 DEFAULT_QUERY_MODE = "ka"  # localize: each query keypoint adjusted to the model keypoint it matched
 DEFAULT_BOUND_PX = 4.0  # the fine window's reach: radius 2 fine pixels x stride 2
 DEFAULT_MAX_COST = None  # 2 - 2 cos between an aligned observation and its target: no limit
 DEFAULT_MAX_SIGMA_PX = 0.3  # standard error of an aligned position (docs/sfm.md: why 0.3)
+DEFAULT_UNCERTAIN = "leave"
 DEFAULT_ITERATIONS = 15
 DEFAULT_CACHE_MB = 2048
 
@@ -54,11 +58,12 @@ class RefineOptions:
 
     mode: "none" (nothing), "ka" (keypoint adjustment before mapping), "ka+ba" (and, after mapping, a
     second adjustment on the model's tracks with COLMAP's bundle adjustment: `model_refine`);
-    features: the dense map; bound_px: the largest move of an observation; max_sigma_px: observations
-    whose aligned position has a larger standard error leave their track (None: no limit); max_cost:
-    likewise for the featuremetric cost at the end (None: no limit); iterations: Levenberg-Marquardt
-    steps. Pixels are those of the image as it was matched (after the protocol's resize), so that the
-    settings mean the same at every matching size.
+    features: the dense map; bound_px: the largest move of an observation; max_sigma_px: an aligned
+    position with a larger standard error is uncertain (None: no limit); uncertain: what such an
+    observation does, "stay" (where it was matched, in its track) or "leave" (its track); max_cost:
+    observations whose featuremetric cost ends above it leave their track (None: no limit); iterations:
+    Levenberg-Marquardt steps. Pixels are those of the image as it was matched (after the protocol's
+    resize), so that the settings mean the same at every matching size.
     """
 
     mode: str = DEFAULT_MODE
@@ -66,6 +71,7 @@ class RefineOptions:
     bound_px: float = DEFAULT_BOUND_PX
     max_cost: float | None = DEFAULT_MAX_COST
     max_sigma_px: float | None = DEFAULT_MAX_SIGMA_PX
+    uncertain: str = DEFAULT_UNCERTAIN
     iterations: int = DEFAULT_ITERATIONS
 
     def __post_init__(self):
@@ -88,6 +94,8 @@ def check_options(opts: RefineOptions) -> None:
         raise SfmInputError(f"--refine-max-cost must be > 0, got {opts.max_cost}")
     if opts.max_sigma_px is not None and not opts.max_sigma_px > 0:
         raise SfmInputError(f"--refine-max-sigma must be > 0 px, got {opts.max_sigma_px}")
+    if opts.uncertain not in UNCERTAIN:
+        raise SfmInputError(f"--refine-uncertain must be one of {', '.join(UNCERTAIN)}, got {opts.uncertain!r}")
     if opts.iterations < 1:
         raise SfmInputError(f"refine iterations must be >= 1, got {opts.iterations}")
 
@@ -154,14 +162,16 @@ class Adjustment:
     """positions [O, 2] after the adjustment (image pixels), cost [O] (featuremetric cost at the end;
     0 for references), sigma [O] (standard error of the end position, pixels of the image as matched; 0
     for references),
-    moved [O] bool (observations that were adjusted: not references), keep [O] bool (within max_cost
-    and max_sigma_px)."""
+    moved [O] bool (observations that were adjusted: not references), keep [O] bool (staying in their
+    tracks: see `settle`), uncertain [O] bool (adjusted, sigma above max_sigma_px: back at their start with
+    uncertain "stay")."""
 
     positions: np.ndarray
     cost: np.ndarray
     sigma: np.ndarray
     moved: np.ndarray
     keep: np.ndarray
+    uncertain: np.ndarray
 
 
 def features_at(maps: DenseMaps, name: str, points: np.ndarray) -> np.ndarray:
@@ -194,14 +204,19 @@ def align_in_image(maps: DenseMaps, name: str, points: np.ndarray, targets: np.n
             np.concatenate([o[2] for o in out]))
 
 
-def within_limits(cost: np.ndarray, sigma: np.ndarray, opts: RefineOptions) -> np.ndarray:
-    """[n] bool: cost within opts.max_cost and sigma within opts.max_sigma_px (each limit when set)."""
-    keep = np.ones(len(cost), bool)
-    if opts.max_cost is not None:
-        keep &= cost <= opts.max_cost
-    if opts.max_sigma_px is not None:
-        keep &= sigma <= opts.max_sigma_px
-    return keep
+def settle(start: np.ndarray, aligned: np.ndarray, cost: np.ndarray, sigma: np.ndarray,
+           opts: RefineOptions) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Where aligned points end up by the limits of `opts` -> (positions [n, 2], keep [n] bool, uncertain
+    [n] bool). Uncertain (sigma above max_sigma_px): back at `start` with uncertain "stay", else not kept;
+    cost above max_cost: not kept (each limit when set)."""
+    keep = np.ones(len(cost), bool) if opts.max_cost is None else cost <= opts.max_cost
+    uncertain = np.zeros(len(cost), bool) if opts.max_sigma_px is None else sigma > opts.max_sigma_px
+    positions = np.array(aligned, copy=True)
+    if opts.uncertain == "stay":
+        positions[uncertain] = np.asarray(start, positions.dtype)[uncertain]
+    else:
+        keep &= ~uncertain
+    return positions, keep, uncertain
 
 
 def target_features(tracks: Tracks, positions: np.ndarray, maps: DenseMaps, reference: np.ndarray) -> np.ndarray:
@@ -229,7 +244,7 @@ def adjust(tracks: Tracks, positions: np.ndarray, maps: DenseMaps, opts: RefineO
     new, cost, sigma = positions.copy(), np.zeros(O, np.float32), np.zeros(O, np.float32)
     moved = np.zeros(O, bool)
     if tracks.num_tracks == 0:
-        return Adjustment(new, cost, sigma, moved, np.ones(O, bool))
+        return Adjustment(new, cost, sigma, moved, np.ones(O, bool), np.zeros(O, bool))
     reference = tracks.reference()
     moved[:] = True
     moved[reference] = False
@@ -240,7 +255,8 @@ def adjust(tracks: Tracks, positions: np.ndarray, maps: DenseMaps, opts: RefineO
         if len(obs):
             new[obs], cost[obs], sigma[obs] = align_in_image(maps, tracks.names[i], positions[obs],
                                                              targets[track_of[obs]], opts)
-    return Adjustment(new, cost, sigma, moved, within_limits(cost, sigma, opts))
+    new, keep, uncertain = settle(positions, new, cost, sigma, opts)
+    return Adjustment(new, cost, sigma, moved, keep, uncertain)
 
 
 # ----------------------------------------------------------------------------- on scene keypoints
@@ -249,7 +265,8 @@ def adjust(tracks: Tracks, positions: np.ndarray, maps: DenseMaps, opts: RefineO
 @dataclasses.dataclass
 class RefineStats:
     """What the refinement did: seconds in all and for the dense maps, maps made, tracks, observations
-    adjusted, how far they moved (px: median, 95th percentile, max), observations that left their tracks."""
+    adjusted, how far they moved (px: median, 95th percentile, max; over those moved), observations left
+    where they were matched as uncertain, observations that left their tracks."""
 
     seconds: float = 0.0
     map_seconds: float = 0.0
@@ -261,6 +278,7 @@ class RefineStats:
     median_move_px: float = 0.0
     p95_move_px: float = 0.0
     max_move_px: float = 0.0
+    uncertain: int = 0
     left_tracks: int = 0
     matches_dropped: int = 0
 
@@ -305,7 +323,7 @@ def refine_keypoints(sk: SceneKeypoints, tracks: Tracks, maps: DenseMaps,
     start = observation_positions(tracks, sk.keypoints)
     adj = adjust(tracks, start, maps, opts)
     out, dropped = apply_adjustment(sk, tracks, adj)
-    move = np.linalg.norm(adj.positions - start, axis=1)[adj.moved]
+    move = np.linalg.norm(adj.positions - start, axis=1)[adj.moved & ~adj.uncertain]
     stats = RefineStats(
         seconds=time.perf_counter() - t0, map_seconds=maps.seconds - s0, maps_made=maps.made - m0,
         peak_map_mb=maps.peak_bytes / 2**20, tracks=tracks.num_tracks, observations=tracks.num_observations,
@@ -313,7 +331,7 @@ def refine_keypoints(sk: SceneKeypoints, tracks: Tracks, maps: DenseMaps,
         median_move_px=float(np.median(move)) if len(move) else 0.0,
         p95_move_px=float(np.percentile(move, 95)) if len(move) else 0.0,
         max_move_px=float(move.max()) if len(move) else 0.0,
-        left_tracks=int((~adj.keep).sum()), matches_dropped=dropped)
+        uncertain=int(adj.uncertain.sum()), left_tracks=int((~adj.keep).sum()), matches_dropped=dropped)
     return out, adj, stats
 
 
@@ -346,7 +364,8 @@ def refine_scene(sk: SceneKeypoints, maps: DenseMaps, opts: RefineOptions) -> tu
 
 
 __all__ = ["MODES", "FEATURES", "DEFAULT_MODE", "DEFAULT_QUERY_MODE", "DEFAULT_BOUND_PX", "DEFAULT_MAX_COST",
-           "DEFAULT_MAX_SIGMA_PX", "DEFAULT_ITERATIONS", "DEFAULT_CACHE_MB", "RefineOptions", "check_options",
-           "DenseMaps", "Adjustment", "features_at", "align_in_image", "within_limits", "target_features", "adjust",
+           "DEFAULT_MAX_SIGMA_PX", "UNCERTAIN", "DEFAULT_UNCERTAIN", "DEFAULT_ITERATIONS", "DEFAULT_CACHE_MB",
+           "RefineOptions", "check_options", "DenseMaps", "Adjustment", "features_at", "align_in_image", "settle",
+           "target_features", "adjust",
            "RefineStats", "observation_positions", "apply_adjustment", "refine_keypoints", "follow_keypoints",
            "refine_scene"]
