@@ -148,8 +148,9 @@ def test_uncertain_observations_stay_where_matched_or_leave_their_track(scene, u
     else:  # they leave: their matches dropped
         np.testing.assert_array_equal(adj.keep, ~adj.uncertain)
         assert stats.left_tracks == int(adj.uncertain.sum()) and stats.matches_dropped > 0
-    moved = np.linalg.norm(adj.positions - start, axis=1)[settled]
-    assert stats.median_move_px == pytest.approx(float(np.median(moved)))  # over the observations moved
+    shifted = settled if uncertain == "stay" else adj.moved  # a leaving keypoint moves, unmatched
+    moved = np.linalg.norm(adj.positions - start, axis=1)[shifted]
+    assert stats.median_move_px == pytest.approx(float(np.median(moved)))  # over the keypoints that moved
 
 
 def test_settle_applies_each_limit():

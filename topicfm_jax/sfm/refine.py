@@ -10,13 +10,14 @@ the targets, so the work goes image by image, in two passes over the images: the
 in its reference's image), then the moves. One image's map at a time is needed; `DenseMaps` keeps as
 many as `cache_mb` allows, so that a scene that fits is read once.
 
-An observation whose aligned position is uncertain is not moved: the standard error of the position
+An observation whose aligned position is uncertain is not trusted: the standard error of the position
 (`featuremetric.align`'s sigma: the fit's residual over the map's curvature there) above `max_sigma_px`
-means a flat neighbourhood or a poor fit, where the aligned position is a guess. With `uncertain="stay"`
-(the default) it keeps the position it was matched at and stays in its track; with "leave" it leaves
-the track. An observation whose featuremetric cost (squared distance of L2-normalised features, 2 - 2 cos)
-ends above `max_cost` (no limit by default) is taken for a wrong match and leaves its track. Leaving means
-its matches are dropped before the geometric verification; the reference and the keypoints themselves stay.
+means a flat neighbourhood or a poor fit, where the aligned position is a guess. With `uncertain="leave"`
+(the default) it leaves its track; with "stay" it goes back to where it was matched and stays in the
+track (docs/sfm.md measures both). An observation whose featuremetric cost (squared distance of
+L2-normalised features, 2 - 2 cos) ends above `max_cost` (no limit by default) is taken for a wrong match
+and leaves its track. Leaving means its matches are dropped before the geometric verification; the
+reference and the keypoints themselves stay.
 
 Dense maps (`features`):
 - "fine" (the default): the backbone's 1/2-resolution map of the matcher (`Matcher.extract(...).feat_f`),
@@ -265,8 +266,8 @@ def adjust(tracks: Tracks, positions: np.ndarray, maps: DenseMaps, opts: RefineO
 @dataclasses.dataclass
 class RefineStats:
     """What the refinement did: seconds in all and for the dense maps, maps made, tracks, observations
-    adjusted, how far they moved (px: median, 95th percentile, max; over those moved), observations left
-    where they were matched as uncertain, observations that left their tracks."""
+    adjusted, how far they moved (px: median, 95th percentile, max; over the keypoints that moved: not the
+    uncertain ones with "stay"), uncertain observations, observations that left their tracks."""
 
     seconds: float = 0.0
     map_seconds: float = 0.0
@@ -323,7 +324,8 @@ def refine_keypoints(sk: SceneKeypoints, tracks: Tracks, maps: DenseMaps,
     start = observation_positions(tracks, sk.keypoints)
     adj = adjust(tracks, start, maps, opts)
     out, dropped = apply_adjustment(sk, tracks, adj)
-    move = np.linalg.norm(adj.positions - start, axis=1)[adj.moved & ~adj.uncertain]
+    shifted = adj.moved & ~adj.uncertain if opts.uncertain == "stay" else adj.moved  # leaving ones move too
+    move = np.linalg.norm(adj.positions - start, axis=1)[shifted]
     stats = RefineStats(
         seconds=time.perf_counter() - t0, map_seconds=maps.seconds - s0, maps_made=maps.made - m0,
         peak_map_mb=maps.peak_bytes / 2**20, tracks=tracks.num_tracks, observations=tracks.num_observations,
