@@ -11,7 +11,7 @@ from sfm_scene import make_scene
 from topicfm_jax.sfm.errors import SfmInputError
 from topicfm_jax.sfm.featuremetric import align, patch_map, sample
 from topicfm_jax.sfm.keypoints import SceneKeypoints
-from topicfm_jax.sfm.refine import DenseMaps, RefineOptions, refine_keypoints
+from topicfm_jax.sfm.refine import DenseMaps, RefineOptions, observation_positions, refine_keypoints
 from topicfm_jax.sfm.tracks import scene_tracks
 
 JITTER = 1.0  # px per coordinate
@@ -134,10 +134,7 @@ def test_uncertain_observations_stay_where_matched_or_leave_their_track(scene, u
                                                                        uncertain=uncertain))
     np.testing.assert_array_equal(adj.uncertain, adj.moved & (free.sigma > limit))
     assert 0.3 < adj.uncertain.sum() / adj.moved.sum() < 0.7 and stats.uncertain == int(adj.uncertain.sum())
-    start = np.concatenate([sk.keypoints[n][tracks.keypoint[tracks.image == i]] for i, n in enumerate(tracks.names)])
-    end = np.concatenate([out.keypoints[n][tracks.keypoint[tracks.image == i]] for i, n in enumerate(tracks.names)])
-    order = np.concatenate([np.flatnonzero(tracks.image == i) for i in range(len(tracks.names))])
-    start[order], end[order] = start.copy(), end.copy()  # back in observation order
+    start, end = observation_positions(tracks, sk.keypoints), observation_positions(tracks, out.keypoints)
     settled = adj.moved & ~adj.uncertain
     np.testing.assert_array_equal(end[settled], free.positions[settled])  # the others move as without a limit
     if uncertain == "stay":  # where they were matched, in their tracks, every match kept
