@@ -262,3 +262,37 @@ def test_sfm_refine_benchmark_runs(tmp_path):
     assert d["ratio"] == d["refinement_s"] / d["matching_s"] and d["refinement_s"] >= d["refinement_maps_s"] > 0
     assert d["mode"] == "ka+ba" and d["mapping_s"] > 0 and d["refinement_model_s"] > 0
     assert d["refinement_s"] == d["refinement_ka_s"] + d["refinement_model_s"]
+
+
+@pytest.mark.slow  # ~1 min: a subprocess that matches 4 images, then 2 x 4 folds
+def test_loo_refine_benchmark_separates_the_model_and_the_query(tmp_path):
+    """benchmarks/loo_refine.py on the synthetic scene: a cell per (model setting, query setting), each with
+    every image localized once; the query settings share their fold's model, so an unrefined query gives the
+    same 2D-3D matches for it whatever the others do, and a refined query that drops uncertain points has
+    fewer than one that keeps them."""
+    from sfm_scene import make_scene
+
+    scene = make_scene(tmp_path / "scene", n=4)
+    out = tmp_path / "loo.json"
+    cmd = [sys.executable, str(ROOT / "benchmarks" / "loo_refine.py"), "--images", str(scene["images"]),
+           "--gt", str(scene["gt"]), "--models", "none,ka+ba", "--queries", "off,ka,ka:stay",
+           "--work", str(tmp_path / "work"), "--json", str(out)]
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "| model | query off | query ka | query ka, uncertain stay |" in proc.stdout
+    d = json.loads(out.read_text())
+    cells = {(c["model"], c["query"], c["query_uncertain"]): c for c in d["cells"]}
+    assert len(cells) == 6 and d["matching"]["pairs_matched"] == 6
+    for c in cells.values():
+        assert [r["name"] for r in c["queries"]] == scene["names"] and all(r["success"] for r in c["queries"])
+        assert c["median_mm"] == pytest.approx(1000 * np.median([r["error_m"] for r in c["queries"]]))
+    for model in ("none", "ka+ba"):
+        drop, keep = cells[(model, "ka", "leave")]["queries"], cells[(model, "ka", "stay")]["queries"]
+        assert all(a["num_2d3d"] <= b["num_2d3d"] for a, b in zip(drop, keep))
+        assert sum(a["num_2d3d"] for a in drop) < sum(b["num_2d3d"] for b in keep)
+    with_none = [r["points3D"] for r in cells[("none", "off", "leave")]["queries"]]
+    assert with_none == [r["points3D"] for r in cells[("none", "ka", "stay")]["queries"]]  # one model per fold
+    bad = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "loo_refine.py"), "--images",
+                          str(scene["images"]), "--gt", str(scene["gt"]), "--models", "sometimes"],
+                         cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert bad.returncode != 0 and "unknown setting 'sometimes'" in bad.stderr

@@ -174,15 +174,11 @@ def sfm_from_scratch(raw: dict, image_dir: Path, names: list[str], gt_model, wor
     return rec
 
 
-def leave_one_out(raw: dict, image_dir: Path, names: list[str], gt_model, work: Path, opts,
-                  ransac_px: float, refiner=None) -> dict:
-    """Each image localized against the others triangulated from their GT poses -> record. With `refiner`
-    ((DenseMaps, RefineOptions)) each fold's keypoints are refined as in SfM, and each query's keypoints
-    adjusted to the model's tracks."""
-    t0 = time.perf_counter()
-    gt = world_to_camera(gt_model)
-    cams = {im.name: gt_model.cameras[im.camera_id] for im in gt_model.images.values()}
-    errors, queries = [], []
+def loo_folds(raw: dict, image_dir: Path, names: list[str], gt_model, work: Path, opts, refiner=None):
+    """The folds of the leave-one-out localization: for each image q in turn, yield (q, the fold's model:
+    the other images triangulated from their GT poses with the matches among them, refined with `refiner`
+    ((DenseMaps, RefineOptions)) as in SfM, or None; q's matches {model image: (q's keypoints, the model
+    image's keypoints, where the refinement moved them)}). A fold's files are removed when the next is made."""
     for q in names:
         others = [n for n in names if n != q]
         fold = {p: v for p, v in raw.items() if q not in p}
@@ -200,19 +196,41 @@ def leave_one_out(raw: dict, image_dir: Path, names: list[str], gt_model, work: 
                 if moved is not None and other in moved:  # on the keypoints they matched, where they are now
                     kd = follow_keypoints(kd, merged.keypoints[other], moved[other], opts.merge_radius)
                 matches[other] = (kq, kd)
-        query_refiner = None if refiner is None or not refiner[1].enabled else QueryRefiner(*refiner, q)
-        res = localize(model, cams[q], q, matches, opts.merge_radius, ransac_px, query_refiner)
-        err = (localization_error(res.rotation(), np.asarray(res.tvec), *gt[q]) if res.success
-               else (float("inf"), float("inf")))
-        errors.append(err)
-        queries.append({"name": q, "success": res.success, "num_2d3d": res.num_2d3d, "num_inliers": res.num_inliers,
-                        "error_m": err[0], "error_deg": err[1], "reason": res.reason,
-                        "points3D": int(model.num_points3D()) if model is not None else 0})
+        yield q, model, matches
         shutil.rmtree(fold_dir, ignore_errors=True)
+
+
+def localize_query(model, gt_model, q: str, matches: dict, opts, ransac_px: float, query_refiner=None) -> dict:
+    """One fold's query localized (`sfm.localize`, with `query_refiner` a QueryRefiner or None) -> its record
+    (success, 2D-3D matches, inliers, position and rotation errors against the GT, reason, model points)."""
+    camera = gt_model.cameras[gt_model.find_image_with_name(q).camera_id]
+    res = localize(model, camera, q, matches, opts.merge_radius, ransac_px, query_refiner)
+    err = (localization_error(res.rotation(), np.asarray(res.tvec), *world_to_camera(gt_model)[q]) if res.success
+           else (float("inf"), float("inf")))
+    return {"name": q, "success": res.success, "num_2d3d": res.num_2d3d, "num_inliers": res.num_inliers,
+            "error_m": err[0], "error_deg": err[1], "reason": res.reason,
+            "points3D": int(model.num_points3D()) if model is not None else 0}
+
+
+def loo_summary(queries: list[dict]) -> dict:
+    """Recall at LOC_THRESHOLDS and median errors of the queries' records."""
+    errors = [(r["error_m"], r["error_deg"]) for r in queries]
     e = np.asarray(errors, np.float64).reshape(-1, 2)
     return {**{f"recall_{k}": v for k, v in localization_recall(errors).items()},
-            "median_error_m": float(np.median(e[:, 0])), "median_error_deg": float(np.median(e[:, 1])),
-            "queries": queries, "loo_s": time.perf_counter() - t0}
+            "median_error_m": float(np.median(e[:, 0])), "median_error_deg": float(np.median(e[:, 1]))}
+
+
+def leave_one_out(raw: dict, image_dir: Path, names: list[str], gt_model, work: Path, opts,
+                  ransac_px: float, refiner=None) -> dict:
+    """Each image localized against the others triangulated from their GT poses (`loo_folds`) -> record. With
+    `refiner` ((DenseMaps, RefineOptions)) each fold's keypoints are refined as in SfM, and each query's
+    keypoints adjusted to the model's tracks."""
+    t0 = time.perf_counter()
+    queries = []
+    for q, model, matches in loo_folds(raw, image_dir, names, gt_model, work, opts, refiner):
+        query_refiner = None if refiner is None or not refiner[1].enabled else QueryRefiner(*refiner, q)
+        queries.append(localize_query(model, gt_model, q, matches, opts, ransac_px, query_refiner))
+    return {**loo_summary(queries), "queries": queries, "loo_s": time.perf_counter() - t0}
 
 
 # ----------------------------------------------------------------------------- a run over scenes
@@ -378,5 +396,5 @@ def _finite(x):
 
 __all__ = ["AUC_THRESHOLDS_DEG", "LOC_THRESHOLDS", "DESCRIPTION", "relative_pose_errors", "localization_error",
            "localization_recall", "topicfm_raw_matches", "sift_raw_matches", "refined", "model_refined",
-           "sfm_from_scratch", "leave_one_out",
+           "sfm_from_scratch", "loo_folds", "localize_query", "loo_summary", "leave_one_out",
            "MultiviewMethod", "evaluate_scene", "summary_line", "format_table", "write_results"]
