@@ -38,7 +38,7 @@ def setting(text: str, modes: tuple[str, ...]) -> tuple[str, str]:
 
 def run(args) -> dict:
     from topicfm_jax import Matcher
-    from topicfm_jax.evaluation.multiview import localize_query, loo_folds, topicfm_raw_matches
+    from topicfm_jax.evaluation.multiview import gt_cameras, localize_query, loo_folds, topicfm_raw_matches
     from topicfm_jax.sfm.absolute_pose import QueryRefiner
     from topicfm_jax.sfm.colmap import read_model
     from topicfm_jax.sfm.protocols import PROTOCOLS, apply_protocol
@@ -52,6 +52,7 @@ def run(args) -> dict:
     opts = SfmOptions(merge_radius=proto.merge_radius)
     gt_model = read_model(args.gt)
     names = [n for n in list_images(args.images) if gt_model.find_image_with_name(n) is not None]
+    cams, gt = gt_cameras(gt_model)
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
     raw, info = topicfm_raw_matches(matcher, Path(args.images), names, work, f"shipped:{args.preset}",
@@ -67,7 +68,7 @@ def run(args) -> dict:
             for qmode, quncertain in queries:
                 qref = None if qmode == "off" else QueryRefiner(
                     maps, dataclasses.replace(refine, mode="ka", uncertain=quncertain), q)
-                rec = localize_query(model, gt_model, q, matches, opts, args.ransac_px, qref)
+                rec = localize_query(model, cams[q], gt[q], q, matches, opts, args.ransac_px, qref)
                 rows[(qmode, quncertain)].append(rec)
         for (qmode, quncertain), recs in rows.items():
             mm = 1000 * np.array([r["error_m"] for r in recs])
@@ -77,17 +78,6 @@ def run(args) -> dict:
         print(f"model {mode}{':stay' if uncertain == 'stay' else ''}: {time.perf_counter() - t0:.0f} s",
               file=sys.stderr, flush=True)
     return {"images": str(args.images), "gt": str(args.gt), "names": names, "matching": info, "cells": cells}
-
-
-def strict(x):
-    """x with every non-finite float as None (strict JSON: a failed query's errors are null)."""
-    if isinstance(x, dict):
-        return {k: strict(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [strict(v) for v in x]
-    if isinstance(x, float | np.floating):
-        return float(x) if np.isfinite(x) else None
-    return x
 
 
 def label(mode: str, uncertain: str) -> str:
@@ -129,7 +119,9 @@ def main(argv=None) -> int:
     d = run(args)
     print(table(d))
     if args.json:
-        Path(args.json).write_text(json.dumps(strict(d), indent=1))
+        from topicfm_jax.evaluation.multiview import finite_json
+
+        Path(args.json).write_text(json.dumps(finite_json(d), indent=1))  # a failed query's errors: null
     return 0
 
 

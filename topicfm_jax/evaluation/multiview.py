@@ -200,12 +200,18 @@ def loo_folds(raw: dict, image_dir: Path, names: list[str], gt_model, work: Path
         shutil.rmtree(fold_dir, ignore_errors=True)
 
 
-def localize_query(model, gt_model, q: str, matches: dict, opts, ransac_px: float, query_refiner=None) -> dict:
-    """One fold's query localized (`sfm.localize`, with `query_refiner` a QueryRefiner or None) -> its record
-    (success, 2D-3D matches, inliers, position and rotation errors against the GT, reason, model points)."""
-    camera = gt_model.cameras[gt_model.find_image_with_name(q).camera_id]
+def gt_cameras(gt_model) -> tuple[dict, dict]:
+    """({name: camera}, {name: (R, t) world to camera}) of the ground-truth model's images, for `localize_query`."""
+    return {im.name: gt_model.cameras[im.camera_id] for im in gt_model.images.values()}, world_to_camera(gt_model)
+
+
+def localize_query(model, camera, gt_pose: tuple, q: str, matches: dict, opts, ransac_px: float,
+                   query_refiner=None) -> dict:
+    """One fold's query localized (`sfm.localize` with its GT `camera`, `query_refiner` a QueryRefiner or
+    None) -> its record (success, 2D-3D matches, inliers, position and rotation errors against `gt_pose`
+    (R, t), reason, model points)."""
     res = localize(model, camera, q, matches, opts.merge_radius, ransac_px, query_refiner)
-    err = (localization_error(res.rotation(), np.asarray(res.tvec), *world_to_camera(gt_model)[q]) if res.success
+    err = (localization_error(res.rotation(), np.asarray(res.tvec), *gt_pose) if res.success
            else (float("inf"), float("inf")))
     return {"name": q, "success": res.success, "num_2d3d": res.num_2d3d, "num_inliers": res.num_inliers,
             "error_m": err[0], "error_deg": err[1], "reason": res.reason,
@@ -226,10 +232,11 @@ def leave_one_out(raw: dict, image_dir: Path, names: list[str], gt_model, work: 
     `refiner` ((DenseMaps, RefineOptions)) each fold's keypoints are refined as in SfM, and each query's
     keypoints adjusted to the model's tracks."""
     t0 = time.perf_counter()
+    cams, gt = gt_cameras(gt_model)
     queries = []
     for q, model, matches in loo_folds(raw, image_dir, names, gt_model, work, opts, refiner):
         query_refiner = None if refiner is None or not refiner[1].enabled else QueryRefiner(*refiner, q)
-        queries.append(localize_query(model, gt_model, q, matches, opts, ransac_px, query_refiner))
+        queries.append(localize_query(model, cams[q], gt[q], q, matches, opts, ransac_px, query_refiner))
     return {**loo_summary(queries), "queries": queries, "loo_s": time.perf_counter() - t0}
 
 
@@ -380,15 +387,16 @@ def format_table(records: list[dict]) -> str:
 def write_results(out: Path, records: list[dict], meta: dict) -> Path:
     """out/multiview.json: {"meta", "scenes": records}; infinite errors (failures) written as null."""
     path = out / "multiview.json"
-    path.write_text(json.dumps(_finite({"meta": meta, "scenes": records}), indent=1))
+    path.write_text(json.dumps(finite_json({"meta": meta, "scenes": records}), indent=1))
     return path
 
 
-def _finite(x):
+def finite_json(x):
+    """x with every non-finite float as None (strict JSON: a failure's infinite errors are null)."""
     if isinstance(x, dict):
-        return {k: _finite(v) for k, v in x.items()}
+        return {k: finite_json(v) for k, v in x.items()}
     if isinstance(x, list | tuple):
-        return [_finite(v) for v in x]
+        return [finite_json(v) for v in x]
     if isinstance(x, float) and not np.isfinite(x):
         return None
     return x
@@ -396,5 +404,5 @@ def _finite(x):
 
 __all__ = ["AUC_THRESHOLDS_DEG", "LOC_THRESHOLDS", "DESCRIPTION", "relative_pose_errors", "localization_error",
            "localization_recall", "topicfm_raw_matches", "sift_raw_matches", "refined", "model_refined",
-           "sfm_from_scratch", "loo_folds", "localize_query", "loo_summary", "leave_one_out",
-           "MultiviewMethod", "evaluate_scene", "summary_line", "format_table", "write_results"]
+           "sfm_from_scratch", "loo_folds", "gt_cameras", "localize_query", "loo_summary", "leave_one_out",
+           "MultiviewMethod", "evaluate_scene", "summary_line", "format_table", "write_results", "finite_json"]
