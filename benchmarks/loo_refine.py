@@ -5,7 +5,7 @@
     python benchmarks/loo_refine.py --scene fountain_p11 --json fountain.json
     python benchmarks/loo_refine.py --images DIR --gt DIR --models none,ka+ba --queries off,ka
 
-Every pair of the scene is matched once (`sfm.matching`, resumable in --work); then for each model
+Every pair of the scene is matched once (`sfm.matching.pair_matching`, resumable in --work); then for each model
 setting (`none`, `ka`, `ka+ba`, with `:stay` for `--refine-uncertain stay`) each fold's model is built
 once (`evaluation.multiview.loo_folds`: the other images triangulated from their ground-truth poses, refined
 as in SfM) and its query localized with every query setting (`off`: no refinement; `ka`, `ka:stay`: the
@@ -39,11 +39,13 @@ def setting(text: str, modes: tuple[str, ...]) -> tuple[str, str]:
 def run(args) -> dict:
     from topicfm_jax import Matcher
     from topicfm_jax.evaluation.multiview import gt_cameras, localize_query, loo_folds, topicfm_raw_matches
-    from topicfm_jax.sfm.absolute_pose import QueryRefiner
-    from topicfm_jax.sfm.colmap import read_model
+    from topicfm_jax.sfm.io.images import list_images
+    from topicfm_jax.sfm.localization.absolute_pose import QueryRefiner
+    from topicfm_jax.sfm.mapping.colmap import read_model
+    from topicfm_jax.sfm.pipeline import SfmOptions
     from topicfm_jax.sfm.protocols import PROTOCOLS, apply_protocol
-    from topicfm_jax.sfm.reconstruct import SfmOptions, list_images
-    from topicfm_jax.sfm.refine import MODES, DenseMaps, RefineOptions
+    from topicfm_jax.sfm.refinement.dense_maps import DenseMaps
+    from topicfm_jax.sfm.refinement.options import MODES, RefineOptions
 
     models = [setting(m, MODES) for m in args.models.split(",")]
     queries = [setting(q, ("off", "ka")) for q in args.queries.split(",")]

@@ -1,4 +1,4 @@
-"""Exhaustive matching of an N-image scene: features once per image (`sfm.matching`) against matching the
+"""Exhaustive matching of an N-image scene: features once per image (`sfm.matching.pair_matching`) against matching the
 same pairs one by one (`Matcher(image0, image1)`, the backbone twice per pair), timed in the same run.
 
     python benchmarks/sfm_matching.py                                    # fountain-P11, shipped weights
@@ -38,10 +38,10 @@ def build_matcher(args):
 
 def run_route(args) -> dict:
     """One route in this process -> its numbers."""
-    from topicfm_jax.sfm.matching import match_pairs, read_gray
-    from topicfm_jax.sfm.pairs import exhaustive_pairs
-    from topicfm_jax.sfm.reconstruct import list_images
-    from topicfm_jax.sfm.store import MatchStore
+    from topicfm_jax.sfm.io.images import list_images, read_gray
+    from topicfm_jax.sfm.matching.pair_matching import match_pairs
+    from topicfm_jax.sfm.matching.store import MatchStore
+    from topicfm_jax.sfm.pairs.lists import exhaustive_pairs
     from topicfm_jax.utils.host_memory import keep_freed_memory
 
     keep_freed_memory()

@@ -5,15 +5,14 @@ refinement takes at most 25% of the matching).
     python benchmarks/sfm_refine.py --images DIR --resize 640 --json out.json
     python benchmarks/sfm_refine.py --random-weights --preset small --images DIR --resize 160   # smoke test
 
-In one process, on the images' exhaustive pairs, with the `sfm` protocol (or --resize): first the
-programs are compiled on one pair and on a dense map of one image (not timed); then the whole scene is
-matched into a fresh store (`sfm.matching.match_pairs`, timed), the keypoints merged (`sfm.keypoints`,
-timed apart) and refined (`sfm.refine.refine_scene` with fresh dense maps: the tracks, one backbone pass
-per image for its map, the alignment; timed, with the maps' share apart); with `--refine ka+ba` (the
-default) the refined keypoints are then mapped (COLMAP, timed apart, not refinement) and the model's
-tracks adjusted again and bundle-adjusted (`sfm.model_refine`, timed as refinement). Printed: both
-times, their ratio, and how far the keypoints moved (median, 95th percentile) with the observations that
-left their tracks. Run it with nothing else on the machine.
+In one process, on the images' exhaustive pairs, with the `sfm` protocol (or --resize): first the programs are compiled
+on one pair and on a dense map of one image (not timed); then the whole scene is matched into a fresh store
+(`sfm.matching.pair_matching.match_pairs`, timed), the keypoints merged (`sfm.keypoints.merge`, timed apart) and refined
+(`sfm.refinement.keypoint_adjustment.refine_scene` with fresh dense maps: the tracks, one backbone pass per image for
+its map, the alignment; timed, with the maps' share apart); with `--refine ka+ba` (the default) the refined keypoints
+are then mapped (COLMAP, timed apart, not refinement) and the model's tracks adjusted again and bundle-adjusted
+(`sfm.refinement.model_adjustment`, timed as refinement). Printed: both times, their ratio, and how far the keypoints
+moved (median, 95th percentile) with the observations that left their tracks. Run it with nothing else on the machine.
 """
 
 from __future__ import annotations
@@ -39,13 +38,16 @@ def build_matcher(args):
 
 
 def run(args) -> dict:
-    from topicfm_jax.sfm.keypoints import scene_keypoints
-    from topicfm_jax.sfm.matching import match_pairs, read_gray
-    from topicfm_jax.sfm.pairs import exhaustive_pairs
+    from topicfm_jax.sfm.io.images import list_images, read_gray
+    from topicfm_jax.sfm.keypoints.merge import scene_keypoints
+    from topicfm_jax.sfm.matching.pair_matching import match_pairs
+    from topicfm_jax.sfm.matching.store import MatchStore
+    from topicfm_jax.sfm.pairs.lists import exhaustive_pairs
+    from topicfm_jax.sfm.pipeline import SfmOptions, build_model, load_raw
     from topicfm_jax.sfm.protocols import PROTOCOLS
-    from topicfm_jax.sfm.reconstruct import SfmOptions, build_model, list_images, load_raw
-    from topicfm_jax.sfm.refine import DenseMaps, RefineOptions, align_in_image, features_at, refine_scene
-    from topicfm_jax.sfm.store import MatchStore
+    from topicfm_jax.sfm.refinement.dense_maps import DenseMaps
+    from topicfm_jax.sfm.refinement.keypoint_adjustment import align_in_image, features_at, refine_scene
+    from topicfm_jax.sfm.refinement.options import RefineOptions
     from topicfm_jax.utils.host_memory import keep_freed_memory
 
     keep_freed_memory()
@@ -75,7 +77,7 @@ def run(args) -> dict:
     refined, summary = refine_scene(sk, maps, opts)
     refinement_s, mapping_s, model = summary["seconds"], None, None
     if opts.mode == "ka+ba":
-        from topicfm_jax.sfm.model_refine import refine_model
+        from topicfm_jax.sfm.refinement.model_adjustment import refine_model
 
         with tempfile.TemporaryDirectory() as tmp:
             t = time.perf_counter()
@@ -103,7 +105,7 @@ def main(argv=None) -> int:
     ap.add_argument("--refine", default=None, help="refinement mode: ka or ka+ba (default: reconstruct's)")
     ap.add_argument("--json", help="write the numbers here")
     args = ap.parse_args(argv)
-    from topicfm_jax.sfm.refine import DEFAULT_MODE
+    from topicfm_jax.sfm.refinement.options import DEFAULT_MODE
 
     args.refine = args.refine or DEFAULT_MODE
     if args.refine not in ("ka", "ka+ba"):

@@ -249,7 +249,7 @@ class Street:
 
     def queries(self):
         """`localize.Query` of every query (its intrinsics as COLMAP's PINHOLE)."""
-        from topicfm_jax.sfm.localize import Query
+        from topicfm_jax.sfm.localization.queries import Query
 
         return [Query(n, "PINHOLE", WIDTH, HEIGHT, (FOCAL, FOCAL, CX + 0.5, CY + 0.5)) for n in self.query_names]
 
@@ -333,10 +333,11 @@ def watch_reconstruct(stages: Stages, stop_after: str | None = None):
     """Mark the stages inside `reconstruct` (the streamed merge, COLMAP's verification and triangulation) by
     wrapping the functions it calls; returns a function that undoes it. stop_after "verification": the run
     ends there (`StopAfter`), the database complete and verified."""
-    from topicfm_jax.sfm import colmap, reconstruct
+    from topicfm_jax.sfm.keypoints.stream import StreamedMerge
+    from topicfm_jax.sfm.mapping import build, colmap
 
     real = {"verify": colmap.verify_matches, "triangulate": colmap.triangulate,
-            "blocks": reconstruct.triangulate_in_blocks, "merge": reconstruct.StreamedMerge.__call__}
+            "blocks": build.triangulate_in_blocks, "merge": StreamedMerge.__call__}
     stage = "triangulation (COLMAP)"  # in blocks: COLMAP's block by block and the model written as they come
 
     def verify(*a, **k):
@@ -365,11 +366,11 @@ def watch_reconstruct(stages: Stages, stop_after: str | None = None):
         return out
 
     colmap.verify_matches, colmap.triangulate = verify, triangulating("triangulate")
-    reconstruct.triangulate_in_blocks, reconstruct.StreamedMerge.__call__ = triangulating("blocks"), merge
+    build.triangulate_in_blocks, StreamedMerge.__call__ = triangulating("blocks"), merge
 
     def undo():
         colmap.verify_matches, colmap.triangulate = real["verify"], real["triangulate"]
-        reconstruct.triangulate_in_blocks, reconstruct.StreamedMerge.__call__ = real["blocks"], real["merge"]
+        build.triangulate_in_blocks, StreamedMerge.__call__ = real["blocks"], real["merge"]
 
     return undo
 
@@ -386,12 +387,12 @@ def run_size(images: int, queries: int, work: Path, seed: int = 0, progress: boo
     stages = Stages()
     stages.start("setup (imports, matcher)")
     from topicfm_jax import Matcher
-    from topicfm_jax.sfm.block_triangulation import DEFAULT_BLOCK_IMAGES
-    from topicfm_jax.sfm.model_files import BinaryModel
+    from topicfm_jax.sfm.io.model_files import BinaryModel
+    from topicfm_jax.sfm.mapping.blocks import DEFAULT_BLOCK_IMAGES
+    from topicfm_jax.sfm.matching.store import MAIN_FILE, MatchStore, matcher_settings
+    from topicfm_jax.sfm.pipeline import SfmOptions, reconstruct
     from topicfm_jax.sfm.protocols import PROTOCOLS, apply_protocol
-    from topicfm_jax.sfm.reconstruct import SfmOptions, matcher_settings, reconstruct
-    from topicfm_jax.sfm.refine import RefineOptions
-    from topicfm_jax.sfm.store import MAIN_FILE, MatchStore
+    from topicfm_jax.sfm.refinement.options import RefineOptions
 
     proto = PROTOCOLS["aachen"]
     matcher = apply_protocol(Matcher.default(), proto)  # never run: it names the settings of the stores
@@ -483,8 +484,8 @@ def facade_error(model, ids: np.ndarray, sample: int = 100_000) -> float:
 def localize_scene(scene: Street, matcher, model_dir: Path, image_dir: Path, loc: Path, proto, progress: bool) -> dict:
     """`localize` of the scene's queries with their pairs (matches already in the work store) -> numbers,
     with each query's (position error m, rotation error deg) under "errors" (None: not localized)."""
-    from topicfm_jax.sfm.localize import localize_queries
-    from topicfm_jax.sfm.model_files import BinaryModel
+    from topicfm_jax.sfm.io.model_files import BinaryModel
+    from topicfm_jax.sfm.localization.localize import localize_queries
 
     model = BinaryModel(model_dir)  # as `localize` reads a binary model: in parts
     results, stats = localize_queries(matcher, model, image_dir, scene.queries(), scene.query_pairs,

@@ -4,7 +4,7 @@
     python benchmarks/sfm_store.py                                   # synthetic street matches (sfm_scale.py)
     python benchmarks/sfm_store.py --store OUT/raw_matches.h5        # the pairs of a real store, e.g. a dev scene's
 
-Raw matches (`sfm.store`): each pair's keypoints0 [N, 2], keypoints1 [N, 2] and scores [N] float32 written
+Raw matches (`sfm.matching.store`): each pair's keypoints0 [N, 2], keypoints1 [N, 2] and scores [N] float32 written
 as `MatchStore.write` writes them (a group per pair, flushed), then read back as the merge reads them
 (`read_side`: one side and the scores), with each layout: every dataset contiguous; every dataset gzip
 level 1 after the byte shuffle (one chunk per dataset); lzf; and the package's choice (`store.COMPRESSED`:
@@ -41,14 +41,14 @@ def synthetic_pairs(images: int, seed: int = 0) -> list[tuple[np.ndarray, np.nda
 
 
 def store_pairs(path: str) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
-    from topicfm_jax.sfm.store import MatchStore
+    from topicfm_jax.sfm.matching.store import MatchStore
 
     with MatchStore(path, {}, mode="r") as store:
         return [store.read(*p) for p in store.pairs()]
 
 
 def raw_layouts(pairs, tmp: Path) -> list[dict]:
-    from topicfm_jax.sfm.store import COMPRESSED
+    from topicfm_jax.sfm.matching.store import COMPRESSED
 
     rows = []
     for name, layout in LAYOUTS.items():

@@ -26,7 +26,7 @@ def xla_flags(*flags: str) -> str:
     return " ".join([os.environ.get("XLA_FLAGS", ""), *flags]).strip()
 
 
-# The SfM refinement's featuremetric alignment (`sfm.featuremetric.align`: a 15-step loop of gathers and 2x2
+# The SfM refinement's featuremetric alignment (`sfm.refinement.featuremetric.align`: a 15-step loop of gathers and 2x2
 # solves per point) is the exception: under those flags it runs 10-40x slower (0.7 s instead of 0.02 s for
 # 1,024 points, 5 s instead of 0.4 s for 8,192) and compiles no faster, which made it most of the SfM tests'
 # time. In this process it is the same function compiled with XLA's default level and emitters (jax.jit's
@@ -38,7 +38,7 @@ XLA_DEFAULT_OPTIONS = {"xla_backend_optimization_level": 2, "xla_cpu_use_fusion_
 def _align_with_xla_defaults() -> None:
     import jax
 
-    from topicfm_jax.sfm import featuremetric
+    from topicfm_jax.sfm.refinement import featuremetric
 
     featuremetric.align = jax.jit(featuremetric.align.__wrapped__, static_argnames=("iterations",),
                                   compiler_options=XLA_DEFAULT_OPTIONS)

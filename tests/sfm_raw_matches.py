@@ -10,9 +10,8 @@ from pathlib import Path
 import numpy as np
 from sfm_scene import DEPTH, HALF_H, HALF_W, SLOPE
 
-from topicfm_jax.sfm.pairs import exhaustive_pairs
-from topicfm_jax.sfm.reconstruct import matcher_settings
-from topicfm_jax.sfm.store import MAIN_FILE, MatchStore
+from topicfm_jax.sfm.matching.store import MAIN_FILE, MatchStore, matcher_settings
+from topicfm_jax.sfm.pairs.lists import exhaustive_pairs
 
 
 def cli_settings(argv: list[str]) -> dict:

@@ -29,6 +29,18 @@ LAYERS = (
     {"cli"},
 )
 
+# inside topicfm_jax.sfm, the steps of the pipeline in their order (lowest first), with the same rule
+SFM_LAYERS = (
+    {"errors"},                                 # imports nothing else of sfm
+    {"io", "pairs", "protocols"},               # the files, which pairs, named settings
+    {"matching", "keypoints"},                  # steps 1-2: raw matches, the merge and its tracks
+    {"mapping"},                                # step 4: COLMAP (large models in blocks over the streamed merge)
+    {"refinement"},                             # step 3, around the mapping: before it and on its model
+    {"localization"},                           # queries against a model (refined as the model's tracks)
+    {"summary"},                                # what reconstruct reports
+    {"pipeline"},                               # the pipeline: every step in order
+)
+
 
 def package_modules(root: Path, package: str) -> dict[str, Path]:
     """Dotted module name -> file, for every .py file under the package folder `root`."""
@@ -59,31 +71,37 @@ def imports(name: str, path: Path, known: dict[str, Path]) -> list[tuple[int, st
     return [(line, m) for line, m in dict.fromkeys(found) if m == top or m.startswith(top + ".")]
 
 
-def layer_of(module: str, layers) -> int | None:
-    """Index in `layers` of a module's top-level name; the package root is above them all."""
+def layer_of(module: str, layers, package: str | None = None) -> int | None:
+    """Index in `layers` of a module's first name below `package` (default: the module's top-level package);
+    the package itself is above them all."""
+    depth = 1 if package is None else len(package.split("."))
     parts = module.split(".")
-    if len(parts) == 1:
+    if len(parts) == depth:
         return len(layers)
-    return next((i for i, names in enumerate(layers) if parts[1] in names), None)
+    return next((i for i, names in enumerate(layers) if parts[depth] in names), None)
 
 
-def _describe(module: str, i: int | None, layers) -> str:
+def _describe(module: str, i: int | None, layers, package: str | None = None) -> str:
+    depth = 1 if package is None else len(package.split("."))
     if i is None:
         return f"{module} (in no layer: add it to LAYERS)"
-    return f"{module.split('.')[1]} (layer {i})" if i < len(layers) else "the package root (top)"
+    return f"{module.split('.')[depth]} (layer {i})" if i < len(layers) else "the package root (top)"
 
 
 def upward_imports(root: Path, package: str, layers) -> list[str]:
-    """'file:line: A (layer i) imports M, B (layer j)' for every import of a higher (or unknown) layer."""
+    """'file:line: A (layer i) imports M, B (layer j)' for every import of a higher (or unknown) layer. `package`
+    may be a sub-package (`root` its folder): then only imports of its own modules count."""
     known = package_modules(root, package)
     problems = []
     for name, path in known.items():
-        mine = layer_of(name, layers)
+        mine = layer_of(name, layers, package)
         for line, target in imports(name, path, known):
-            theirs = layer_of(target, layers)
+            if not (target == package or target.startswith(package + ".")):
+                continue
+            theirs = layer_of(target, layers, package)
             if mine is None or theirs is None or theirs > mine:
-                problems.append(f"{path.relative_to(root.parent)}:{line}: {_describe(name, mine, layers)} "
-                                f"imports {target}, {_describe(target, theirs, layers)}")
+                problems.append(f"{path.relative_to(root.parent)}:{line}: {_describe(name, mine, layers, package)} "
+                                f"imports {target}, {_describe(target, theirs, layers, package)}")
     return problems
 
 
@@ -113,6 +131,19 @@ def import_cycle(root: Path, package: str) -> list[str] | None:
 def test_no_upward_imports():
     problems = upward_imports(PACKAGE, "topicfm_jax", LAYERS)
     assert not problems, "imports from a higher layer (see LAYERS in tests/test_layers.py):\n" + "\n".join(problems)
+
+
+def test_sfm_steps_import_only_earlier_steps():
+    """The sub-packages of topicfm_jax.sfm in pipeline order (SFM_LAYERS), and every one of them in a layer."""
+    sfm = PACKAGE / "sfm"
+    present = {p.stem if p.is_file() else p.name for p in sfm.iterdir()
+               if (p.suffix == ".py" and p.stem != "__init__") or (p / "__init__.py").is_file()}
+    assert present == set().union(*SFM_LAYERS), f"sfm/ holds {sorted(present)}; SFM_LAYERS names " \
+        f"{sorted(set().union(*SFM_LAYERS))}"
+    top_modules = sorted(p.stem for p in sfm.glob("*.py") if p.stem != "__init__")
+    assert len(top_modules) <= 6, f"sfm/'s top level holds {len(top_modules)} modules: {top_modules}"
+    problems = upward_imports(sfm, "topicfm_jax.sfm", SFM_LAYERS)
+    assert not problems, "sfm imports from a later step (SFM_LAYERS in tests/test_layers.py):\n" + "\n".join(problems)
 
 
 def test_no_import_cycle():
@@ -147,3 +178,10 @@ def test_checker_finds_upward_imports_and_loops(tmp_path):
 
     (pkg / "base.py").write_text("import os\n")  # no upward edge from base: the loop is gone
     assert import_cycle(pkg, "fake") is None
+
+    (pkg / "mid" / "c.py").write_text("from fake.mid import b\nfrom fake.mid.a import TOP\nfrom fake import base\n")
+    sub = ({"c"}, {"a"}, {"b"})  # inside fake.mid: c lowest; imports outside fake.mid are not its rule
+    assert upward_imports(pkg / "mid", "fake.mid", sub) == [
+        "mid/c.py:1: c (layer 0) imports fake.mid.b, b (layer 2)",
+        "mid/c.py:2: c (layer 0) imports fake.mid.a, a (layer 1)",
+    ]

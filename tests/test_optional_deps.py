@@ -79,7 +79,8 @@ def test_sfm_is_an_extra_that_dev_includes():
 WITHOUT_PYCOLMAP = """
 import sys
 sys.modules["pycolmap"] = None
-import topicfm_jax.sfm.reconstruct, topicfm_jax.sfm.localize, topicfm_jax.evaluation.multiview  # import fine
+import topicfm_jax.sfm.pipeline, topicfm_jax.sfm.localization.localize  # import fine
+import topicfm_jax.evaluation.multiview
 from topicfm_jax.sfm.errors import MissingExtraError, require_pycolmap
 try:
     require_pycolmap()

@@ -9,12 +9,12 @@ import numpy as np
 import pytest
 from conftest import require_pycolmap
 
-from topicfm_jax.sfm import hloc_files
 from topicfm_jax.sfm.errors import SfmInputError
-from topicfm_jax.sfm.keypoints import assign_to_keypoints, merge_points, one_to_one, scene_keypoints
-from topicfm_jax.sfm.matching import FeatureCache
-from topicfm_jax.sfm.pair_order import cache_order
-from topicfm_jax.sfm.pairs import (
+from topicfm_jax.sfm.io import hloc_files
+from topicfm_jax.sfm.keypoints.merge import assign_to_keypoints, merge_points, one_to_one, scene_keypoints
+from topicfm_jax.sfm.matching.pair_matching import FeatureCache
+from topicfm_jax.sfm.matching.store import MatchStore, merge_shards, shard_path
+from topicfm_jax.sfm.pairs.lists import (
     exhaustive_pairs,
     pair_images,
     parse_shard,
@@ -23,7 +23,7 @@ from topicfm_jax.sfm.pairs import (
     shard_pairs,
     write_pairs,
 )
-from topicfm_jax.sfm.store import MatchStore, merge_shards, shard_path
+from topicfm_jax.sfm.pairs.order import cache_order
 
 NAMES = [f"im{i}.jpg" for i in range(7)]
 
@@ -251,8 +251,8 @@ def test_hloc_layout(tmp_path):
 
 def test_query_list_and_poses_files(tmp_path):
     require_pycolmap()
-    from topicfm_jax.sfm.absolute_pose import QueryResult
-    from topicfm_jax.sfm.localize import read_poses, read_queries, write_poses
+    from topicfm_jax.sfm.localization.absolute_pose import QueryResult
+    from topicfm_jax.sfm.localization.queries import read_poses, read_queries, write_poses
 
     f = tmp_path / "queries.txt"
     f.write_text("# name MODEL W H params\nq/0.jpg SIMPLE_RADIAL 640 480 500 320 240 0.01\n\n"

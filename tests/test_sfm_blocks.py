@@ -1,4 +1,4 @@
-"""Triangulation in blocks of images (`sfm.block_triangulation`): the streamed COLMAP model writer read back
+"""Triangulation in blocks of images (`sfm.mapping.blocks`): the streamed COLMAP model writer read back
 by pycolmap, and `reconstruct` with a reference model of more images than a block against COLMAP's
 triangulation of the whole model from the same database."""
 
@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 from conftest import require_pycolmap
 
-from topicfm_jax.sfm.block_triangulation import ModelWriter, blocks
-from topicfm_jax.sfm.model_files import TRACK_ELEMENT
+from topicfm_jax.sfm.io.model_files import TRACK_ELEMENT
+from topicfm_jax.sfm.mapping.blocks import ModelWriter, blocks
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -81,8 +81,8 @@ def test_the_model_read_in_parts_reads_what_was_written_across_chunk_borders(tmp
     97 bytes every record is cut somewhere, and the ids, positions and keypoints are still pycolmap's; a
     points3D.bin cut short is refused with its name."""
     pycolmap = require_pycolmap()
-    from topicfm_jax.sfm import model_files
     from topicfm_jax.sfm.errors import SfmInputError
+    from topicfm_jax.sfm.io import model_files
 
     ref = two_view_model()
     rng = np.random.default_rng(0)
@@ -133,11 +133,11 @@ def test_reconstruct_in_blocks_against_the_whole_triangulation(street, tmp_path)
     import pycolmap
 
     from topicfm_jax import Matcher
-    from topicfm_jax.sfm import colmap
+    from topicfm_jax.sfm.mapping import colmap
+    from topicfm_jax.sfm.matching.store import MAIN_FILE, MatchStore, matcher_settings
+    from topicfm_jax.sfm.pipeline import SfmOptions, reconstruct
     from topicfm_jax.sfm.protocols import PROTOCOLS, apply_protocol
-    from topicfm_jax.sfm.reconstruct import SfmOptions, matcher_settings, reconstruct
-    from topicfm_jax.sfm.refine import RefineOptions
-    from topicfm_jax.sfm.store import MAIN_FILE, MatchStore
+    from topicfm_jax.sfm.refinement.options import RefineOptions
 
     scene = street.Street(36, 0, seed=4)
     proto = PROTOCOLS["aachen"]

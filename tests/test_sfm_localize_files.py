@@ -14,9 +14,9 @@ from sfm_raw_matches import cli_settings, project, wall_points
 from sfm_scene import make_scene
 
 from topicfm_jax.cli.main import main as cli
-from topicfm_jax.sfm.colmap import COLMAP_OFFSET, read_model, subset_model
-from topicfm_jax.sfm.pairs import exhaustive_pairs
-from topicfm_jax.sfm.store import MAIN_FILE, MatchStore
+from topicfm_jax.sfm.mapping.colmap import COLMAP_OFFSET, read_model, subset_model
+from topicfm_jax.sfm.matching.store import MAIN_FILE, MatchStore
+from topicfm_jax.sfm.pairs.lists import exhaustive_pairs
 
 MODEL_IMAGES = 4  # views 0-3 make the model; views 6, 4, 5 are the queries, listed in that order
 
@@ -79,8 +79,8 @@ def localize(run, scene, capsys, *extra):
 @pytest.mark.slow  # the model's fixture: a reconstruction (6-7 s on 2 cores)
 def test_poses_in_list_order_a_log_per_query_and_a_rerun_continues(run, scene, capsys):
     from topicfm_jax.evaluation.multiview import localization_error
-    from topicfm_jax.sfm.absolute_pose import QueryResult
-    from topicfm_jax.sfm.query_record import QUERIES_FILE
+    from topicfm_jax.sfm.localization.absolute_pose import QueryResult
+    from topicfm_jax.sfm.localization.query_record import QUERIES_FILE
 
     line = localize(run, scene, capsys)
     assert "2/3 queries localized" in line and "poses_features.h5" in line
@@ -145,7 +145,7 @@ def test_hloc_files_beside_the_poses_localize_as_hlocs_localize_sfm_reads_them(r
     image's points2D they index, then COLMAP's absolute pose: the query's pose."""
     pycolmap = require_pycolmap()
     from topicfm_jax.evaluation.multiview import localization_error
-    from topicfm_jax.sfm.absolute_pose import QueryResult
+    from topicfm_jax.sfm.localization.absolute_pose import QueryResult
 
     localize(run, scene, capsys)
     tmp = run["tmp"]
@@ -190,8 +190,8 @@ def test_hloc_files_beside_the_poses_localize_as_hlocs_localize_sfm_reads_them(r
 @pytest.mark.slow  # the model's fixture: a reconstruction (6-7 s on 2 cores)
 def test_the_binary_model_read_in_parts_gives_pycolmaps_numbers(run):
     pycolmap = require_pycolmap()
-    from topicfm_jax.sfm.absolute_pose import ModelIndex
-    from topicfm_jax.sfm.model_files import BinaryModel
+    from topicfm_jax.sfm.io.model_files import BinaryModel
+    from topicfm_jax.sfm.localization.absolute_pose import ModelIndex
 
     rec = pycolmap.Reconstruction(run["model"])
     a, b = ModelIndex(rec), ModelIndex(BinaryModel(run["model"]))
@@ -208,8 +208,9 @@ def test_the_binary_model_read_in_parts_gives_pycolmaps_numbers(run):
 def test_retrieval_keeps_its_descriptors_and_features(tmp_path):
     """top_k_pairs extracts each image once: a rerun with the same work folder reads the descriptors instead,
     and the features go into the cache the matching then reads."""
-    from topicfm_jax.sfm.localize import Query, top_k_pairs
-    from topicfm_jax.sfm.matching import FeatureCache
+    from topicfm_jax.sfm.localization.queries import Query
+    from topicfm_jax.sfm.localization.retrieval import top_k_pairs
+    from topicfm_jax.sfm.matching.pair_matching import FeatureCache
 
     class Feats:
         def __init__(self, k):

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 from sfm_stand_in import ITEM, Features, StandIn, Store
 
-import topicfm_jax.sfm.matching as matching
-from topicfm_jax.sfm.matching import FeatureCache, match_pairs
-from topicfm_jax.sfm.pair_order import UseSchedule, cache_order, graph_order
+import topicfm_jax.sfm.matching.pair_matching as matching
+from topicfm_jax.sfm.matching.pair_matching import FeatureCache, match_pairs
+from topicfm_jax.sfm.pairs.order import UseSchedule, cache_order, graph_order
 
 
 def nearest_pairs(points: np.ndarray, k: int, rng) -> list[tuple[str, str]]:
@@ -108,7 +108,7 @@ def test_cache_order_starts_where_asked_and_keeps_components_together():
 
 def test_cache_order_keeps_every_pair_of_any_graph_and_cache():
     """Random graphs (sparse to complete, several components), caches from 2 images to the whole scene."""
-    from topicfm_jax.sfm.pairs import exhaustive_pairs
+    from topicfm_jax.sfm.pairs.lists import exhaustive_pairs
 
     rng = np.random.default_rng(0)
     for _ in range(400):

@@ -26,12 +26,12 @@ from sfm_scene import make_scene  # noqa: E402
 from topicfm_jax import Matcher  # noqa: E402
 from topicfm_jax.cli.main import main as cli  # noqa: E402
 from topicfm_jax.evaluation.multiview import localization_error  # noqa: E402
-from topicfm_jax.sfm.absolute_pose import QueryResult  # noqa: E402
-from topicfm_jax.sfm.localize import read_poses  # noqa: E402
-from topicfm_jax.sfm.matching import match_pairs  # noqa: E402
-from topicfm_jax.sfm.pairs import exhaustive_pairs  # noqa: E402
+from topicfm_jax.sfm.localization.absolute_pose import QueryResult  # noqa: E402
+from topicfm_jax.sfm.localization.queries import read_poses
+from topicfm_jax.sfm.matching.pair_matching import match_pairs  # noqa: E402
+from topicfm_jax.sfm.matching.store import MatchStore  # noqa: E402
+from topicfm_jax.sfm.pairs.lists import exhaustive_pairs  # noqa: E402
 from topicfm_jax.sfm.protocols import PROTOCOLS, apply_protocol  # noqa: E402
-from topicfm_jax.sfm.store import MatchStore  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -135,7 +135,7 @@ def test_an_unreadable_image_is_skipped_with_its_reason(scene, matcher, tmp_path
 
 
 def relative_rotation_errors(model, scene):
-    from topicfm_jax.sfm.colmap import world_to_camera
+    from topicfm_jax.sfm.mapping.colmap import world_to_camera
 
     est = world_to_camera(model)
     gt = dict(zip(scene["names"], scene["poses"]))
@@ -181,7 +181,7 @@ def test_reconstruct_from_scratch_and_from_a_reference_model(scene, from_scratch
 
 def write_subset_model(scene, keep, folder):
     """A COLMAP text model of the GT cameras of the images in `keep`."""
-    from topicfm_jax.sfm.colmap import read_model, subset_model
+    from topicfm_jax.sfm.mapping.colmap import read_model, subset_model
 
     folder.mkdir(parents=True)
     subset_model(read_model(scene["gt"]), set(keep)).write_text(folder)

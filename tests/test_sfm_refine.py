@@ -1,6 +1,6 @@
-"""Keypoint adjustment (topicfm_jax.sfm.refine, .featuremetric) on a synthetic multi-view scene whose
-images are rendered from textured walls (tests/sfm_scene.py), so that a feature is a function of the
-surface: keypoints jittered off the true projections of known 3D points come back toward them."""
+"""Keypoint adjustment (topicfm_jax.sfm.refinement.keypoint_adjustment, .featuremetric) on a synthetic
+multi-view scene whose images are rendered from textured walls (tests/sfm_scene.py), so that a feature is a function of
+the surface: keypoints jittered off the true projections of known 3D points come back toward them."""
 
 import jax.numpy as jnp
 import numpy as np
@@ -9,10 +9,12 @@ from sfm_raw_matches import project, wall_points
 from sfm_scene import make_scene
 
 from topicfm_jax.sfm.errors import SfmInputError
-from topicfm_jax.sfm.featuremetric import align, patch_map, sample
-from topicfm_jax.sfm.keypoints import SceneKeypoints
-from topicfm_jax.sfm.refine import DenseMaps, RefineOptions, observation_positions, refine_keypoints
-from topicfm_jax.sfm.tracks import scene_tracks
+from topicfm_jax.sfm.keypoints.merge import SceneKeypoints
+from topicfm_jax.sfm.keypoints.tracks import scene_tracks
+from topicfm_jax.sfm.refinement.dense_maps import DenseMaps
+from topicfm_jax.sfm.refinement.featuremetric import align, patch_map, sample
+from topicfm_jax.sfm.refinement.keypoint_adjustment import observation_positions, refine_keypoints
+from topicfm_jax.sfm.refinement.options import RefineOptions
 
 JITTER = 1.0  # px per coordinate
 
@@ -151,7 +153,7 @@ def test_uncertain_observations_stay_where_matched_or_leave_their_track(scene, u
 
 
 def test_settle_applies_each_limit():
-    from topicfm_jax.sfm.refine import settle
+    from topicfm_jax.sfm.refinement.keypoint_adjustment import settle
 
     start = np.zeros((4, 2), np.float32)
     aligned = np.ones((4, 2), np.float32)
@@ -244,7 +246,7 @@ def test_fine_maps_of_the_shipped_model_bring_keypoints_back(scene):
 
 
 def test_follow_keypoints_keeps_matches_on_the_keypoints_they_matched():
-    from topicfm_jax.sfm.refine import follow_keypoints
+    from topicfm_jax.sfm.refinement.keypoint_adjustment import follow_keypoints
 
     before = np.array([[10.0, 10.0], [20.0, 10.0], [30.0, 30.0]], np.float32)
     after = before + np.array([[0.8, -0.6], [0.0, 0.0], [-1.5, 0.4]], np.float32)  # as a refinement moved them

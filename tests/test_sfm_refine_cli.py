@@ -12,10 +12,10 @@ from sfm_raw_matches import cli_settings, write_scene_matches
 from sfm_scene import make_scene
 
 from topicfm_jax.cli.main import main as cli
-from topicfm_jax.sfm.keypoints import scene_keypoints
-from topicfm_jax.sfm.pairs import exhaustive_pairs
-from topicfm_jax.sfm.reconstruct import load_raw, matcher_settings
-from topicfm_jax.sfm.store import MAIN_FILE, MatchStore
+from topicfm_jax.sfm.keypoints.merge import scene_keypoints
+from topicfm_jax.sfm.matching.store import MAIN_FILE, MatchStore, matcher_settings
+from topicfm_jax.sfm.pairs.lists import exhaustive_pairs
+from topicfm_jax.sfm.pipeline import load_raw
 
 
 @pytest.fixture(scope="module")
@@ -66,7 +66,7 @@ def test_refine_none_writes_the_merge_unchanged_and_ka_moves_keypoints(scene, tm
     assert cli(argv(scene, kaba)) == 0  # the default: ka+ba
     capsys.readouterr()
     # none: features.h5 holds exactly the keypoint merge of the raw matches, matches.h5 its index matches
-    from topicfm_jax.sfm.hloc_files import names_to_pair
+    from topicfm_jax.sfm.io.hloc_files import names_to_pair
 
     sk = scene_keypoints(raw, 1.0)
     feats = read_features(none / "features.h5")

@@ -27,9 +27,9 @@ from sfm_scene import make_scene
 from sfm_stand_in import StandIn, Store
 
 from topicfm_jax.cli.main import main as cli
-from topicfm_jax.sfm.matching import match_pairs
-from topicfm_jax.sfm.pairs import exhaustive_pairs
-from topicfm_jax.sfm.store import MatchStore
+from topicfm_jax.sfm.matching.pair_matching import match_pairs
+from topicfm_jax.sfm.matching.store import MatchStore
+from topicfm_jax.sfm.pairs.lists import exhaustive_pairs
 from topicfm_jax.utils.whole_files import partial_path, written_whole
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -138,7 +138,7 @@ import h5py
 
 stage = sys.argv[1]
 if stage == "database":  # images, keypoints and matches are in; the verification never finishes
-    import topicfm_jax.sfm.colmap as colmap
+    import topicfm_jax.sfm.mapping.colmap as colmap
 
     colmap.verify_matches = lambda *a, **k: os.kill(os.getpid(), signal.SIGKILL)
 else:  # a kill after the third dataset of features.h5 or matches.h5, however it is written

@@ -16,10 +16,10 @@ from sfm_scene import make_scene
 
 from topicfm_jax.cli.main import main as cli
 from topicfm_jax.sfm.errors import SfmInputError
-from topicfm_jax.sfm.pair_order import cache_order
-from topicfm_jax.sfm.pairs import exhaustive_pairs, shard_pairs
-from topicfm_jax.sfm.processes import JAX_RUNTIME, NO_SOURCE, SLURM_ARRAY, Share, launcher, resolve_shard
-from topicfm_jax.sfm.store import MatchStore, shard_path
+from topicfm_jax.sfm.matching.store import MatchStore, shard_path
+from topicfm_jax.sfm.pairs.lists import exhaustive_pairs, shard_pairs
+from topicfm_jax.sfm.pairs.order import cache_order
+from topicfm_jax.sfm.pairs.shards import JAX_RUNTIME, NO_SOURCE, SLURM_ARRAY, Share, launcher, resolve_shard
 
 ROOT = Path(__file__).resolve().parents[1]
 LAUNCH_VARS = ("SLURM_ARRAY_TASK_ID", "SLURM_ARRAY_TASK_MIN", "SLURM_ARRAY_TASK_MAX", "SLURM_ARRAY_TASK_STEP",

@@ -1,4 +1,4 @@
-"""The keypoint merge streamed image by image over the raw-match store (`sfm.keypoint_stream`) against the
+"""The keypoint merge streamed image by image over the raw-match store (`sfm.keypoints.stream`) against the
 merge of all raw matches in memory (`keypoints.scene_keypoints`): the same keypoints bit for bit, the same
 index matches and scores, on made-up matches and on real TopicFM matches of the dev scenes; the greedy
 clustering against the point-by-point walk it replaced; `reconstruct --refine none` writing features.h5,
@@ -11,11 +11,11 @@ from conftest import require_pycolmap, require_shared
 from scipy.spatial import cKDTree
 
 from topicfm_jax.cli.main import main as cli
-from topicfm_jax.sfm.keypoint_stream import Pending, merge_order, stream_keypoints, streamed_scene_keypoints
-from topicfm_jax.sfm.keypoints import POSITIONS, greedy_clusters, scene_keypoints
-from topicfm_jax.sfm.pairs import exhaustive_pairs, sequential_pairs
-from topicfm_jax.sfm.reconstruct import load_raw
-from topicfm_jax.sfm.store import MAIN_FILE, MatchStore
+from topicfm_jax.sfm.keypoints.merge import POSITIONS, greedy_clusters, scene_keypoints
+from topicfm_jax.sfm.keypoints.stream import Pending, merge_order, stream_keypoints, streamed_scene_keypoints
+from topicfm_jax.sfm.matching.store import MAIN_FILE, MatchStore
+from topicfm_jax.sfm.pairs.lists import exhaustive_pairs, sequential_pairs
+from topicfm_jax.sfm.pipeline import load_raw
 
 
 def walk_clusters(points, weights, radius):
@@ -182,8 +182,8 @@ def test_reconstruct_refine_none_streams_the_merge_into_the_files_and_database(r
     """features.h5, matches.h5 and database.db of `reconstruct --refine none` (written as the merge streams)
     hold exactly the merge of all raw matches in memory, as the files of that merge would."""
     pycolmap = require_pycolmap()
-    from topicfm_jax.sfm.colmap import COLMAP_OFFSET
-    from topicfm_jax.sfm.hloc_files import read_matches
+    from topicfm_jax.sfm.io.hloc_files import read_matches
+    from topicfm_jax.sfm.mapping.colmap import COLMAP_OFFSET
 
     images, matched = real_store
     out = tmp_path / "out"

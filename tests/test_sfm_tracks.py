@@ -1,9 +1,10 @@
-"""Tracks from index matches (topicfm_jax.sfm.tracks): components, the split of inconsistent ones, streaming."""
+"""Tracks from index matches (topicfm_jax.sfm.keypoints.tracks): components, the split of inconsistent ones,
+streaming."""
 
 import numpy as np
 
-from topicfm_jax.sfm.keypoints import SceneKeypoints
-from topicfm_jax.sfm.tracks import TrackBuilder, build_tracks, scene_tracks
+from topicfm_jax.sfm.keypoints.merge import SceneKeypoints
+from topicfm_jax.sfm.keypoints.tracks import TrackBuilder, build_tracks, scene_tracks
 
 
 def _pairs(items):

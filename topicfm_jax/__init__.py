@@ -11,8 +11,9 @@ it imports neither JAX nor OpenCV until a name is used, and never torch (only
 
 from __future__ import annotations
 
-import importlib
 from typing import TYPE_CHECKING
+
+from topicfm_jax.utils.lazy import lazy_exports
 
 _EXPORTS = {  # public name -> the module it lives in
     "Matcher": "topicfm_jax.inference.matcher",
@@ -50,14 +51,4 @@ if TYPE_CHECKING:  # what static tools see; at run time `__getattr__` imports on
     from topicfm_jax.utils.images import InputError, InputWarning, read_image
 
 
-def __getattr__(name: str):
-    module = _EXPORTS.get(name)
-    if module is None:
-        raise AttributeError(f"module 'topicfm_jax' has no attribute {name!r}")
-    value = getattr(importlib.import_module(module), name)
-    globals()[name] = value  # later look-ups skip this function
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(__all__))
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS, globals())

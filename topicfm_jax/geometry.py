@@ -219,6 +219,20 @@ def angle_error_rotation(R_est: np.ndarray, R_gt: np.ndarray) -> float:
     return float(np.rad2deg(np.abs(np.arccos(np.clip(cos, -1.0, 1.0)))))
 
 
+def similarity_transform(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    """(s, R [3, 3], t [3]) minimising sum ||s R src_i + t - dst_i||^2 over points src, dst [N, 3], N >= 3
+    (Umeyama 1991: the closed form, a proper rotation)."""
+    src, dst = np.asarray(src, np.float64).reshape(-1, 3), np.asarray(dst, np.float64).reshape(-1, 3)
+    mu_s, mu_d = src.mean(0), dst.mean(0)
+    a, b = src - mu_s, dst - mu_d
+    U, S, Vt = np.linalg.svd(b.T @ a / len(src))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt)) or 1.0])
+    R = U @ D @ Vt
+    var = (a * a).sum() / len(src)
+    s = float(np.trace(np.diag(S) @ D) / var) if var > 0 else 1.0
+    return s, R, mu_d - s * R @ mu_s
+
+
 def angle_error_translation(t_est: np.ndarray, t_gt: np.ndarray) -> float:
     """Angle (degrees) between translation directions, folded by min(e, 180 - e) (sign ambiguity of E)."""
     t_est = np.asarray(t_est, dtype=np.float64).reshape(3)

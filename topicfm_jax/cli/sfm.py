@@ -26,7 +26,7 @@ from topicfm_jax.cli.sfm_shards import add_shard_options, finish_shares, match_s
 
 def add_model_options(p: argparse.ArgumentParser) -> None:
     """The matcher and matching options shared by reconstruct, localize and match-pairs."""
-    from topicfm_jax.sfm.matching import DEFAULT_CACHE_MB
+    from topicfm_jax.sfm.matching.pair_matching import DEFAULT_CACHE_MB
     from topicfm_jax.sfm.protocols import DEFAULT_PROTOCOL, PROTOCOLS
 
     p.add_argument("--weights", help="model directory (topicfm-jax convert / train.py); default: shipped weights")
@@ -43,8 +43,8 @@ def add_model_options(p: argparse.ArgumentParser) -> None:
 
 
 def add_refine_options(p: argparse.ArgumentParser, modes: str, default: str) -> None:
-    """The track refinement's flags (`sfm.refine`); values are checked by RefineOptions (one line, exit 2)."""
-    from topicfm_jax.sfm.refine import DEFAULT_BOUND_PX, DEFAULT_MAX_SIGMA_PX, DEFAULT_UNCERTAIN
+    """The track refinement's flags (`sfm.refinement`); values are checked by RefineOptions (one line, exit 2)."""
+    from topicfm_jax.sfm.refinement.options import DEFAULT_BOUND_PX, DEFAULT_MAX_SIGMA_PX, DEFAULT_UNCERTAIN
 
     p.add_argument("--refine", default=default, metavar="MODE",
                    help=f"track refinement: {modes} (default {default}; see docs/sfm.md)")
@@ -62,7 +62,7 @@ def add_refine_options(p: argparse.ArgumentParser, modes: str, default: str) -> 
 
 def refine_options(args):
     """RefineOptions of the --refine flags (SfmInputError naming the flag of a bad value)."""
-    from topicfm_jax.sfm.refine import RefineOptions
+    from topicfm_jax.sfm.refinement.options import RefineOptions
 
     return RefineOptions(mode=args.refine, features=args.refine_features, bound_px=args.refine_bound,
                          max_sigma_px=args.refine_max_sigma, uncertain=args.refine_uncertain)
@@ -98,7 +98,7 @@ def build_sfm_matcher(args):
 
 
 def choose_pairs(args, names: list[str]):
-    from topicfm_jax.sfm.pairs import exhaustive_pairs, read_pairs, sequential_pairs
+    from topicfm_jax.sfm.pairs.lists import exhaustive_pairs, read_pairs, sequential_pairs
 
     if args.pairs:
         return read_pairs(args.pairs, known=set(names))
@@ -120,7 +120,8 @@ def _known_errors():
 
 def stopped(e: KeyboardInterrupt, command: str) -> int:
     """One line for a command stopped by SIGINT (Ctrl-C) or SIGTERM; exit code 130, as train.py."""
-    from topicfm_jax.sfm.stop import EXIT_CODE, MatchingStopped
+    from topicfm_jax.sfm.matching.pair_matching import MatchingStopped
+    from topicfm_jax.utils.stop import EXIT_CODE
 
     msg = str(e) if isinstance(e, MatchingStopped) else (
         "stopped at once (a second Ctrl-C, or one outside the matching); the pairs matched so far are kept and "
@@ -146,9 +147,10 @@ def joined_share(args, command: str, instead: str):
 
 def cmd_reconstruct(args) -> int:
     try:
-        from topicfm_jax.sfm import colmap
         from topicfm_jax.sfm.errors import require_pycolmap
-        from topicfm_jax.sfm.reconstruct import SfmOptions, check_images_exist, list_images, reconstruct
+        from topicfm_jax.sfm.io.images import check_images_exist, list_images
+        from topicfm_jax.sfm.mapping import colmap
+        from topicfm_jax.sfm.pipeline import SfmOptions, reconstruct
 
         require_pycolmap()  # before any matching
         share = joined_share(args, "reconstruct", "match-pairs --shard, then merge-shards and reconstruct")
@@ -195,89 +197,47 @@ def cmd_reconstruct(args) -> int:
 def cmd_localize(args) -> int:
     t0 = time.perf_counter()
     try:
-        from topicfm_jax.sfm import colmap
         from topicfm_jax.sfm.errors import require_pycolmap
-        from topicfm_jax.sfm.localize import (
-            localize_queries,
-            model_image_names,
-            read_queries,
-            top_k_pairs,
-            write_log,
-            write_poses,
-        )
-        from topicfm_jax.sfm.matching import FeatureCache
-        from topicfm_jax.sfm.model_files import BinaryModel, is_binary_model
-        from topicfm_jax.sfm.pairs import read_pairs
-        from topicfm_jax.sfm.reconstruct import check_images_exist
+        from topicfm_jax.sfm.localization import localize as step
 
         require_pycolmap()
         share = joined_share(args, "localize", "match-pairs --shard on the query pairs into the work folder, then "
                              "merge-shards WORK and localize with --work WORK")
-        image_dir, poses = Path(args.images), Path(args.poses)
-        if args.top_k is None and is_binary_model(args.model):  # read in parts: a model too large to load whole
-            model = BinaryModel(args.model)
-        else:  # the retrieval's covisibility reads the whole model
-            model = colmap.read_model(args.model)
-        names = model_image_names(model)
-        if not names:
-            raise UserError(f"the model {args.model} has no registered images")
-        check_images_exist(image_dir, names, f"the model {args.model}")
-        queries = read_queries(args.queries)
-        check_images_exist(image_dir, [q.name for q in queries], f"the query list {args.queries}")
-        if args.top_k is not None and args.top_k < 1:
-            raise UserError(f"--top-k must be >= 1, got {args.top_k}")
+        paths = step.LocalizePaths(Path(args.model), Path(args.images), Path(args.queries), Path(args.poses),
+                                   Path(args.work) if args.work else None, Path(args.log) if args.log else None)
         refine = refine_options(args)
         if refine.mode == "ka+ba":
             raise UserError("localize --refine takes none or ka (ka+ba is reconstruct's)")
+        if args.top_k is not None and args.top_k < 1:
+            raise UserError(f"--top-k must be >= 1, got {args.top_k}")
         matcher, what, proto = build_sfm_matcher(args)
-        radius = proto.merge_radius if args.merge_radius is None else args.merge_radius
-        ransac = proto.ransac_px if args.ransac_px is None else args.ransac_px
-        if ransac <= 0:
-            raise UserError(f"--ransac-px must be > 0, got {ransac}")
-        qnames = {q.name for q in queries}
-        work = Path(args.work) if args.work else poses.parent / f"{poses.stem}_work"
-        cache = FeatureCache(int(args.cache_mb * 2**20))  # the retrieval's features, for the matching
-        if args.pairs:
-            pairs = []
-            for a, b in read_pairs(args.pairs, known=set(names) | qnames):
-                if (a in qnames) == (b in qnames):
-                    raise UserError(f"{args.pairs}: the pair ({a}, {b}) must join a query and a model image")
-                pairs.append((b, a) if a in qnames else (a, b))
-        elif args.top_k is not None:
-            pairs = top_k_pairs(matcher, image_dir, queries, model, args.top_k, progress=not args.no_progress,
-                                work_dir=work, cache=cache)
-        else:
-            pairs = [(n, q.name) for q in queries for n in names if n != q.name]
+        opts = step.LocalizeOptions(
+            radius=proto.merge_radius if args.merge_radius is None else args.merge_radius,
+            ransac_px=proto.ransac_px if args.ransac_px is None else args.ransac_px, refine=refine, top_k=args.top_k,
+            pairs=Path(args.pairs) if args.pairs else None, cache_mb=args.cache_mb, batch=args.batch, weights=what,
+            progress=not args.no_progress)
+        plan = step.prepare(matcher, paths, opts)
         if share is not None:  # each process matches its share into the work folder; process 0 localizes
-            line, _ = match_share(args, names + sorted(qnames), pairs, share, matcher, what, folder=work)
-            line += finish_shares(share, work, "localize")
+            line, _ = match_share(args, plan.image_names, plan.pairs, share, matcher, what, folder=paths.work_dir)
+            line += finish_shares(share, paths.work_dir, "localize")
             if share.index:
                 print(line)
                 return 0
             print(line, file=sys.stderr)
-        results, stats = localize_queries(matcher, model, image_dir, queries, pairs, work, what, radius, ransac,
-                                          args.cache_mb, args.batch, progress=not args.no_progress,
-                                          refine=refine, poses=poses, cache=cache)
-        write_poses(poses, results)
-        log = Path(args.log) if args.log else poses.parent / f"{poses.stem}_log.json"
-        write_log(log, results, {"model": str(args.model), "weights": what, "protocol": proto.name,
-                                 "merge_radius": radius, "ransac_px": ransac, "pairs": len(pairs),
-                                 "refine": refine.mode,
-                                 "matching": stats, "seconds": time.perf_counter() - t0})
+        out = step.run(matcher, plan, paths, opts, {"protocol": proto.name})
     except _known_errors() as e:
         return fail(str(e), "localize")
     except KeyboardInterrupt as e:
         return stopped(e, "localize")
-    ok = sum(r.success for r in results)
-    files = ", ".join(Path(f).name for f in stats["localization"]["hloc_files"])
-    print(f"{ok}/{len(results)} queries localized ({time.perf_counter() - t0:.0f} s) -> {poses}, {log}; hloc's "
-          f"files: {files}")
+    files = ", ".join(Path(f).name for f in out.stats["localization"]["hloc_files"])
+    print(f"{out.localized}/{len(out.results)} queries localized ({time.perf_counter() - t0:.0f} s) -> {out.poses}, "
+          f"{out.log}; hloc's files: {files}")
     return 0
 
 
 def cmd_match_pairs(args) -> int:
     try:
-        from topicfm_jax.sfm.reconstruct import list_images
+        from topicfm_jax.sfm.io.images import list_images
 
         share = resolve_share(args)
         names = list_images(args.images)
@@ -295,7 +255,7 @@ def cmd_match_pairs(args) -> int:
 
 def cmd_merge_shards(args) -> int:
     try:
-        from topicfm_jax.sfm.store import merge_shards
+        from topicfm_jax.sfm.matching.store import merge_shards
 
         path, copied = merge_shards(args.out)
     except _known_errors() as e:
@@ -305,8 +265,8 @@ def cmd_merge_shards(args) -> int:
 
 
 def add_commands(sub) -> None:
-    from topicfm_jax.sfm.block_triangulation import DEFAULT_BLOCK_IMAGES
-    from topicfm_jax.sfm.refine import DEFAULT_MODE, DEFAULT_QUERY_MODE
+    from topicfm_jax.sfm.mapping.blocks import DEFAULT_BLOCK_IMAGES
+    from topicfm_jax.sfm.refinement.options import DEFAULT_MODE, DEFAULT_QUERY_MODE
 
     r = sub.add_parser("reconstruct", help="SfM: match image pairs, COLMAP incremental mapping (or triangulation)")
     r.add_argument("images", help="folder of images (searched recursively; names are paths relative to it)")

@@ -21,9 +21,9 @@ def add_shard_options(p: argparse.ArgumentParser, default: str | None) -> None:
 
 
 def resolve_share(args):
-    """This process's share of the pairs (`sfm.processes.resolve_shard`: --shard I/N or auto); before any other
+    """This process's share of the pairs (`sfm.pairs.shards.resolve_shard`: --shard I/N or auto); before any other
     JAX call, since it may join JAX's distributed runtime."""
-    from topicfm_jax.sfm.processes import resolve_shard
+    from topicfm_jax.sfm.pairs.shards import resolve_shard
 
     return resolve_shard(args.shard, coordinator=args.coordinator, num_processes=args.num_processes,
                          process_id=args.process_id)
@@ -32,11 +32,10 @@ def resolve_share(args):
 def match_share(args, names, pairs, share, matcher, what, folder=None):
     """Match this process's share of `pairs` into FOLDER/raw_matches.shard-I-of-N.h5 (FOLDER: args.out unless
     given; localize's: its work folder). -> (the line to print, path)."""
-    from topicfm_jax.sfm.matching import match_pairs
-    from topicfm_jax.sfm.pair_order import cache_order
-    from topicfm_jax.sfm.pairs import shard_pairs
-    from topicfm_jax.sfm.reconstruct import matcher_settings
-    from topicfm_jax.sfm.store import MatchStore, shard_path
+    from topicfm_jax.sfm.matching.pair_matching import match_pairs
+    from topicfm_jax.sfm.matching.store import MatchStore, matcher_settings, shard_path
+    from topicfm_jax.sfm.pairs.lists import shard_pairs
+    from topicfm_jax.sfm.pairs.order import cache_order
 
     index, count = share.index, share.count
     # every shard orders the same list the same way, then takes its block: disjoint, together complete
@@ -56,8 +55,8 @@ def match_share(args, names, pairs, share, matcher, what, folder=None):
 def finish_shares(share, out, command: str) -> str:
     """After this process's share: with every share in one JAX runtime, wait for all, and process 0 merges the
     shards into OUT/raw_matches.h5; then leave the runtime. -> what to add to the line."""
-    from topicfm_jax.sfm.processes import leave, wait_for_all
-    from topicfm_jax.sfm.store import merge_shards
+    from topicfm_jax.sfm.matching.store import merge_shards
+    from topicfm_jax.sfm.pairs.shards import leave, wait_for_all
 
     note = ""
     if share.together:

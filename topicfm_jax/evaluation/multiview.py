@@ -3,18 +3,18 @@ ground-truth cameras (the manifest's `scenes`), TopicFM beside COLMAP's SIFT thr
 and the same localizer.
 
 Per scene and method:
-- every pair of images is matched once (TopicFM: `sfm.matching`, one backbone pass per image; SIFT:
+- every pair of images is matched once (TopicFM: `sfm.matching.pair_matching`, one backbone pass per image; SIFT:
   pycolmap's extraction and exhaustive matching, its matches read back as coordinates), giving raw
   matches per pair; everything after that is the same code for both methods;
-- SfM from scratch: keypoints merged (`sfm.keypoints`), the track refinement of TopicFM's keypoints
-  (`sfm.refine`, each mode of --refine a row of its own, all from the same matches), COLMAP database,
+- SfM from scratch: keypoints merged (`sfm.keypoints.merge`), the track refinement of TopicFM's keypoints
+  (`sfm.refinement`, each mode of --refine a row of its own, all from the same matches), COLMAP database,
   two-view verification, pycolmap's incremental mapper. Reported: registered images, points, track length,
   reprojection error and the relative-pose AUC@1/2/5/10/20 deg over all image pairs against the ground
   truth (the error of a pair is max(rotation angle, angle between the translation directions); a pair
   with an unregistered image counts as failed; scale-free, the IMC-style measure);
 - localization, leave one out: for each image q, the other images are triangulated from their
   ground-truth poses with the matches among them only (refined as in SfM), then q is localized from its
-  matches with them (`sfm.localize`; with a refinement, q's keypoints adjusted to the model's tracks).
+  matches with them (`sfm.localization.localize`; with a refinement, q's keypoints adjusted to the model's tracks).
   Reported: the recall at (0.25 m, 2 deg), (0.5 m, 5 deg), (5 m, 10 deg) (Aachen's thresholds; positions
   in the scene's units) and the median position and rotation errors.
 """
@@ -22,7 +22,6 @@ Per scene and method:
 from __future__ import annotations
 
 import dataclasses
-import json
 import shutil
 import sys
 import time
@@ -33,18 +32,19 @@ import numpy as np
 from topicfm_jax.evaluation.methods import load_topicfm
 from topicfm_jax.evaluation.metrics import error_auc
 from topicfm_jax.geometry import angle_error_rotation
-from topicfm_jax.sfm import colmap
-from topicfm_jax.sfm.absolute_pose import QueryRefiner, localize
-from topicfm_jax.sfm.colmap import model_stats, read_model, subset_model, world_to_camera
 from topicfm_jax.sfm.errors import require_pycolmap
-from topicfm_jax.sfm.keypoints import scene_keypoints
-from topicfm_jax.sfm.matching import match_pairs
-from topicfm_jax.sfm.model_refine import model_keypoints
-from topicfm_jax.sfm.pairs import exhaustive_pairs
+from topicfm_jax.sfm.io.images import list_images
+from topicfm_jax.sfm.keypoints.merge import scene_keypoints
+from topicfm_jax.sfm.localization.absolute_pose import QueryRefiner, localize
+from topicfm_jax.sfm.mapping import colmap
+from topicfm_jax.sfm.mapping.colmap import model_stats, read_model, subset_model, world_to_camera
+from topicfm_jax.sfm.matching.pair_matching import match_pairs
+from topicfm_jax.sfm.matching.store import MAIN_FILE, MatchStore, matcher_settings
+from topicfm_jax.sfm.pairs.lists import exhaustive_pairs
+from topicfm_jax.sfm.pipeline import SfmOptions, load_raw, map_scene
 from topicfm_jax.sfm.protocols import PROTOCOLS, apply_protocol
-from topicfm_jax.sfm.reconstruct import SfmOptions, build_model, list_images, load_raw, matcher_settings
-from topicfm_jax.sfm.refine import follow_keypoints
-from topicfm_jax.sfm.store import MAIN_FILE, MatchStore
+from topicfm_jax.sfm.refinement.keypoint_adjustment import follow_keypoints
+from topicfm_jax.utils.strict_json import write_json
 
 AUC_THRESHOLDS_DEG = (1, 2, 5, 10, 20)
 LOC_THRESHOLDS = ((0.25, 2.0), (0.5, 5.0), (5.0, 10.0))  # (metres, degrees)
@@ -55,7 +55,7 @@ DESCRIPTION = (
     "  relative-pose AUC@1/2/5/10/20 deg over all pairs (an unregistered image fails its pairs). Leave-one-out\n"
     "  localization (the others triangulated from their GT poses): recall at (0.25 m, 2 deg), (0.5 m, 5 deg),\n"
     "  (5 m, 10 deg) and median errors. SIFT is COLMAP's, through the same mapper and localizer. --refine\n"
-    "  none,ka,ka+ba: TopicFM's track refinement (sfm.refine), each mode a row from the same matches.")
+    "  none,ka,ka+ba: TopicFM's track refinement (sfm.refinement), each mode a row from the same matches.")
 
 
 def relative_pose_errors(est: dict, gt: dict) -> list[float]:
@@ -95,12 +95,65 @@ def localization_recall(errors: list[tuple[float, float]]) -> dict[str, float]:
             for m, d in LOC_THRESHOLDS}
 
 
+def focal_length(camera) -> float:
+    """The mean focal length of a pycolmap camera (its focal-length parameters)."""
+    return float(np.mean([camera.params[i] for i in camera.focal_length_idxs()]))
+
+
+def matched_keypoints(sk, name: str) -> int:
+    """Keypoints of image `name` that take part in at least one match of the scene keypoints `sk`."""
+    used = np.zeros(len(sk.keypoints.get(name, ())), bool)
+    for (a, b), m in sk.matches.items():
+        if a == name and len(m):
+            used[m[:, 0]] = True
+        elif b == name and len(m):
+            used[m[:, 1]] = True
+    return int(used.sum())
+
+
+def image_diagnostics(model, gt_model, names: list[str], before, after) -> list[dict]:
+    """Per image of the scene, to trace a drop of the pose AUC to the images behind it: registered or not, the
+    rotation error (deg) and the camera-centre error (the scene's units) after a similarity alignment of the
+    model's camera centres to the ground truth's (Umeyama, all registered images), the relative focal-length
+    error (estimated / GT - 1), the keypoints in a match before (`before`: scene keypoints as merged) and after
+    the refinement (`after`), and the image's observations in the model (points2D with a 3D point)."""
+    from topicfm_jax.geometry import similarity_transform
+
+    gt = world_to_camera(gt_model)
+    est = world_to_camera(model) if model is not None else {}
+    common = [n for n in names if n in est and n in gt]
+    align = None
+    if len(common) >= 3:
+        centres = [np.stack([-R.T @ t for R, t in (P[n] for n in common)]) for P in (est, gt)]
+        align = similarity_transform(*centres)
+    gt_images = {im.name: im for im in gt_model.images.values()}
+    model_images = {im.name: im for im in model.images.values()} if model is not None else {}
+    out = []
+    for n in names:
+        rec = {"name": n, "registered": n in est, "keypoints_matched_before": matched_keypoints(before, n),
+               "keypoints_matched_after": matched_keypoints(after, n)}
+        if n in est and n in gt:
+            im = model_images[n]
+            rec["observations"] = int(im.num_points3D)
+            rec["focal_error"] = focal_length(model.cameras[im.camera_id]) / focal_length(
+                gt_model.cameras[gt_images[n].camera_id]) - 1.0
+            if align is not None:
+                s, Ra, ta = align
+                R, t = est[n]
+                R_al, c_al = R @ Ra.T, s * Ra @ (-R.T @ t) + ta  # the aligned camera: rotation and centre
+                R_gt, t_gt = gt[n]
+                rec["rotation_error_deg"] = angle_error_rotation(R_al, R_gt)
+                rec["centre_error"] = float(np.linalg.norm(c_al + R_gt.T @ t_gt))
+        out.append(rec)
+    return out
+
+
 # ----------------------------------------------------------------------------- raw matches per method
 
 
 def topicfm_raw_matches(matcher, image_dir: Path, names: list[str], work: Path, weights: str,
                         progress: bool) -> tuple[dict, dict]:
-    """TopicFM matches of every pair (`sfm.matching`, resumable in work/raw_matches.h5) -> (raw, info)."""
+    """TopicFM matches of every pair (`sfm.matching.pair_matching`, resumable in work/raw_matches.h5) -> (raw, info)."""
     pairs = exhaustive_pairs(names)
     with MatchStore(work / MAIN_FILE, matcher_settings(matcher, weights)) as store:
         stats = match_pairs(matcher, image_dir, pairs, store, progress=progress, desc="TopicFM pairs")
@@ -136,41 +189,29 @@ def sift_raw_matches(image_dir: Path, names: list[str], work: Path) -> tuple[dic
 # ----------------------------------------------------------------------------- the two tasks
 
 
-def refined(sk, refiner):
-    """(scene keypoints after the track refinement, its summary) with `refiner` = (DenseMaps, RefineOptions),
-    or (sk, None) without."""
-    if refiner is None or not refiner[1].enabled:
-        return sk, None
-    from topicfm_jax.sfm.refine import refine_scene
+def scene_options(opts, refiner):
+    """`opts` (SfmOptions) with the refinement of `refiner` ((DenseMaps, RefineOptions) or None: none)."""
+    from topicfm_jax.sfm.refinement.options import RefineOptions
 
-    return refine_scene(sk, *refiner)
-
-
-def model_refined(model, sk, refiner, fixed_poses: bool):
-    """`model` after the ka+ba step (`sfm.model_refine`) when the refiner asks for it -> (model, summary)."""
-    if model is None or refiner is None or refiner[1].mode != "ka+ba":
-        return model, None
-    from topicfm_jax.sfm.model_refine import refine_model
-
-    return refine_model(model, sk, *refiner, fixed_poses=fixed_poses)
+    return dataclasses.replace(opts, refine=RefineOptions(mode="none") if refiner is None else refiner[1])
 
 
 def sfm_from_scratch(raw: dict, image_dir: Path, names: list[str], gt_model, work: Path, opts, refiner=None) -> dict:
-    """Mapping from scratch on `raw` matches (refined with `refiner`: (DenseMaps, RefineOptions)) -> record
-    (model stats, AUC, seconds, the refinement's summary)."""
+    """Mapping from scratch on `raw` matches (refined with `refiner`: (DenseMaps, RefineOptions)), as `reconstruct`
+    maps (`sfm.pipeline.map_scene`) -> record (model stats, AUC, seconds, the refinement's summary)."""
     t0 = time.perf_counter()
     sk = scene_keypoints(raw, opts.merge_radius, opts.merge_position, opts.min_score)
-    sk, refinement = refined(sk, refiner)
-    model, secs = build_model(image_dir, names, sk, work, opts)
-    model, after = model_refined(model, sk, refiner, fixed_poses=False)
+    scene = map_scene(image_dir, names, sk, work, scene_options(opts, refiner), refiner and refiner[0])
+    model, refinement = scene.model, scene.refinement
     errs = relative_pose_errors(world_to_camera(model) if model is not None else {}, world_to_camera(gt_model))
     auc = error_auc(errs, AUC_THRESHOLDS_DEG)
     rec = {**model_stats(model, len(names)).to_dict(), **{f"pose_{k}": v for k, v in auc.items()},
            "median_pose_error_deg": float(np.median(errs)), "keypoints": sk.num_keypoints,
-           "verified_pairs": secs["verified_pairs"], "sfm_s": time.perf_counter() - t0}
-    if refinement is not None:
-        rec["refinement"] = {**refinement, **({"model": after} if after else {})}
-        rec["refinement_s"] = refinement["seconds"] + (after["seconds"] if after else 0.0)
+           "verified_pairs": scene.mapping.verified_pairs, "sfm_s": time.perf_counter() - t0,
+           "images_detail": image_diagnostics(model, gt_model, names, sk, scene.keypoints)}
+    if refinement["mode"] != "none":
+        rec["refinement"] = refinement
+        rec["refinement_s"] = refinement["seconds"] + refinement.get("model", {}).get("seconds", 0.0)
     return rec
 
 
@@ -183,11 +224,12 @@ def loo_folds(raw: dict, image_dir: Path, names: list[str], gt_model, work: Path
         others = [n for n in names if n != q]
         fold = {p: v for p, v in raw.items() if q not in p}
         merged = scene_keypoints(fold, opts.merge_radius, opts.merge_position, opts.min_score)
-        sk, _ = refined(merged, refiner)
         fold_dir = work / "loo" / q.replace("/", "-")
-        model, _ = build_model(image_dir, others, sk, fold_dir, opts, reference=subset_model(gt_model, set(others)))
-        model, _ = model_refined(model, sk, refiner, fixed_poses=True)
-        moved = model_keypoints(model, sk).keypoints if model is not None and sk is not merged else None
+        scene = map_scene(image_dir, others, merged, fold_dir, scene_options(opts, refiner), refiner and refiner[0],
+                          reference=subset_model(gt_model, set(others)))
+        model = scene.model
+        moved = scene.keypoints.keypoints if model is not None and refiner is not None and refiner[1].enabled \
+            else None
         matches = {}
         for (a, b), (k0, k1, s) in raw.items():
             if q in (a, b):
@@ -207,7 +249,7 @@ def gt_cameras(gt_model) -> tuple[dict, dict]:
 
 def localize_query(model, camera, gt_pose: tuple, q: str, matches: dict, opts, ransac_px: float,
                    query_refiner=None) -> dict:
-    """One fold's query localized (`sfm.localize` with its GT `camera`, `query_refiner` a QueryRefiner or
+    """One fold's query localized (`sfm.localization.localize` with its GT `camera`, `query_refiner` a QueryRefiner or
     None) -> its record (success, 2D-3D matches, inliers, position and rotation errors against `gt_pose`
     (R, t), reason, model points)."""
     res = localize(model, camera, q, matches, opts.merge_radius, ransac_px, query_refiner)
@@ -289,7 +331,7 @@ def build_multiview_methods(args) -> tuple[list[MultiviewMethod], object, float,
                 return topicfm_raw_matches(m, image_dir, names, work, w, progress=not args.no_progress)
 
             def maps(image_dir, m=matcher):
-                from topicfm_jax.sfm.refine import DenseMaps
+                from topicfm_jax.sfm.refinement.dense_maps import DenseMaps
 
                 return DenseMaps("fine", image_dir, m)
 
@@ -321,9 +363,9 @@ def build_multiview_methods(args) -> tuple[list[MultiviewMethod], object, float,
 def evaluate_scene(scene, methods: list[MultiviewMethod], out: Path, opts, ransac_px: float,
                    refine_modes: tuple[str, ...] = ("none",), refine=None) -> list[dict]:
     """Both tasks for every method on one scene -> one record per method and refinement mode (`refine_modes`
-    of `sfm.refine.MODES`, for the methods that have dense maps; the others "none"). `refine`: the
-    RefineOptions whose mode each row replaces (default: RefineOptions())."""
-    from topicfm_jax.sfm.refine import RefineOptions
+    of `sfm.refinement.options.MODES`, for the methods that have dense maps; the others "none"). `refine`:
+    the RefineOptions whose mode each row replaces (default: RefineOptions())."""
+    from topicfm_jax.sfm.refinement.options import RefineOptions
 
     refine = RefineOptions() if refine is None else refine
     gt_model = read_model(scene.gt_model)
@@ -387,22 +429,12 @@ def format_table(records: list[dict]) -> str:
 def write_results(out: Path, records: list[dict], meta: dict) -> Path:
     """out/multiview.json: {"meta", "scenes": records}; infinite errors (failures) written as null."""
     path = out / "multiview.json"
-    path.write_text(json.dumps(finite_json({"meta": meta, "scenes": records}), indent=1))
+    write_json(path, {"meta": meta, "scenes": records})
     return path
 
 
-def finite_json(x):
-    """x with every non-finite float as None (strict JSON: a failure's infinite errors are null)."""
-    if isinstance(x, dict):
-        return {k: finite_json(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [finite_json(v) for v in x]
-    if isinstance(x, float) and not np.isfinite(x):
-        return None
-    return x
-
-
 __all__ = ["AUC_THRESHOLDS_DEG", "LOC_THRESHOLDS", "DESCRIPTION", "relative_pose_errors", "localization_error",
-           "localization_recall", "topicfm_raw_matches", "sift_raw_matches", "refined", "model_refined",
+           "localization_recall", "topicfm_raw_matches", "sift_raw_matches", "scene_options",
            "sfm_from_scratch", "loo_folds", "gt_cameras", "localize_query", "loo_summary", "leave_one_out",
-           "MultiviewMethod", "evaluate_scene", "summary_line", "format_table", "write_results", "finite_json"]
+           "MultiviewMethod", "evaluate_scene", "summary_line", "format_table", "write_results", "focal_length",
+           "matched_keypoints", "image_diagnostics"]

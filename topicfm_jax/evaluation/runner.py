@@ -327,7 +327,7 @@ def parse_args(argv=None):
 
 def refine_modes(text: str | None) -> tuple[str, ...]:
     """--refine -> the modes in their order (None: the default mode); an unknown one -> SystemExit(2)."""
-    from topicfm_jax.sfm.refine import DEFAULT_MODE, MODES
+    from topicfm_jax.sfm.refinement.options import DEFAULT_MODE, MODES
 
     if text is None:
         return (DEFAULT_MODE,)

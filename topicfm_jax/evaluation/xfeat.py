@@ -20,7 +20,7 @@ XFeat works on the image resized to sides divisible by 32 and scales its keypoin
 input (it averages the channels, then normalizes the image: no intensity scale matters).
 
 Multiview (`xfeat_raw_matches`): every image's features once, every pair matched from them, resumable in
-a `sfm.store.MatchStore` like TopicFM's matches, optionally at a capped longer side (keypoints scaled back
+a `sfm.matching.store.MatchStore` like TopicFM's matches, optionally at a capped longer side (keypoints scaled back
 to the original pixels).
 """
 
@@ -225,9 +225,9 @@ def xfeat_raw_matches(name: str, image_dir: Path, names: list[str], work: Path, 
     given, keypoints scaled back); pairs already in work/raw_matches.h5 (same settings) are not recomputed."""
     from tqdm import tqdm
 
-    from topicfm_jax.sfm.pairs import exhaustive_pairs
-    from topicfm_jax.sfm.reconstruct import load_raw
-    from topicfm_jax.sfm.store import MAIN_FILE, MatchStore
+    from topicfm_jax.sfm.matching.store import MAIN_FILE, MatchStore
+    from topicfm_jax.sfm.pairs.lists import exhaustive_pairs
+    from topicfm_jax.sfm.pipeline import load_raw
 
     require_extra(name)
     features, matcher = FEATURES[name], MATCHERS[name]

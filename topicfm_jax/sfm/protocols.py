@@ -28,7 +28,7 @@ class Protocol:
     n_samples: int | None  # K_co, covisible topics
     threshold: float | None  # coarse confidence threshold
     max_matches: int | None  # match buffer per pair (the most confident kept)
-    merge_radius: float  # px, keypoints closer than this become one (`sfm.keypoints`)
+    merge_radius: float  # px, keypoints closer than this become one (`sfm.keypoints.merge`)
     ransac_px: float  # absolute-pose RANSAC threshold (px)
     source: str
 

@@ -5,25 +5,16 @@ line the command prints (what was written, and the numbers or the reason).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from pathlib import Path
 
+from topicfm_jax.utils.strict_json import finite
 from topicfm_jax.utils.whole_files import written_whole
 
 OUTPUTS = ("raw_matches.h5", "features.h5", "matches.h5", "database.db", "summary.json", "model.png")
 DOWNSTREAM = ("features.h5", "matches.h5", "database.db", "model", "model.png", "summary.json")  # from raw matches
-
-
-def finite(x):
-    """A copy of a JSON-able value with every float that is NaN or infinite replaced by None (null)."""
-    if isinstance(x, dict):
-        return {k: finite(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [finite(v) for v in x]
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    return x
 
 
 def write_summary(path: str | Path, summary: dict) -> Path:
@@ -51,8 +42,8 @@ def _some(names: list[str], k: int = 3) -> str:
 def no_model_reason(db_path: Path, names: list[str], skipped: dict[str, str]) -> dict:
     """Why the mapper built no model, from the database: {"reason": one sentence, "verified_pairs",
     "matched_pairs", "images_without_verified_pair"}. names: the images given to COLMAP."""
-    from topicfm_jax.sfm import colmap
     from topicfm_jax.sfm.errors import require_pycolmap
+    from topicfm_jax.sfm.mapping import colmap
 
     pycolmap = require_pycolmap()
     verified, matched = [], 0
@@ -77,6 +68,34 @@ def no_model_reason(db_path: Path, names: list[str], skipped: dict[str, str]) ->
             "images_without_verified_pair": alone}
 
 
+def build_summary(names: list[str], usable: list[str], pairs: list, matching, mapping, refinement: dict, opts,
+                  out_dir: Path, reference: bool, matching_s: float, total_s: float) -> dict:
+    """summary.json's content from the steps' results: the model's numbers (`mapping.stats`), seconds per step,
+    the matching (`MatchingStats`), the merge (`MergeStats` of `mapping.merge`), the refinement's record, the
+    options (`SfmOptions`) and, when no model came out, why (`no_model_reason`)."""
+    m = mapping.merge.to_dict() if mapping.merge is not None else {}
+    refine_s = refinement.get("seconds", 0.0) + refinement.get("model", {}).get("seconds", 0.0)
+    summary = {
+        **mapping.stats(len(names)).to_dict(),
+        "seconds": {"matching": matching_s, "keypoints": mapping.keypoints_s, "files": mapping.files_s,
+                    "refinement": refine_s, **mapping.seconds(), "total": total_s},
+        "pairs": len(pairs), "verified_pairs": mapping.verified_pairs,
+        "matching": matching.to_dict(),
+        "keypoints": {"raw_observations": m.get("raw_observations", 0), "merged": m.get("merged", 0),
+                      "merge_radius": opts.merge_radius, "merge_position": opts.merge_position,
+                      "largest_share": m.get("largest_share", 0), "peak_pending_pairs": m.get("peak_pending_pairs", 0),
+                      "peak_pending_mb": m.get("peak_pending_mb", 0.0), "spilled_mb": m.get("spilled_mb", 0.0)},
+        "refinement": refinement,
+        "reference_model": reference,
+        "triangulation_blocks": mapping.blocks,
+        "options": dataclasses.asdict(opts),
+        "model": str(Path(out_dir) / "model") if mapping.model is not None else None,
+    }
+    if mapping.model is None:
+        summary["no_model"] = no_model_reason(Path(out_dir) / "database.db", usable, matching.skipped_images)
+    return summary
+
+
 def result_line(summary: dict, out_dir: str | Path) -> str:
     """The line `reconstruct` prints at the end: the model's numbers, or why there is none; what was written."""
     out = Path(out_dir)
@@ -95,5 +114,5 @@ def result_line(summary: dict, out_dir: str | Path) -> str:
             f"{', '.join(written)}{tail}")
 
 
-__all__ = ["OUTPUTS", "DOWNSTREAM", "finite", "write_summary", "clear_downstream", "no_model_reason",
+__all__ = ["OUTPUTS", "DOWNSTREAM", "write_summary", "build_summary", "clear_downstream", "no_model_reason",
            "result_line"]

@@ -8,42 +8,31 @@ from __future__ import annotations
 
 import os
 import signal
-import sys
+
+from topicfm_jax.utils.stop import StopOnSignal
 
 
-class StopRequest:
-    """SIGINT/SIGTERM handlers that only record a stop request; the loop stops between steps.
-
-    The first signal sets `requested` (the step in flight then finishes and the run saves); the
-    second raises KeyboardInterrupt, which aborts without saving. `agreed(n_proc)` is the loop's
-    check at a step boundary: with several processes it is true on every process as soon as any
-    process was signalled (one small all-gather per step), so all stop and save at the same step.
+class StopRequest(StopOnSignal):
+    """`utils.stop.StopOnSignal` for the training loop, installed when made: the first signal lets the step in
+    flight finish and the run save; the second aborts without saving. `agreed(n_proc)` is the loop's check at
+    a step boundary: with several processes it is true on every process as soon as any process was signalled
+    (one small all-gather per step), so all stop and save at the same step.
     """
 
     def __init__(self):
-        self.requested = False
-        self._old = {s: signal.signal(s, self._handle) for s in (signal.SIGINT, signal.SIGTERM)}
-
-    def _handle(self, signum, frame):
-        if self.requested:
-            raise KeyboardInterrupt
-        self.requested = True
-        print(f"{signal.Signals(signum).name}: stopping after the step in flight, then saving "
-              "(send it again to abort without saving)", file=sys.stderr, flush=True)
+        super().__init__("the step in flight, then saving")
+        self.install()
 
     def agreed(self, n_proc: int) -> bool:
         if n_proc == 1:
-            return self.requested
+            return bool(self.requested)
         import numpy as np
         from jax.experimental import multihost_utils
 
-        flags = multihost_utils.process_allgather(np.int32(self.requested))
-        self.requested = bool(np.any(flags))
-        return self.requested
-
-    def restore(self) -> None:
-        for s, h in self._old.items():
-            signal.signal(s, h)
+        flags = multihost_utils.process_allgather(np.int32(bool(self.requested)))
+        if np.any(flags) and not self.requested:
+            self.requested = "a signal to another process"
+        return bool(self.requested)
 
 
 def test_signal_hook():

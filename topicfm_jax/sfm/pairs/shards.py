@@ -18,7 +18,7 @@ import dataclasses
 import os
 
 from topicfm_jax.sfm.errors import SfmInputError
-from topicfm_jax.sfm.pairs import parse_shard
+from topicfm_jax.sfm.pairs.lists import parse_shard
 
 JAX_RUNTIME = "JAX's distributed runtime"
 SLURM_ARRAY = "the SLURM job array"

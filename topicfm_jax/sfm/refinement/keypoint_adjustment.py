@@ -19,143 +19,20 @@ L2-normalised features, 2 - 2 cos) ends above `max_cost` (no limit by default) i
 and leaves its track. Leaving means its matches are dropped before the geometric verification; the
 reference and the keypoints themselves stay.
 
-Dense maps (`features`):
-- "fine" (the default): the backbone's 1/2-resolution map of the matcher (`Matcher.extract(...).feat_f`),
-  the one TopicFM's fine stage refines with; image pixel p is map pixel p / (2 * scale); its pixels as
-  matched are 2 map pixels.
-- "image": the image itself, as zero-mean 5x5 patches per pixel (`featuremetric.patch_map`): direct
-  photometric (NCC) alignment at the image's own resolution (its pixels are the image's).
+Dense maps: `dense_maps.DenseMaps`; settings: `options.RefineOptions`.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import time
-from collections import OrderedDict
-from pathlib import Path
 
 import numpy as np
 
-from topicfm_jax.sfm.errors import SfmInputError
-from topicfm_jax.sfm.keypoints import SceneKeypoints
-from topicfm_jax.sfm.tracks import Tracks
-
-MODES = ("none", "ka", "ka+ba")
-FEATURES = ("fine", "image")
-UNCERTAIN = ("stay", "leave")  # what an observation with an uncertain aligned position does
-DEFAULT_MODE = "ka+ba"  # the best on both dev scenes (docs/sfm.md)
-DEFAULT_QUERY_MODE = "ka"  # localize: each query keypoint adjusted to the model keypoint it matched
-DEFAULT_BOUND_PX = 4.0  # the fine window's reach: radius 2 fine pixels x stride 2
-DEFAULT_MAX_COST = None  # 2 - 2 cos between an aligned observation and its target: no limit
-DEFAULT_MAX_SIGMA_PX = 0.3  # standard error of an aligned position (docs/sfm.md: why 0.3)
-DEFAULT_UNCERTAIN = "leave"
-DEFAULT_ITERATIONS = 15
-DEFAULT_CACHE_MB = 2048
-
-
-@dataclasses.dataclass(frozen=True)
-class RefineOptions:
-    """What `refine_keypoints` does (see the module doc).
-
-    mode: "none" (nothing), "ka" (keypoint adjustment before mapping), "ka+ba" (and, after mapping, a
-    second adjustment on the model's tracks with COLMAP's bundle adjustment: `model_refine`);
-    features: the dense map; bound_px: the largest move of an observation; max_sigma_px: an aligned
-    position with a larger standard error is uncertain (None: no limit); uncertain: what such an
-    observation does, "stay" (where it was matched, in its track) or "leave" (its track); max_cost:
-    observations whose featuremetric cost ends above it leave their track (None: no limit); iterations:
-    Levenberg-Marquardt steps. Pixels are those of the image as it was matched (after the protocol's
-    resize), so that the settings mean the same at every matching size.
-    """
-
-    mode: str = DEFAULT_MODE
-    features: str = "fine"
-    bound_px: float = DEFAULT_BOUND_PX
-    max_cost: float | None = DEFAULT_MAX_COST
-    max_sigma_px: float | None = DEFAULT_MAX_SIGMA_PX
-    uncertain: str = DEFAULT_UNCERTAIN
-    iterations: int = DEFAULT_ITERATIONS
-
-    def __post_init__(self):
-        check_options(self)
-
-    @property
-    def enabled(self) -> bool:
-        return self.mode != "none"
-
-
-def check_options(opts: RefineOptions) -> None:
-    """SfmInputError naming the flag of the first bad value."""
-    if opts.mode not in MODES:
-        raise SfmInputError(f"--refine must be one of {', '.join(MODES)}, got {opts.mode!r}")
-    if opts.features not in FEATURES:
-        raise SfmInputError(f"--refine-features must be one of {', '.join(FEATURES)}, got {opts.features!r}")
-    if not opts.bound_px > 0:
-        raise SfmInputError(f"--refine-bound must be > 0 px, got {opts.bound_px}")
-    if opts.max_cost is not None and not opts.max_cost > 0:
-        raise SfmInputError(f"--refine-max-cost must be > 0, got {opts.max_cost}")
-    if opts.max_sigma_px is not None and not opts.max_sigma_px > 0:
-        raise SfmInputError(f"--refine-max-sigma must be > 0 px, got {opts.max_sigma_px}")
-    if opts.uncertain not in UNCERTAIN:
-        raise SfmInputError(f"--refine-uncertain must be one of {', '.join(UNCERTAIN)}, got {opts.uncertain!r}")
-    if opts.iterations < 1:
-        raise SfmInputError(f"refine iterations must be >= 1, got {opts.iterations}")
-
-
-# ----------------------------------------------------------------------------- dense maps
-
-
-class DenseMaps:
-    """Dense maps of the images of `image_dir`, made on demand and kept up to `cache_mb` (least recently
-    used out first; at least one kept). `get(name)` -> (map [h, w, C] on the device, to_map [2]: image
-    pixel (x, y) * to_map = map pixel, stride: pixels of the image as matched per map pixel).
-
-    features "fine" needs `matcher` (a `Matcher`, with the resize rule the matches were made with).
-    """
-
-    def __init__(self, features: str, image_dir: str | Path, matcher=None, cache_mb: float = DEFAULT_CACHE_MB):
-        if features not in FEATURES:
-            raise SfmInputError(f"--refine-features must be one of {', '.join(FEATURES)}, got {features!r}")
-        if features == "fine" and matcher is None:
-            raise ValueError("DenseMaps('fine') needs the matcher")
-        self.features, self.image_dir, self.matcher = features, Path(image_dir), matcher
-        self.max_bytes = int(cache_mb * 2**20)
-        self.items: OrderedDict[str, tuple] = OrderedDict()
-        self.bytes = 0
-        self.made = 0
-        self.seconds = 0.0
-        self.peak_bytes = 0
-
-    def make(self, name: str) -> tuple:
-        from topicfm_jax.sfm.matching import read_gray
-
-        gray = read_gray(self.image_dir, name)
-        if self.features == "fine":
-            feats = self.matcher.extract(gray, name)
-            return feats.feat_f[0], 1.0 / (2.0 * np.asarray(feats.scale, np.float32)), 2.0
-        import jax.numpy as jnp
-
-        from topicfm_jax.sfm.featuremetric import patch_map
-
-        return jnp.asarray(patch_map(gray.astype(np.float32) / 255.0)), np.ones(2, np.float32), 1.0
-
-    def get(self, name: str) -> tuple:
-        if name in self.items:
-            self.items.move_to_end(name)
-            return self.items[name]
-        t = time.perf_counter()
-        item = self.make(name)
-        self.seconds += time.perf_counter() - t
-        self.made += 1
-        self.items[name] = item
-        self.bytes += int(item[0].nbytes)
-        self.peak_bytes = max(self.peak_bytes, self.bytes)
-        while self.bytes > self.max_bytes and len(self.items) > 1:
-            _, old = self.items.popitem(last=False)
-            self.bytes -= int(old[0].nbytes)
-        return item
-
-
-# ----------------------------------------------------------------------------- the adjustment
+from topicfm_jax.sfm.keypoints.merge import SceneKeypoints
+from topicfm_jax.sfm.keypoints.tracks import Tracks
+from topicfm_jax.sfm.refinement.dense_maps import DenseMaps
+from topicfm_jax.sfm.refinement.options import RefineOptions
 
 
 @dataclasses.dataclass
@@ -177,7 +54,7 @@ class Adjustment:
 
 def features_at(maps: DenseMaps, name: str, points: np.ndarray) -> np.ndarray:
     """[n, C] float32: the normalised features of image `name` at points [n, 2] (image pixels)."""
-    from topicfm_jax.sfm.featuremetric import sample_points
+    from topicfm_jax.sfm.refinement.featuremetric import sample_points
 
     fmap, to_map, _ = maps.get(name)
     return sample_points(fmap, np.asarray(points, np.float32).reshape(-1, 2) * to_map)
@@ -189,7 +66,7 @@ def align_in_image(maps: DenseMaps, name: str, points: np.ndarray, targets: np.n
     (positions [n, 2] image pixels, cost [n], sigma [n] in pixels of the image as matched)."""
     import jax.numpy as jnp
 
-    from topicfm_jax.sfm.featuremetric import align, chunks
+    from topicfm_jax.sfm.refinement.featuremetric import align, chunks
 
     points = np.asarray(points, np.float32).reshape(-1, 2)
     if len(points) == 0:
@@ -342,7 +219,7 @@ def follow_keypoints(points: np.ndarray, before: np.ndarray, after: np.ndarray, 
     localization assigns matches) moved as those keypoints were moved by the refinement (`after` [M, 2]);
     points near no keypoint stay. A query's matches with a model image were made where that image's
     keypoints were before the refinement; this keeps them on the same keypoints after it."""
-    from topicfm_jax.sfm.keypoints import assign_to_keypoints
+    from topicfm_jax.sfm.keypoints.merge import assign_to_keypoints
 
     points = np.asarray(points, np.float32).reshape(-1, 2)
     idx = assign_to_keypoints(points, before, radius)
@@ -355,7 +232,7 @@ def refine_scene(sk: SceneKeypoints, maps: DenseMaps, opts: RefineOptions) -> tu
     """Tracks of `sk` and `refine_keypoints` with the dense maps `maps`: the step between the keypoint merge
     and the database. -> (refined scene keypoints, a summary: the tracks' numbers and `RefineStats`,
     seconds including the tracks)."""
-    from topicfm_jax.sfm.tracks import scene_tracks
+    from topicfm_jax.sfm.keypoints.tracks import scene_tracks
 
     t0 = time.perf_counter()
     tracks = scene_tracks(sk)
@@ -365,9 +242,5 @@ def refine_scene(sk: SceneKeypoints, maps: DenseMaps, opts: RefineOptions) -> tu
     return out, summary
 
 
-__all__ = ["MODES", "FEATURES", "DEFAULT_MODE", "DEFAULT_QUERY_MODE", "DEFAULT_BOUND_PX", "DEFAULT_MAX_COST",
-           "DEFAULT_MAX_SIGMA_PX", "UNCERTAIN", "DEFAULT_UNCERTAIN", "DEFAULT_ITERATIONS", "DEFAULT_CACHE_MB",
-           "RefineOptions", "check_options", "DenseMaps", "Adjustment", "features_at", "align_in_image", "settle",
-           "target_features", "adjust",
-           "RefineStats", "observation_positions", "apply_adjustment", "refine_keypoints", "follow_keypoints",
-           "refine_scene"]
+__all__ = ["Adjustment", "features_at", "align_in_image", "settle", "target_features", "adjust", "RefineStats",
+           "observation_positions", "apply_adjustment", "refine_keypoints", "follow_keypoints", "refine_scene"]

@@ -17,11 +17,13 @@ import time
 
 import numpy as np
 
-from topicfm_jax.sfm.colmap import COLMAP_OFFSET, captured_stderr, quiet_logs
 from topicfm_jax.sfm.errors import require_pycolmap
-from topicfm_jax.sfm.keypoints import SceneKeypoints
-from topicfm_jax.sfm.refine import DenseMaps, RefineOptions, adjust
-from topicfm_jax.sfm.tracks import Tracks
+from topicfm_jax.sfm.keypoints.merge import SceneKeypoints
+from topicfm_jax.sfm.keypoints.tracks import Tracks
+from topicfm_jax.sfm.mapping.colmap import COLMAP_OFFSET, captured_stderr, quiet_logs
+from topicfm_jax.sfm.refinement.dense_maps import DenseMaps
+from topicfm_jax.sfm.refinement.keypoint_adjustment import adjust
+from topicfm_jax.sfm.refinement.options import RefineOptions
 
 FILTER_MAX_REPROJ_PX = 4.0  # COLMAP's mapper default (filter_max_reproj_error)
 

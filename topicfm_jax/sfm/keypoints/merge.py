@@ -19,7 +19,7 @@ import dataclasses
 import numpy as np
 from scipy.spatial import cKDTree
 
-from topicfm_jax.sfm.pairs import Pair
+from topicfm_jax.sfm.pairs.lists import Pair
 
 POSITIONS = ("mean", "seed")
 

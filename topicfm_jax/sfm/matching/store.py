@@ -19,6 +19,7 @@ the folder's main file.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -26,7 +27,7 @@ import h5py
 import numpy as np
 
 from topicfm_jax.sfm.errors import SfmInputError
-from topicfm_jax.sfm.hloc_files import names_to_pair
+from topicfm_jax.sfm.io.hloc_files import names_to_pair
 
 MAIN_FILE = "raw_matches.h5"
 COMPRESSED = ("keypoints0", "scores")  # gzip 1 + shuffle (module doc); keypoints1 stays contiguous
@@ -45,6 +46,13 @@ def shard_path(folder: str | Path, index: int, count: int) -> Path:
     if count == 1:
         return Path(folder) / MAIN_FILE
     return Path(folder) / f"raw_matches.shard-{index}-of-{count}.h5"
+
+
+def matcher_settings(matcher, weights: str) -> dict:
+    """What must agree for stored raw matches to be reused: weights, resize rule, match settings, K_co."""
+    cfg = matcher.cfg
+    return {"weights": weights, "resize": dataclasses.asdict(cfg.resize), "match": dataclasses.asdict(cfg.match),
+            "n_samples": cfg.coarse.n_samples, "compute_dtype": cfg.compute_dtype, "precision": cfg.precision}
 
 
 class MatchStore:
@@ -186,4 +194,5 @@ def merge_shards(folder: str | Path, count: int | None = None) -> tuple[Path, in
     return folder / MAIN_FILE, copied
 
 
-__all__ = ["MAIN_FILE", "COMPRESSED", "COMPRESSION", "write_dataset", "shard_path", "MatchStore", "merge_shards"]
+__all__ = ["MAIN_FILE", "COMPRESSED", "COMPRESSION", "write_dataset", "shard_path", "matcher_settings", "MatchStore",
+           "merge_shards"]

@@ -13,9 +13,10 @@ import dataclasses
 import numpy as np
 from scipy.spatial import cKDTree
 
-from topicfm_jax.sfm.colmap import COLMAP_OFFSET
 from topicfm_jax.sfm.errors import require_pycolmap
-from topicfm_jax.sfm.keypoints import assign_to_keypoints
+from topicfm_jax.sfm.keypoints.merge import assign_to_keypoints
+from topicfm_jax.utils.lru import BoundedCache
+from topicfm_jax.sfm.mapping.colmap import COLMAP_OFFSET
 
 MIN_2D3D = 4  # fewer 2D-3D matches than this: no pose is tried
 
@@ -51,12 +52,9 @@ class ModelIndex:
     for models too large to load whole). Both give the same numbers for the same model."""
 
     def __init__(self, model, cache_images: int = 256):
-        from collections import OrderedDict
-
         self.model = model
         self.binary = hasattr(model, "points2D")  # model_files.BinaryModel
-        self.cache_images = max(1, int(cache_images))
-        self.cache: OrderedDict[str, tuple] = OrderedDict()
+        self.cache = BoundedCache(max_items=cache_images, size=lambda item: 0)
         self.made = 0
         if self.binary:
             self.registered = model.names()
@@ -76,9 +74,9 @@ class ModelIndex:
     def image(self, name: str) -> tuple[np.ndarray, np.ndarray, cKDTree]:
         """(keypoints [M, 2] float64, point3D ids [M] int64 (-1: none), k-d tree of the keypoints) of a
         registered image."""
-        if name in self.cache:
-            self.cache.move_to_end(name)
-            return self.cache[name]
+        item = self.cache.get(name)
+        if item is not None:
+            return item
         if self.binary:
             xy, p3d = self.model.points2D(name)
             xy = xy - COLMAP_OFFSET
@@ -88,9 +86,7 @@ class ModelIndex:
             p3d = np.array([p.point3D_id if p.has_point3D() else -1 for p in pts], np.int64)
         item = (xy, p3d, cKDTree(xy) if len(xy) else None)
         self.made += 1
-        self.cache[name] = item
-        while len(self.cache) > self.cache_images:
-            self.cache.popitem(last=False)
+        self.cache.put(name, item)
         return item
 
     def xyz(self, ids: np.ndarray) -> np.ndarray:
@@ -185,7 +181,7 @@ class QueryRefiner:
     query: str
 
     def __call__(self, q_all: list, ids_all: list, sources: list) -> tuple[list, list]:
-        from topicfm_jax.sfm.refine import align_in_image, features_at, settle
+        from topicfm_jax.sfm.refinement.keypoint_adjustment import align_in_image, features_at, settle
 
         targets = np.concatenate([features_at(self.maps, name, xy) for name, xy in sources])
         q = np.concatenate(q_all)

@@ -34,10 +34,10 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from topicfm_jax.sfm.absolute_pose import QueryResult
-from topicfm_jax.sfm.hloc_files import FeaturesWriter, MatchesWriter
-from topicfm_jax.sfm.keypoints import merge_points, one_to_one
-from topicfm_jax.sfm.pairs import write_lines
+from topicfm_jax.sfm.io.hloc_files import FeaturesWriter, MatchesWriter
+from topicfm_jax.sfm.keypoints.merge import merge_points, one_to_one
+from topicfm_jax.sfm.localization.absolute_pose import QueryResult
+from topicfm_jax.sfm.pairs.lists import write_lines
 from topicfm_jax.utils.whole_files import written_whole
 
 QUERIES_FILE = "queries.h5"

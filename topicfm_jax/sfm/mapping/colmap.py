@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from topicfm_jax.sfm.errors import SfmInputError, require_pycolmap
-from topicfm_jax.sfm.pairs import Pair, write_pairs
+from topicfm_jax.sfm.pairs.lists import Pair, write_pairs
 
 COLMAP_OFFSET = 0.5  # our pixel coordinates + 0.5 = COLMAP's
 CAMERA_MODES = ("auto", "single", "per_image")

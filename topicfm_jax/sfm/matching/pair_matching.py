@@ -7,7 +7,8 @@ the pair stage `batch` pairs at a time (one call of `Matcher.match_features_batc
 buckets; more than 1 pays on a GPU), and writes every
 pair to the `MatchStore` as it finishes. Pairs already in the store are skipped, so a rerun continues.
 An image that cannot be read or is too small is skipped with its reason (its pairs too); the run goes on.
-A first SIGINT (Ctrl-C) or SIGTERM stops it after the pairs in flight (`stop.MatchingStopped`).
+A first SIGINT (Ctrl-C) or SIGTERM stops it after the pairs in flight (`MatchingStopped`,
+through `utils.stop.StopOnSignal`).
 """
 
 from __future__ import annotations
@@ -15,16 +16,17 @@ from __future__ import annotations
 import dataclasses
 import sys
 import time
-from collections import Counter, OrderedDict
+from collections import Counter
 from pathlib import Path
 
-import numpy as np
 from tqdm import tqdm
 
-from topicfm_jax.sfm.pair_order import UseSchedule, cache_order
-from topicfm_jax.sfm.pairs import Pair, pair_images
-from topicfm_jax.sfm.stop import MatchingStopped, StopOnSignal
-from topicfm_jax.sfm.store import MatchStore
+from topicfm_jax.sfm.io.images import read_gray
+from topicfm_jax.sfm.matching.store import MatchStore
+from topicfm_jax.sfm.pairs.lists import Pair, pair_images
+from topicfm_jax.sfm.pairs.order import UseSchedule, cache_order
+from topicfm_jax.utils.lru import BoundedCache
+from topicfm_jax.utils.stop import StopOnSignal
 
 DEFAULT_CACHE_MB = 2048  # device memory for cached features (a 640x480 image of `lite` holds ~22 MB)
 GPU_BATCH = 8  # pairs per pair-stage call off the CPU (on the CPU pairs go one at a time: no gain from more)
@@ -37,48 +39,33 @@ def default_batch() -> int:
     return 1 if jax.default_backend() == "cpu" else GPU_BATCH
 
 
-class FeatureCache:
+class MatchingStopped(KeyboardInterrupt):
+    """Matching stopped on a signal between pairs: `done` of `total` pairs in `store` (finished ones kept).
+
+    A KeyboardInterrupt, so that code which handles Ctrl-C handles it, and uncaught it ends a program alike.
+    """
+
+    def __init__(self, signame: str, done: int, total: int, store):
+        self.signame, self.done, self.total, self.store = signame, done, total, store
+        super().__init__(f"stopped by {signame}: {done} of {total} pairs are matched and kept in {store}; run the "
+                         "same command again to continue")
+
+
+class FeatureCache(BoundedCache):
     """Image features, at most `max_bytes` in all (at least two kept, the image just put among them).
 
     Over the bound, it evicts the image whose `next_use(name)` is farthest (Belady's rule: `match_pairs`
     passes the pair order's `UseSchedule.next_use`, never-needed-again images first), least recently
-    used first among equals; without `next_use`, the least recently used. Counts hits and misses.
+    used first among equals; without `next_use`, the least recently used (`utils.lru.BoundedCache`). Counts
+    hits and misses.
     """
 
     def __init__(self, max_bytes: int, next_use=None):
-        self.max_bytes = int(max_bytes)
-        self.next_use = next_use
-        self.items: OrderedDict[str, object] = OrderedDict()
-        self.bytes = 0
-        self.peak_bytes = 0
-        self.hits = 0
-        self.misses = 0
-
-    def __contains__(self, name: str) -> bool:
-        return name in self.items
+        super().__init__(max_bytes=max_bytes, keep=2, next_use=next_use)
 
     def lookup(self, name: str):
         """The features of `name` (a hit), or None (a miss): what `match_pairs` asks before extracting."""
-        if name in self.items:
-            self.hits += 1
-            return self.get(name)
-        self.misses += 1
-        return None
-
-    def get(self, name: str):
-        self.items.move_to_end(name)
-        return self.items[name]
-
-    def put(self, name: str, feats) -> None:
-        if name in self.items:
-            self.bytes -= self.items.pop(name).nbytes
-        self.items[name] = feats
-        self.bytes += feats.nbytes
-        self.peak_bytes = max(self.peak_bytes, self.bytes)
-        while self.bytes > self.max_bytes and len(self.items) > 2:
-            others = [n for n in self.items if n != name]  # oldest first
-            gone = others[0] if self.next_use is None else max(others, key=self.next_use)  # max: first of ties
-            self.bytes -= self.items.pop(gone).nbytes
+        return self.get(name)
 
     def capacity(self, item_bytes: int) -> int:
         """How many images of `item_bytes` the bound holds (at least 2)."""
@@ -114,13 +101,6 @@ class MatchingStats:
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
-
-
-def read_gray(image_dir: Path, name: str) -> np.ndarray:
-    """The image `name` of `image_dir` as gray uint8 [H, W] (utils.images.read_image; ImageReadError if not)."""
-    from topicfm_jax.utils.images import read_image
-
-    return read_image(image_dir / name, name, gray=True)
 
 
 def match_pairs(matcher, image_dir: str | Path, pairs: list[Pair], store: MatchStore, *,
@@ -166,11 +146,11 @@ def match_pairs(matcher, image_dir: str | Path, pairs: list[Pair], store: MatchS
         cache.put(name, feats)
         return feats
 
-    with StopOnSignal() as stop:  # a first Ctrl-C / SIGTERM: stop after the pairs in flight
+    with StopOnSignal("the pairs in flight") as stop:  # a first Ctrl-C / SIGTERM: stop after the pairs in flight
         if todo:  # the order needs the size of one image's features
             first = next((n for n in pair_images(todo) if features(n) is not None), None)
             if first is not None:
-                stats.cache_images = cache.capacity(cache.get(first).nbytes)
+                stats.cache_images = cache.capacity(cache.items[first].nbytes)
                 todo = cache_order(todo, stats.cache_images, start=first)
                 schedule = UseSchedule(todo)
         bar = tqdm(total=len(todo), desc=desc, unit="pair", disable=not progress, file=sys.stderr)
@@ -211,5 +191,5 @@ def match_pairs(matcher, image_dir: str | Path, pairs: list[Pair], store: MatchS
     return stats
 
 
-__all__ = ["DEFAULT_CACHE_MB", "GPU_BATCH", "default_batch", "FeatureCache", "MatchingStats", "read_gray",
+__all__ = ["DEFAULT_CACHE_MB", "GPU_BATCH", "default_batch", "MatchingStopped", "FeatureCache", "MatchingStats",
            "match_pairs"]

@@ -29,9 +29,9 @@ from pathlib import Path
 
 import numpy as np
 
-from topicfm_jax.sfm.keypoints import SceneKeypoints, merge_points, one_to_one
-from topicfm_jax.sfm.pair_order import graph_order
-from topicfm_jax.sfm.pairs import Pair, pair_images
+from topicfm_jax.sfm.keypoints.merge import SceneKeypoints, merge_points, one_to_one
+from topicfm_jax.sfm.pairs.lists import Pair, pair_images
+from topicfm_jax.sfm.pairs.order import graph_order
 
 DEFAULT_PENDING_MB = 512.0  # waiting assignments kept in memory before they go to the spill file
 
@@ -245,5 +245,27 @@ def streamed_scene_keypoints(store, pairs: list[Pair], radius: float, position: 
     return collector.scene(pairs, stats.raw_observations), stats
 
 
+@dataclasses.dataclass
+class StreamedMerge:
+    """The keypoint merge read from the raw-match store image by image, as a source of `mapping.build_model`:
+    calling it with the sinks hands them every image and pair as they come out (`stream_keypoints`)."""
+
+    store: object  # a matching.store.MatchStore
+    pairs: list[Pair]  # the pairs the store holds, in the order of the pair list
+    radius: float
+    position: str = "mean"
+    min_score: float = 0.0
+    spill_path: Path = Path(".merge_pending.h5")
+
+    def __call__(self, sinks) -> MergeStats:
+        return stream_keypoints(self.store, self.pairs, self.radius, sinks, self.position, self.min_score,
+                                spill_path=self.spill_path)
+
+    def in_memory(self) -> tuple[SceneKeypoints, MergeStats]:
+        """The same merge collected into scene keypoints (`streamed_scene_keypoints`)."""
+        return streamed_scene_keypoints(self.store, self.pairs, self.radius, self.position, self.min_score,
+                                        spill_path=self.spill_path)
+
+
 __all__ = ["DEFAULT_PENDING_MB", "Pending", "MergeStats", "merge_order", "stream_keypoints", "SceneCollector",
-           "TimedSink", "replay", "streamed_scene_keypoints"]
+           "TimedSink", "replay", "streamed_scene_keypoints", "StreamedMerge"]

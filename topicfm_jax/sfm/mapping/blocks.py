@@ -29,11 +29,11 @@ from pathlib import Path
 
 import numpy as np
 
-from topicfm_jax.sfm import colmap
 from topicfm_jax.sfm.errors import require_pycolmap
-from topicfm_jax.sfm.keypoint_stream import merge_order
-from topicfm_jax.sfm.model_files import IMAGE_HEAD, NO_POINT, POINT2D, POINT3D, TRACK_ELEMENT, BinaryModel
-from topicfm_jax.sfm.pairs import Pair
+from topicfm_jax.sfm.io.model_files import IMAGE_HEAD, NO_POINT, POINT2D, POINT3D, TRACK_ELEMENT, BinaryModel
+from topicfm_jax.sfm.keypoints.stream import merge_order
+from topicfm_jax.sfm.mapping import colmap
+from topicfm_jax.sfm.pairs.lists import Pair
 
 DEFAULT_BLOCK_IMAGES = 500  # images of a block: about 2 GB at TopicFM's density (module doc)
 SAMPLE_POINTS = 20_000  # 3D points the light model keeps (the top view's)

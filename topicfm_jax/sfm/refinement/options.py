@@ -1,0 +1,76 @@
+"""What the track refinement does (`RefineOptions`), its modes and its defaults: one place for each.
+
+Pixels are those of the image as it was matched (after the protocol's resize), so that the settings mean the
+same at every matching size.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from topicfm_jax.sfm.errors import SfmInputError
+
+MODES = ("none", "ka", "ka+ba")
+FEATURES = ("fine", "image")
+UNCERTAIN = ("stay", "leave")  # what an observation with an uncertain aligned position does
+DEFAULT_MODE = "ka+ba"  # the best on both dev scenes (docs/sfm.md)
+DEFAULT_QUERY_MODE = "ka"  # localize: each query keypoint adjusted to the model keypoint it matched
+DEFAULT_BOUND_PX = 4.0  # the fine window's reach: radius 2 fine pixels x stride 2
+DEFAULT_MAX_COST = None  # 2 - 2 cos between an aligned observation and its target: no limit
+DEFAULT_MAX_SIGMA_PX = 0.3  # standard error of an aligned position (docs/sfm.md: why 0.3)
+DEFAULT_UNCERTAIN = "leave"
+DEFAULT_ITERATIONS = 15
+DEFAULT_CACHE_MB = 2048
+
+
+@dataclasses.dataclass(frozen=True)
+class RefineOptions:
+    """What `refine_keypoints` does (see the module doc).
+
+    mode: "none" (nothing), "ka" (keypoint adjustment before mapping), "ka+ba" (and, after mapping, a
+    second adjustment on the model's tracks with COLMAP's bundle adjustment: `model_refine`);
+    features: the dense map; bound_px: the largest move of an observation; max_sigma_px: an aligned
+    position with a larger standard error is uncertain (None: no limit); uncertain: what such an
+    observation does, "stay" (where it was matched, in its track) or "leave" (its track); max_cost:
+    observations whose featuremetric cost ends above it leave their track (None: no limit); iterations:
+    Levenberg-Marquardt steps. Pixels are those of the image as it was matched (after the protocol's
+    resize), so that the settings mean the same at every matching size.
+    """
+
+    mode: str = DEFAULT_MODE
+    features: str = "fine"
+    bound_px: float = DEFAULT_BOUND_PX
+    max_cost: float | None = DEFAULT_MAX_COST
+    max_sigma_px: float | None = DEFAULT_MAX_SIGMA_PX
+    uncertain: str = DEFAULT_UNCERTAIN
+    iterations: int = DEFAULT_ITERATIONS
+
+    def __post_init__(self):
+        check_options(self)
+
+    @property
+    def enabled(self) -> bool:
+        return self.mode != "none"
+
+
+def check_options(opts: RefineOptions) -> None:
+    """SfmInputError naming the flag of the first bad value."""
+    if opts.mode not in MODES:
+        raise SfmInputError(f"--refine must be one of {', '.join(MODES)}, got {opts.mode!r}")
+    if opts.features not in FEATURES:
+        raise SfmInputError(f"--refine-features must be one of {', '.join(FEATURES)}, got {opts.features!r}")
+    if not opts.bound_px > 0:
+        raise SfmInputError(f"--refine-bound must be > 0 px, got {opts.bound_px}")
+    if opts.max_cost is not None and not opts.max_cost > 0:
+        raise SfmInputError(f"--refine-max-cost must be > 0, got {opts.max_cost}")
+    if opts.max_sigma_px is not None and not opts.max_sigma_px > 0:
+        raise SfmInputError(f"--refine-max-sigma must be > 0 px, got {opts.max_sigma_px}")
+    if opts.uncertain not in UNCERTAIN:
+        raise SfmInputError(f"--refine-uncertain must be one of {', '.join(UNCERTAIN)}, got {opts.uncertain!r}")
+    if opts.iterations < 1:
+        raise SfmInputError(f"refine iterations must be >= 1, got {opts.iterations}")
+
+
+__all__ = ["MODES", "FEATURES", "UNCERTAIN", "DEFAULT_MODE", "DEFAULT_QUERY_MODE", "DEFAULT_BOUND_PX",
+           "DEFAULT_MAX_COST", "DEFAULT_MAX_SIGMA_PX", "DEFAULT_UNCERTAIN", "DEFAULT_ITERATIONS", "DEFAULT_CACHE_MB",
+           "RefineOptions", "check_options"]
