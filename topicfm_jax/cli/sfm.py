@@ -206,8 +206,8 @@ def cmd_localize(args) -> int:
         paths = step.LocalizePaths(Path(args.model), Path(args.images), Path(args.queries), Path(args.poses),
                                    Path(args.work) if args.work else None, Path(args.log) if args.log else None)
         refine = refine_options(args)
-        if refine.mode == "ka+ba":
-            raise UserError("localize --refine takes none or ka (ka+ba is reconstruct's)")
+        if refine.after_mapping:
+            raise UserError("localize --refine takes none or ka (ka+ba and ba are reconstruct's)")
         if args.top_k is not None and args.top_k < 1:
             raise UserError(f"--top-k must be >= 1, got {args.top_k}")
         matcher, what, proto = build_sfm_matcher(args)

@@ -211,7 +211,7 @@ def sfm_from_scratch(raw: dict, image_dir: Path, names: list[str], gt_model, wor
            "images_detail": image_diagnostics(model, gt_model, names, sk, scene.keypoints)}
     if refinement["mode"] != "none":
         rec["refinement"] = refinement
-        rec["refinement_s"] = refinement["seconds"] + refinement.get("model", {}).get("seconds", 0.0)
+        rec["refinement_s"] = refinement.get("seconds", 0.0) + refinement.get("model", {}).get("seconds", 0.0)
     return rec
 
 

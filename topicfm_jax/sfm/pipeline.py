@@ -8,7 +8,7 @@
 4. mapping (`mapping.build.build_model`): `OUT/database.db` (images, our keypoints and matches, COLMAP's
    two-view verification), then pycolmap's incremental mapper, or with a reference model (known poses and
    intrinsics) triangulation only, as hloc's triangulation step -> `OUT/model/` (binary COLMAP model); with
-   `--refine ka+ba` the model's tracks adjusted again and bundle-adjusted (`refinement.model_adjustment`).
+   `--refine ka+ba` (or `ba`) the model's tracks adjusted and bundle-adjusted (`refinement.model_adjustment`).
    `OUT/features.h5` and `OUT/matches.h5` (hloc's layout) hold the keypoints the model uses. Without a
    refinement, steps 2 and 4 are one stream: each image's keypoints and each pair's matches go to the files
    and the database as the merge gives them, and nothing of the scene is held;
@@ -99,12 +99,12 @@ def map_scene(image_dir: Path, names: list[str], sk: SceneKeypoints, work_dir: P
               maps: DenseMaps | None = None, reference=None) -> SceneModel:
     """Steps 3-4 on scene keypoints in memory: the track refinement of `opts.refine` (dense maps `maps`,
     needed unless its mode is "none"), the mapping (`build_model` into work_dir) and, with ka+ba, the model's
-    tracks adjusted again and bundle-adjusted (poses fixed with a `reference`)."""
+    tracks adjusted (again) and bundle-adjusted (poses fixed with a `reference`)."""
     refinement = {"mode": opts.refine.mode}
-    if opts.refine.enabled:
+    if opts.refine.before_mapping:
         sk, refinement = refine_scene(sk, maps, opts.refine)
     mapping = build_model(image_dir, names, sk, work_dir, opts.mapping, reference)
-    if mapping.model is not None and opts.refine.mode == "ka+ba":
+    if mapping.model is not None and opts.refine.after_mapping:
         from topicfm_jax.sfm.refinement.model_adjustment import model_keypoints, refine_model
 
         if mapping.blocks is not None:  # the model step adjusts the whole model's tracks

@@ -63,6 +63,29 @@ def model_positions(model, tracks: Tracks, ids: list[int]) -> np.ndarray:
     return out
 
 
+def observation_weights(sigma: np.ndarray, moved: np.ndarray, floor_px: float) -> np.ndarray:
+    """[O] each observation's weight in the weighted bundle adjustment: floor^2 / (floor^2 + sigma^2), sigma the
+    standard error of its adjusted position (`Adjustment.sigma`; a track's reference, not adjusted, weighs 1)."""
+    s2 = np.where(moved, np.asarray(sigma, np.float64) ** 2, 0.0)
+    return floor_px ** 2 / (floor_px ** 2 + s2)
+
+
+def weighted_bundle_adjustment(model, tracks: Tracks, ids: list[int], adj, opts: RefineOptions,
+                               fixed_poses: bool) -> dict:
+    """`bundle.bundle_adjust` of the model (in place) with each observation weighted by the certainty of its
+    adjusted position (`observation_weights`) and the robust loss of `opts` -> the summary's numbers."""
+    from topicfm_jax.sfm.refinement.bundle import BundleOptions, bundle_adjust, problem_from_model, write_to_model
+
+    w = observation_weights(adj.sigma, adj.moved, opts.sigma_floor_px)
+    weights = {(ids[int(i)], int(k)): float(x) for i, k, x in zip(tracks.image, tracks.keypoint, w)}
+    problem, pids = problem_from_model(model, weights)
+    bopts = BundleOptions(loss=opts.loss, loss_scale=opts.loss_scale_px, fixed_poses=fixed_poses,
+                          refine_intrinsics=not fixed_poses)
+    problem, summary = bundle_adjust(problem, bopts)
+    write_to_model(model, problem, pids)
+    return {"bundle": summary.to_dict(), "median_weight": float(np.median(w)) if len(w) else 0.0}
+
+
 def refine_model(model, sk: SceneKeypoints, maps: DenseMaps, opts: RefineOptions,
                  fixed_poses: bool = False) -> tuple[object, dict]:
     """The second adjustment (dense maps `maps`) and the bundle adjustment (module doc), in place ->
@@ -81,14 +104,18 @@ def refine_model(model, sk: SceneKeypoints, maps: DenseMaps, opts: RefineOptions
         for o in obs[~adj.keep[obs]]:
             if pts[int(tracks.keypoint[o])].has_point3D():
                 model.delete_observation(iid, int(tracks.keypoint[o]))
-    ba = pycolmap.BundleAdjustmentOptions()
-    ba.print_summary = False
-    if fixed_poses:
-        ba.refine_rig_from_world = False
-        ba.refine_sensor_from_rig = False
-        ba.refine_focal_length = ba.refine_principal_point = ba.refine_extra_params = False
-    with quiet_logs(), captured_stderr():
-        pycolmap.bundle_adjustment(model, ba)
+    bundle = {}
+    if opts.weighted:
+        bundle = weighted_bundle_adjustment(model, tracks, ids, adj, opts, fixed_poses)
+    else:
+        ba = pycolmap.BundleAdjustmentOptions()
+        ba.print_summary = False
+        if fixed_poses:
+            ba.refine_rig_from_world = False
+            ba.refine_sensor_from_rig = False
+            ba.refine_focal_length = ba.refine_principal_point = ba.refine_extra_params = False
+        with quiet_logs(), captured_stderr():
+            pycolmap.bundle_adjustment(model, ba)
     manager = pycolmap.ObservationManager(model)
     filtered = manager.filter_all_points3D(FILTER_MAX_REPROJ_PX, 1.5)
     filtered += manager.filter_observations_with_negative_depth()
@@ -98,7 +125,7 @@ def refine_model(model, sk: SceneKeypoints, maps: DenseMaps, opts: RefineOptions
                "left_tracks": int((~adj.keep).sum()),
                "median_move_px": float(np.median(move)) if len(move) else 0.0,
                "p95_move_px": float(np.percentile(move, 95)) if len(move) else 0.0,
-               "filtered_observations": int(filtered), "adjust_s": t1 - t0,
+               "filtered_observations": int(filtered), "adjust_s": t1 - t0, **bundle,
                "bundle_adjustment_s": time.perf_counter() - t1, "seconds": time.perf_counter() - t0}
     return model, summary
 
@@ -114,4 +141,5 @@ def model_keypoints(model, sk: SceneKeypoints) -> SceneKeypoints:
     return SceneKeypoints(keypoints, sk.scores, sk.matches, sk.match_scores, sk.raw_keypoints)
 
 
-__all__ = ["FILTER_MAX_REPROJ_PX", "model_tracks", "model_positions", "refine_model", "model_keypoints"]
+__all__ = ["FILTER_MAX_REPROJ_PX", "model_tracks", "model_positions", "observation_weights",
+           "weighted_bundle_adjustment", "refine_model", "model_keypoints"]

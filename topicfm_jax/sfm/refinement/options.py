@@ -10,7 +10,7 @@ import dataclasses
 
 from topicfm_jax.sfm.errors import SfmInputError
 
-MODES = ("none", "ka", "ka+ba")
+MODES = ("none", "ka", "ka+ba", "ba", "ka+wba", "wba")
 FEATURES = ("fine", "image")
 UNCERTAIN = ("stay", "leave")  # what an observation with an uncertain aligned position does
 DEFAULT_MODE = "ka+ba"  # the best on both dev scenes (docs/sfm.md)
@@ -21,6 +21,9 @@ DEFAULT_MAX_SIGMA_PX = 0.3  # standard error of an aligned position (docs/sfm.md
 DEFAULT_UNCERTAIN = "leave"
 DEFAULT_ITERATIONS = 15
 DEFAULT_CACHE_MB = 2048
+DEFAULT_SIGMA_FLOOR_PX = 0.2  # the weighted bundle adjustment: a position this certain weighs 1/2
+DEFAULT_LOSS = "cauchy"
+DEFAULT_LOSS_SCALE_PX = 1.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -28,7 +31,8 @@ class RefineOptions:
     """What `refine_keypoints` does (see the module doc).
 
     mode: "none" (nothing), "ka" (keypoint adjustment before mapping), "ka+ba" (and, after mapping, a
-    second adjustment on the model's tracks with COLMAP's bundle adjustment: `model_refine`);
+    second adjustment on the model's tracks with COLMAP's bundle adjustment: `model_adjustment`), "ba" (only
+    the step after mapping: the mapper sees the keypoints as merged);
     features: the dense map; bound_px: the largest move of an observation; max_sigma_px: an aligned
     position with a larger standard error is uncertain (None: no limit); uncertain: what such an
     observation does, "stay" (where it was matched, in its track) or "leave" (its track); max_cost:
@@ -44,6 +48,9 @@ class RefineOptions:
     max_sigma_px: float | None = DEFAULT_MAX_SIGMA_PX
     uncertain: str = DEFAULT_UNCERTAIN
     iterations: int = DEFAULT_ITERATIONS
+    sigma_floor_px: float = DEFAULT_SIGMA_FLOOR_PX
+    loss: str = DEFAULT_LOSS
+    loss_scale_px: float = DEFAULT_LOSS_SCALE_PX
 
     def __post_init__(self):
         check_options(self)
@@ -51,6 +58,23 @@ class RefineOptions:
     @property
     def enabled(self) -> bool:
         return self.mode != "none"
+
+    @property
+    def before_mapping(self) -> bool:
+        """Whether the scene's keypoints are adjusted before the mapping ("ka", "ka+ba")."""
+        return self.mode.startswith("ka")
+
+    @property
+    def after_mapping(self) -> bool:
+        """Whether the model's tracks are adjusted and bundle-adjusted after the mapping ("ka+ba", "ba", "ka+wba",
+        "wba")."""
+        return self.mode.endswith("ba")
+
+    @property
+    def weighted(self) -> bool:
+        """Whether the bundle adjustment after mapping is the weighted, robust one of `bundle` ("wba"), not
+        COLMAP's on the observations that stay."""
+        return self.mode.endswith("wba")
 
 
 def check_options(opts: RefineOptions) -> None:
@@ -67,10 +91,16 @@ def check_options(opts: RefineOptions) -> None:
         raise SfmInputError(f"--refine-max-sigma must be > 0 px, got {opts.max_sigma_px}")
     if opts.uncertain not in UNCERTAIN:
         raise SfmInputError(f"--refine-uncertain must be one of {', '.join(UNCERTAIN)}, got {opts.uncertain!r}")
+    if not opts.sigma_floor_px > 0:
+        raise SfmInputError(f"--refine-sigma-floor must be > 0 px, got {opts.sigma_floor_px}")
+    if opts.loss not in ("l2", "huber", "cauchy"):
+        raise SfmInputError(f"--refine-loss must be one of l2, huber, cauchy, got {opts.loss!r}")
+    if not opts.loss_scale_px > 0:
+        raise SfmInputError(f"--refine-loss-scale must be > 0 px, got {opts.loss_scale_px}")
     if opts.iterations < 1:
         raise SfmInputError(f"refine iterations must be >= 1, got {opts.iterations}")
 
 
 __all__ = ["MODES", "FEATURES", "UNCERTAIN", "DEFAULT_MODE", "DEFAULT_QUERY_MODE", "DEFAULT_BOUND_PX",
            "DEFAULT_MAX_COST", "DEFAULT_MAX_SIGMA_PX", "DEFAULT_UNCERTAIN", "DEFAULT_ITERATIONS", "DEFAULT_CACHE_MB",
-           "RefineOptions", "check_options"]
+           "DEFAULT_SIGMA_FLOOR_PX", "DEFAULT_LOSS", "DEFAULT_LOSS_SCALE_PX", "RefineOptions", "check_options"]
