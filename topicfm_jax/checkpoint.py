@@ -322,6 +322,13 @@ class TrainCheckpoints:
     Orbax writes each step to a temporary folder and renames it when complete, so an
     interrupted save leaves the previous checkpoint as the latest loadable one.
 
+    One CheckpointManager per folder (`max_to_keep=keep` in last/; one step, the best by `best_metric`,
+    in best/). One manager with a preservation policy for both (Orbax's `AnyPreservationPolicy` of
+    `LatestN` and `BestN`) would keep its steps in one folder, the best among the latest (DIR/<step>/):
+    a manager has one directory, and a best step that is also one of the last is written to both
+    folders here. That is not the layout that run folders hold and that `load_model`, `topicfm-jax
+    pack --step` and the resume's handling of damaged steps read, so there are two managers.
+
     Multi-process runs: every process calls `save` and `restore` (Orbax synchronises them; DIR is
     on a filesystem all of them see). The state's global arrays are saved as they are (a replicated
     array is written once) and restored into the template's shardings, so a checkpoint written by
