@@ -106,7 +106,8 @@ def to_pycolmap(p: Problem):
     pycolmap = require_pycolmap()
     rec = pycolmap.Reconstruction()
     for k, params in enumerate(p.cam_params):
-        rec.add_camera_with_trivial_rig(pycolmap.Camera(model=p.model, width=W, height=H, params=params, camera_id=k + 1))
+        cam = pycolmap.Camera(model=p.model, width=W, height=H, params=params, camera_id=k + 1)
+        rec.add_camera_with_trivial_rig(cam)
     per_image = [np.flatnonzero(p.obs_image == i) for i in range(p.num_images)]
     for i in range(p.num_images):
         pts = [pycolmap.Point2D(p.obs_xy[o]) for o in per_image[i]]

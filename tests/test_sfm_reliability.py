@@ -93,7 +93,9 @@ def test_a_model_line_names_the_files_and_json_stays_strict(finished_run):
     assert not list(out.glob(".*.partial"))
 
 
-def test_a_jpeg_cut_short_is_skipped_with_one_line_naming_it(tmp_path, capsys):
+def test_a_jpeg_cut_short_is_skipped_with_one_line_naming_it(tmp_path, caplog):
+    import logging
+
     import cv2
 
     folder = tmp_path / "images"
@@ -105,11 +107,35 @@ def test_a_jpeg_cut_short_is_skipped_with_one_line_naming_it(tmp_path, capsys):
     (folder / "cut.jpg").write_bytes(whole[:len(whole) // 2])
     names = ["im0.jpg", "im1.jpg", "im2.jpg", "cut.jpg"]
     matcher, store = StandIn(), Store()
-    stats = match_pairs(matcher, folder, exhaustive_pairs(names), store, progress=False)
+    with caplog.at_level(logging.INFO, logger="topicfm_jax"):
+        stats = match_pairs(matcher, folder, exhaustive_pairs(names), store, progress=False)
     assert "cut.jpg" not in matcher.extracted and stats.pairs_matched == 3 and stats.pairs_skipped == 3
     assert list(stats.skipped_images) == ["cut.jpg"] and "incomplete JPEG" in stats.skipped_images["cut.jpg"]
-    err = capsys.readouterr().err.strip().splitlines()
+    err = [r.getMessage() for r in caplog.records]  # the CLI prints these as lines (utils.log.log_to_console)
     assert len(err) == 1 and err[0].startswith("skip image cut.jpg: cut.jpg: ") and str(folder / "cut.jpg") in err[0]
+
+
+def test_library_messages_go_through_logging_and_can_be_silenced(tmp_path, capsys, caplog):
+    import logging
+
+    import cv2
+
+    folder = tmp_path / "images"
+    folder.mkdir()
+    cv2.imwrite(str(folder / "im0.jpg"), np.zeros((48, 64), np.uint8))
+    (folder / "cut.jpg").write_bytes((folder / "im0.jpg").read_bytes()[:100])
+    pairs = exhaustive_pairs(["im0.jpg", "cut.jpg"])
+    with caplog.at_level(logging.WARNING, logger="topicfm_jax"):
+        match_pairs(StandIn(), folder, pairs, Store(), progress=False)
+    assert [(r.name, r.levelname) for r in caplog.records] == [("topicfm_jax.sfm.matching.pair_matching", "WARNING")]
+    assert caplog.records[0].getMessage().startswith("skip image cut.jpg")
+    capsys.readouterr()
+    logging.getLogger("topicfm_jax").setLevel(logging.ERROR)  # an API user silences the package
+    try:
+        match_pairs(StandIn(), folder, pairs, Store(), progress=False)
+    finally:
+        logging.getLogger("topicfm_jax").setLevel(logging.NOTSET)
+    assert capsys.readouterr().err == ""
 
 
 def test_written_whole_keeps_the_old_file_on_an_error(tmp_path):

@@ -44,7 +44,14 @@ def add_model_options(p: argparse.ArgumentParser) -> None:
 
 def add_refine_options(p: argparse.ArgumentParser, modes: str, default: str) -> None:
     """The track refinement's flags (`sfm.refinement`); values are checked by RefineOptions (one line, exit 2)."""
-    from topicfm_jax.sfm.refinement.options import DEFAULT_BOUND_PX, DEFAULT_MAX_SIGMA_PX, DEFAULT_UNCERTAIN
+    from topicfm_jax.sfm.refinement.options import (
+        DEFAULT_BOUND_PX,
+        DEFAULT_LOSS,
+        DEFAULT_LOSS_SCALE_PX,
+        DEFAULT_MAX_SIGMA_PX,
+        DEFAULT_SIGMA_FLOOR_PX,
+        DEFAULT_UNCERTAIN,
+    )
 
     p.add_argument("--refine", default=default, metavar="MODE",
                    help=f"track refinement: {modes} (default {default}; see docs/sfm.md)")
@@ -57,7 +64,15 @@ def add_refine_options(p: argparse.ArgumentParser, modes: str, default: str) -> 
                         f"image as matched; default {DEFAULT_MAX_SIGMA_PX:g})")
     p.add_argument("--refine-uncertain", default=DEFAULT_UNCERTAIN, metavar="WHAT",
                    help="what an uncertain keypoint does: stay (where it was matched, in its track) or leave "
-                        f"(its track; a query keypoint: the pose's input) (default {DEFAULT_UNCERTAIN})")
+                        f"(its track; a query keypoint: the pose's input) (default {DEFAULT_UNCERTAIN}; the weighted "
+                        "modes keep every keypoint, weighted)")
+    p.add_argument("--refine-sigma-floor", type=float, default=DEFAULT_SIGMA_FLOOR_PX, metavar="PX",
+                   help="the weighted bundle adjustment (ka+wba, wba): a keypoint whose adjusted position has this "
+                        f"standard error weighs 1/2 of an exact one (default {DEFAULT_SIGMA_FLOOR_PX:g})")
+    p.add_argument("--refine-loss", default=DEFAULT_LOSS, metavar="NAME",
+                   help=f"robust loss of the weighted bundle adjustment: l2, huber or cauchy (default {DEFAULT_LOSS})")
+    p.add_argument("--refine-loss-scale", type=float, default=DEFAULT_LOSS_SCALE_PX, metavar="PX",
+                   help=f"scale of that loss, px (default {DEFAULT_LOSS_SCALE_PX:g})")
 
 
 def refine_options(args):
@@ -65,7 +80,9 @@ def refine_options(args):
     from topicfm_jax.sfm.refinement.options import RefineOptions
 
     return RefineOptions(mode=args.refine, features=args.refine_features, bound_px=args.refine_bound,
-                         max_sigma_px=args.refine_max_sigma, uncertain=args.refine_uncertain)
+                         max_sigma_px=args.refine_max_sigma, uncertain=args.refine_uncertain,
+                         sigma_floor_px=args.refine_sigma_floor, loss=args.refine_loss,
+                         loss_scale_px=args.refine_loss_scale)
 
 
 def add_pair_options(p: argparse.ArgumentParser) -> None:
@@ -287,7 +304,9 @@ def add_commands(sub) -> None:
     r.add_argument("--camera-mode", default="auto", choices=["auto", "single", "per_image"],
                    help="COLMAP cameras for a reconstruction from scratch (default auto, as hloc)")
     add_refine_options(r, "none, ka (keypoint adjustment along the tracks before mapping), ka+ba (and after "
-                       "mapping the model's tracks again with COLMAP's bundle adjustment)", DEFAULT_MODE)
+                       "mapping the model's tracks again with COLMAP's bundle adjustment), ba (only the step after "
+                       "mapping), ka+wba and wba (the same with a weighted, robust bundle adjustment that keeps "
+                       "every observation)", DEFAULT_MODE)
     add_model_options(r)
     add_shard_options(r, None)
     r.set_defaults(func=cmd_reconstruct)

@@ -22,8 +22,8 @@ Per scene and method:
 from __future__ import annotations
 
 import dataclasses
+import logging
 import shutil
-import sys
 import time
 from pathlib import Path
 
@@ -45,6 +45,8 @@ from topicfm_jax.sfm.pipeline import SfmOptions, load_raw, map_scene
 from topicfm_jax.sfm.protocols import PROTOCOLS, apply_protocol
 from topicfm_jax.sfm.refinement.keypoint_adjustment import follow_keypoints
 from topicfm_jax.utils.strict_json import write_json
+
+log = logging.getLogger(__name__)
 
 AUC_THRESHOLDS_DEG = (1, 2, 5, 10, 20)
 LOC_THRESHOLDS = ((0.25, 2.0), (0.5, 5.0), (5.0, 10.0))  # (metres, degrees)
@@ -111,21 +113,35 @@ def matched_keypoints(sk, name: str) -> int:
     return int(used.sum())
 
 
+def align_to_gt(est: dict, gt: dict) -> tuple[float, np.ndarray, np.ndarray]:
+    """(s, R [3, 3], t [3]) with X_gt = s R X_est + t, for {name: (R, t) world to camera} of the same images: R the
+    rotation that best maps the estimated camera orientations onto the ground truth's (the chordal mean of
+    R_est_i^T R_gt_i, well posed even when the cameras stand on a line, where their centres alone leave a
+    rotation about that line free), then s and t by least squares on the camera centres."""
+    names = sorted(est)
+    M = sum(est[n][0].T @ gt[n][0] for n in names)
+    U, _, Vt = np.linalg.svd(M)
+    Rm = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt  # R_est^T R_gt ~ Rm for every image
+    R = Rm.T  # X_gt = s R X_est + t: camera rotation R_gt = R_est R^T
+    c_est = np.stack([-est[n][0].T @ est[n][1] for n in names]) @ R.T
+    c_gt = np.stack([-gt[n][0].T @ gt[n][1] for n in names])
+    a, b = c_est - c_est.mean(0), c_gt - c_gt.mean(0)
+    s = float((a * b).sum() / max((a * a).sum(), 1e-30))
+    return s, R, c_gt.mean(0) - s * c_est.mean(0)
+
+
 def image_diagnostics(model, gt_model, names: list[str], before, after) -> list[dict]:
     """Per image of the scene, to trace a drop of the pose AUC to the images behind it: registered or not, the
-    rotation error (deg) and the camera-centre error (the scene's units) after a similarity alignment of the
-    model's camera centres to the ground truth's (Umeyama, all registered images), the relative focal-length
+    rotation error (deg) and the camera-centre error (the scene's units) after the model is aligned to the ground
+    truth (`align_to_gt`, all registered images), the relative focal-length
     error (estimated / GT - 1), the keypoints in a match before (`before`: scene keypoints as merged) and after
     the refinement (`after`), and the image's observations in the model (points2D with a 3D point)."""
-    from topicfm_jax.geometry import similarity_transform
-
     gt = world_to_camera(gt_model)
     est = world_to_camera(model) if model is not None else {}
     common = [n for n in names if n in est and n in gt]
     align = None
-    if len(common) >= 3:
-        centres = [np.stack([-R.T @ t for R, t in (P[n] for n in common)]) for P in (est, gt)]
-        align = similarity_transform(*centres)
+    if len(common) >= 2:
+        align = align_to_gt({n: est[n] for n in common}, {n: gt[n] for n in common})
     gt_images = {im.name: im for im in gt_model.images.values()}
     model_images = {im.name: im for im in model.images.values()} if model is not None else {}
     out = []
@@ -386,7 +402,7 @@ def evaluate_scene(scene, methods: list[MultiviewMethod], out: Path, opts, ransa
             r["sfm"] = sfm_from_scratch(raw, scene.images, names, gt_model, work, mopts, refiner)
             r["localization"] = leave_one_out(raw, scene.images, names, gt_model, work, mopts, ransac_px, refiner)
             records.append(r)
-            print(f"{scene.id} {method.label} refine {mode}: " + summary_line(r), file=sys.stderr)
+            log.info("%s %s refine %s: %s", scene.id, method.label, mode, summary_line(r))
     return records
 
 
@@ -426,6 +442,26 @@ def format_table(records: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def _cell(d: dict, key: str, fmt: str) -> str:
+    return fmt.format(d[key]) if d.get(key) is not None else "-"
+
+
+def format_image_table(records: list[dict]) -> str:
+    """A markdown table of the per-image diagnostics (`image_diagnostics`): one row per (scene, method,
+    refinement, image): rotation and camera-centre error after the alignment to the ground truth, focal-length
+    error, keypoints in a match before and after the refinement, observations in the model."""
+    head = ["scene", "method", "refine", "image", "rotation deg", "centre", "focal", "matched before",
+            "matched after", "observations"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in records:
+        for d in r["sfm"].get("images_detail", []):
+            cells = [_cell(d, "rotation_error_deg", "{:.3f}"), _cell(d, "centre_error", "{:.4f}"),
+                     _cell(d, "focal_error", "{:+.2%}"), str(d["keypoints_matched_before"]),
+                     str(d["keypoints_matched_after"]), _cell(d, "observations", "{}")]
+            lines.append("| " + " | ".join([r["id"], r["method"], r.get("refine", "none"), d["name"], *cells]) + " |")
+    return "\n".join(lines)
+
+
 def write_results(out: Path, records: list[dict], meta: dict) -> Path:
     """out/multiview.json: {"meta", "scenes": records}; infinite errors (failures) written as null."""
     path = out / "multiview.json"
@@ -436,5 +472,6 @@ def write_results(out: Path, records: list[dict], meta: dict) -> Path:
 __all__ = ["AUC_THRESHOLDS_DEG", "LOC_THRESHOLDS", "DESCRIPTION", "relative_pose_errors", "localization_error",
            "localization_recall", "topicfm_raw_matches", "sift_raw_matches", "scene_options",
            "sfm_from_scratch", "loo_folds", "gt_cameras", "localize_query", "loo_summary", "leave_one_out",
-           "MultiviewMethod", "evaluate_scene", "summary_line", "format_table", "write_results", "focal_length",
-           "matched_keypoints", "image_diagnostics"]
+           "MultiviewMethod", "evaluate_scene", "summary_line", "format_table", "format_image_table",
+           "write_results", "focal_length",
+           "matched_keypoints", "align_to_gt", "image_diagnostics"]

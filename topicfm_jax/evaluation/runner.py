@@ -359,7 +359,10 @@ def options_from_args(args) -> EvalOptions:
 def main(argv=None, extra_methods: dict | None = None) -> dict:
     """CLI entry; extra_methods ({label: method}) lets tests add methods. Returns the JSON document."""
     args = parse_args(argv)
+    from topicfm_jax.utils.log import log_to_console
+
     keep_freed_memory()  # before the first JAX computation, see topicfm_jax.utils.host_memory
+    log_to_console()  # the library's messages (the multi-view kind's lines) on stderr
     scenes, scene_problems = collect_scenes(args)
     pairs, problems = collect_pairs(args, allow_empty=bool(scenes))
     problems += scene_problems
@@ -395,7 +398,8 @@ def evaluate_scenes_run(args, argv, scenes) -> list[dict]:
     table = multiview.format_table(records)
     print("\nMulti-view scenes (SfM from scratch; leave-one-out localization recall in %):\n" + table
           + "".join(f"\nNOTE: {n}" for n in notes))
-    (out / "multiview.md").write_text(table + "\n")
+    (out / "multiview.md").write_text(table + "\n\nPer image (rotation and centre errors after aligning the model to "
+                                      "the ground truth):\n\n" + multiview.format_image_table(records) + "\n")
     path = multiview.write_results(out, records, {"argv": sys.argv if argv is None else list(argv), "notes": notes,
                                                   "methods": {m.label: m.about for m in methods},
                                                   "options": dataclasses.asdict(opts), "ransac_px": ransac_px,

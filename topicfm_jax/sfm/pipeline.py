@@ -96,14 +96,21 @@ class SceneModel:
 
 
 def map_scene(image_dir: Path, names: list[str], sk: SceneKeypoints, work_dir: Path, opts: SfmOptions,
-              maps: DenseMaps | None = None, reference=None) -> SceneModel:
+              maps: DenseMaps | None = None, reference=None, files: bool = False) -> SceneModel:
     """Steps 3-4 on scene keypoints in memory: the track refinement of `opts.refine` (dense maps `maps`,
     needed unless its mode is "none"), the mapping (`build_model` into work_dir) and, with ka+ba, the model's
-    tracks adjusted (again) and bundle-adjusted (poses fixed with a `reference`)."""
+    tracks adjusted (again) and bundle-adjusted (poses fixed with a `reference`). With `files`, work_dir's
+    features.h5 and matches.h5 are written before the database (what a rerun after a kill finds in that order)
+    and again after a step after mapping (the keypoints the model holds)."""
     refinement = {"mode": opts.refine.mode}
     if opts.refine.before_mapping:
         sk, refinement = refine_scene(sk, maps, opts.refine)
+    t = time.perf_counter()
+    if files:
+        write_hloc(Path(work_dir), sk)
+    files_s = time.perf_counter() - t
     mapping = build_model(image_dir, names, sk, work_dir, opts.mapping, reference)
+    mapping.files_s = files_s
     if mapping.model is not None and opts.refine.after_mapping:
         from topicfm_jax.sfm.refinement.model_adjustment import model_keypoints, refine_model
 
@@ -113,6 +120,10 @@ def map_scene(image_dir: Path, names: list[str], sk: SceneKeypoints, work_dir: P
                                                           fixed_poses=reference is not None)
         sk = model_keypoints(mapping.model, sk)
         write_model(mapping.model, Path(work_dir) / "model")
+        if files:
+            t = time.perf_counter()
+            write_hloc(Path(work_dir), sk)
+            mapping.files_s += time.perf_counter() - t
     return SceneModel(mapping, refinement, sk)
 
 
@@ -135,11 +146,9 @@ def reconstruct(matcher, image_dir: str | Path, out_dir: str | Path, pairs: list
             sk, merge_stats = merge.in_memory()
             t_merge = time.perf_counter() - t1
             maps = DenseMaps(opts.refine.features, image_dir, matcher, opts.cache_mb)
-            scene = map_scene(image_dir, usable, sk, out_dir, opts, maps, reference)
-            t = time.perf_counter()
-            write_hloc(out_dir, scene.keypoints)
+            scene = map_scene(image_dir, usable, sk, out_dir, opts, maps, reference, files=True)
             mapping, refinement = scene.mapping, scene.refinement
-            mapping.merge, mapping.keypoints_s, mapping.files_s = merge_stats, t_merge, time.perf_counter() - t
+            mapping.merge, mapping.keypoints_s = merge_stats, t_merge
         else:  # streamed: features.h5, matches.h5 and the database written as the merge gives them
             mapping = build_model(image_dir, usable, merge, out_dir, opts.mapping, reference, files=True)
             refinement = {"mode": "none"}

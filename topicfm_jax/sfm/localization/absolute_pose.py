@@ -15,8 +15,8 @@ from scipy.spatial import cKDTree
 
 from topicfm_jax.sfm.errors import require_pycolmap
 from topicfm_jax.sfm.keypoints.merge import assign_to_keypoints
-from topicfm_jax.utils.lru import BoundedCache
 from topicfm_jax.sfm.mapping.colmap import COLMAP_OFFSET
+from topicfm_jax.utils.lru import BoundedCache
 
 MIN_2D3D = 4  # fewer 2D-3D matches than this: no pose is tried
 

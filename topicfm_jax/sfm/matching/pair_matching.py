@@ -14,6 +14,7 @@ through `utils.stop.StopOnSignal`).
 from __future__ import annotations
 
 import dataclasses
+import logging
 import sys
 import time
 from collections import Counter
@@ -27,6 +28,8 @@ from topicfm_jax.sfm.pairs.lists import Pair, pair_images
 from topicfm_jax.sfm.pairs.order import UseSchedule, cache_order
 from topicfm_jax.utils.lru import BoundedCache
 from topicfm_jax.utils.stop import StopOnSignal
+
+log = logging.getLogger(__name__)
 
 DEFAULT_CACHE_MB = 2048  # device memory for cached features (a 640x480 image of `lite` holds ~22 MB)
 GPU_BATCH = 8  # pairs per pair-stage call off the CPU (on the CPU pairs go one at a time: no gain from more)
@@ -138,7 +141,7 @@ def match_pairs(matcher, image_dir: str | Path, pairs: list[Pair], store: MatchS
             feats = matcher.extract(read_gray(image_dir, name), name)
         except (ImageReadError, InputError) as e:
             bad[name] = str(e)
-            tqdm.write(f"skip image {name}: {e}", file=sys.stderr)
+            log.warning("skip image %s: %s", name, e)
             return None
         stats.extract_seconds += time.perf_counter() - t
         stats.extracted += 1

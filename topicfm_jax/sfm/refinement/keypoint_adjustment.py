@@ -90,7 +90,7 @@ def settle(start: np.ndarray, aligned: np.ndarray, cost: np.ndarray, sigma: np.n
     keep = np.ones(len(cost), bool) if opts.max_cost is None else cost <= opts.max_cost
     uncertain = np.zeros(len(cost), bool) if opts.max_sigma_px is None else sigma > opts.max_sigma_px
     positions = np.array(aligned, copy=True)
-    if opts.uncertain == "stay":
+    if opts.keeps_uncertain:
         positions[uncertain] = np.asarray(start, positions.dtype)[uncertain]
     else:
         keep &= ~uncertain
@@ -201,7 +201,7 @@ def refine_keypoints(sk: SceneKeypoints, tracks: Tracks, maps: DenseMaps,
     start = observation_positions(tracks, sk.keypoints)
     adj = adjust(tracks, start, maps, opts)
     out, dropped = apply_adjustment(sk, tracks, adj)
-    shifted = adj.moved & ~adj.uncertain if opts.uncertain == "stay" else adj.moved  # leaving ones move too
+    shifted = adj.moved & ~adj.uncertain if opts.keeps_uncertain else adj.moved  # leaving ones move too
     move = np.linalg.norm(adj.positions - start, axis=1)[shifted]
     stats = RefineStats(
         seconds=time.perf_counter() - t0, map_seconds=maps.seconds - s0, maps_made=maps.made - m0,

@@ -71,6 +71,12 @@ class RefineOptions:
         return self.mode.endswith("ba")
 
     @property
+    def keeps_uncertain(self) -> bool:
+        """Whether an uncertain observation stays in its track, where it was matched: with uncertain "stay", and
+        always in the weighted modes (its weight says how uncertain it is)."""
+        return self.uncertain == "stay" or self.weighted
+
+    @property
     def weighted(self) -> bool:
         """Whether the bundle adjustment after mapping is the weighted, robust one of `bundle` ("wba"), not
         COLMAP's on the observations that stay."""
