@@ -195,6 +195,10 @@ class ModelConfig:
     # GPUs), bf16 products with float32 accumulation where measured safe, the similarity in the compute
     # dtype. See topicfm_jax/precision.py.
     precision: Literal["exact", "fast"] = "exact"
+    # 'fast' on a CPU: the backbone's convolutions as bfloat16 GEMMs (precision.CPU_BF16_PRODUCTS). None:
+    # where the CPU has bf16 units (avx512_bf16 / amx_bf16; TOPICFM_CPU_BF16=0/1 overrides); True / False
+    # force it. No effect under 'exact'. See topicfm_jax/precision.py.
+    cpu_bf16: bool | None = None
 
     def __post_init__(self):
         validate(self)
@@ -313,6 +317,8 @@ def validate(cfg: ModelConfig) -> None:
         raise ConfigError(f"compute_dtype must be 'float32' or 'bfloat16', got {cfg.compute_dtype!r}")
     if cfg.precision not in ("exact", "fast"):
         raise ConfigError(f"precision must be 'exact' or 'fast', got {cfg.precision!r}")
+    if cfg.cpu_bf16 not in (None, True, False):
+        raise ConfigError(f"cpu_bf16 must be None (detect the CPU's bf16 units), True or False, got {cfg.cpu_bf16!r}")
     ex = cfg.execution
     for name, value in (("fine.chunk", f.chunk), ("pairs_per_pass", cfg.pairs_per_pass),
                         *((f"execution.{k}", getattr(ex, k)) for k in ExecutionConfig.__dataclass_fields__)):

@@ -11,26 +11,39 @@ fast
     fine transformer's dense layers, the seed layers' key GEMMs and the coarse similarity); the
     similarity's operands in the compute dtype (no float32 copy). Activations stay in the compute
     dtype (`ModelConfig.compute_dtype`), so `fast` with float32 keeps LayerNorm, softmax and the
-    log-sum-exp in float32. What it changes on the shipped model: README, "Precision".
+    log-sum-exp in float32. What it changes on the shipped model: docs/matching.md, "Precision".
+
+    On a CPU with bfloat16 units (`cpu_bf16`: AVX512-BF16 or AMX-BF16, `utils.cpu_features`) `fast`
+    also computes the backbone's convolutions as bfloat16 GEMMs with float32 accumulation
+    (`CPU_BF16_PRODUCTS`, `models.conv.conv2d_bf16`): XLA:CPU runs a bf16 convolution as a float32 one,
+    but its bf16 dots on those units. Elsewhere (a CPU without them, GPUs, TPUs) `fast` is the above.
+    `ModelConfig.cpu_bf16` (None: detect; True / False: force) and the environment variable
+    TOPICFM_CPU_BF16=1/0 (read once per process, for the None case) override the detection.
 
 The model applies the policy through `scope(cfg)`, a `jax.default_matmul_precision` context around
 everything it traces (every dot and convolution without an explicit precision takes it),
 `dot_precision` for the products that state theirs, `dense_kwargs` for its `nn.Dense` layers and
 `product_operands` for the raw GEMMs. A backbone that sets its convolutions' precision itself takes
-`conv_precision(cfg)`.
+`conv_precision(cfg)`, and `uses_bf16(cfg, "conv")` says whether its convolutions are bf16 GEMMs.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 
+from topicfm_jax.utils import cpu_features
+from topicfm_jax.utils.chunks import platform_kind
+
 POLICIES = ("exact", "fast")
-# where `fast` multiplies in bfloat16 (float32 accumulation); measured on the shipped model (README)
+# where `fast` multiplies in bfloat16 (float32 accumulation); measured on the shipped model (docs/matching.md)
 BF16_PRODUCTS = frozenset({"dense", "seed_keys", "similarity"})
+# where `fast` multiplies in bfloat16 only on a CPU with bf16 units (`cpu_bf16`)
+CPU_BF16_PRODUCTS = frozenset({"conv"})
 _SCOPE = {"exact": "highest", "fast": "default"}
 
 
@@ -70,9 +83,31 @@ def bf16_products(lhs, rhs, dimension_numbers, precision=None, preferred_element
     return out.astype(out_dtype)
 
 
+def cpu_bf16(cfg_or_policy=None, platform: str | None = None) -> bool:
+    """Whether the CPU_BF16_PRODUCTS are bfloat16 GEMMs for this config: its `cpu_bf16` when set (True /
+    False force it, wherever the program runs), else whether `platform` (None: JAX's default backend)
+    is a CPU with bf16 units (`utils.cpu_features.cpu_bf16`, TOPICFM_CPU_BF16). Says nothing of the
+    policy (`uses_bf16` asks both); a policy name has no `cpu_bf16` of its own (None)."""
+    forced = getattr(cfg_or_policy, "cpu_bf16", None)
+    if forced is not None:
+        return bool(forced)
+    return platform_kind(platform) == "cpu" and cpu_features.cpu_bf16()
+
+
+def resolve_cpu_bf16(cfg, platform: str | None = None):
+    """`cfg` with `cpu_bf16` decided for `platform` (None: the default backend), for a program lowered for
+    another platform than the running one (`inference.export`). A config that sets it is kept."""
+    if cfg.cpu_bf16 is not None:
+        return cfg
+    return dataclasses.replace(cfg, cpu_bf16=cpu_bf16(cfg, platform))
+
+
 def uses_bf16(cfg_or_policy, site: str) -> bool:
-    """Whether `site` (one of BF16_PRODUCTS' names) multiplies in bfloat16 under this policy."""
-    return policy(cfg_or_policy) == "fast" and site in BF16_PRODUCTS
+    """Whether `site` (a name of BF16_PRODUCTS or CPU_BF16_PRODUCTS) multiplies in bfloat16 under this
+    policy (the CPU_BF16_PRODUCTS only where `cpu_bf16`)."""
+    if policy(cfg_or_policy) != "fast":
+        return False
+    return site in BF16_PRODUCTS or (site in CPU_BF16_PRODUCTS and cpu_bf16(cfg_or_policy))
 
 
 def dense_kwargs(cfg_or_policy) -> dict[str, Any]:
@@ -101,5 +136,6 @@ def policy_method(method):
     return wrapped
 
 
-__all__ = ["POLICIES", "BF16_PRODUCTS", "policy", "dot_precision", "conv_precision", "scope", "bf16_products",
-           "uses_bf16", "dense_kwargs", "product_operands", "policy_method"]
+__all__ = ["POLICIES", "BF16_PRODUCTS", "CPU_BF16_PRODUCTS", "policy", "dot_precision", "conv_precision", "scope",
+           "bf16_products", "cpu_bf16", "resolve_cpu_bf16", "uses_bf16", "dense_kwargs", "product_operands",
+           "policy_method"]

@@ -107,11 +107,12 @@ class ConvBlock(nn.Module):
     plus: bool = False
     kernel: int = 3
     conv_library: str | None = None
+    bf16_gemm: bool = False
 
     @nn.compact
     def __call__(self, x, train: bool = False):
         x = Conv(self.features, self.kernel, self.stride, name="conv", dtype=self.dtype, weight_grad=self.weight_grad,
-                 precision=self.precision, library=self.conv_library)(x)
+                 precision=self.precision, library=self.conv_library, bf16_gemm=self.bf16_gemm)(x)
         x = nn.BatchNorm(use_running_average=not train, momentum=0.9, epsilon=PLUS_NORM_EPS if self.plus else BN_EPS,
                          name="norm" if self.plus else "bn", dtype=self.dtype)(x)
         return gelu(x)
@@ -126,10 +127,11 @@ class OutConv2(nn.Module):
     precision: Any = None
     plus: bool = False
     conv_library: str | None = None
+    bf16_gemm: bool = False
 
     @nn.compact
     def __call__(self, x, train: bool = False, cut=None, stride: int = 1):
-        kw = dict(dtype=self.dtype, weight_grad=self.weight_grad, precision=self.precision)
+        kw = dict(dtype=self.dtype, weight_grad=self.weight_grad, precision=self.precision, bf16_gemm=self.bf16_gemm)
         x = ConvBlock(self.features, name="block", plus=self.plus, conv_library=self.conv_library, **kw)(x, train)
         if cut is not None:
             x = cut(x, stride)
@@ -148,7 +150,8 @@ class FPN(nn.Module):
     backend, `conv_library` and shape). Training speed only. `conv_library`: the library the
     enclosing jit runs convolutions with (`utils.conv_library.compiler_options`; None = by backend).
     `precision`: the convolutions' `lax.Precision`, forward and backward (`precision.conv_precision`;
-    None = the enclosing scope's).
+    None = the enclosing scope's). `bf16_gemm`: the convolutions as bfloat16 GEMMs instead
+    (`models.conv.conv2d_bf16`; the `fast` policy on a CPU with bf16 units, `precision.uses_bf16(cfg, "conv")`).
 
     `plus`: the TopicFM+ backbone (see the module doc). With `valid_hw` its padding is zeroed after the
     output LayerNorms too (a LayerNorm of zeros is its bias), so the fine windows at the image border
@@ -162,14 +165,16 @@ class FPN(nn.Module):
     precision: Any = None
     plus: bool = False
     conv_library: str | None = None
+    bf16_gemm: bool = False
 
     @nn.compact
     def __call__(self, x, train: bool = False, valid_hw=None):
         d0, d1, d2, d3 = self.block_dims
-        dt, wg, pr, lib = self.dtype, self.weight_grad, self.precision, self.conv_library
-        conv = functools.partial(Conv, dtype=dt, weight_grad=wg, precision=pr, library=lib)
-        outconv2 = functools.partial(OutConv2, dtype=dt, weight_grad=wg, precision=pr, plus=self.plus, conv_library=lib)
-        block = functools.partial(ConvBlock, dtype=dt, weight_grad=wg, precision=pr, plus=self.plus, conv_library=lib)
+        kw = dict(dtype=self.dtype, weight_grad=self.weight_grad, precision=self.precision, bf16_gemm=self.bf16_gemm)
+        dt, lib = self.dtype, self.conv_library
+        conv = functools.partial(Conv, library=lib, **kw)
+        outconv2 = functools.partial(OutConv2, plus=self.plus, conv_library=lib, **kw)
+        block = functools.partial(ConvBlock, plus=self.plus, conv_library=lib, **kw)
 
         def cut(h, stride):
             return h if valid_hw is None else h * _level_mask(valid_hw, h.shape[1:3], stride, h.dtype)

@@ -22,6 +22,29 @@ library and shape (`gemm_pays`): on CPU `gemm` where it measured faster than the
 `xla` elsewhere and on other backends. With Eigen that is the 1x1 convs and the stem (outdoor's
 1x1 kernel gradients 29 -> 13 ms, 65 -> 29 ms; Eigen's own wins every 3x3 conv); with YNNPACK also
 the strided convs and the 3x3 convs with at least 96 x 96 channels.
+
+bfloat16 GEMMs (`conv2d(..., bf16_gemm=True)`, `conv2d_bf16`; the `fast` precision policy on a CPU with
+bf16 units, `topicfm_jax.precision`): XLA:CPU computes a bfloat16 convolution as a float32 one (it
+converts the operands first), but it hands bf16 x bf16 -> f32 dots to YNNPACK, which runs them on the
+CPU's bf16 units (AVX512-BF16, AMX) at 2-3x its float32 GEMM rate. So the convolution is written as
+dots, with float32 accumulation:
+
+- a stride-1 k x k conv is ONE GEMM over the zero-padded input flattened to rows (`_shifted_taps`):
+  Z = X [B * Hp * Wp, Cin] x [Cin, k * k * Cout], then out = sum over the taps (i, j) of Z's block of
+  tap (i, j) read i * Wp + j rows further on (a shifted slice, fused with the sum, BatchNorm and GELU
+  that follow). Each output row computes Wp - Wo extra columns, cut off (0.6% at 320 px wide);
+- a stride-s conv is s^2 such convs, one per phase (p, q) of the input (rows p::s, cols q::s) with the
+  kernel's taps (p::s, q::s), summed: no multiply-add is wasted;
+- a 1x1 conv is one GEMM; a conv with fewer than `MIN_GEMM_CIN` input channels (the 7x7 stem on a gray
+  image) stays an XLA convolution in float32, as GEMMs with K = Cin would gain nothing.
+
+Tried for the stride-1 convs and measured slower on the dev CPU (lite, 2 x 240x320x64 -> 64, with
+the GELU after): im2col (one GEMM with K = 9 Cin over the stacked tap views, 1.0-1.2x the float32
+convolution: XLA:CPU concatenates slowly, and converts bf16 copies to float32 and back; as uint16 bit
+patterns 2-4x faster, still not enough), per-tap GEMMs with K = Cin accumulated (2-3x slower: nine
+skinny GEMMs and nine float32 outputs), Z in bfloat16 (2x slower: XLA rounds a float32 result),
+blocks of 8-24 rows in a `lax.map` (1.1-1.3x slower than the whole map) and XNNPACK, oneDNN or
+Eigen for the dots (no bf16 kernels there: float32 speed).
 """
 
 from __future__ import annotations
@@ -41,6 +64,7 @@ WeightGrad = Literal["xla", "gemm"]
 WEIGHT_GRADS = ("xla", "gemm")
 _DN = ("NHWC", "HWIO", "NHWC")
 _IM2COL_TAPS = 64  # at most this many input taps (kh * kw * Cin): one product of the stacked views
+MIN_GEMM_CIN = 8  # `conv2d_bf16`: convs with fewer input channels stay XLA convolutions (the gray stem)
 
 
 def gemm_pays(kernel: int, stride: int, cin: int, cout: int, library: str = "eigen") -> bool:
@@ -113,8 +137,59 @@ def _bwd(stride, pad, precision, res, g):
 _conv_gemm_grad.defvjp(_fwd, _bwd)
 
 
+def _bf16_dot(a, b):
+    """a [..., K] x b [K, N] -> [..., N] in float32, bfloat16 operands."""
+    return lax.dot_general(a.astype(jnp.bfloat16), b.astype(jnp.bfloat16), (((a.ndim - 1,), (0,)), ((), ())),
+                           preferred_element_type=jnp.float32)
+
+
+def _shifted_taps(xp, kernel, ho: int, wo: int):
+    """Valid stride-1 convolution as one GEMM and shifted sums (see the module doc).
+
+    xp [B, Hp, Wp, Cin] (already padded; Hp >= ho + kh: one spare row, Wp >= wo + kw - 1), kernel
+    [kh, kw, Cin, Cout] -> float32 [B, ho, wo, Cout]: out[y, x] = sum_ij xp[y + i, x + j] kernel[i, j].
+    """
+    kh, kw, ci, co = kernel.shape
+    b, hp, wp, _ = xp.shape
+    taps = kernel.transpose(2, 0, 1, 3).reshape(ci, kh * kw * co)
+    z = _bf16_dot(xp.reshape(b, hp * wp, ci), taps).reshape(b, hp * wp, kh * kw, co)
+    n = ho * wp  # output rows of width wp; the last wp - wo columns of each wrap into the next row
+    parts = [lax.slice_in_dim(z[:, :, i * kw + j], i * wp + j, i * wp + j + n, axis=1)
+             for i in range(kh) for j in range(kw)]
+    return functools.reduce(jnp.add, parts).reshape(b, ho, wp, co)[:, :, :wo]
+
+
+def conv2d_bf16(x, kernel, stride: int = 1, pad: int = 0):
+    """`conv2d`'s value from bfloat16 GEMMs with float32 accumulation (see the module doc).
+
+    x [B, H, W, Cin], kernel [kh, kw, Cin, Cout] -> [B, Ho, Wo, Cout] in the operands' dtype (float32
+    stays float32). Within bf16 rounding of the float32 convolution: the operands are rounded to 8-bit
+    mantissas, the sums are float32. Differentiable (JAX differentiates the dots and slices).
+    """
+    kh, kw, ci, co = kernel.shape
+    out_dtype = jnp.result_type(x, kernel)
+    if ci < MIN_GEMM_CIN:
+        return _conv(x, kernel, stride, pad)
+    b, h, w, _ = x.shape
+    s = stride
+    ho, wo = (h + 2 * pad - kh) // s + 1, (w + 2 * pad - kw) // s + 1
+    if kh == kw == 1 and pad == 0:
+        xs = x[:, : s * (ho - 1) + 1 : s, : s * (wo - 1) + 1 : s] if s > 1 else x
+        return _bf16_dot(xs, kernel[0, 0]).astype(out_dtype)
+    # phase (p, q): rows p + s r, cols q + s c of the padded input, with the taps kernel[p::s, q::s];
+    # it needs ho + A rows (one spare, see `_shifted_taps`) and wo + B - 1 columns for A x B taps
+    phases = [(p, q, len(range(p, kh, s)), len(range(q, kw, s))) for p in range(s) for q in range(s)]
+    phases = [ph for ph in phases if ph[2] and ph[3]]
+    rows = max(p + s * (ho + a - 1) + 1 for p, _, a, _ in phases)
+    cols = max(q + s * (wo + c - 2) + 1 for _, q, _, c in phases)
+    xp = jnp.pad(x.astype(jnp.bfloat16), ((0, 0), (pad, max(rows - h - pad, 0)), (pad, max(cols - w - pad, 0)), (0, 0)))
+    parts = [_shifted_taps(xp[:, p::s, q::s][:, : ho + a, : wo + c - 1], kernel[p::s, q::s], ho, wo)
+             for p, q, a, c in phases]
+    return functools.reduce(jnp.add, parts).astype(out_dtype)
+
+
 def conv2d(x, kernel, stride: int = 1, pad: int = 0, weight_grad: str | None = None, precision=None,
-           library: str | None = None):
+           library: str | None = None, bf16_gemm: bool = False):
     """Convolution with symmetric zero padding. x [B, H, W, Cin], kernel [kh, kw, Cin, Cout]
     -> [B, (H + 2 pad - kh) // stride + 1, (W + 2 pad - kw) // stride + 1, Cout].
 
@@ -123,7 +198,11 @@ def conv2d(x, kernel, stride: int = 1, pad: int = 0, weight_grad: str | None = N
     `library`: the one the enclosing jit runs convolutions with (None = by backend), which the
     choice of `weight_grad=None` depends on; it does not set it (`compiler_options` does).
     `precision`: a `lax.Precision` for the forward and every backward product (None: the scope's).
+    `bf16_gemm`: compute it as bfloat16 GEMMs instead (`conv2d_bf16`; `weight_grad` and `precision`
+    then do not apply).
     """
+    if bf16_gemm:
+        return conv2d_bf16(x, kernel, stride, pad)
     kh, _, ci, co = kernel.shape
     if resolve_weight_grad(weight_grad, kh, stride, ci, co, library) == "gemm":
         return _conv_gemm_grad(x, kernel, stride, pad, precision)
@@ -135,7 +214,8 @@ class Conv(nn.Module):
 
     The parameter (`kernel` [k, k, Cin, features], LeCun-normal, float32) is the one `nn.Conv`
     makes, under the same name and with the same initial values, so checkpoints are unchanged.
-    Inputs and kernel are cast to `dtype` when given (as `nn.Conv` does).
+    Inputs and kernel are cast to `dtype` when given (as `nn.Conv` does). `bf16_gemm`: computed as
+    bfloat16 GEMMs (`conv2d_bf16`).
     """
 
     features: int
@@ -145,13 +225,15 @@ class Conv(nn.Module):
     weight_grad: str | None = None
     precision: Any = None
     library: str | None = None
+    bf16_gemm: bool = False
 
     @nn.compact
     def __call__(self, x):
         k = self.param("kernel", nn.initializers.lecun_normal(),
                        (self.kernel, self.kernel, x.shape[-1], self.features), jnp.float32)
         x, k = nn.dtypes.promote_dtype(x, k, dtype=self.dtype)
-        return conv2d(x, k, self.stride, self.kernel // 2, self.weight_grad, self.precision, self.library)
+        return conv2d(x, k, self.stride, self.kernel // 2, self.weight_grad, self.precision, self.library,
+                      self.bf16_gemm)
 
 
 def conv_shapes(initial_dim: int, block_dims: Sequence[int], hw: tuple[int, int]) -> list[tuple]:

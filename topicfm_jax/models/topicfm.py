@@ -30,7 +30,7 @@ from topicfm_jax.models.fine import (
     refine_keypoints,
 )
 from topicfm_jax.models.topic import TopicFormer
-from topicfm_jax.precision import conv_precision, policy_method
+from topicfm_jax.precision import conv_precision, policy_method, uses_bf16
 from topicfm_jax.utils.chunks import execution_settings, from_chunks, to_chunks
 
 
@@ -50,7 +50,7 @@ class TopicFM(nn.Module):
         ex, pol = execution_settings(cfg), cfg.precision
         self.backbone = FPN(cfg.backbone.initial_dim, tuple(cfg.backbone.block_dims), dtype=dt,
                             weight_grad=cfg.backbone.conv_weight_grad, precision=conv_precision(cfg), plus=cfg.plus,
-                            conv_library=cfg.backbone.conv_library)
+                            conv_library=cfg.backbone.conv_library, bf16_gemm=uses_bf16(cfg, "conv"))
         topicformer = TopicFormer(cfg.coarse, cfg.fix_zeroed_topic_features, dtype=dt, precision=pol,
                                   token_chunk=ex["token_chunk"], plus=cfg.plus)
         if cfg.plus:
