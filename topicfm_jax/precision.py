@@ -95,11 +95,11 @@ def cpu_bf16(cfg_or_policy=None, platform: str | None = None) -> bool:
 
 
 def resolve_cpu_bf16(cfg, platform: str | None = None):
-    """`cfg` with `cpu_bf16` decided for `platform` (None: the default backend), for a program lowered for
-    another platform than the running one (`inference.export`). A config that sets it is kept."""
-    if cfg.cpu_bf16 is not None:
-        return cfg
-    return dataclasses.replace(cfg, cpu_bf16=cpu_bf16(cfg, platform))
+    """`cfg` with `cpu_bf16` decided for a program lowered for `platform` (None: the default backend), which
+    need not be the running one (`inference.export`): False for an accelerator whatever cfg says, else
+    cfg's own value or, when None, this machine's CPU (`cpu_bf16`)."""
+    value = cpu_bf16(cfg, platform) if platform_kind(platform) == "cpu" else False
+    return dataclasses.replace(cfg, cpu_bf16=value)
 
 
 def uses_bf16(cfg_or_policy, site: str) -> bool:

@@ -191,6 +191,9 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--ransac", default="F", type=lambda v: "none" if v.lower() == "none" else v.upper(),
                    choices=["F", "H", "none"], help="geometric check: F (default), H or none (OpenCV USAC_MAGSAC)")
     m.add_argument("--ransac-px", type=float, help="check threshold in original pixels (default 1.0 for F, 3.0 for H)")
+    m.add_argument("--precision", choices=["exact", "fast"],
+                   help="precision policy (default: the model's, exact); fast: bfloat16 products, and on a CPU "
+                        "with bf16 units (avx512_bf16, amx_bf16) the backbone's convolutions as bf16 GEMMs too")
     m.add_argument("--scale-search", metavar="FACTORS",
                    help="match at these relative scales of image1 against image0 (comma list, e.g. 1,0.5,2: "
                         "for zoomed pairs) and keep the one with the most inliers; default: off")

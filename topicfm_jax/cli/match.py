@@ -14,6 +14,9 @@ topics, one colour per topic, on both images); --json FILE.json or FILE.npz (key
 pixels, confidence, covisible topics and probabilities, topic maps at 1/8 of the resized image; the
 inlier mask, num_inliers and num_outliers, null / absent with --ransac none). One summary line on stdout.
 --random-weights (plumbing only, with a warning): random params, BatchNorm statistics from the pair.
+--precision exact | fast: the precision policy (default: the model's, `exact`); `fast` on a CPU with
+bfloat16 units (avx512_bf16 / amx_bf16) also runs the backbone's convolutions as bf16 GEMMs
+(docs/matching.md, "Precision and dtype"; TOPICFM_CPU_BF16=0/1 overrides the detection).
 """
 
 from __future__ import annotations
@@ -58,8 +61,25 @@ def check_writable(path: Path, option: str) -> None:
         raise UserError(f"{option}: cannot write {path}: no write permission in {up}")
 
 
+def with_precision(matcher, args):
+    """`matcher` under the precision policy of `args.precision` ('exact', 'fast'; absent or None: the
+    model's own, `exact` unless its config says otherwise). `fast` on a CPU with bf16 units also makes
+    the backbone's convolutions bfloat16 GEMMs (`topicfm_jax.precision`). Raises UserError."""
+    from topicfm_jax.precision import POLICIES
+
+    name = getattr(args, "precision", None)
+    if name is None:
+        return matcher
+    if name not in POLICIES:
+        raise UserError(f"--precision must be one of {', '.join(POLICIES)}, got {name!r}")
+    return matcher.with_precision(name)
+
+
 def build_matcher(args):
-    """The Matcher the options ask for, with a description for the summary. Raises UserError."""
+    """The Matcher the options ask for, with a description for the summary. Raises UserError.
+
+    Reads args.weights, preset, random_weights, threshold, max_matches, resize and, when present,
+    precision (`with_precision`; `reconstruct` and `localize` pass theirs through here too)."""
     from topicfm_jax.checkpoint import DEFAULT_SHIPPED, CheckpointError
     from topicfm_jax.config import ConfigError, ResizeConfig
     from topicfm_jax.inference.matcher import Matcher
@@ -97,7 +117,7 @@ def build_matcher(args):
     if args.resize is not None:
         r = m.cfg.resize
         m = m.with_resize(ResizeConfig("longer" if r.mode == "none" else r.mode, int(args.resize), r.only_downscale))
-    return m, what
+    return with_precision(m, args), what
 
 
 def draw_topics_panel(rgb0, rgb1, result, path: Path) -> Path:
@@ -217,6 +237,7 @@ def run_match(args) -> int:
                 raise UserError(f"--scale-search: {e}") from e
         timing = dict(matcher.last_timing)
 
+        from topicfm_jax.precision import uses_bf16
         from topicfm_jax.viz import draw_matches
 
         title = [f"TopicFM ({what}): {len(result)} matches"]
@@ -238,7 +259,8 @@ def run_match(args) -> int:
                             size0=[int(gray0.shape[1]), int(gray0.shape[0])],
                             size1=[int(gray1.shape[1]), int(gray1.shape[0])], model=what,
                             random_weights=matcher.random_weights, threshold=matcher.cfg.match.thr,
-                            compute_dtype=matcher.cfg.compute_dtype, resize=dataclasses.asdict(matcher.cfg.resize),
+                            compute_dtype=matcher.cfg.compute_dtype, precision=matcher.cfg.precision,
+                            cpu_bf16=uses_bf16(matcher.cfg, "conv"), resize=dataclasses.asdict(matcher.cfg.resize),
                             ransac=_check_info(result), timing=timing, scale_search=_search_info(result))
                 write_matches(js, result, info)
                 written.append(str(js))

@@ -48,9 +48,11 @@ def topicfm_method(matcher, scale_factors=None) -> Method:
     return match
 
 
-def load_topicfm(weights: str | None = None, random_preset: str | None = None, seed: int = 0):
+def load_topicfm(weights: str | None = None, random_preset: str | None = None, seed: int = 0,
+                 precision: str | None = None):
     """Build a Matcher (lazy import of topicfm_jax.inference.matcher) with resize 'none': the evaluation applies
-    the protocol resize itself and the matcher only pads to its network multiple."""
+    the protocol resize itself and the matcher only pads to its network multiple. `precision`: the precision
+    policy ('exact', 'fast'; None: the model's own)."""
     from topicfm_jax.config import ResizeConfig
     from topicfm_jax.inference.matcher import Matcher
 
@@ -60,18 +62,22 @@ def load_topicfm(weights: str | None = None, random_preset: str | None = None, s
         m = Matcher.from_checkpoint(weights)
     else:
         raise ValueError("load_topicfm: give a weights directory or a random preset")
+    if precision is not None:
+        m = m.with_precision(precision)
     return m.with_resize(ResizeConfig("none", 0))
 
 
 def build_methods(names: str, weights: str | None = None, random_preset: str | None = None,
-                  seed: int = 0, scale_factors=None) -> tuple[dict[str, Method], dict[str, str]]:
+                  seed: int = 0, scale_factors=None,
+                  precision: str | None = None) -> tuple[dict[str, Method], dict[str, str]]:
     """{label: method} and {label: description} for a comma list of method names, in its order.
 
     topicfm needs `weights` (a checkpoint folder) unless `random_preset` names a preset for random
     weights (label topicfm[RANDOM-<preset>], a smoke test only). scale_factors (a tuple, or None):
     topicfm with scale search over them, label topicfm[scales 1,0.5,2]. xfeat, xfeat_lg, xfeat_star: the
     learned baseline (`evaluation.xfeat`, the `.[baselines]` extra; without it `build_xfeat_method` prints one line
-    naming the extra and exits 2). Unknown names -> SystemExit."""
+    naming the extra and exits 2). `precision`: topicfm's precision policy (None: the model's; 'fast' is named
+    in its description, its label stays topicfm). Unknown names -> SystemExit."""
     if scale_factors is not None:
         from topicfm_jax.inference.scale_search import check_factors
 
@@ -88,15 +94,17 @@ def build_methods(names: str, weights: str | None = None, random_preset: str | N
         elif name == "topicfm":
             if random_preset is not None:
                 label = f"topicfm[RANDOM-{random_preset}]"
-                matcher = load_topicfm(random_preset=random_preset, seed=seed)
+                matcher = load_topicfm(random_preset=random_preset, seed=seed, precision=precision)
                 desc = (f"TopicFM with RANDOM weights (preset {random_preset}, seed {seed}): "
                         "NOT a trained model, numbers are meaningless except as a smoke test")
             else:
                 if not weights:
                     raise SystemExit("method topicfm needs --weights DIR (or --random-weights --preset NAME)")
                 label = "topicfm"
-                matcher = load_topicfm(weights=weights)
+                matcher = load_topicfm(weights=weights, precision=precision)
                 desc = f"TopicFM, weights {weights}"
+            if precision is not None:
+                desc += f", precision {precision}"
             if scale_factors is not None:
                 label += "[scales " + ",".join(f"{f:g}" for f in scale_factors) + "]"
                 desc += "; scale search: one match per relative factor, the most F inliers wins"

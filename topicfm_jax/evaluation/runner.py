@@ -250,9 +250,12 @@ def evaluate_pair(pair, methods: dict, opts: EvalOptions, keep: bool):
 
 def run_settings(args, names: list[str]) -> dict:
     """What must agree for an earlier results.json in --out to be continued."""
-    return {"methods": names, "weights": args.weights, "random_weights": bool(args.random_weights),
-            "preset": args.preset if args.random_weights else None, "seed": args.seed,
-            "f_method": args.f_method, "multiple": args.multiple, "max_size": args.max_size}
+    settings = {"methods": names, "weights": args.weights, "random_weights": bool(args.random_weights),
+                "preset": args.preset if args.random_weights else None, "seed": args.seed,
+                "f_method": args.f_method, "multiple": args.multiple, "max_size": args.max_size}
+    if getattr(args, "precision", None) not in (None, "exact"):  # runs written before the flag continue
+        settings["precision"] = args.precision
+    return settings
 
 
 def load_previous(path: Path, settings: dict) -> dict:
@@ -300,6 +303,9 @@ def parse_args(argv=None):
     ap.add_argument("--scale-search", metavar="FACTORS",
                     help="TopicFM matches each pair at these relative scales (comma list, e.g. 1,0.5,2) "
                          "and keeps the one with the most F inliers (Matcher.match_scales); default: off")
+    ap.add_argument("--precision", choices=["exact", "fast"], default=None,
+                    help="TopicFM's precision policy on the pair kinds (default: the model's, exact); fast: bfloat16 "
+                         "products, on a CPU with bf16 units also the backbone's convolutions (docs/matching.md)")
     ap.add_argument("--limit", type=int, default=None, help="only the first N pairs (after --select)")
     ap.add_argument("--select", help="regex on pair ids, e.g. 'hpatches|wxbs'")
     ap.add_argument("--kinds", help=f"comma list of {', '.join(registry.KINDS)}, multiview (default: the pair kinds; "
@@ -413,7 +419,8 @@ def evaluate_pairs_run(args, argv, pairs, problems, extra_methods) -> dict:
     and pictures in --out."""
     methods, about = build_methods(args.methods, weights=args.weights,
                                    random_preset=args.preset if args.random_weights else None, seed=args.seed,
-                                   scale_factors=scale_factors(args.scale_search))
+                                   scale_factors=scale_factors(args.scale_search),
+                                   precision=getattr(args, "precision", None))
     for label, m in (extra_methods or {}).items():
         methods[label] = m
         about[label] = getattr(m, "__doc__", None) or label

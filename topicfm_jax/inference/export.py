@@ -51,16 +51,20 @@ def export_matcher(variables, cfg, shape0: tuple[int, int], shape1: tuple[int, i
 
     shape0/1: (H, W) multiples of 16; batch: B; platforms: e.g. ('cpu', 'cuda') (default: the
     current backend). cfg.compute_dtype, cfg.precision and cfg.match (threshold, buffer size) are baked
-    in too; the work split is each platform's (`chunks.resolve_execution`), recorded in the header.
+    in too; the work split is each platform's (`chunks.resolve_execution`), recorded in the header, and so
+    is whether `fast` makes the backbone's convolutions bf16 GEMMs there (`precision.resolve_cpu_bf16`:
+    on a CPU platform as this machine's CPU decides, or as cfg.cpu_bf16 says; never on an accelerator).
     """
     from topicfm_jax.inference.network import network_config, network_fn, network_specs
     from topicfm_jax.inference.variables import prepare_variables
+    from topicfm_jax.precision import resolve_cpu_bf16
     from topicfm_jax.utils.chunks import execution_settings, platform_kind, resolve_execution
 
     platforms = tuple(platforms) if platforms else (jax.export.default_export_platform(),)
     v = prepare_variables(cfg, variables)
     kinds = {platform_kind(p) for p in platforms}
-    nets = {kind: network_fn(resolve_execution(cfg, kind)) for kind in kinds}
+    resolved = {kind: resolve_cpu_bf16(resolve_execution(cfg, kind), kind) for kind in kinds}
+    nets = {kind: network_fn(c) for kind, c in resolved.items()}
 
     def outputs(net):
         def run(v, image0, image1, mask0, mask1):
@@ -80,7 +84,9 @@ def export_matcher(variables, cfg, shape0: tuple[int, int], shape1: tuple[int, i
     _need_flatbuffers()
     meta = dict(format=FORMAT, platforms=list(platforms), batch=int(batch), shape0=list(shape0), shape1=list(shape1),
                 precision=cfg.precision, compute_dtype=cfg.compute_dtype, jax=jax.__version__,
-                execution={p: execution_settings(cfg, p) for p in platforms}, config=network_config(cfg).to_dict())
+                execution={p: execution_settings(cfg, p) for p in platforms},
+                cpu_bf16={p: resolved[platform_kind(p)].cpu_bf16 and cfg.precision == "fast" for p in platforms},
+                config=network_config(cfg).to_dict())
     return MAGIC + json.dumps(meta).encode() + b"\n" + bytes(exp.serialize())
 
 
