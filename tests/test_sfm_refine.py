@@ -5,8 +5,7 @@ the surface: keypoints jittered off the true projections of known 3D points come
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from sfm_raw_matches import project, wall_points
-from sfm_scene import make_scene
+from sfm_scene import make_scene, scene_keypoints_of
 
 from topicfm_jax.sfm.errors import SfmInputError
 from topicfm_jax.sfm.keypoints.merge import SceneKeypoints
@@ -16,51 +15,10 @@ from topicfm_jax.sfm.refinement.featuremetric import align, patch_map, sample
 from topicfm_jax.sfm.refinement.keypoint_adjustment import observation_positions, refine_keypoints
 from topicfm_jax.sfm.refinement.options import RefineOptions
 
-JITTER = 1.0  # px per coordinate
-
 
 @pytest.fixture(scope="module")
 def scene(tmp_path_factory):
     return make_scene(tmp_path_factory.mktemp("refine_scene"), n=4)
-
-
-def scene_keypoints_of(scene, points: int = 400, seed: int = 0):
-    """(SceneKeypoints, true positions {name: [M, 2]}, reference mask {name: [M] bool}).
-
-    Every point seen by view_0 and another camera is a track; view_0's observation is its reference (the matches
-    with view_0 weigh most) and exact, every other observation jittered by JITTER px. Each image also holds
-    one keypoint without any match."""
-    rng = np.random.default_rng(seed)
-    X = wall_points(points, rng)
-    names = scene["names"]
-    proj = {n: project(X, scene["K"], R, t, scene["hw"]) for n, (R, t) in zip(names, scene["poses"])}
-    border = 6.0  # keep the points (and their jitter) inside the images
-    h, w = scene["hw"]
-    for n in names:
-        xy, ok = proj[n]
-        proj[n] = (xy, ok & (xy[:, 0] > border) & (xy[:, 0] < w - 1 - border) & (xy[:, 1] > border)
-                   & (xy[:, 1] < h - 1 - border))
-    seen = sum(proj[n][1].astype(int) for n in names) * proj[names[0]][1]  # tracks through view_0
-    index, keypoints, truth, is_ref = {}, {}, {}, {}
-    for n in names:
-        ids = np.flatnonzero(proj[n][1] & (seen >= 2))
-        index[n] = {int(p): k for k, p in enumerate(ids)}
-        true = np.concatenate([proj[n][0][ids], [[w / 2, h / 2]]]).astype(np.float32)  # + one unmatched
-        noisy = (true + (0.0 if n == names[0] else rng.normal(0, JITTER, true.shape))).astype(np.float32)
-        noisy[-1] = true[-1]
-        keypoints[n], truth[n] = noisy, true
-        ref = np.zeros(len(true), bool)
-        ref[: len(ids)] = n == names[0]
-        is_ref[n] = ref
-    matches, scores = {}, {}
-    for i, a in enumerate(names):
-        for b in names[i + 1:]:
-            common = sorted(set(index[a]) & set(index[b]))
-            m = np.asarray([[index[a][p], index[b][p]] for p in common], np.int64).reshape(-1, 2)
-            matches[(a, b)] = m
-            scores[(a, b)] = np.full(len(m), 0.9 if a == names[0] else 0.5, np.float32)
-    sk = SceneKeypoints(keypoints, {n: np.ones(len(k), np.float32) for n, k in keypoints.items()}, matches, scores)
-    return sk, truth, is_ref
 
 
 def errors(keypoints, truth, names):

@@ -37,8 +37,9 @@ def bilinear(fmap: jax.Array, xy: jax.Array) -> jax.Array:
 
 
 def normalized(f: jax.Array) -> jax.Array:
-    """f [..., C] / ||f|| (zero stays zero)."""
-    return f / (jnp.linalg.norm(f, axis=-1, keepdims=True) + EPS)
+    """f [..., C] / ||f|| (zero stays zero; smooth there too, so that jacobians at a zero feature, such as a
+    black or padded part of an image, are finite)."""
+    return f * jax.lax.rsqrt(jnp.sum(f * f, axis=-1, keepdims=True) + EPS * EPS)
 
 
 def sample(fmap: jax.Array, xy: jax.Array) -> jax.Array:
@@ -112,7 +113,7 @@ def align(fmap: jax.Array, start: jax.Array, target: jax.Array, valid: jax.Array
     a, b, d = _normal_matrix(jac(p, target))
     lam_min = 0.5 * (a + d) - jnp.sqrt(0.25 * (a - d) ** 2 + b * b)
     sigma = jnp.sqrt(c1 / max(target.shape[-1] - 2, 1) / jnp.maximum(lam_min, EPS))
-    return p, c0, c1, sigma
+    return p, c0, c1, jnp.where(jnp.isfinite(sigma), sigma, jnp.inf)  # no curvature known: as uncertain as can be
 
 
 def patch_map(image: np.ndarray, radius: int = 2, spacing: int = 1) -> np.ndarray:

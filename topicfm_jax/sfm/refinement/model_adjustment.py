@@ -67,7 +67,7 @@ def observation_weights(sigma: np.ndarray, moved: np.ndarray, floor_px: float) -
     """[O] each observation's weight in the weighted bundle adjustment: floor^2 / (floor^2 + sigma^2), sigma the
     standard error of its adjusted position (`Adjustment.sigma`; a track's reference, not adjusted, weighs 1)."""
     s2 = np.where(moved, np.asarray(sigma, np.float64) ** 2, 0.0)
-    return floor_px ** 2 / (floor_px ** 2 + s2)
+    return np.where(np.isfinite(s2), floor_px ** 2 / (floor_px ** 2 + s2), 0.0)
 
 
 def weighted_bundle_adjustment(model, tracks: Tracks, ids: list[int], adj, opts: RefineOptions,
