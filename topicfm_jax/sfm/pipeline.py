@@ -29,7 +29,7 @@ from topicfm_jax.sfm.keypoints.merge import SceneKeypoints
 from topicfm_jax.sfm.keypoints.stream import StreamedMerge
 from topicfm_jax.sfm.mapping import colmap
 from topicfm_jax.sfm.mapping.blocks import DEFAULT_BLOCK_IMAGES
-from topicfm_jax.sfm.mapping.build import MappingOptions, MappingResult, build_model, write_model
+from topicfm_jax.sfm.mapping.build import MappingOptions, MappingResult, build_model, model_path, write_model
 from topicfm_jax.sfm.matching.pair_matching import DEFAULT_CACHE_MB, match_pairs
 from topicfm_jax.sfm.matching.store import MAIN_FILE, MatchStore, matcher_settings
 from topicfm_jax.sfm.pairs.lists import Pair
@@ -116,10 +116,15 @@ def map_scene(image_dir: Path, names: list[str], sk: SceneKeypoints, work_dir: P
 
         if mapping.blocks is not None:  # the model step adjusts the whole model's tracks
             mapping.model, mapping.blocks = colmap.read_model(Path(work_dir) / "model"), None
-        mapping.model, refinement["model"] = refine_model(mapping.model, sk, maps, opts.refine,
-                                                          fixed_poses=reference is not None)
-        sk = model_keypoints(mapping.model, sk)
-        write_model(mapping.model, Path(work_dir) / "model")
+        for k, model in enumerate(mapping.models):  # the largest, then the mapper's other models
+            model, summary = refine_model(model, sk, maps, opts.refine, fixed_poses=reference is not None)
+            if k == 0:
+                mapping.model, refinement["model"] = model, summary
+            else:
+                mapping.others[k - 1] = model
+                refinement.setdefault("other_models", []).append(summary)
+            sk = model_keypoints(model, sk)
+            write_model(model, model_path(work_dir, k))
         if files:
             t = time.perf_counter()
             write_hloc(Path(work_dir), sk)

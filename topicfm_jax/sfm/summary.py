@@ -10,6 +10,7 @@ import json
 import math
 from pathlib import Path
 
+from topicfm_jax.sfm.mapping.build import model_path
 from topicfm_jax.utils.strict_json import finite
 from topicfm_jax.utils.whole_files import written_whole
 
@@ -32,6 +33,9 @@ def clear_downstream(out_dir: Path) -> None:
 
     for name in DOWNSTREAM:
         remove(out_dir / name)
+    for extra in Path(out_dir).glob("model_*"):  # the mapper's other models
+        if extra.is_dir() and extra.name[len("model_"):].isdigit():
+            remove(extra)
 
 
 def _some(names: list[str], k: int = 3) -> str:
@@ -90,6 +94,12 @@ def build_summary(names: list[str], usable: list[str], pairs: list, matching, ma
         "triangulation_blocks": mapping.blocks,
         "options": dataclasses.asdict(opts),
         "model": str(Path(out_dir) / "model") if mapping.model is not None else None,
+        "models": [{"path": str(model_path(out_dir, k)), "registered": int(m.num_reg_images()),
+                    "points3D": int(m.num_points3D()), "images": sorted(im.name for im in m.images.values()
+                                                                         if im.has_pose)}
+                   for k, m in enumerate(mapping.models)] if mapping.blocks is None else
+        [{"path": str(model_path(out_dir, 0)), "registered": mapping.blocks["registered"],
+          "points3D": mapping.blocks["points3D"]}],
     }
     if mapping.model is None:
         summary["no_model"] = no_model_reason(Path(out_dir) / "database.db", usable, matching.skipped_images)
@@ -109,8 +119,11 @@ def result_line(summary: dict, out_dir: str | Path) -> str:
                 f"{out}/{', '.join(written)}{tail}")
     err = summary["mean_reprojection_error"]
     err = "n/a" if err is None or not math.isfinite(err) else f"{err:.3f} px"
+    others = summary.get("models", [])[1:]
+    more = "".join(f"; {Path(m['path']).name}: {m['registered']} images, {m['points3D']} points" for m in others)
+    more = (f"; {len(others)} more model(s) of images no verified pair joins to it" + more) if others else ""
     return (f"{summary['registered']}/{summary['images']} images registered, {summary['points3D']} points, mean track "
-            f"length {summary['mean_track_length']:.2f}, reprojection error {err} ({secs}) -> {out}/model, "
+            f"length {summary['mean_track_length']:.2f}, reprojection error {err}{more} ({secs}) -> {out}/model, "
             f"{', '.join(written)}{tail}")
 
 

@@ -34,9 +34,10 @@ class MappingOptions:
 @dataclasses.dataclass
 class MappingResult:
     """What `build_model` made: the model (None when nothing registered; with `blocks`, a light model of the
-    poses, the full one being on disk), the verified pairs, the seconds of each part, the block
-    triangulation's numbers (or None) and, for a streamed source, the merge's statistics and seconds and
-    the seconds spent writing features.h5 / matches.h5 beside the database."""
+    poses, the full one being on disk), the mapper's other models (places no verified pair joins to the
+    largest: `others`, largest first, in work_dir/model_1, model_2, ...), the verified pairs, the seconds of
+    each part, the block triangulation's numbers (or None) and, for a streamed source, the merge's statistics
+    and seconds and the seconds spent writing features.h5 / matches.h5 beside the database."""
 
     model: object | None
     verified_pairs: int = 0
@@ -47,6 +48,12 @@ class MappingResult:
     merge: MergeStats | None = None
     keypoints_s: float = 0.0
     files_s: float = 0.0
+    others: list = dataclasses.field(default_factory=list)
+
+    @property
+    def models(self) -> list:
+        """Every model, the largest first (empty when nothing registered)."""
+        return ([self.model] if self.model is not None else []) + list(self.others)
 
     def stats(self, total_images: int) -> colmap.ModelStats:
         """The model's numbers (those of the block triangulation's when the model in memory is light)."""
@@ -99,7 +106,8 @@ def build_model(image_dir: Path, names: list[str], source: SceneKeypoints | Stre
     t2 = time.perf_counter()
     model_dir = work_dir / "model"
     if reference is None:
-        out.model = colmap.incremental_mapping(db, image_dir, work_dir / "mapper")
+        models = colmap.incremental_mapping(db, image_dir, work_dir / "mapper")
+        out.model, out.others = (models[0], models[1:]) if models else (None, [])
     elif 0 < opts.triangulation_block < reference.num_reg_images():
         with written_whole(model_dir, folder=True) as tmp:  # written block by block; the model is light
             out.model, out.blocks = triangulate_in_blocks(reference, db, image_dir, work_dir / "triangulation", tmp,
@@ -110,7 +118,14 @@ def build_model(image_dir: Path, names: list[str], source: SceneKeypoints | Stre
     out.mapping_s = time.perf_counter() - t2
     if out.model is not None and out.blocks is None:
         write_model(out.model, model_dir)
+    for k, other in enumerate(out.others, 1):
+        write_model(other, model_path(work_dir, k))
     return out
+
+
+def model_path(work_dir: Path, k: int) -> Path:
+    """work_dir/model for the largest model (k = 0), work_dir/model_k for the k-th other one."""
+    return Path(work_dir) / ("model" if k == 0 else f"model_{k}")
 
 
 def write_model(model, model_dir: Path) -> Path:
@@ -120,4 +135,4 @@ def write_model(model, model_dir: Path) -> Path:
     return Path(model_dir)
 
 
-__all__ = ["MappingOptions", "MappingResult", "build_model", "write_model"]
+__all__ = ["MappingOptions", "MappingResult", "build_model", "model_path", "write_model"]

@@ -278,16 +278,16 @@ def mapper_options():
     return opts
 
 
-def incremental_mapping(db_path: Path, image_dir: Path, out_dir: Path):
-    """pycolmap's incremental mapper -> the largest reconstruction (None when nothing registers)."""
+def incremental_mapping(db_path: Path, image_dir: Path, out_dir: Path) -> list:
+    """pycolmap's incremental mapper -> every reconstruction it made, the largest first (most registered images,
+    then most points; an empty list when nothing registers). Several come out when the images hold places
+    that no verified pair joins."""
     pycolmap = require_pycolmap()
     pycolmap.set_random_seed(SEED)
     out_dir.mkdir(parents=True, exist_ok=True)
     with quiet_logs():
         recs = pycolmap.incremental_mapping(db_path, image_dir, out_dir, options=mapper_options())
-    if not recs:
-        return None
-    return max(recs.values(), key=lambda r: (r.num_reg_images(), r.num_points3D()))
+    return sorted(recs.values(), key=lambda r: (r.num_reg_images(), r.num_points3D()), reverse=True)
 
 
 def triangulate(model, db_path: Path, image_dir: Path, out_dir: Path, bundle_adjust: bool = True):
