@@ -38,6 +38,23 @@ compiles there). Per matcher: median and p90 ms per pair, mean matches per pair 
 (mean matches / median time). The pairs: the two photos of topicfm_jax/assets and, with --manifest, its
 homography pairs whose id matches --select (default the five `1-2` pairs of Oxford and HPatches).
 
+    python benchmarks/inference.py --cpu-bf16 --json bf16.json        # the `fast` policy on a bf16 CPU
+
+--cpu-bf16 times the `fast` precision policy against `exact` where the CPU has bfloat16 units (issue 49):
+it prints the CPU's bf16 support (`utils.cpu_features`) and the machine load, then, alternated in every
+run (each variant once per run, medians over --runs after --warmup), the shipped `lite` matcher on the two
+photos of topicfm_jax/assets resized to 640x480 (one whole call each: preparation, the network, the
+results; bucket 16, so the network sees 640x480) under `exact`, `fast` and `fast` without the bf16
+convolutions (cfg.cpu_bf16=False, what `fast` was before), and the anchor: a PyTorch FPN with the lite
+dims and the shipped backbone's weights (checked against ours), both images in one call, in float32 and
+under torch.autocast("cpu", dtype=torch.bfloat16) (oneDNN). Then SfM-size matching: two fountain-P11
+images of the dev data at 1536x1024 through Matcher.extract (each image) + match_features, `exact` and
+`fast` alternated. Per variant the median and the CPU seconds per call (all threads), the matches and,
+for `fast`, the agreement with `exact` (shared cell pairs, keypoint shift in original pixels). Prints
+whether each target holds: lite `fast` <= 0.5x `exact` and <= 0.6x the PyTorch float32 FPN, SfM-size
+`fast` <= 0.6x `exact` (and the moonshot: the matcher no slower than PyTorch's bf16 FPN). Exit 0 either
+way (a benchmark, not a test); the results go to --json.
+
 The CLI's host-memory setting (`topicfm_jax.utils.host_memory`) is applied first; --no-keep-memory
 leaves glibc malloc as it is.
 
@@ -434,6 +451,233 @@ def main_matchers(a, kept: bool) -> int:
     return 0
 
 
+# --------------------------------------------------------------------------------------------
+# --cpu-bf16: the `fast` policy on a CPU with bf16 units (issue 49)
+# --------------------------------------------------------------------------------------------
+
+BF16_TARGETS = dict(lite_fast_vs_exact=0.5, lite_fast_vs_torch_fp32=0.6, sfm_fast_vs_exact=0.6)
+
+
+def torch_fpn(cfg, variables):
+    """A PyTorch FPN_8_2 (the reference's backbone layout) with cfg's dims and `variables`' backbone weights,
+    in eval mode. AAAI-23 generation only (the lite preset's)."""
+    import torch
+    import torch.nn.functional as F
+    from torch import nn
+
+    if cfg.plus:
+        raise SystemExit("--cpu-bf16: the PyTorch anchor is the AAAI-23 FPN; use an AAAI-23 preset")
+    p, bs = variables["params"]["backbone"], variables["batch_stats"]["backbone"]
+
+    def conv(path, stride=1):
+        k = np.asarray(path["kernel"], np.float32)  # HWIO
+        m = nn.Conv2d(k.shape[2], k.shape[3], k.shape[0], stride, k.shape[0] // 2, bias=False)
+        m.weight.data = torch.from_numpy(np.ascontiguousarray(k.transpose(3, 2, 0, 1)))
+        return m
+
+    def bn(pp, ss):
+        m = nn.BatchNorm2d(len(pp["scale"]), eps=1e-5)
+        for name, v in (("weight", pp["scale"]), ("bias", pp["bias"]), ("running_mean", ss["mean"]),
+                        ("running_var", ss["var"])):
+            getattr(m, name).data = torch.from_numpy(np.asarray(v, np.float32).copy())
+        return m
+
+    class Block(nn.Module):  # conv3x3 -> BN -> GELU (exact erf, torch's default)
+        def __init__(self, name, stride=1, parent=None):
+            super().__init__()
+            pp, ss = (p, bs) if parent is None else (p[parent], bs[parent])
+            self.conv, self.bn = conv(pp[name]["conv"], stride), bn(pp[name]["bn"], ss[name]["bn"])
+
+        def forward(self, x):
+            return F.gelu(self.bn(self.conv(x)))
+
+    class Net(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.conv1, self.bn1 = conv(p["conv1"], 2), bn(p["bn1"], bs["bn1"])
+            self.layers = nn.ModuleList([nn.Sequential(Block(f"layer{i}_0", 1 if i == 1 else 2), Block(f"layer{i}_1"))
+                                         for i in (1, 2, 3, 4)])
+            self.outconv = nn.ModuleList([conv(p[f"layer{i}_outconv"]) for i in (3, 2, 1)])
+            self.outconv2 = nn.ModuleList([nn.Sequential(Block("block", parent=f"layer{i}_outconv2"),
+                                                         conv(p[f"layer{i}_outconv2"]["conv"])) for i in (3, 2, 1)])
+
+        def forward(self, x):
+            x0 = F.relu(self.bn1(self.conv1(x)))
+            x1 = self.layers[0](x0)
+            x2 = self.layers[1](x1)
+            x3 = self.layers[2](x2)
+            x4 = self.layers[3](x3)
+            up = lambda t: F.interpolate(t, scale_factor=2.0, mode="bilinear", align_corners=True)  # noqa: E731
+            y3 = self.outconv2[0](self.outconv[0](x3) + up(x4))
+            y2 = self.outconv2[1](self.outconv[1](x2) + up(y3))
+            y1 = self.outconv2[2](self.outconv[2](x1) + up(y2))
+            return y3, y1
+
+    return Net().eval()
+
+
+def check_torch_fpn(net, cfg, variables, x: np.ndarray) -> float:
+    """Largest |PyTorch FPN - ours| over both outputs, relative to their scale (images x [B, H, W] float32)."""
+    import torch
+
+    bb = dict(params=variables["params"]["backbone"], batch_stats=variables["batch_stats"]["backbone"])
+    ours = FPN(cfg.backbone.initial_dim, tuple(cfg.backbone.block_dims)).apply(bb, jnp.asarray(x)[..., None])
+    with torch.inference_mode():
+        theirs = net(torch.from_numpy(x)[:, None])
+    err = 0.0
+    for a, b in zip(ours, theirs):
+        b = b.permute(0, 2, 3, 1).numpy()
+        err = max(err, float(np.abs(np.asarray(a) - b).max() / np.abs(b).max()))
+    return err
+
+
+def agreement(a, b, info) -> dict:
+    """`fast` (b) against `exact` (a), one pair of `match_batch_raw` outputs: the cell pairs (i, j) both keep
+    over all, and the shift of their image-1 keypoints in original pixels (median, max)."""
+    (_, _, _, s1), = info
+    sa = {(int(i), int(j)): k for k, (i, j) in enumerate(zip(a.i_ids[0], a.j_ids[0])) if a.valid[0, k]}
+    sb = {(int(i), int(j)): k for k, (i, j) in enumerate(zip(b.i_ids[0], b.j_ids[0])) if b.valid[0, k]}
+    common = sorted(sa.keys() & sb.keys())
+    shift = np.array([np.abs((a.keypoints1[0, sa[c]] - b.keypoints1[0, sb[c]]) * s1).max() for c in common])
+    return dict(matches_exact=len(sa), matches_fast=len(sb), jaccard=len(common) / max(len(sa.keys() | sb.keys()), 1),
+                shift_median_px=float(np.median(shift)) if len(shift) else None,
+                shift_max_px=float(shift.max()) if len(shift) else None)
+
+
+def time_turns(calls: dict, warmup: int, runs: int) -> dict:
+    """{name: {median_ms, p90_ms, cpu_ms}}: every call once per run, in turn (all see the same load)."""
+    wall = {n: [] for n in calls}
+    cpu = {n: [] for n in calls}
+    for r in range(warmup + runs):
+        for name, fn in calls.items():
+            c, t = time.process_time(), time.perf_counter()
+            jax.block_until_ready(fn())
+            if r >= warmup:
+                wall[name].append(time.perf_counter() - t)
+                cpu[name].append(time.process_time() - c)
+    return {n: dict(**stats(wall[n], 1), cpu_ms=float(np.median(cpu[n]) * 1e3)) for n in calls}
+
+
+def fmt_turns(title: str, res: dict) -> str:
+    head = f"{title:>34} {'ms med':>9} {'p90':>8} {'CPU ms':>8}"
+    lines = [head, "-" * len(head)]
+    for name, r in res.items():
+        lines.append(f"{name:>34} {r['median_ms']:>9.1f} {r['p90_ms']:>8.1f} {r['cpu_ms']:>8.1f}")
+    return "\n".join(lines)
+
+
+def verdict(name: str, ratio: float, target: float) -> str:
+    return f"  {name}: {ratio:.2f} (target <= {target:g}): {'MET' if ratio <= target else 'NOT met'}"
+
+
+def main_cpu_bf16(a, kept: bool) -> int:
+    """--cpu-bf16 (see the module doc)."""
+    import cv2
+    import torch
+
+    from topicfm_jax.config import ResizeConfig
+    from topicfm_jax.inference.matcher import Matcher
+    from topicfm_jax.precision import uses_bf16
+    from topicfm_jax.utils.cpu_features import bf16_support
+    from topicfm_jax.utils.images import read_image
+
+    support = bf16_support()
+    dev = jax.devices()[0]
+    torch.set_num_threads(os.cpu_count() or 1)
+    env = dict(device=f"{dev.platform}: {dev.device_kind}", jax=jax.__version__, torch=torch.__version__,
+               cpu_count=os.cpu_count(), machine=platform.machine(), cpu_bf16=support.describe(),
+               runs=a.runs, warmup=a.warmup, keep_host_memory=kept, load_start=os.getloadavg())
+    print(f"CPU bf16 units: {support.describe()}; {env['device']}, {os.cpu_count()} CPUs, jax {jax.__version__}, "
+          f"torch {torch.__version__} ({torch.get_num_threads()} threads); load average {_load()}", flush=True)
+    base = Matcher.default("lite")
+    if not uses_bf16(base.cfg.replace(precision="fast"), "conv"):
+        print("NOTE: `fast` runs without the bf16 convolutions here (no bf16 units, or TOPICFM_CPU_BF16=0): "
+              "the numbers below measure the old `fast`, not the bf16 GEMM path", flush=True)
+
+    def variant(**changes):
+        return Matcher(base.cfg.replace(**changes), base.variables, bucket=16).with_resize(ResizeConfig("none", 0))
+
+    lite = {"exact": variant(), "fast": variant(precision="fast"),
+            "fast, no bf16 convs": variant(precision="fast", cpu_bf16=False)}
+    assets = Path(__file__).resolve().parents[1] / "topicfm_jax" / "assets"
+    w, h = 640, 480
+    ims = [cv2.resize(read_image(assets / f"san_marco_{k}.jpg", gray=True), (w, h), interpolation=cv2.INTER_AREA)
+           for k in (0, 1)]
+    x = np.stack(ims).astype(np.float32) / 255.0
+    net = torch_fpn(base.cfg, base.variables)
+    env["torch_fpn_vs_ours"] = check_torch_fpn(net, base.cfg, base.variables, x)
+    tx = torch.from_numpy(x)[:, None]
+
+    def torch_call(bf16: bool):
+        def run():
+            with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+                return [t.float().numpy() for t in net(tx)]
+        return run
+
+    calls = {name: (lambda m=m: m(*ims)) for name, m in lite.items()}
+    calls["PyTorch FPN alone, float32"] = torch_call(False)
+    calls["PyTorch FPN alone, bf16 autocast"] = torch_call(True)
+    print(f"\nlite at {w}x{h}: the asset photos, {a.runs} runs after {a.warmup} warm-up, variants in turn", flush=True)
+    res = time_turns(calls, a.warmup, a.runs)
+    load_lite = _load()
+    out_exact, info = lite["exact"].match_batch_raw([tuple(ims)])
+    out_fast, _ = lite["fast"].match_batch_raw([tuple(ims)])
+    agree = agreement(jax.device_get(out_exact), jax.device_get(out_fast), info)
+    print(fmt_turns(f"lite {w}x{h}, per pair", res))
+    print(f"PyTorch FPN = ours within {env['torch_fpn_vs_ours']:.1e} (relative); fast vs exact: {agree}; "
+          f"load average {load_lite}")
+    rows = {"lite": dict(size=f"{w}x{h}", times=res, agreement=agree, load=load_lite)}
+
+    if not a.no_sfm:
+        scene = Path(a.sfm_images)
+        files = sorted(scene.glob("*.jpg"))[:2]
+        if len(files) < 2:
+            raise SystemExit(f"--sfm-images: fewer than two .jpg in {scene}")
+        big = [read_image(f, gray=True) for f in files]
+        side = max(big[0].shape)
+        sfm = {"exact": base.with_resize(ResizeConfig("longer", side)),
+               "fast": base.with_precision("fast").with_resize(ResizeConfig("longer", side))}
+
+        def pair(m):
+            def run():
+                f0, f1 = m.extract(big[0]), m.extract(big[1])
+                return m.match_features(f0, f1).keypoints0
+            return run
+
+        print(f"\nSfM-size matching: {files[0].name}, {files[1].name} of {scene} at "
+              f"{big[0].shape[1]}x{big[0].shape[0]} (extract both + match_features), {a.sfm_runs} runs after 1 warm-up",
+              flush=True)
+        res_sfm = time_turns({n: pair(m) for n, m in sfm.items()}, 1, a.sfm_runs)
+        load_sfm = _load()
+        print(fmt_turns("SfM pair, extract + match", res_sfm) + f"\nload average {load_sfm}")
+        rows["sfm"] = dict(images=[str(f) for f in files], times=res_sfm, load=load_sfm)
+
+    t = {k: r["median_ms"] for k, r in res.items()}
+    ratios = dict(lite_fast_vs_exact=t["fast"] / t["exact"],
+                  lite_fast_vs_torch_fp32=t["fast"] / t["PyTorch FPN alone, float32"],
+                  lite_fast_vs_torch_bf16=t["fast"] / t["PyTorch FPN alone, bf16 autocast"],
+                  lite_fast_vs_old_fast=t["fast"] / t["fast, no bf16 convs"])
+    if "sfm" in rows:
+        st = rows["sfm"]["times"]
+        ratios["sfm_fast_vs_exact"] = st["fast"]["median_ms"] / st["exact"]["median_ms"]
+    print(f"\nTargets (medians; load average at the start {env['load_start'][0]:.1f}, now {_load()}: "
+          f"{os.cpu_count()} CPUs{', shared' if max(os.getloadavg()[0], env['load_start'][0]) > 1.0 else ''}):")
+    for name, target in BF16_TARGETS.items():
+        if name in ratios:
+            print(verdict(name, ratios[name], target))
+    print(verdict("moonshot, lite fast vs PyTorch bf16 FPN", ratios["lite_fast_vs_torch_bf16"], 1.0))
+    print(f"  lite fast vs fast without the bf16 convolutions: {ratios['lite_fast_vs_old_fast']:.2f}")
+    if a.json:
+        Path(a.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(a.json).write_text(json.dumps(dict(env=env, results=rows, ratios=ratios, targets=BF16_TARGETS), indent=1))
+        print(f"wrote {a.json}")
+    return 0
+
+
+def _load() -> str:
+    return " / ".join(f"{x:.1f}" for x in os.getloadavg()) + " (1 / 5 / 15 min)"
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--preset", default="outdoor")
@@ -457,8 +701,21 @@ def main(argv=None) -> int:
                    help=f"--matchers: which (default {','.join(MATCHERS)})")
     p.add_argument("--manifest", help="--matchers: also the homography pairs of this manifest matching --select")
     p.add_argument("--select", default=r"^(oxford/\w+|hpatches/\w+)/1-2$", help="--matchers: regex on pair ids")
+    p.add_argument("--cpu-bf16", action="store_true",
+                   help="time `fast` against `exact` on a CPU with bf16 units, beside the PyTorch FPN (see above)")
+    p.add_argument("--sfm-images", default=str(Path(__file__).resolve().parents[2] / "shared" / "data" / "multiview"
+                                               / "fountain_p11" / "images"),
+                   help="--cpu-bf16: folder whose first two .jpg are the SfM-size pair (default: fountain-P11)")
+    p.add_argument("--sfm-runs", type=int, default=3, help="--cpu-bf16: runs of the SfM-size pair (default 3)")
+    p.add_argument("--no-sfm", action="store_true", help="--cpu-bf16: skip the SfM-size pair")
     a = p.parse_args(argv)
     kept = False if a.no_keep_memory else keep_freed_memory()  # before the first JAX computation
+    if a.cpu_bf16:
+        if "--runs" not in (argv if argv is not None else sys.argv[1:]):
+            a.runs = 5
+        if a.quick:
+            a.runs, a.warmup, a.sfm_runs = 1, 1, 1
+        return main_cpu_bf16(a, kept)
     if a.matchers:
         a.sizes = a.sizes or ("320x240" if a.quick else "640x480")
         if a.quick:
