@@ -40,11 +40,16 @@ class ImageReadError(OSError):
 # --------------------------------------------------------------------------------------------
 
 READABLE = "a PNG, JPEG, BMP, TIFF or WebP file"
+FRAMES = ("upright", "stored")  # read_image's frames: EXIF orientation applied, or the pixels as stored
 
 
-def read_image(path: str | Path, name: str = "image", gray: bool = False) -> np.ndarray:
+def read_image(path: str | Path, name: str = "image", gray: bool = False, frame: str = "upright") -> np.ndarray:
     """An image file -> RGB uint8 [H, W, 3], or with gray=True gray uint8 [H, W].
 
+    frame: "upright" (the default) turns the stored pixels as the file's EXIF Orientation says, as a viewer
+    shows the photo and as the matcher must see it, but never mirrors them (a mirrored tag's picture stays
+    the camera's: `utils.orientation`); "stored" leaves them as stored, the frame COLMAP and hloc describe
+    cameras in (`utils.orientation.image_frame(path).to_stored` maps upright points back).
     gray=True decodes straight to gray (cv2.IMREAD_GRAYSCALE, as the reference's loaders read
     images; for JPEG this differs slightly from converting the RGB picture). Raises ImageReadError
     `"<name>: ..."` naming the file when it is missing, not a file, not decodable, or a JPEG cut short
@@ -58,9 +63,16 @@ def read_image(path: str | Path, name: str = "image", gray: bool = False) -> np.
     if jpeg_cut_short(p):
         raise ImageReadError(f"{name}: {p} is an incomplete JPEG (cut short: no end-of-image marker after its "
                              "image data); copy or download the file again")
-    img = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE if gray else cv2.IMREAD_COLOR)
+    if frame not in FRAMES:
+        raise ValueError(f"frame must be one of {FRAMES}, got {frame!r}")
+    flags = (cv2.IMREAD_GRAYSCALE if gray else cv2.IMREAD_COLOR) | cv2.IMREAD_IGNORE_ORIENTATION
+    img = cv2.imread(str(p), flags)
     if img is None:
         raise ImageReadError(f"{name}: cannot read {p} as an image (OpenCV could not decode it); use {READABLE}")
+    if frame == "upright":
+        from topicfm_jax.utils.orientation import exif_orientation, upright
+
+        img = upright(img, exif_orientation(p))
     return img if gray else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 

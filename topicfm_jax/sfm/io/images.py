@@ -1,5 +1,6 @@
-"""The image folder of an SfM run: which files are images, that the images named elsewhere are there, and an
-image read as the network takes it (gray uint8)."""
+"""The image folder of an SfM run: which files are images, that the images named elsewhere are there, an image
+read as the network takes it (gray uint8, upright), and how it is stored (its EXIF orientation: every keypoint
+the SfM steps write is in the stored frame, as COLMAP's and hloc's cameras are)."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from topicfm_jax.sfm.errors import SfmInputError
+from topicfm_jax.utils.orientation import ImageFrame, image_frame
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".ppm", ".pgm", ".webp")
 
@@ -32,12 +34,19 @@ def check_images_exist(image_dir: Path, names: list[str], what: str) -> None:
                             f"{', '.join(missing[:3])}{more}")
 
 
+def frame_of(image_dir: Path, name: str) -> ImageFrame:
+    """How the image `name` of `image_dir` is stored (`utils.orientation.ImageFrame`): the matcher sees it upright
+    (`read_gray`), and its keypoints are written in the stored frame, the one COLMAP and hloc use."""
+    return image_frame(Path(image_dir) / name)
+
+
 def read_gray(image_dir: Path, name: str) -> np.ndarray:
-    """The image `name` of `image_dir` as gray uint8 [H, W] (utils.images.read_image; ImageReadError if not)."""
+    """The image `name` of `image_dir` as gray uint8 [H, W], upright (its EXIF orientation applied:
+    utils.images.read_image; ImageReadError if not)."""
     from topicfm_jax.utils.images import read_image
 
     return read_image(image_dir / name, name, gray=True)
 
 
 
-__all__ = ["IMAGE_SUFFIXES", "list_images", "check_images_exist", "read_gray"]
+__all__ = ["IMAGE_SUFFIXES", "list_images", "check_images_exist", "frame_of", "read_gray"]

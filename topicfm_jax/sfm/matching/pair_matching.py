@@ -4,8 +4,9 @@
 backbone features in a `FeatureCache` bounded in bytes (`cache_mb`), visits the pairs in an order that
 reuses the cache (`pair_order.cache_order`; the cache evicts the image needed farthest ahead in it), runs
 the pair stage `batch` pairs at a time (one call of `Matcher.match_features_batch` per group of equal
-buckets; more than 1 pays on a GPU), and writes every
-pair to the `MatchStore` as it finishes. Pairs already in the store are skipped, so a rerun continues.
+buckets; more than 1 pays on a GPU), and writes every pair to the `MatchStore` as it finishes, its keypoints
+in each image's stored frame (the matcher sees the images upright: `io.images`). Pairs already in the store
+are skipped, so a rerun continues.
 An image that cannot be read or is too small is skipped with its reason (its pairs too); the run goes on.
 A first SIGINT (Ctrl-C) or SIGTERM stops it after the pairs in flight (`MatchingStopped`,
 through `utils.stop.StopOnSignal`).
@@ -22,11 +23,12 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from topicfm_jax.sfm.io.images import read_gray
+from topicfm_jax.sfm.io.images import frame_of, read_gray
 from topicfm_jax.sfm.matching.store import MatchStore
 from topicfm_jax.sfm.pairs.lists import Pair, pair_images
 from topicfm_jax.sfm.pairs.order import UseSchedule, cache_order
 from topicfm_jax.utils.lru import BoundedCache
+from topicfm_jax.utils.orientation import ImageFrame
 from topicfm_jax.utils.stop import StopOnSignal
 
 log = logging.getLogger(__name__)
@@ -129,6 +131,12 @@ def match_pairs(matcher, image_dir: str | Path, pairs: list[Pair], store: MatchS
     cache.next_use = lambda n: schedule.next_use(n)
     bad: dict[str, str] = {}
     passes: Counter[str] = Counter()
+    frames: dict[str, ImageFrame] = {}
+
+    def frame(name: str) -> ImageFrame:
+        if name not in frames:
+            frames[name] = frame_of(image_dir, name)
+        return frames[name]
 
     def features(name: str):
         if name in bad:
@@ -174,8 +182,9 @@ def match_pairs(matcher, image_dir: str | Path, pairs: list[Pair], store: MatchS
                 t = time.perf_counter()
                 results = matcher.match_features_batch([(fa, fb) for _, fa, fb in items])
                 stats.pair_seconds += time.perf_counter() - t
-                for ((a, b), _, _), r in zip(items, results):
-                    store.write(a, b, r.keypoints0, r.keypoints1, r.confidence)
+                for ((a, b), _, _), r in zip(items, results):  # matched upright, stored as the files are
+                    store.write(a, b, frame(a).to_stored(r.keypoints0), frame(b).to_stored(r.keypoints1),
+                                r.confidence)
                     stats.pairs_matched += 1
                     stats.matches += len(r)
             bar.update(len(chunk))

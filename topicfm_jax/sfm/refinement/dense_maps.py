@@ -10,21 +10,38 @@ bound.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from pathlib import Path
 
 import numpy as np
 
 from topicfm_jax.sfm.errors import SfmInputError
-from topicfm_jax.sfm.io.images import read_gray
+from topicfm_jax.sfm.io.images import frame_of, read_gray
 from topicfm_jax.sfm.refinement.options import DEFAULT_CACHE_MB, FEATURES
 from topicfm_jax.utils.lru import BoundedCache
+from topicfm_jax.utils.orientation import ImageFrame
+
+
+@dataclasses.dataclass(frozen=True)
+class MapFrame:
+    """An image's pixels (its stored frame, as the keypoints are) <-> the pixels of its dense map, made from the
+    upright picture: the EXIF turn (`utils.orientation.ImageFrame`), then the map's scale [2]."""
+
+    image: ImageFrame
+    scale: np.ndarray
+
+    def to_map(self, xy: np.ndarray) -> np.ndarray:
+        return self.image.to_upright(np.asarray(xy, np.float32)) * self.scale
+
+    def from_map(self, xy: np.ndarray) -> np.ndarray:
+        return self.image.to_stored(np.asarray(xy, np.float32) / self.scale)
 
 
 class DenseMaps:
     """Dense maps of the images of `image_dir`, made on demand and kept up to `cache_mb` (least recently
-    used out first; at least one kept). `get(name)` -> (map [h, w, C] on the device, to_map [2]: image
-    pixel (x, y) * to_map = map pixel, stride: pixels of the image as matched per map pixel).
+    used out first; at least one kept). `get(name)` -> (map [h, w, C] on the device, its `MapFrame` (image pixels
+    of the stored frame <-> map pixels), stride: pixels of the image as matched per map pixel).
 
     features "fine" needs `matcher` (a `Matcher`, with the resize rule the matches were made with).
     """
@@ -41,14 +58,15 @@ class DenseMaps:
 
     def make(self, name: str) -> tuple:
         gray = read_gray(self.image_dir, name)
+        frame = frame_of(self.image_dir, name)
         if self.features == "fine":
             feats = self.matcher.extract(gray, name)
-            return feats.feat_f[0], 1.0 / (2.0 * np.asarray(feats.scale, np.float32)), 2.0
+            return feats.feat_f[0], MapFrame(frame, 1.0 / (2.0 * np.asarray(feats.scale, np.float32))), 2.0
         import jax.numpy as jnp
 
         from topicfm_jax.sfm.refinement.featuremetric import patch_map
 
-        return jnp.asarray(patch_map(gray.astype(np.float32) / 255.0)), np.ones(2, np.float32), 1.0
+        return jnp.asarray(patch_map(gray.astype(np.float32) / 255.0)), MapFrame(frame, np.ones(2, np.float32)), 1.0
 
     @property
     def peak_bytes(self) -> int:
@@ -65,4 +83,4 @@ class DenseMaps:
         return item
 
 
-__all__ = ["DenseMaps"]
+__all__ = ["MapFrame", "DenseMaps"]

@@ -56,8 +56,8 @@ def features_at(maps: DenseMaps, name: str, points: np.ndarray) -> np.ndarray:
     """[n, C] float32: the normalised features of image `name` at points [n, 2] (image pixels)."""
     from topicfm_jax.sfm.refinement.featuremetric import sample_points
 
-    fmap, to_map, _ = maps.get(name)
-    return sample_points(fmap, np.asarray(points, np.float32).reshape(-1, 2) * to_map)
+    fmap, frame, _ = maps.get(name)
+    return sample_points(fmap, frame.to_map(np.asarray(points, np.float32).reshape(-1, 2)))
 
 
 def align_in_image(maps: DenseMaps, name: str, points: np.ndarray, targets: np.ndarray,
@@ -71,13 +71,13 @@ def align_in_image(maps: DenseMaps, name: str, points: np.ndarray, targets: np.n
     points = np.asarray(points, np.float32).reshape(-1, 2)
     if len(points) == 0:
         return points.copy(), np.zeros(0, np.float32), np.zeros(0, np.float32)
-    fmap, to_map, stride = maps.get(name)
+    fmap, frame, stride = maps.get(name)
     out = []
-    for start, target, k in chunks(points * to_map, np.asarray(targets, np.float32)):
+    for start, target, k in chunks(frame.to_map(points), np.asarray(targets, np.float32)):
         valid = np.arange(len(start)) < k
         xy, _, cost, sigma = align(fmap, jnp.asarray(start), jnp.asarray(target), jnp.asarray(valid),
                                    float(opts.bound_px / stride), opts.iterations)
-        out.append((np.asarray(xy)[:k] / to_map, np.asarray(cost)[:k], np.asarray(sigma)[:k] * stride))
+        out.append((frame.from_map(np.asarray(xy)[:k]), np.asarray(cost)[:k], np.asarray(sigma)[:k] * stride))
     return (np.concatenate([o[0] for o in out]).astype(np.float32), np.concatenate([o[1] for o in out]),
             np.concatenate([o[2] for o in out]))
 
