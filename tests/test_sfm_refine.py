@@ -196,7 +196,7 @@ def test_fine_maps_of_the_shipped_model_bring_keypoints_back(scene):
     e0 = np.concatenate([errors(sk.keypoints, truth, names)[n][:-1] for n in names])[moved]
     e1 = np.concatenate([errors(out.keypoints, truth, names)[n][:-1] for n in names])[moved]
     assert np.median(e1) < np.median(e0) / 2, (np.median(e0), np.median(e1))
-    scale = 1 / (2 * maps.get(names[0])[1])  # image pixels per pixel as matched
+    scale = 1 / (2 * maps.get(names[0])[1].scale)  # image pixels per pixel as matched
     assert stats.maps_made == len(names) and stats.max_move_px <= RefineOptions().bound_px * scale.max() + 1e-3
     # the default limit on the standard error keeps most of these (textured, exact) observations
     kept = RefineOptions().max_sigma_px >= adj.sigma[adj.moved]
