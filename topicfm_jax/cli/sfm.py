@@ -39,6 +39,9 @@ def add_model_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--cache-mb", type=float, default=DEFAULT_CACHE_MB,
                    help=f"memory for cached image features, MiB (default {DEFAULT_CACHE_MB})")
     p.add_argument("--batch", type=int, help="pairs per pair-stage call (default: 1 on the CPU, 8 on a GPU)")
+    p.add_argument("--precision", choices=("exact", "fast"),
+                   help="the network's precision policy (default: the model's, exact): fast multiplies in bfloat16 "
+                        "where measured safe, on GPUs and on CPUs with bf16 units (docs/matching.md)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
@@ -104,7 +107,7 @@ def build_sfm_matcher(args):
     if args.cache_mb <= 0:
         raise UserError(f"--cache-mb must be > 0, got {args.cache_mb}")
     ns = argparse.Namespace(weights=args.weights, preset=args.preset, random_weights=args.random_weights,
-                            threshold=None, max_matches=None, resize=None)
+                            threshold=None, max_matches=None, resize=None, precision=args.precision)
     matcher, what = build_matcher(ns)
     proto = get_protocol(args.protocol)
     if matcher.random_weights:
