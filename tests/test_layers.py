@@ -33,7 +33,7 @@ LAYERS = (
 SFM_LAYERS = (
     {"errors"},                                 # imports nothing else of sfm
     {"io", "pairs", "protocols"},               # the files, which pairs, named settings
-    {"matching", "keypoints"},                  # steps 1-2: raw matches, the merge and its tracks
+    {"matching", "keypoints", "retrieval"},     # steps 1-2: raw matches, the merge and its tracks; which pairs
     {"mapping"},                                # step 4: COLMAP (large models in blocks over the streamed merge)
     {"refinement"},                             # step 3, around the mapping: before it and on its model
     {"localization"},                           # queries against a model (refined as the model's tracks)

@@ -208,6 +208,9 @@ def test_the_binary_model_read_in_parts_gives_pycolmaps_numbers(run):
 def test_retrieval_keeps_its_descriptors_and_features(tmp_path):
     """top_k_pairs extracts each image once: a rerun with the same work folder reads the descriptors instead,
     and the features go into the cache the matching then reads."""
+    import types
+
+    from topicfm_jax.config import ResizeConfig
     from topicfm_jax.sfm.localization.queries import Query
     from topicfm_jax.sfm.localization.retrieval import top_k_pairs
     from topicfm_jax.sfm.matching.pair_matching import FeatureCache
@@ -221,6 +224,8 @@ def test_retrieval_keeps_its_descriptors_and_features(tmp_path):
 
     class Matcher:
         calls = []
+        variables = {"params": {"loftr_coarse": {"seed_tokens": np.eye(3, 4, dtype=np.float32)}}}
+        cfg = types.SimpleNamespace(generation="aaai23", resize=ResizeConfig())
 
         def extract(self, image, name):
             self.calls.append(name)

@@ -88,11 +88,21 @@ def refine_options(args):
                          loss_scale_px=args.refine_loss_scale)
 
 
-def add_pair_options(p: argparse.ArgumentParser) -> None:
+def add_pair_options(p: argparse.ArgumentParser, retrieval: bool = True) -> None:
+    from topicfm_jax.sfm.retrieval.descriptors import DEFAULT_KIND, KINDS
+
     g = p.add_mutually_exclusive_group()
     g.add_argument("--exhaustive", action="store_true", help="every pair of images (the default)")
     g.add_argument("--sequential", type=int, metavar="N", help="each image with the next N (capture order)")
     g.add_argument("--pairs", metavar="FILE", help="an hloc pairs file: 'name0 name1' per line")
+    if retrieval:
+        g.add_argument("--retrieval", type=int, metavar="K",
+                       help="each image with its K most similar images by a global descriptor of TopicFM's features "
+                            "(for unordered collections; the descriptors go to global-feats.h5)")
+        p.add_argument("--descriptor", default=DEFAULT_KIND, choices=KINDS,
+                       help=f"the retrieval's global descriptor (default {DEFAULT_KIND}; docs/sfm.md)")
+        p.add_argument("--global-features", metavar="FILE",
+                       help="the retrieval's descriptors, hloc's global-feats.h5 layout (default: beside the output)")
 
 
 def build_sfm_matcher(args):
@@ -117,9 +127,20 @@ def build_sfm_matcher(args):
     return apply_protocol(matcher, proto, args.resize), what, proto
 
 
-def choose_pairs(args, names: list[str]):
+def choose_pairs(args, names: list[str], matcher=None, what: str = "", default_features: Path | None = None,
+                 cache=None):
+    """The pairs the pair options ask for; --retrieval runs the retrieval (`matcher` needed; its descriptors in
+    --global-features or `default_features`; the features extracted go into `cache`)."""
     from topicfm_jax.sfm.pairs.lists import exhaustive_pairs, read_pairs, sequential_pairs
 
+    if getattr(args, "retrieval", None) is not None:
+        from topicfm_jax.sfm.retrieval.retrieve import retrieve
+
+        if args.retrieval < 1:
+            raise UserError(f"--retrieval must be >= 1, got {args.retrieval}")
+        path = Path(args.global_features) if args.global_features else default_features
+        return retrieve(matcher, args.images, names, args.retrieval, path, what, args.descriptor, cache,
+                        progress=not args.no_progress)
     if args.pairs:
         return read_pairs(args.pairs, known=set(names))
     if args.sequential is not None:
@@ -170,7 +191,9 @@ def cmd_reconstruct(args) -> int:
         from topicfm_jax.sfm.errors import require_pycolmap
         from topicfm_jax.sfm.io.images import check_images_exist, list_images
         from topicfm_jax.sfm.mapping import colmap
+        from topicfm_jax.sfm.matching.pair_matching import FeatureCache
         from topicfm_jax.sfm.pipeline import SfmOptions, reconstruct
+        from topicfm_jax.sfm.retrieval.descriptors import GLOBAL_FEATURES
 
         require_pycolmap()  # before any matching
         share = joined_share(args, "reconstruct", "match-pairs --shard, then merge-shards and reconstruct")
@@ -182,8 +205,9 @@ def cmd_reconstruct(args) -> int:
             check_images_exist(image_dir, names, f"the reference model {args.reference_model}")
         else:
             names = list_images(image_dir)
-        pairs = choose_pairs(args, names)
         matcher, what, proto = build_sfm_matcher(args)
+        cache = FeatureCache(int(args.cache_mb * 2**20))  # the retrieval's features, for the matching
+        pairs = choose_pairs(args, names, matcher, what, out / GLOBAL_FEATURES, cache)
         radius = proto.merge_radius if args.merge_radius is None else args.merge_radius
         if radius < 0:
             raise UserError(f"--merge-radius must be >= 0 px, got {radius}")
@@ -203,7 +227,7 @@ def cmd_reconstruct(args) -> int:
                 return 0
             print(line, file=sys.stderr)
         summary = reconstruct(matcher, image_dir, out, pairs, names, weights=what, opts=opts, reference=reference,
-                              progress=not args.no_progress)
+                              progress=not args.no_progress, cache=cache)
     except _known_errors() as e:
         return fail(str(e), "reconstruct")
     except KeyboardInterrupt as e:
@@ -261,8 +285,8 @@ def cmd_match_pairs(args) -> int:
 
         share = resolve_share(args)
         names = list_images(args.images)
-        pairs = choose_pairs(args, names)
         matcher, what, _ = build_sfm_matcher(args)
+        pairs = choose_pairs(args, names, matcher, what, Path(args.out) / "global-feats.h5")
         line, _ = match_share(args, names, pairs, share, matcher, what)
         line += finish_shares(share, args.out, "match-pairs")
     except _known_errors() as e:
@@ -281,6 +305,29 @@ def cmd_merge_shards(args) -> int:
     except _known_errors() as e:
         return fail(str(e), "merge-shards")
     print(f"{copied} pairs merged into {path}; `topicfm-jax reconstruct IMAGES {args.out}` uses them")
+    return 0
+
+
+def cmd_pairs(args) -> int:
+    try:
+        from topicfm_jax.sfm.io.images import list_images
+        from topicfm_jax.sfm.pairs.lists import write_pairs
+        from topicfm_jax.sfm.retrieval.descriptors import GLOBAL_FEATURES
+
+        names = list_images(args.images)
+        out = Path(args.output)
+        matcher, what = (build_sfm_matcher(args)[:2] if args.retrieval is not None else (None, ""))
+        pairs = choose_pairs(args, names, matcher, what, out.parent / GLOBAL_FEATURES)
+        write_pairs(out, pairs)
+    except _known_errors() as e:
+        return fail(str(e), "pairs")
+    except KeyboardInterrupt as e:
+        return stopped(e, "pairs")
+    extra = ""
+    if args.retrieval is not None:
+        where = Path(args.global_features) if args.global_features else out.parent / GLOBAL_FEATURES
+        extra = f"; descriptors in {where}"
+    print(f"{len(pairs)} pairs of {len(names)} images -> {out}{extra}")
     return 0
 
 
@@ -336,10 +383,18 @@ def add_commands(sub) -> None:
     add_shard_options(lo, None)
     lo.set_defaults(func=cmd_localize)
 
+    pr = sub.add_parser("pairs", help="write the pairs to match as an hloc pairs file (--retrieval K: each image with "
+                                      "its K most similar, by a global descriptor of TopicFM's features)")
+    pr.add_argument("images", help="folder of images (searched recursively)")
+    pr.add_argument("output", help="the pairs file: 'name0 name1' per line (hloc's format)")
+    add_pair_options(pr)
+    add_model_options(pr)
+    pr.set_defaults(func=cmd_pairs)
+
     m = sub.add_parser("match-pairs", help="match one shard of the pairs (for many processes or machines)")
     m.add_argument("images")
     m.add_argument("out", help="output folder (raw_matches.shard-I-of-N.h5)")
-    add_pair_options(m)
+    add_pair_options(m, retrieval=False)  # shards take one pair list: `pairs --retrieval K` first
     add_shard_options(m, "0/1")
     add_model_options(m)
     m.set_defaults(func=cmd_match_pairs)

@@ -133,14 +133,16 @@ def map_scene(image_dir: Path, names: list[str], sk: SceneKeypoints, work_dir: P
 
 
 def reconstruct(matcher, image_dir: str | Path, out_dir: str | Path, pairs: list[Pair], names: list[str], *,
-                weights: str = "", opts: SfmOptions = SfmOptions(), reference=None, progress: bool = True) -> dict:
-    """The whole `reconstruct` pipeline (see the module doc). Returns the summary (also in summary.json)."""
+                weights: str = "", opts: SfmOptions = SfmOptions(), reference=None, progress: bool = True,
+                cache=None) -> dict:
+    """The whole `reconstruct` pipeline (see the module doc). Returns the summary (also in summary.json).
+    cache: a `matching.FeatureCache` holding features extracted before (the retrieval's), for the matching."""
     image_dir, out_dir = Path(image_dir), Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     with MatchStore(out_dir / MAIN_FILE, matcher_settings(matcher, weights)) as store:
         matching = match_pairs(matcher, image_dir, pairs, store, cache_mb=opts.cache_mb, batch=opts.batch,
-                               progress=progress)
+                               progress=progress, cache=cache)
         clear_downstream(out_dir)  # what follows is made again; a run killed on the way leaves no older files
         t1 = time.perf_counter()
         merge = StreamedMerge(store, [p for p in pairs if store.has(*p)], opts.merge_radius, opts.merge_position,

@@ -145,7 +145,7 @@ def prepare(matcher, paths: LocalizePaths, opts: LocalizeOptions) -> Localizatio
         pairs = query_pairs(Path(opts.pairs), names, queries)
     elif opts.top_k is not None:
         pairs = top_k_pairs(matcher, image_dir, queries, model, opts.top_k, progress=opts.progress,
-                            work_dir=paths.work_dir, cache=cache)
+                            work_dir=paths.work_dir, cache=cache, weights=opts.weights)
     else:
         pairs = [(n, q.name) for q in queries for n in names if n != q.name]
     log.info("%d queries, %d model images, %d pairs", len(queries), len(names), len(pairs))

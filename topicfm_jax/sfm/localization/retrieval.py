@@ -1,23 +1,21 @@
 """Which model images a query is matched with, when not every one: `top_k_pairs` picks the most similar model
-image by a global descriptor of TopicFM's coarse features (the anchor), then the anchor's most covisible
-images (most shared 3D points)."""
+image by the global descriptor of `sfm.retrieval` (the anchor), then the anchor's most covisible images (most
+shared 3D points)."""
 
 from __future__ import annotations
 
-import contextlib
+import tempfile
 from collections import Counter
 from pathlib import Path
 
-import h5py
 import numpy as np
-from tqdm import tqdm
 
-from topicfm_jax.sfm.io.images import read_gray
 from topicfm_jax.sfm.io.model_files import BinaryModel
 from topicfm_jax.sfm.localization.queries import Query
 from topicfm_jax.sfm.pairs.lists import Pair
-
-DESCRIPTORS_FILE = "descriptors.h5"  # retrieval descriptors of a localize run's work folder (`top_k_pairs`)
+from topicfm_jax.sfm.retrieval.descriptors import DEFAULT_KIND, GLOBAL_FEATURES
+from topicfm_jax.sfm.retrieval.ranking import centred
+from topicfm_jax.sfm.retrieval.retrieve import describe_images
 
 
 def model_image_names(model) -> list[str]:
@@ -39,52 +37,36 @@ def covisibility(model) -> dict[str, Counter]:
     return co
 
 
-def global_descriptor(feats) -> np.ndarray:
-    """A retrieval descriptor of an image from its coarse backbone features (`ImageFeatures`): the mean of
-    the L2-normalised features of its real cells, L2-normalised [C]."""
-    f = np.asarray(feats.feat_c[0], np.float32)[feats.mask]
-    f /= np.linalg.norm(f, axis=-1, keepdims=True) + 1e-8
-    d = f.mean(axis=0)
-    return d / (np.linalg.norm(d) + 1e-8)
-
-
 def top_k_pairs(matcher, image_dir: Path, queries: list[Query], model, k: int, progress: bool = True,
-                work_dir: str | Path | None = None, cache=None) -> list[Pair]:
-    """Each query with k model images: the most similar one by `global_descriptor` (the anchor), then the
+                work_dir: str | Path | None = None, cache=None, weights: str = "",
+                kind: str = DEFAULT_KIND) -> list[Pair]:
+    """Each query with k model images: the most similar one by the global descriptor of `sfm.retrieval` (the
+    anchor; the same descriptor as `reconstruct --retrieval`, centred on the model images' mean), then the
     anchor's most covisible images (most shared 3D points). Pairs are (model image, query).
 
-    work_dir: descriptors are kept in work_dir/DESCRIPTORS_FILE as they are made, and read from it by a
-    rerun (no backbone pass); cache: a `matching.FeatureCache` the extracted features are put in, so that
-    the matching that follows finds those it still holds."""
+    work_dir: descriptors are kept in work_dir/global-feats.h5 (hloc's layout) as they are made, and read from
+    it by a rerun (no backbone pass); cache: a `matching.FeatureCache` the extracted features are put in, so
+    that the matching that follows finds those it still holds."""
     names = model_image_names(model)
     co = covisibility(model)
-    desc = {}
-    with contextlib.ExitStack() as stack:
-        known = None
-        if work_dir is not None:
-            Path(work_dir).mkdir(parents=True, exist_ok=True)
-            known = stack.enter_context(h5py.File(Path(work_dir) / DESCRIPTORS_FILE, "a"))
-        bar = tqdm(names + [q.name for q in queries], desc="retrieval", unit="image", disable=not progress)
-        for n in bar:
-            if known is not None and n in known:
-                desc[n] = known[n][()]
-                continue
-            feats = matcher.extract(read_gray(image_dir, n), n)
-            desc[n] = global_descriptor(feats)
-            if cache is not None:
-                cache.put(n, feats)
-            if known is not None:
-                known.create_dataset(n, data=desc[n])
-                known.flush()
-    db = np.stack([desc[n] for n in names])
+    path = Path(work_dir if work_dir is not None else tempfile.mkdtemp()) / GLOBAL_FEATURES
+    done, desc = describe_images(matcher, image_dir, names + [q.name for q in queries if q.name not in names], path,
+                                 weights, kind, cache, progress)
+    by_name = dict(zip(done, desc))
+    db_names = [n for n in names if n in by_name]
+    mean = np.stack([by_name[n] for n in db_names]).mean(axis=0)
+    db = centred(np.stack([by_name[n] for n in db_names]), mean)
     pairs = []
     for q in queries:
-        others = [k for k, n in enumerate(names) if n != q.name]  # a query that is also a model image
-        anchor = names[others[int(np.argmax(db[others] @ desc[q.name]))]]
+        if q.name not in by_name:  # unreadable: the matching reports it
+            continue
+        others = [i for i, n in enumerate(db_names) if n != q.name]  # a query that is also a model image
+        qd = centred(by_name[q.name][None], mean)[0]
+        anchor = db_names[others[int(np.argmax(db[others] @ qd))]]
         chosen = [anchor] + [n for n, _ in co[anchor].most_common() if n != anchor]
         chosen += [n for n in names if n not in chosen]  # fewer covisible images than k: by model order
         pairs += [(n, q.name) for n in [n for n in chosen if n != q.name][:k]]
     return pairs
 
 
-__all__ = ["DESCRIPTORS_FILE", "model_image_names", "covisibility", "global_descriptor", "top_k_pairs"]
+__all__ = ["model_image_names", "covisibility", "top_k_pairs"]
