@@ -33,6 +33,7 @@ nav:
   - Training: training.md
   - Evaluation: evaluation.md
   - SfM and visual localization: sfm.md
+  - 'SfM: design notes': sfm-design.md
   - Benchmarks: benchmarks.md
   - How it works: how-it-works.md
   - Errors and limits: errors.md
