@@ -55,6 +55,15 @@ whether each target holds: lite `fast` <= 0.5x `exact` and <= 0.6x the PyTorch f
 `fast` <= 0.6x `exact` (and the moonshot: the matcher no slower than PyTorch's bf16 FPN). Exit 0 either
 way (a benchmark, not a test); the results go to --json.
 
+    python benchmarks/inference.py --cpu-bf16 --accuracy ../shared/data/manifest.json --json acc.json
+
+--accuracy compares the matches instead, on the manifest's homography pairs at eval.py's protocol size:
+per pair the cell pairs both policies keep and the shift of their keypoints (protocol pixels), and the
+corner errors and AUC@3/5/10 as eval.py computes them (RANSAC on the top 1088 matches by confidence).
+OpenCV's RANSAC draws from a fixed seed in input order, so a few changed matches among thousands can
+move a pair's estimate by pixels either way; the same match sets are therefore also scored in --orders
+random orders, whose mean AUC separates what the policy changes from which samples RANSAC happened to draw.
+
 The CLI's host-memory setting (`topicfm_jax.utils.host_memory`) is applied first; --no-keep-memory
 leaves glibc malloc as it is.
 
@@ -674,6 +683,82 @@ def main_cpu_bf16(a, kept: bool) -> int:
     return 0
 
 
+def main_bf16_accuracy(a) -> int:
+    """--cpu-bf16 --accuracy MANIFEST: `fast` against `exact` on the manifest's homography pairs, as eval.py
+    scores them (see the module doc)."""
+    import cv2
+
+    from topicfm_jax import geometry as geo
+    from topicfm_jax.config import ResizeConfig
+    from topicfm_jax.data.manifest import read_manifest
+    from topicfm_jax.evaluation import metrics
+    from topicfm_jax.evaluation.base import EvalOptions
+    from topicfm_jax.evaluation.runner import prepare
+    from topicfm_jax.inference.matcher import Matcher
+    from topicfm_jax.utils.cpu_features import bf16_support
+
+    print(f"CPU bf16 units: {bf16_support().describe()}; load average {_load()}", flush=True)
+    base = Matcher.default("lite").with_resize(ResizeConfig("none", 0))
+    ms = {"exact": base, "fast": base.with_precision("fast")}
+    pairs = [q for q in read_manifest(a.accuracy)[0] if q.kind == "homography"]
+    opts = EvalOptions()
+    rng = np.random.default_rng(0)
+    thresholds = metrics.HOMOGRAPHY_AUC_THRESHOLDS_PX
+    errs = {n: [] for n in ms}  # eval.py's order (top-k by confidence)
+    shuffled = {n: [[] for _ in range(a.orders)] for n in ms}  # the same matches in a.orders random orders
+    rows = []
+    for q in pairs:
+        img0, img1, rs0, rs1, _ = prepare(q, opts)
+        h_gt = geo.rescale_homography(q.H_0to1, rs0.scale, rs1.scale)
+        raw = {}
+        for n, m in ms.items():
+            out, info = m.match_batch_raw([(img0, img1)])
+            raw[n] = jax.device_get(out)
+            v = raw[n].valid[0]
+            (_, _, s0, s1), = info
+            k0, k1 = raw[n].keypoints0[0][v] * s0, raw[n].keypoints1[0][v] * s1
+            c = raw[n].confidence[0][v]
+            errs[n].append(geo.homography_corner_error(h_gt, geo.estimate_homography(k0, k1, c)[0], rs0.new))
+            top = np.argsort(-c, kind="stable")[:geo.HOMOGRAPHY_TOP_K]
+            for r in range(a.orders):
+                o = rng.permutation(top)
+                H = None
+                if len(o) >= 4:
+                    H, _ = cv2.findHomography(k0[o], k1[o], cv2.RANSAC, geo.HOMOGRAPHY_RANSAC_PX,
+                                              confidence=geo.HOMOGRAPHY_CONFIDENCE)
+                ok = H is not None and H.shape == (3, 3) and np.isfinite(H).all()
+                shuffled[n][r].append(geo.homography_corner_error(h_gt, H if ok else None, rs0.new))
+        ag = agreement(raw["exact"], raw["fast"], info)
+        rows.append(dict(id=q.id, **ag, corner_error={n: errs[n][-1] for n in ms}))
+        print(f"  {q.id:28s} matches {ag['matches_exact']:5d} / {ag['matches_fast']:5d}, Jaccard {ag['jaccard']:.3f}, "
+              f"shift median {ag['shift_median_px']:.4f} px, max {ag['shift_max_px']:.3f} px; corner error "
+              f"{errs['exact'][-1]:.2f} / {errs['fast'][-1]:.2f} px", flush=True)
+    summary = {}
+    for n in ms:
+        auc = metrics.error_auc(errs[n], thresholds)
+        per_order = [metrics.error_auc(e, thresholds) for e in shuffled[n]]
+        summary[n] = dict(eval_order={k: 100 * v for k, v in auc.items()},
+                          shuffled_mean={k: 100 * float(np.mean([d[k] for d in per_order])) for k in auc},
+                          shuffled_sd={k: 100 * float(np.std([d[k] for d in per_order])) for k in auc})
+    shifts = np.array([r["shift_median_px"] for r in rows])
+    print(f"\n{len(pairs)} homography pairs; AUC@3/5/10 px (eval.py's order | mean (sd) over {a.orders} random orders "
+          "of the same matches):")
+    for n, sm in summary.items():
+        e, mu, sd = sm["eval_order"], sm["shuffled_mean"], sm["shuffled_sd"]
+        print(f"  {n:5s} " + " / ".join(f"{e[k]:.2f}" for k in e) + " | "
+              + " / ".join(f"{mu[k]:.2f} ({sd[k]:.2f})" for k in mu))
+    d5 = {k: summary["fast"][k]["auc@5"] - summary["exact"][k]["auc@5"] for k in ("eval_order", "shuffled_mean")}
+    print(f"  fast - exact, AUC@5: {d5['eval_order']:+.2f} (eval.py's order), {d5['shuffled_mean']:+.2f} (mean over "
+          f"orders; target within 0.5); per-pair shift medians: median {np.median(shifts):.4f} px, largest "
+          f"{shifts.max():.4f} px (target <= 0.15); load average {_load()}")
+    if a.json:
+        Path(a.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(a.json).write_text(json.dumps(dict(cpu_bf16=bf16_support().describe(), pairs=rows, summary=summary,
+                                                orders=a.orders), indent=1))
+        print(f"wrote {a.json}")
+    return 0
+
+
 def _load() -> str:
     return " / ".join(f"{x:.1f}" for x in os.getloadavg()) + " (1 / 5 / 15 min)"
 
@@ -708,6 +793,10 @@ def main(argv=None) -> int:
                    help="--cpu-bf16: folder whose first two .jpg are the SfM-size pair (default: fountain-P11)")
     p.add_argument("--sfm-runs", type=int, default=3, help="--cpu-bf16: runs of the SfM-size pair (default 3)")
     p.add_argument("--no-sfm", action="store_true", help="--cpu-bf16: skip the SfM-size pair")
+    p.add_argument("--accuracy", metavar="MANIFEST",
+                   help="--cpu-bf16: instead of timing, `fast` against `exact` on this manifest's homography pairs "
+                        "(matches, keypoint shifts, AUC as eval.py and over --orders random match orders)")
+    p.add_argument("--orders", type=int, default=20, help="--accuracy: random orders of each match set (default 20)")
     a = p.parse_args(argv)
     kept = False if a.no_keep_memory else keep_freed_memory()  # before the first JAX computation
     if a.cpu_bf16:
@@ -715,7 +804,7 @@ def main(argv=None) -> int:
             a.runs = 5
         if a.quick:
             a.runs, a.warmup, a.sfm_runs = 1, 1, 1
-        return main_cpu_bf16(a, kept)
+        return main_bf16_accuracy(a) if a.accuracy else main_cpu_bf16(a, kept)
     if a.matchers:
         a.sizes = a.sizes or ("320x240" if a.quick else "640x480")
         if a.quick:
