@@ -277,12 +277,13 @@ POINT_CHUNK = 4096  # points per product of the dense Schur complement
 
 
 @functools.partial(jax.jit, static_argnames=("n_images", "n_cameras", "m"))
-def _solve_dense(A_cc, A_cp, A_pp, b_c, b_p, img, table, image_camera, by_image, by_camera, by_point, lam, held,
-                 n_images, n_cameras, m):
+def _solve_dense(A_cc, A_cp, A_pp, b_c, b_p, img, table, by_slot, image_camera, by_image, by_camera, by_point, lam,
+                 held, n_images, n_cameras, m):
     """The same step as `_solve`, the reduced camera system built dense and solved by Cholesky: for scenes of
     few images (at most DENSE_MAX_CAMERA_PARAMS camera parameters), where it is much faster than conjugate
-    gradients. img [O]: each observation's image; table [P, N]: the observation of point p in image i (-1: none;
-    at most one per image); image_camera [N]."""
+    gradients. img [O]: each observation's image; table [P, N]: the slot of point p in image i (-1: none), a slot
+    holding the observations of one point in one image (`by_slot`: their Segments; COLMAP lets a track see an
+    image twice); image_camera [N]."""
     N, K = n_images, n_cameras
     nc = POSE * N + m * K
     P = table.shape[0]
@@ -303,9 +304,11 @@ def _solve_dense(A_cc, A_cp, A_pp, b_c, b_p, img, table, image_camera, by_image,
         U = U.at[intr_rows[:, :, None], intr_rows[:, None, :]].add(Ui[:, POSE:, POSE:])
     g_c = _to_cams(b_c, by_image, by_camera)
 
+    A_slot = by_slot.sum(A_cp)  # [slots, 6 + m, 3]
+
     def point_rows(chunk):  # [Pc, nc, 3]: B_p, each point's rows of W, dense
         obs = table[chunk]  # [Pc, N]
-        blk = jnp.where((obs >= 0)[:, :, None, None], A_cp[jnp.maximum(obs, 0)], 0.0)  # [Pc, N, 6 + m, 3]
+        blk = jnp.where((obs >= 0)[:, :, None, None], A_slot[jnp.maximum(obs, 0)], 0.0)  # [Pc, N, 6 + m, 3]
         pose = blk[:, :, :POSE].reshape(len(chunk), POSE * N, 3)
         intr = jnp.einsum("pnij,nk->pkij", blk[:, :, POSE:], cam_onehot).reshape(len(chunk), m * K, 3)
         return jnp.concatenate([pose, intr], 1)
@@ -394,12 +397,13 @@ def _bundle_adjust(problem: Problem, opts: BundleOptions) -> tuple[Problem, Bund
     pt_np = pad(problem.obs_point.astype(np.int32), nO, P if nP > P else 0)
     cam = jnp.asarray(cam_np)
     segments = (Segments.of(img_np, N), Segments.of(cam_np, K), Segments.of(pt_np, nP))
-    table = None
-    if n_cam_params <= DENSE_MAX_CAMERA_PARAMS:
+    table = by_slot = None
+    if n_cam_params <= DENSE_MAX_CAMERA_PARAMS:  # slots: the observations of one point in one image
+        key = pt_np.astype(np.int64) * N + img_np
+        uniq, slot = np.unique(key, return_inverse=True)
         tab = np.full((nP, N), -1, np.int32)
-        tab[problem.obs_point, problem.obs_image] = np.arange(O, dtype=np.int32)
-        if (tab >= 0).sum() == O:  # one observation of a point per image: the dense form holds
-            table = jnp.asarray(tab)
+        tab[uniq // N, uniq % N] = np.arange(len(uniq), dtype=np.int32)
+        table, by_slot = jnp.asarray(tab), Segments.of(slot.astype(np.int64), len(uniq))
     image_camera = jnp.asarray(problem.image_camera.astype(np.int32))
     held = np.zeros(n_cam_params, bool)
     held[:POSE] = True  # the gauge: the first image's pose
@@ -422,7 +426,8 @@ def _bundle_adjust(problem: Problem, opts: BundleOptions) -> tuple[Problem, Bund
                                                    cam_of=cam_of, R=state[1], t=state[2], X=state[3], img=img,
                                                    pt=pt, xy=xy, weight=weight, valid=valid)
         if table is not None:
-            dc, dp = _solve_dense(A_cc, A_cp, A_pp, b_c, b_p, img, table, image_camera, *segments, lam, held, N, K, m)
+            dc, dp = _solve_dense(A_cc, A_cp, A_pp, b_c, b_p, img, table, by_slot, image_camera, *segments, lam, held,
+                                  N, K, m)
         else:
             dc, dp = _solve(A_cc, A_cp, A_pp, b_c, b_p, img, cam, pt, *segments, lam, held, N, K, m,
                             opts.cg_iterations, opts.cg_tolerance)
@@ -431,7 +436,7 @@ def _bundle_adjust(problem: Problem, opts: BundleOptions) -> tuple[Problem, Bund
         if np.isfinite(new) and new < cost:
             rel = (cost - new) / max(cost, 1e-30)
             state, cost, lam, accepted = cand, new, max(lam / 10, 1e-10), accepted + 1
-            if rel < 1e-10:
+            if rel < 1e-6:
                 break
         else:
             lam *= 10
