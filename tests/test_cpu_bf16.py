@@ -207,6 +207,7 @@ class _Stub:
 
     def __init__(self, policy="exact"):
         self.policy = policy
+        self.cfg = argparse.Namespace(precision=policy)
 
     def with_precision(self, policy):
         return _Stub(policy)
@@ -215,7 +216,7 @@ class _Stub:
         return self
 
 
-def test_match_cli_precision_flag():
+def test_match_cli_precision_flag(monkeypatch):
     from topicfm_jax.cli.common import UserError
     from topicfm_jax.cli.main import build_parser
     from topicfm_jax.cli.match import with_precision
@@ -231,6 +232,11 @@ def test_match_cli_precision_flag():
         with_precision(stub, argparse.Namespace(precision="tf32"))
     with pytest.raises(SystemExit):
         parse(["match", "a.png", "b.png", "--precision", "tf32"])
+    # a bad TOPICFM_CPU_BF16 is a user error as soon as `fast` is asked for (exact does not read it)
+    monkeypatch.setenv(cpu_features.ENV, "maybe")
+    with pytest.raises(UserError, match="TOPICFM_CPU_BF16='maybe'"):
+        with_precision(stub, argparse.Namespace(precision="fast"))
+    assert with_precision(stub, argparse.Namespace(precision="exact")).policy == "exact"
 
 
 @pytest.mark.slow

@@ -66,13 +66,18 @@ def with_precision(matcher, args):
     model's own, `exact` unless its config says otherwise). `fast` on a CPU with bf16 units also makes
     the backbone's convolutions bfloat16 GEMMs (`topicfm_jax.precision`). Raises UserError."""
     from topicfm_jax.precision import POLICIES
+    from topicfm_jax.utils.cpu_features import CpuFeatureError, env_override
 
     name = getattr(args, "precision", None)
-    if name is None:
-        return matcher
-    if name not in POLICIES:
+    if name is not None and name not in POLICIES:
         raise UserError(f"--precision must be one of {', '.join(POLICIES)}, got {name!r}")
-    return matcher.with_precision(name)
+    m = matcher if name is None else matcher.with_precision(name)
+    if m.cfg.precision == "fast":  # a bad TOPICFM_CPU_BF16 is refused here, not mid-way through tracing
+        try:
+            env_override()
+        except CpuFeatureError as e:
+            raise UserError(str(e)) from e
+    return m
 
 
 def build_matcher(args):

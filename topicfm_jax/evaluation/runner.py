@@ -417,6 +417,14 @@ def evaluate_scenes_run(args, argv, scenes) -> list[dict]:
 def evaluate_pairs_run(args, argv, pairs, problems, extra_methods) -> dict:
     """The pair kinds (homography, pose, correspondences): every method on every pair, results.json, tables
     and pictures in --out."""
+    if getattr(args, "precision", None) == "fast":
+        from topicfm_jax.utils.cpu_features import CpuFeatureError, env_override
+
+        try:  # a bad TOPICFM_CPU_BF16 is refused before the first pair
+            env_override()
+        except CpuFeatureError as e:
+            print(f"error: {e}", file=sys.stderr)
+            raise SystemExit(2) from None
     methods, about = build_methods(args.methods, weights=args.weights,
                                    random_preset=args.preset if args.random_weights else None, seed=args.seed,
                                    scale_factors=scale_factors(args.scale_search),
