@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import sys
 import time
 from pathlib import Path
@@ -50,15 +49,20 @@ def run(args) -> dict:
     models = [setting(m, MODES) for m in args.models.split(",")]
     queries = [setting(q, ("off", "ka")) for q in args.queries.split(",")]
     proto = PROTOCOLS["sfm"]
-    matcher = apply_protocol(Matcher.default(args.preset), proto, args.resize)
+    if args.weights:  # a model folder; its matches stored under the folder's name (as eval.py stores them)
+        from topicfm_jax.evaluation.methods import load_topicfm
+
+        matcher, label = load_topicfm(weights=args.weights), args.weights
+        matcher = apply_protocol(matcher, proto, args.resize or proto.longer_side)
+    else:
+        matcher, label = apply_protocol(Matcher.default(args.preset), proto, args.resize), f"shipped:{args.preset}"
     opts = SfmOptions(merge_radius=proto.merge_radius)
     gt_model = read_model(args.gt)
     names = [n for n in list_images(args.images) if gt_model.find_image_with_name(n) is not None]
     cams, gt = gt_cameras(gt_model)
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
-    raw, info = topicfm_raw_matches(matcher, Path(args.images), names, work, f"shipped:{args.preset}",
-                                    progress=False)
+    raw, info = topicfm_raw_matches(matcher, Path(args.images), names, work, label, progress=False)
     cells = []
     for mode, uncertain in models:
         t0 = time.perf_counter()
@@ -107,6 +111,7 @@ def main(argv=None) -> int:
     p.add_argument("--models", default="none,ka,ka+ba,ka+ba:stay", help="model settings, MODE[:stay]")
     p.add_argument("--queries", default="off,ka,ka:stay", help="query settings: off, ka, ka:stay")
     p.add_argument("--preset", default="lite", help="shipped weights (default lite)")
+    p.add_argument("--weights", help="a model folder instead (its matches in --work are eval.py's)")
     p.add_argument("--resize", type=int, help="longer side for matching (default: the sfm protocol's)")
     p.add_argument("--ransac-px", type=float, default=12.0, help="absolute-pose RANSAC threshold (default 12)")
     p.add_argument("--work", default="runs/loo_refine", help="matches (resumable) and the folds' files")
@@ -121,9 +126,9 @@ def main(argv=None) -> int:
     d = run(args)
     print(table(d))
     if args.json:
-        from topicfm_jax.evaluation.multiview import finite_json
+        from topicfm_jax.utils.strict_json import write_json
 
-        Path(args.json).write_text(json.dumps(finite_json(d), indent=1))  # a failed query's errors: null
+        write_json(args.json, d)  # a failed query's errors: null
     return 0
 
 
