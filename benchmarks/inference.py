@@ -676,6 +676,12 @@ def main_cpu_bf16(a, kept: bool) -> int:
             print(verdict(name, ratios[name], target))
     print(verdict("moonshot, lite fast vs PyTorch bf16 FPN", ratios["lite_fast_vs_torch_bf16"], 1.0))
     print(f"  lite fast vs fast without the bf16 convolutions: {ratios['lite_fast_vs_old_fast']:.2f}")
+    busy = max(env["load_start"][0], os.getloadavg()[0])
+    if busy > (os.cpu_count() or 1):
+        t32, t16 = t["PyTorch FPN alone, float32"], t["PyTorch FPN alone, bf16 autocast"]
+        print(f"  CAUTION: the machine was oversubscribed (load {busy:.1f} on {os.cpu_count()} CPUs). PyTorch's OpenMP "
+              f"threads lose more than XLA's under contention (its bf16 FPN ran {t32 / t16:.2f}x its float32 one "
+              "here), so the ratios against PyTorch flatter `fast`; rerun on a quiet machine for those two.")
     if a.json:
         Path(a.json).parent.mkdir(parents=True, exist_ok=True)
         Path(a.json).write_text(json.dumps(dict(env=env, results=rows, ratios=ratios, targets=BF16_TARGETS), indent=1))
