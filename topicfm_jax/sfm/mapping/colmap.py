@@ -177,7 +177,8 @@ def write_features_and_matches(db_path: Path, ids: dict[str, int], keypoints: di
 
 
 VERIFY_CHUNK = 2000  # pairs per call of COLMAP's verification (`verify_matches`)
-MAX_IMAGES = 2147483647  # COLMAP's pair id: MAX_IMAGES * smaller image id + larger
+# COLMAP's pair id is MAX_IMAGES * smaller image id + larger (pycolmap.image_pair_to_pair_id); SQL reads it back
+MAX_IMAGES = 2147483647
 
 
 def chunk_database(db_path: Path, out_path: Path, names: set[str], pair_ids: list[int]) -> None:
@@ -241,7 +242,7 @@ def verify_matches(db_path: Path, pairs: list[Pair], work_dir: Path, max_error: 
         try:
             for k in range(0, len(pairs), VERIFY_CHUNK):
                 chunk = pairs[k:k + VERIFY_CHUNK]
-                pair_ids = [MAX_IMAGES * min(ids[a], ids[b]) + max(ids[a], ids[b]) for a, b in chunk]
+                pair_ids = [pycolmap.image_pair_to_pair_id(ids[a], ids[b]) for a, b in chunk]
                 chunk_database(db_path, chunk_db, {n for p in chunk for n in p}, pair_ids)
                 write_pairs(chunk_file, chunk)
                 with quiet_logs():
