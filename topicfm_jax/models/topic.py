@@ -17,6 +17,7 @@ with -1e9 as the reference; in training, whole seed tokens and full-attention we
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import flax.linen as nn
@@ -169,6 +170,98 @@ def gumbel_top_k(rng, theta, k):
     return ids
 
 
+# --- the TopicFormer's steps, in the order it takes them -------------------------------------------
+
+
+def training_keys(rng, plus: bool):
+    """The keys of one training call: rng -> (topic-sampling key, seed-dropout key, `drop_key(i)`).
+
+    Only TopicFM+ regularises (whole seeds and full-attention weights dropped), with keys of its own split
+    off `rng`; AAAI-23 keeps `rng` for the topic sampling. `drop_key(i)` is the attention-dropout key of
+    the i-th layer call (seed layers first, then the augmenting layers), None when nothing drops (AAAI-23,
+    or inference: rng None)."""
+    r_seeds = r_attn = None
+    if plus and rng is not None:
+        rng, r_seeds, r_attn = jax.random.split(rng, 3)
+    if r_attn is None:
+        return rng, r_seeds, lambda i: None
+    return rng, r_seeds, lambda i: jax.random.fold_in(r_attn, i)
+
+
+def topic_distribution(feat, seeds, mask, scaled: bool, precision: str):
+    """Each cell's distribution over the topics, from the backbone features (not the augmented ones).
+
+    feat [B, N, C], seeds [B, K, C], mask [B, N] -> (prob [B, N, K] float32, zero on padded cells;
+    assign [B, N] int32, the most likely topic). `scaled` (TopicFM+): the logits are divided by sqrt(C).
+    """
+    logits = jnp.einsum("bnc,bkc->bnk", feat, seeds, precision=dot_precision(precision))
+    logits = logits.astype(jnp.float32)
+    if scaled:
+        logits = logits / jnp.sqrt(jnp.float32(feat.shape[-1]))
+    prob = jax.nn.softmax(logits, axis=-1) * mask[..., None]
+    return prob, jnp.argmax(logits, axis=-1).astype(jnp.int32)
+
+
+def covisibility(prob0, prob1):
+    """theta [B, K]: how much both images show each topic. prob0 [B, L, K], prob1 [B, S, K] -> the product
+    of the two images' topic histograms (each L1-normalised), L1-normalised."""
+    theta0 = l1_normalize(prob0.sum(axis=1))
+    theta1 = l1_normalize(prob1.sum(axis=1))
+    return l1_normalize(theta0 * theta1)
+
+
+def covisible_topics(theta, k: int, rng=None):
+    """The k covisible topics of each pair: theta [B, K] -> (ids [B, k] int32, their theta [B, k]).
+
+    Inference (rng None): the top-k; training: k drawn without replacement from theta, per pair
+    (Gumbel-top-k)."""
+    if rng is None:
+        probs, ids = jax.lax.top_k(theta, k)
+    else:
+        ids = jax.vmap(gumbel_top_k, in_axes=(0, 0, None))(jax.random.split(rng, theta.shape[0]), theta, k)
+        probs = jnp.take_along_axis(theta, ids, axis=-1)
+    return ids.astype(jnp.int32), probs
+
+
+def topic_slots(assign, topk_ids, mask, dtype):
+    """The one-hot slot matrix of `segmented_linear_attention`: assign [B, N] int32, topk_ids [B, Kco],
+    mask [B, N] -> [B, N, Kco] of `dtype`, 1 where the token's topic is the k-th selected one (a token of
+    an unselected topic, or a padded one: an all-zero row)."""
+    return ((assign[..., None] == topk_ids[:, None, :]) & mask[..., None]).astype(dtype)
+
+
+def shared_topics(slots0, slots1):
+    """present [B, Kco] bool: the selected topics that hold tokens in both images. slots0 [B, L, Kco],
+    slots1 [B, S, Kco]. Only these update features (the reference's rule)."""
+    return (slots0.sum(axis=1) > 0) & (slots1.sum(axis=1) > 0)
+
+
+def blend_augmented(feat, augmented, slots, present, fix_zeroed: bool):
+    """The TopicFormer's output features of one image: feat [B, N, C] (backbone), augmented [B, N, C]
+    (after the topic transformers), slots [B, N, Kco], present [B, Kco] -> [B, N, C].
+
+    A token whose topic is selected and present in both images takes its augmented feature; a token of
+    no selected topic keeps its backbone feature. A token of a selected topic absent from the other image
+    gets zero, as in the reference (its pass-through term drops every selected-topic cell);
+    `fix_zeroed` keeps its backbone feature instead.
+    """
+    p = present.astype(slots.dtype)[:, None, :]
+    update = (slots * p).sum(-1, keepdims=True)  # [B, N, 1]: 1 where the token's topic is selected and present
+    keep = 1.0 - update if fix_zeroed else 1.0 - slots.sum(-1, keepdims=True)
+    return keep * feat + update * augmented
+
+
+def each_image(fn, args0, args1, drop_key, i: int):
+    """`fn(*args0, drop_key(i))` and `fn(*args1, drop_key(i + 1))` -> (out0, out1).
+
+    When the two images' arguments have the same shapes (L == S), it is one call on both stacked along
+    the batch ([B, ...] twice -> [2B, ...], the same math per pair) under the one key `drop_key(i)`."""
+    if all(a.shape == b.shape for a, b in zip(args0, args1, strict=True)):
+        both = fn(*(jnp.concatenate([a, b], axis=0) for a, b in zip(args0, args1, strict=True)), drop_key(i))
+        return tuple(jnp.split(both, 2))
+    return fn(*args0, drop_key(i)), fn(*args1, drop_key(i + 1))
+
+
 class TopicFormer(nn.Module):
     """feat0 [B, L, C], feat1 [B, S, C], masks [B, L] / [B, S] (True = real) -> dict of outputs.
 
@@ -181,6 +274,10 @@ class TopicFormer(nn.Module):
 
     `rng` (training): the covisible topics are sampled (Gumbel-top-k) instead of the top-k, and with
     `plus` the seed and attention dropouts act (`cfg.seed_dropout`, `cfg.attention_dropout`).
+
+    The steps (`__call__`): `refine_seeds` -> `topic_distribution` and `covisibility` -> with no sampled
+    topics, `seed_augment` (TopicFM+) or nothing (AAAI-23); else `covisible_topics` -> `topic_slots` ->
+    `augment_in_topics` -> `blend_augmented`.
     """
 
     cfg: CoarseConfig
@@ -209,119 +306,92 @@ class TopicFormer(nn.Module):
 
     def __call__(self, feat0, feat1, mask0=None, mask1=None, rng=None):
         c = self.cfg
-        B, L, C = feat0.shape
-        S = feat1.shape[1]
-        if mask0 is None:
-            mask0 = jnp.ones((B, L), bool)
-        if mask1 is None:
-            mask1 = jnp.ones((B, S), bool)
-        feat = jnp.concatenate([feat0, feat1], axis=1)
+        B, L, _ = feat0.shape
+        mask0 = jnp.ones((B, L), bool) if mask0 is None else mask0
+        mask1 = jnp.ones(feat1.shape[:2], bool) if mask1 is None else mask1
+        feat = jnp.concatenate([feat0, feat1], axis=1)  # [B, L + S, C]: the seeds see both images
         mask = jnp.concatenate([mask0, mask1], axis=1)
-        # training regularisation of TopicFM+ (its own keys: the AAAI-23 topic sampling keeps `rng`)
-        r_seeds = r_attn = None
-        if self.plus and rng is not None:
-            rng, r_seeds, r_attn = jax.random.split(rng, 3)
-        drop_key = (lambda i: None) if r_attn is None else (lambda i: jax.random.fold_in(r_attn, i))  # noqa: E731
+        rng, r_seeds, drop_key = training_keys(rng, self.plus)
 
-        # Seed (topic) tokens, refined by cross-attention to all backbone features.
-        seeds = jnp.broadcast_to(self.seed_tokens.astype(feat.dtype), (B, c.n_topics, C))
+        seeds = self.refine_seeds(feat, mask, r_seeds, drop_key)
+        prob, assign = topic_distribution(feat, seeds, mask, self.plus, self.precision)
+        prob0, prob1 = prob[:, :L], prob[:, L:]
+        theta = covisibility(prob0, prob1)
+        out = dict(seeds=seeds, prob_topics0=prob0, prob_topics1=prob1, topic_assign0=assign[:, :L],
+                   topic_assign1=assign[:, L:], theta=theta)
+        if c.n_samples == 0:  # no topic is selected
+            f0, f1 = self.seed_augment(feat0, feat1, seeds, mask0, mask1, drop_key) if self.plus else (feat0, feat1)
+            return {**out, "feat0": f0, "feat1": f1}
+
+        topk_ids, topk_probs = covisible_topics(theta, c.n_samples, rng)
+        slots0 = topic_slots(out["topic_assign0"], topk_ids, mask0, feat0.dtype)
+        slots1 = topic_slots(out["topic_assign1"], topk_ids, mask1, feat0.dtype)
+        present = shared_topics(slots0, slots1)
+        # inference: token chunks (on CPU); training: one pass (its backward is faster)
+        f0, f1 = self.augment_in_topics(feat0, feat1, slots0, slots1, rng is None and self.token_chunk > 0, drop_key)
+        fix = self.fix_zeroed_topic_features
+        return {**out, "feat0": blend_augmented(feat0, f0, slots0, present, fix),
+                "feat1": blend_augmented(feat1, f1, slots1, present, fix),
+                "topk_ids": topk_ids, "topk_probs": topk_probs, "slots0": slots0, "slots1": slots1}
+
+    def refine_seeds(self, feat, mask, r_seeds, drop_key):
+        """The seed (topic) tokens refined by cross-attention to every backbone feature of the pair.
+
+        feat [B, N, C] (both images), mask [B, N] -> seeds [B, K, C]. Linear attention takes the keys' sums
+        of all seed layers at once (`seed_key_sums`, `seed_layer`); full attention runs the layers as they
+        are. TopicFM+ training drops whole seeds first (`r_seeds`, `cfg.seed_dropout`) and attention
+        weights in the full layers (`drop_key(i)` for seed layer i).
+        """
+        c = self.cfg
+        seeds = jnp.broadcast_to(self.seed_tokens.astype(feat.dtype), (feat.shape[0], c.n_topics, feat.shape[-1]))
         if r_seeds is not None and c.seed_dropout > 0:
             seeds = drop_tokens(r_seeds, seeds, c.seed_dropout)
-        if c.attention == "linear":
-            if self.is_initializing():  # create the key kernels that seed_key_sums reads
-                for layer in self.layers:
-                    layer.k_proj(feat[:, :1])
-            mt, ksum = seed_key_sums(self.layers, feat, mask)
-            for i, layer in enumerate(self.layers):
-                seeds = seed_layer(layer, seeds, mt[:, i], ksum[:, i])
-        else:
+        if c.attention != "linear":
             for i, layer in enumerate(self.layers):
                 seeds = layer(seeds, feat, None, mask, dropout_rng=drop_key(i))
+            return seeds
+        if self.is_initializing():  # create the key kernels that seed_key_sums reads
+            for layer in self.layers:
+                layer.k_proj(feat[:, :1])
+        mt, ksum = seed_key_sums(self.layers, feat, mask)
+        for i, layer in enumerate(self.layers):
+            seeds = seed_layer(layer, seeds, mt[:, i], ksum[:, i])
+        return seeds
 
-        # Topic distribution per cell, from the backbone features (TopicFM+: scaled by 1/sqrt(C)).
-        logits = jnp.einsum("bnc,bkc->bnk", feat, seeds, precision=dot_precision(self.precision))
-        logits = logits.astype(jnp.float32)
-        if self.plus:
-            logits = logits / jnp.sqrt(jnp.float32(C))
-        prob = jax.nn.softmax(logits, axis=-1) * mask[..., None]
-        assign = jnp.argmax(logits, axis=-1).astype(jnp.int32)
-        prob0, prob1 = prob[:, :L], prob[:, L:]
-        theta0 = l1_normalize(prob0.sum(axis=1))
-        theta1 = l1_normalize(prob1.sum(axis=1))
-        theta = l1_normalize(theta0 * theta1)
+    def augment_in_topics(self, feat0, feat1, slots0, slots1, chunked: bool, drop_key):
+        """The topic transformers: self- then cross-attention, each token attending only to the tokens of
+        its own selected topic (`topic_restricted_layer`).
 
-        out = dict(
-            seeds=seeds,
-            prob_topics0=prob0,
-            prob_topics1=prob1,
-            topic_assign0=assign[:, :L],
-            topic_assign1=assign[:, L:],
-            theta=theta,
-        )
-        if c.n_samples == 0:
-            if self.plus:  # the features cross-attend to the seeds
-                f0, f1 = self.seed_augment(feat0, feat1, seeds, mask0, mask1, drop_key)
-                out.update(feat0=f0, feat1=f1)
-            else:
-                out.update(feat0=feat0, feat1=feat1)
-            return out
+        feat0 [B, L, C], feat1 [B, S, C], slots0 [B, L, Kco], slots1 [B, S, Kco] -> (f0 [B, L, C],
+        f1 [B, S, C]), meaningful on the tokens of selected topics only (`blend_augmented` keeps those).
+        `chunked`: the linear attention in token chunks (inference on CPU). Dropout keys: one per layer
+        call, after the seed layers' (self-attention in one call when L == S, see `each_image`).
+        """
+        c = self.cfg
 
-        # Covisible topics: top-k at inference, Gumbel-top-k sampling (per pair) in training.
-        if rng is None:
-            topk_probs, topk_ids = jax.lax.top_k(theta, c.n_samples)
-        else:
-            topk_ids = jax.vmap(gumbel_top_k, in_axes=(0, 0, None))(jax.random.split(rng, B), theta, c.n_samples)
-            topk_probs = jnp.take_along_axis(theta, topk_ids, axis=-1)
-        topk_ids = topk_ids.astype(jnp.int32)
+        def attend(layer, x, source, slots_x, slots_src, key):
+            return topic_restricted_layer(layer, x, source, slots_x, slots_src, c.attention, chunked,
+                                          self.token_chunk, key)
 
-        dt = feat0.dtype
-        slots0 = ((out["topic_assign0"][..., None] == topk_ids[:, None, :]) & mask0[..., None]).astype(dt)
-        slots1 = ((out["topic_assign1"][..., None] == topk_ids[:, None, :]) & mask1[..., None]).astype(dt)
-        # A selected topic updates features only if present in both images (reference rule).
-        present = (slots0.sum(axis=1) > 0) & (slots1.sum(axis=1) > 0)  # [B, Kco]
+        def self_attend(layer, x, slots, key):
+            return attend(layer, x, x, slots, slots, key)
 
+        aug, n = self.augmenting_layers(), len(self.layers)
         f0, f1 = feat0, feat1
-        # inference: token chunks (on CPU); training: one pass (its backward is faster)
-        chunked, tc = rng is None and self.token_chunk > 0, self.token_chunk
-        aug = self.augmenting_layers()
-        n = len(self.layers)  # dropout keys: one per layer call
         for t in range(c.n_topic_transformers):
-            self_layer, cross_layer = aug[2 * t], aug[2 * t + 1]
-            k = n + 4 * t
-            if L == S:  # one call over both images (the batch doubles), the same math
-                f01 = jnp.concatenate([f0, f1], axis=0)
-                s01 = jnp.concatenate([slots0, slots1], axis=0)
-                f0, f1 = jnp.split(topic_restricted_layer(self_layer, f01, f01, s01, s01, c.attention, chunked, tc,
-                                                          drop_key(k)), 2)
-            else:
-                f0 = topic_restricted_layer(self_layer, f0, f0, slots0, slots0, c.attention, chunked, tc, drop_key(k))
-                f1 = topic_restricted_layer(self_layer, f1, f1, slots1, slots1, c.attention, chunked, tc,
-                                            drop_key(k + 1))
-            f0 = topic_restricted_layer(cross_layer, f0, f1, slots0, slots1, c.attention, chunked, tc, drop_key(k + 2))
-            f1 = topic_restricted_layer(cross_layer, f1, f0, slots1, slots0, c.attention, chunked, tc, drop_key(k + 3))
-
-        p = present.astype(dt)[:, None, :]
-        upd0 = (slots0 * p).sum(-1, keepdims=True)  # token's topic is selected and present in both
-        upd1 = (slots1 * p).sum(-1, keepdims=True)
-        if self.fix_zeroed_topic_features:
-            keep0, keep1 = 1.0 - upd0, 1.0 - upd1
-        else:  # reference: selected-topic cells are always removed from the pass-through term
-            keep0 = 1.0 - slots0.sum(-1, keepdims=True)
-            keep1 = 1.0 - slots1.sum(-1, keepdims=True)
-        out.update(
-            feat0=keep0 * feat0 + upd0 * f0,
-            feat1=keep1 * feat1 + upd1 * f1,
-            topk_ids=topk_ids,
-            topk_probs=topk_probs,
-            slots0=slots0,
-            slots1=slots1,
-        )
-        return out
+            self_layer, cross_layer, k = aug[2 * t], aug[2 * t + 1], n + 4 * t
+            f0, f1 = each_image(functools.partial(self_attend, self_layer), (f0, slots0), (f1, slots1), drop_key, k)
+            f0 = attend(cross_layer, f0, f1, slots0, slots1, drop_key(k + 2))
+            f1 = attend(cross_layer, f1, f0, slots1, slots0, drop_key(k + 3))
+        return f0, f1
 
     def seed_augment(self, feat0, feat1, seeds, mask0, mask1, drop_key):
         """TopicFM+ with no sampled topics: `feat = feat_aug[t](feat, seeds)` for every augmenting layer,
         each image alone (both in one call when their token counts agree: the same math).
-        feat0 [B, L, C], feat1 [B, S, C], seeds [B, K, C] -> (feat0, feat1)."""
+        feat0 [B, L, C], feat1 [B, S, C], seeds [B, K, C] -> (feat0, feat1).
+
+        (Not `each_image`: its halves come from a split, these from two slices, whose backward passes round
+        the last layer's gradients differently; this keeps the numbers the slices always gave.)"""
         B, L = feat0.shape[:2]
         n = len(self.layers)
         f0, f1 = feat0, feat1
