@@ -51,19 +51,26 @@ class Setting:
     camera_mode: str = "auto"
 
 
-SETTINGS = [
+SETTINGS = [  # in the order they run
     Setting("none", {"mode": "none"}),
-    Setting("ka", {"mode": "ka"}),
     Setting("ka+ba", {"mode": "ka+ba"}),
+    Setting("wba", {"mode": "wba"}),
+    Setting("ka+wba", {"mode": "ka+wba"}),
+    Setting("ba", {"mode": "ba"}),
+    Setting("wba:floor0.1", {"mode": "wba", "sigma_floor_px": 0.1}),
+    Setting("wba:floor0.4", {"mode": "wba", "sigma_floor_px": 0.4}),
+    Setting("wba:scale0.5", {"mode": "wba", "loss_scale_px": 0.5}),
+    Setting("wba:scale2", {"mode": "wba", "loss_scale_px": 2.0}),
+    Setting("wba:floor10", {"mode": "wba", "sigma_floor_px": 10.0}),  # every observation weighs about the same
+    Setting("wba:l2", {"mode": "wba", "loss": "l2"}),
+    Setting("none:single", {"mode": "none"}, "single"),
+    Setting("wba:single", {"mode": "wba"}, "single"),
+    Setting("ka+ba:single", {"mode": "ka+ba"}, "single"),
+    Setting("ka", {"mode": "ka"}),
     Setting("ka+ba:sigma0.2", {"mode": "ka+ba", "max_sigma_px": 0.2}),
     Setting("ka+ba:sigma0.4", {"mode": "ka+ba", "max_sigma_px": 0.4}),
     Setting("ka+ba:stay", {"mode": "ka+ba", "uncertain": "stay"}),
-    Setting("ba", {"mode": "ba"}),
     Setting("ba:stay", {"mode": "ba", "uncertain": "stay"}),
-    Setting("ka+wba", {"mode": "ka+wba", "uncertain": "stay"}),
-    Setting("wba", {"mode": "wba", "uncertain": "stay"}),
-    Setting("none:single", {"mode": "none"}, "single"),
-    Setting("ka+ba:single", {"mode": "ka+ba"}, "single"),
 ]
 
 

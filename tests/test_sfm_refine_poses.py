@@ -31,11 +31,17 @@ def sfm(scene, sk, work, refine):
     return np.asarray(errs), out.model.compute_mean_reprojection_error()
 
 
+@pytest.fixture(scope="module")
+def noisy(scene, tmp_path_factory):
+    """(the scene keypoints with 1 px of noise, SfM's pose errors and reprojection error without a refinement)."""
+    sk, _, _ = scene_keypoints_of(scene, points=2000, seed=7, jitter=1.0)
+    return sk, *sfm(scene, sk, tmp_path_factory.mktemp("none"), RefineOptions(mode="none"))
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("mode", ["ka+ba", "ka+wba", "wba"])
-def test_each_refinement_brings_the_poses_closer_to_the_truth(scene, tmp_path, mode):
-    sk, _, _ = scene_keypoints_of(scene, points=2000, seed=7, jitter=1.0)
-    base, reproj0 = sfm(scene, sk, tmp_path / "none", RefineOptions(mode="none"))
+def test_each_refinement_brings_the_poses_closer_to_the_truth(scene, noisy, tmp_path, mode):
+    sk, base, reproj0 = noisy
     refined, reproj1 = sfm(scene, sk, tmp_path / mode, RefineOptions(mode=mode, features="image"))
     assert reproj1 < reproj0
     assert np.mean(refined) < 0.8 * np.mean(base), (np.mean(base), np.mean(refined))
