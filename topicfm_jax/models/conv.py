@@ -38,13 +38,21 @@ dots, with float32 accumulation:
 - a 1x1 conv is one GEMM; a conv with fewer than `MIN_GEMM_CIN` input channels (the 7x7 stem on a gray
   image) stays an XLA convolution in float32, as GEMMs with K = Cin would gain nothing.
 
-Tried for the stride-1 convs and measured slower on the dev CPU (lite, 2 x 240x320x64 -> 64, with
-the GELU after): im2col (one GEMM with K = 9 Cin over the stacked tap views, 1.0-1.2x the float32
-convolution: XLA:CPU concatenates slowly, and converts bf16 copies to float32 and back; as uint16 bit
-patterns 2-4x faster, still not enough), per-tap GEMMs with K = Cin accumulated (2-3x slower: nine
-skinny GEMMs and nine float32 outputs), Z in bfloat16 (2x slower: XLA rounds a float32 result),
-blocks of 8-24 rows in a `lax.map` (1.1-1.3x slower than the whole map) and XNNPACK, oneDNN or
-Eigen for the dots (no bf16 kernels there: float32 speed).
+Measured on the dev CPU (2-core EPYC, avx512_bf16, shared: load 8), each conv of the lite backbone at
+640x480 with the GELU after, one image, alternated: 621 ms in all as float32 convolutions, 432 ms as
+these GEMMs (the 1/2-resolution 3x3 convs 69-108 -> 44-64 ms, the strided ones 0.5-0.9x); the whole
+backbone of a 512x640 image 444 -> 364 ms of CPU time: the shifted sums read a product nine times the
+output (its temporaries double: 84 -> 185 MB).
+
+Tried for the stride-1 convs and measured slower (lite, 2 x 240x320x64 -> 64, with the GELU after):
+im2col (one GEMM with K = 9 Cin over the stacked tap views, 1.0-1.2x the float32 convolution: XLA:CPU
+concatenates slowly, and converts bf16 copies to float32 and back; as uint16 bit patterns faster, still
+not enough), per-tap GEMMs with K = Cin accumulated (2-3x slower: nine skinny GEMMs and nine float32
+outputs), Z in bfloat16 (2x slower: XLA rounds a float32 result), blocks of 8-24 rows in a `lax.map`
+(1.1-1.8x slower than the whole map), the horizontal taps stacked as channels and only the vertical
+ones shifted (about the same) and XNNPACK, oneDNN or Eigen for the dots (no bf16 kernels there: float32
+speed). Their gradients are JAX's own (the shifted sums' transposes and float32 GEMMs): a training step
+through them took 2.9x the float32 step, so training keeps `exact`.
 """
 
 from __future__ import annotations
