@@ -40,10 +40,11 @@ def build_matcher(args):
 def run(args) -> dict:
     from topicfm_jax.sfm.io.images import list_images, read_gray
     from topicfm_jax.sfm.keypoints.merge import scene_keypoints
+    from topicfm_jax.sfm.mapping.build import build_model
     from topicfm_jax.sfm.matching.pair_matching import match_pairs
     from topicfm_jax.sfm.matching.store import MatchStore
     from topicfm_jax.sfm.pairs.lists import exhaustive_pairs
-    from topicfm_jax.sfm.pipeline import SfmOptions, build_model, load_raw
+    from topicfm_jax.sfm.pipeline import SfmOptions, load_raw
     from topicfm_jax.sfm.protocols import PROTOCOLS
     from topicfm_jax.sfm.refinement.dense_maps import DenseMaps
     from topicfm_jax.sfm.refinement.keypoint_adjustment import align_in_image, features_at, refine_scene
@@ -81,7 +82,7 @@ def run(args) -> dict:
 
         with tempfile.TemporaryDirectory() as tmp:
             t = time.perf_counter()
-            built, _ = build_model(image_dir, names, refined, Path(tmp), SfmOptions(merge_radius=radius))
+            built = build_model(image_dir, names, refined, Path(tmp), SfmOptions(merge_radius=radius).mapping).model
             mapping_s = time.perf_counter() - t
         if built is not None:
             _, model = refine_model(built, refined, maps, opts)

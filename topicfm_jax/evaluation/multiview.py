@@ -331,11 +331,12 @@ def build_multiview_methods(args) -> tuple[list[MultiviewMethod], object, float,
     for name in [m.strip() for m in args.methods.split(",") if m.strip()]:
         if name == "topicfm":
             if args.random_weights:
-                matcher = load_topicfm(random_preset=args.preset, seed=args.seed)
+                matcher = load_topicfm(random_preset=args.preset, seed=args.seed, precision=args.precision)
                 label = f"topicfm[RANDOM-{args.preset}]"
                 weights = f"random:{args.preset}:{args.seed}"
             elif args.weights:
-                matcher, label, weights = load_topicfm(weights=args.weights), "topicfm", str(args.weights)
+                matcher = load_topicfm(weights=args.weights, precision=args.precision)
+                label, weights = "topicfm", str(args.weights)
             else:
                 raise SystemExit("method topicfm needs --weights DIR (or --random-weights --preset NAME)")
             side = proto.longer_side if args.max_size is None else min(args.max_size, proto.longer_side)

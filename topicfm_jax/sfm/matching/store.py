@@ -49,10 +49,16 @@ def shard_path(folder: str | Path, index: int, count: int) -> Path:
 
 
 def matcher_settings(matcher, weights: str) -> dict:
-    """What must agree for stored raw matches to be reused: weights, resize rule, match settings, K_co."""
+    """What must agree for stored raw matches to be reused: weights, resize rule, match settings, K_co, the
+    precision policy (and, under `fast`, whether the convolutions were bfloat16 GEMMs: a CPU with bf16 units)."""
+    from topicfm_jax.precision import uses_bf16
+
     cfg = matcher.cfg
-    return {"weights": weights, "resize": dataclasses.asdict(cfg.resize), "match": dataclasses.asdict(cfg.match),
-            "n_samples": cfg.coarse.n_samples, "compute_dtype": cfg.compute_dtype, "precision": cfg.precision}
+    out = {"weights": weights, "resize": dataclasses.asdict(cfg.resize), "match": dataclasses.asdict(cfg.match),
+           "n_samples": cfg.coarse.n_samples, "compute_dtype": cfg.compute_dtype, "precision": cfg.precision}
+    if uses_bf16(cfg, "conv"):  # only then: stores of exact matches keep their settings
+        out["bf16_convolutions"] = True
+    return out
 
 
 class MatchStore:
