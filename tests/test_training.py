@@ -526,19 +526,27 @@ def test_data_layer_errors_name_its_parameters(tmp_path):
 
 
 @pytest.mark.slow
-def test_loop_trains_saves_records_and_resumes_in_process(tmp_path, monkeypatch, capsys):
+def test_loop_trains_saves_records_and_resumes_in_process(tmp_path, monkeypatch, capsys, caplog):
     """loop.train in this process: two steps with validation and saves, the RunConfig in config.json;
     then a folder whose config.json predates the RunConfig resumes, and a stop signal lands during a
-    step (the test hook): the step finishes, the run saves there and returns 130."""
+    step (the test hook): the step finishes, the run saves there and returns 130. Its messages are
+    log records (INFO), not prints."""
+    import logging
+
     from topicfm_jax.training.loop import train
     from topicfm_jax.training.run_config import RUN_KEY, RunConfig, SetupError, recorded_run_config
 
+    caplog.set_level(logging.INFO, logger="topicfm_jax.training.loop")
     tc = TrainConfig(batch_size=2, lr=1e-3, warmup_steps=1, image_hw=(64, 96))
     run = RunConfig(steps=2, epoch_length=16, workers=1, val_pairs=1, val_every=2, save_every=1, progress=False)
     ck = tmp_path / "run"
     assert train(CFG, tc, run, ck) == 0
-    out = capsys.readouterr().out
-    assert json.loads(out.strip().splitlines()[-1])["step"] == 2
+    assert capsys.readouterr().out == ""
+
+    def said():
+        return [r.getMessage() for r in caplog.records if r.name == "topicfm_jax.training.loop"]
+
+    assert json.loads(said()[-1])["step"] == 2 and said()[-2].startswith("step 2: ")
     ckpts = TrainCheckpoints(ck)
     assert ckpts.last.all_steps() == [1, 2] and (ck / "best").is_dir()
     ckpts.close()
@@ -555,9 +563,10 @@ def test_loop_trains_saves_records_and_resumes_in_process(tmp_path, monkeypatch,
     (ck / "config.json").write_text(json.dumps(meta))
     monkeypatch.setenv("TOPICFM_TEST_SIGNAL_AT", "2:TERM")
     more = run.replace(steps=6, resume=True, val_pairs=0)
+    caplog.clear()
     assert train(CFG, tc, more, ck, command="test") == 130
-    cap = capsys.readouterr()
-    assert "resumed from step 2" in cap.out and "stopping after the step in flight" in cap.err
+    assert said()[0].startswith("resumed from step 2") and said()[-1] == "stopped at step 3: saving"
+    assert "stopping after the step in flight" in capsys.readouterr().err  # utils.stop's line
     ckpts = TrainCheckpoints(ck)
     assert ckpts.last.all_steps()[-1] == 3  # the step in flight finished, then the run saved
     ckpts.close()

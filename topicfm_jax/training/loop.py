@@ -14,6 +14,13 @@ Exit codes (train.py returns them): 0 done; 130 stopped by a signal (saved at th
 aborted by a second one (not saved); 1 an unexpected error in the loop (saved when one process can).
 Settings or inputs that stop the run before it trains raise `SetupError` (train.py: one line, 2).
 
+Messages go through the stdlib logger `topicfm_jax.training.loop` (`logger`): progress and results at INFO,
+warnings and errors at WARNING / ERROR, each message a line as train.py prints it (train.py shows INFO on
+stdout and the rest on stderr). A library user silences them with
+`logging.getLogger("topicfm_jax.training").setLevel(logging.WARNING)` (or ERROR), or routes them with a
+handler of their own; with no logging set up, Python shows only the warnings and errors. The progress bar
+is tqdm's (`RunConfig.progress`), and the metrics go to metrics.jsonl whatever the logging.
+
 Several processes (after `parallel.init_distributed`): process 0 logs, shows the progress bar and
 writes config.json / metrics.jsonl; every process validates its own copy of the weights (the same
 numbers everywhere, so all take the same checkpoint decisions) and takes part in every save,
@@ -25,7 +32,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
-import sys
+import logging
 import time
 from pathlib import Path
 from typing import Any
@@ -41,6 +48,8 @@ from topicfm_jax.training.run_config import RUN_KEY, RunConfig, SetupError
 from topicfm_jax.training.step import create_state, jit_train_step, variables_of
 from topicfm_jax.training.stop import StopRequest, test_fail_hook, test_signal_hook
 from topicfm_jax.training.validation import held_out_scores
+
+logger = logging.getLogger(__name__)
 
 PROG = "train.py"  # the name the run's messages go under
 METRICS_FILE = "metrics.jsonl"
@@ -121,7 +130,7 @@ def initial_weights(model_cfg: ModelConfig, run: RunConfig, ckpts: TrainCheckpoi
         return None
     if run.resume and ckpts.latest_step() is not None:
         if jax.process_index() == 0:
-            print(f"--resume: {workdir} has checkpoints, so --init {run.init} is not used")
+            logger.info(f"--resume: {workdir} has checkpoints, so --init {run.init} is not used")
         return None
     try:
         init_cfg, variables = load_model(run.init)
@@ -153,17 +162,18 @@ def start_state(model_cfg: ModelConfig, train_cfg: TrainConfig, run: RunConfig, 
         raise SetupError(str(e)) from None
     for bad_step, why, moved in damaged:
         if lead:
-            print(f"warning: checkpoint {ckpts.path / 'last' / str(bad_step)} does not restore ({why}); "
-                  f"moved to {moved}, going on from step {int(jax.device_get(state.step))}", file=sys.stderr)
+            logger.warning(f"warning: checkpoint {ckpts.path / 'last' / str(bad_step)} does not restore ({why}); "
+                        f"moved to {moved}, going on from step {int(jax.device_get(state.step))}")
     if lead:
         was, now = (old or {}).get("processes", 1), jax.process_count()
-        print(f"resumed from step {int(state.step)} ({workdir})"
-              + (f"; written by {was} processes, now {now}" if was != now else ""))
+        logger.info(f"resumed from step {int(state.step)} ({workdir})"
+                 + (f"; written by {was} processes, now {now}" if was != now else ""))
     return state, extra["loader"]  # a position in global batches: any process count reads on from there
 
 
 class RunLog:
-    """Process 0's reporting: the progress bar and <workdir>/metrics.jsonl (other processes: silent)."""
+    """Process 0's reporting: the progress bar, <workdir>/metrics.jsonl and the messages of the steps (through
+    `logger`, INFO); other processes: silent."""
 
     def __init__(self, workdir, run: RunConfig, initial: int):
         from tqdm import tqdm
@@ -188,7 +198,7 @@ class RunLog:
 
     def say(self, message: str) -> None:
         if self.lead:
-            self.bar.write(message)
+            logger.info(message)
 
     def close(self) -> None:
         self.bar.close()
@@ -261,17 +271,15 @@ def run_steps(progress: Progress, step_fn, loader, mesh, model_cfg, run: RunConf
             return 130
         return 0
     except KeyboardInterrupt:  # the second signal: abort at once
-        print(f"process {jax.process_index()} aborted at step {progress.step} without saving: resume from the last "
-              "checkpoint", file=sys.stderr)
+        logger.warning(f"process {jax.process_index()} aborted at step {progress.step} without saving: resume from "
+                       "the last checkpoint")
         return 130
     except Exception:  # noqa: BLE001 - anything else: keep the steps done so far, then report it
-        import traceback
-
-        traceback.print_exc()
+        logger.error(f"{PROG}: unexpected error at step {progress.step}", exc_info=True)
         saved = save_after_error(ckpts, progress, loader)
-        print(f"{PROG}: error at step {progress.step}: "
-              + (f"saved a checkpoint at step {progress.step}; fix the cause and continue with --resume" if saved
-                 else "no checkpoint could be written; resume from the last periodic one"), file=sys.stderr)
+        logger.error(f"{PROG}: error at step {progress.step}: "
+                  + (f"saved a checkpoint at step {progress.step}; fix the cause and continue with --resume" if saved
+                     else "no checkpoint could be written; resume from the last periodic one"))
         return 1
     finally:
         stop.restore()
@@ -288,7 +296,7 @@ def save_after_error(ckpts: TrainCheckpoints, progress: Progress, loader) -> boo
             save(ckpts, progress, loader)
         return True
     except Exception as e:  # noqa: BLE001
-        print(f"{PROG}: could not save after the error: {e}", file=sys.stderr)
+        logger.error(f"{PROG}: could not save after the error: {e}")
         return False
 
 
@@ -299,18 +307,19 @@ def export(model_cfg: ModelConfig, run: RunConfig, state, meta: dict) -> None:
     out = save_model(run.export, model_cfg, jax.device_get(variables_of(state)), extra={"train": meta},
                      overwrite=run.force)
     if jax.process_index() == 0:
-        print(f"exported {out}")
+        logger.info(f"exported {out}")
 
 
 def report(data: Data, progress: Progress) -> None:
-    """Process 0: photos that failed to decode, and the last training metrics as one JSON line."""
+    """Process 0: photos that failed to decode (a warning), and the last training metrics as one JSON line
+    (INFO: train.py's last line on stdout)."""
     if jax.process_index() != 0:
         return
     failures = getattr(getattr(data.source, "reader", None), "read_failures", None)
     if failures:
-        print(f"warning: skipped {len(failures)} photo(s) that failed to decode: {', '.join(sorted(failures))}",
-              file=sys.stderr)
-    print(json.dumps({"step": progress.step, **progress.metrics}))
+        logger.warning(f"warning: skipped {len(failures)} photo(s) that failed to decode: "
+                       f"{', '.join(sorted(failures))}")
+    logger.info(json.dumps({"step": progress.step, **progress.metrics}))
 
 
 def train(model_cfg: ModelConfig, train_cfg: TrainConfig, run: RunConfig, workdir, *,
