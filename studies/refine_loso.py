@@ -11,13 +11,14 @@ Date: 2026-12-25. Feeds: docs/sfm-design.md ("Leave one scene out", "Camera shar
     python -m studies.refine_loso --out ../runs/loso --settings none,ka+ba --scenes herz_jesu_p25
     python -m studies.refine_loso --out ../runs/loso --report             # the tables from the records
 
-Each scene's pairs are matched once (`sfm.matching`, resumable in OUT/<scene>/topicfm/raw_matches.h5) and
-every setting maps the same matches from scratch (`evaluation.multiview.sfm_from_scratch`: the refinement,
-COLMAP's verification and incremental mapper), one record per (scene, setting) in OUT/<scene>/<setting>.json
-(a rerun skips the records it has). COLMAP SIFT goes through the same mapper (`sift`). The selection rule
-(`choose`): among the settings that stay within 0.3 AUC of `none` at 1, 2 and 5 deg on every scene it is
-chosen on, the one with the largest smallest gain at AUC@1 over those scenes; `none` when no setting
-qualifies.
+Each scene's pairs are matched once (`sfm.matching`, resumable in OUT/<scene>/topicfm/raw_matches.h5) and every setting
+maps the same matches from scratch (`evaluation.multiview.sfm_from_scratch`: the refinement, COLMAP's verification and
+incremental mapper), one record per (scene, setting) in OUT/<scene>/<setting>.json (a rerun skips the records it has).
+The mapper is seeded and repeats itself: settings that hand it the same keypoints (no adjustment before mapping, or the
+same one, and the same cameras) share one mapping (`CachedMapping`), and differ only in the step after it. COLMAP SIFT
+goes through the same mapper (`sift`). The selection rule (`choose`): among the settings that stay within 0.3 AUC of
+`none` at 1, 2 and 5 deg on every scene it is chosen on, the one with the largest smallest gain at AUC@1 over those
+scenes; `none` when no setting qualifies.
 """
 
 from __future__ import annotations
@@ -74,6 +75,50 @@ SETTINGS = [  # in the order they run
 ]
 
 
+def mapping_key(s: Setting) -> str:
+    """What the mapper's input depends on: the keypoint adjustment before mapping (if any) and the cameras.
+    Settings with the same key map the same keypoints, so the (seeded, repeatable) mapper runs once for them."""
+    from topicfm_jax.sfm.refinement.options import RefineOptions
+
+    r = RefineOptions(**s.refine)
+    before = "none"
+    if r.before_mapping:
+        before = json.dumps({"features": r.features, "bound": r.bound_px, "max_cost": r.max_cost,
+                             "max_sigma": r.max_sigma_px, "keeps_uncertain": r.keeps_uncertain,
+                             "iterations": r.iterations}, sort_keys=True)
+    return f"{before}|{s.camera_mode}"
+
+
+class CachedMapping:
+    """The mapping step of `map_scene` (`mapping.build.build_model`'s arguments and result), run once per
+    `mapping_key` and its model kept in folder/<n>/ for the settings after it."""
+
+    def __init__(self, folder: Path, key: str):
+        self.folder, self.key = Path(folder), key
+
+    def __call__(self, image_dir, names, sk, work_dir, mopts, reference=None):
+        import hashlib
+        import shutil
+
+        from topicfm_jax.sfm.mapping.build import MappingResult, build_model
+        from topicfm_jax.sfm.mapping.colmap import read_model
+
+        d = self.folder / hashlib.sha1(self.key.encode()).hexdigest()[:12]
+        if (d / "mapping.json").exists():
+            info = json.loads((d / "mapping.json").read_text())
+            return MappingResult(read_model(d / "model"), info["verified_pairs"], info["database_s"],
+                                 info["verification_s"], info["mapping_s"])
+        out = build_model(image_dir, names, sk, work_dir, mopts, reference)
+        if out.model is not None:
+            shutil.rmtree(d, ignore_errors=True)
+            shutil.copytree(Path(work_dir) / "model", d / "model")
+            (d / "mapping.json").write_text(json.dumps({"key": self.key, "verified_pairs": out.verified_pairs,
+                                                        "database_s": out.database_s,
+                                                        "verification_s": out.verification_s,
+                                                        "mapping_s": out.mapping_s}))
+        return out
+
+
 def settings_by_name(extra: list[Setting] | None = None) -> dict[str, Setting]:
     return {s.name: s for s in SETTINGS + (extra or [])}
 
@@ -123,7 +168,8 @@ def run_scene(short: str, settings: list[Setting], out: Path, weights: str, sift
         refine = RefineOptions(**s.refine)
         opts = SfmOptions(merge_radius=proto.merge_radius, camera_mode=s.camera_mode, refine=refine)
         refiner = (maps, refine) if refine.enabled else None
-        rec = sfm_from_scratch(raw, scene.images, names, gt, work / "sfm" / s.name, opts, refiner)
+        builder = CachedMapping(work / "mapped", mapping_key(s))
+        rec = sfm_from_scratch(raw, scene.images, names, gt, work / "sfm" / s.name, opts, refiner, builder)
         write_json(out / short / f"{s.name}.json", {"scene": short, "setting": s.name, "refine": s.refine,
                                                    "camera_mode": s.camera_mode, "matching": info, "sfm": rec,
                                                    "seconds": time.perf_counter() - t0})

@@ -212,12 +212,15 @@ def scene_options(opts, refiner):
     return dataclasses.replace(opts, refine=RefineOptions(mode="none") if refiner is None else refiner[1])
 
 
-def sfm_from_scratch(raw: dict, image_dir: Path, names: list[str], gt_model, work: Path, opts, refiner=None) -> dict:
+def sfm_from_scratch(raw: dict, image_dir: Path, names: list[str], gt_model, work: Path, opts, refiner=None,
+                     builder=None) -> dict:
     """Mapping from scratch on `raw` matches (refined with `refiner`: (DenseMaps, RefineOptions)), as `reconstruct`
-    maps (`sfm.pipeline.map_scene`) -> record (model stats, AUC, seconds, the refinement's summary)."""
+    maps (`sfm.pipeline.map_scene`; `builder`: its mapping step) -> record (model stats, AUC, seconds, the
+    refinement's summary, per-image diagnostics)."""
     t0 = time.perf_counter()
     sk = scene_keypoints(raw, opts.merge_radius, opts.merge_position, opts.min_score)
-    scene = map_scene(image_dir, names, sk, work, scene_options(opts, refiner), refiner and refiner[0])
+    scene = map_scene(image_dir, names, sk, work, scene_options(opts, refiner), refiner and refiner[0],
+                      **({"builder": builder} if builder is not None else {}))
     model, refinement = scene.model, scene.refinement
     errs = relative_pose_errors(world_to_camera(model) if model is not None else {}, world_to_camera(gt_model))
     auc = error_auc(errs, AUC_THRESHOLDS_DEG)

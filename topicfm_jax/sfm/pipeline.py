@@ -96,12 +96,13 @@ class SceneModel:
 
 
 def map_scene(image_dir: Path, names: list[str], sk: SceneKeypoints, work_dir: Path, opts: SfmOptions,
-              maps: DenseMaps | None = None, reference=None, files: bool = False) -> SceneModel:
+              maps: DenseMaps | None = None, reference=None, files: bool = False, builder=build_model) -> SceneModel:
     """Steps 3-4 on scene keypoints in memory: the track refinement of `opts.refine` (dense maps `maps`,
     needed unless its mode is "none"), the mapping (`build_model` into work_dir) and, with ka+ba, the model's
     tracks adjusted (again) and bundle-adjusted (poses fixed with a `reference`). With `files`, work_dir's
     features.h5 and matches.h5 are written before the database (what a rerun after a kill finds in that order)
-    and again after a step after mapping (the keypoints the model holds)."""
+    and again after a step after mapping (the keypoints the model holds). `builder`: the mapping step
+    (`build_model`'s arguments and result; a study can hand in one that reuses a mapping of the same input)."""
     refinement = {"mode": opts.refine.mode}
     if opts.refine.before_mapping:
         sk, refinement = refine_scene(sk, maps, opts.refine)
@@ -109,7 +110,7 @@ def map_scene(image_dir: Path, names: list[str], sk: SceneKeypoints, work_dir: P
     if files:
         write_hloc(Path(work_dir), sk)
     files_s = time.perf_counter() - t
-    mapping = build_model(image_dir, names, sk, work_dir, opts.mapping, reference)
+    mapping = builder(image_dir, names, sk, work_dir, opts.mapping, reference)
     mapping.files_s = files_s
     if mapping.model is not None and opts.refine.after_mapping:
         from topicfm_jax.sfm.refinement.model_adjustment import model_keypoints, refine_model

@@ -119,6 +119,7 @@ def refine_model(model, sk: SceneKeypoints, maps: DenseMaps, opts: RefineOptions
     manager = pycolmap.ObservationManager(model)
     filtered = manager.filter_all_points3D(FILTER_MAX_REPROJ_PX, 1.5)
     filtered += manager.filter_observations_with_negative_depth()
+    model.update_point_3d_errors()  # the points' errors as the adjusted model has them (the summary reports them)
     move = np.linalg.norm(adj.positions - start, axis=1)[adj.moved & adj.keep & ~adj.uncertain]
     summary = {"tracks": tracks.num_tracks, "observations": tracks.num_observations,
                "adjusted": int(adj.moved.sum()), "uncertain": int(adj.uncertain.sum()),
