@@ -31,10 +31,10 @@ import dataclasses
 import json
 from pathlib import Path
 
-import h5py
 import numpy as np
 
 from topicfm_jax.sfm.io.hloc_files import FeaturesWriter, MatchesWriter
+from topicfm_jax.sfm.io.settings_file import SettingsFile
 from topicfm_jax.sfm.keypoints.merge import merge_points, one_to_one
 from topicfm_jax.sfm.localization.absolute_pose import QueryResult
 from topicfm_jax.sfm.pairs.lists import write_lines
@@ -86,35 +86,13 @@ def query_matches(raw: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]], ass
                         np.concatenate(scores) if scores else np.zeros(0, np.float32), np.asarray(offsets, np.int64))
 
 
-class QueryRecord:
+class QueryRecord(SettingsFile):
     """The finished queries of a localization run (module doc). Use as a context manager."""
 
+    what = "localized queries"
+
     def __init__(self, path: str | Path, settings: dict):
-        self.path = Path(path)
-        self.settings = json.loads(json.dumps(settings, sort_keys=True))
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.restarted = False
-        try:
-            self.file = h5py.File(self.path, "a")
-        except OSError:  # damaged (a kill while HDF5 wrote its metadata): start again
-            self.path.unlink()
-            self.file = h5py.File(self.path, "a")
-        old = self.file.attrs.get("settings")
-        if old is not None and json.loads(old) != self.settings:
-            self.file.close()
-            self.file = h5py.File(self.path, "w")
-            self.restarted = True
-        self.file.attrs["settings"] = json.dumps(self.settings, sort_keys=True)
-
-    def __enter__(self) -> QueryRecord:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
-    def close(self) -> None:
-        if self.file.id.valid:
-            self.file.close()
+        super().__init__(path, settings, refuse=False, damaged="restart")  # other settings: localized again
 
     def has(self, name: str, pairs: list[str] | None = None) -> bool:
         """Whether the query is recorded (and, with `pairs`, was localized from the pairs with these model

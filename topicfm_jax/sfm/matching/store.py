@@ -28,6 +28,7 @@ import numpy as np
 
 from topicfm_jax.sfm.errors import SfmInputError
 from topicfm_jax.sfm.io.hloc_files import names_to_pair
+from topicfm_jax.sfm.io.settings_file import SettingsFile
 
 MAIN_FILE = "raw_matches.h5"
 COMPRESSED = ("keypoints0", "scores")  # gzip 1 + shuffle (module doc); keypoints1 stays contiguous
@@ -61,7 +62,7 @@ def matcher_settings(matcher, weights: str) -> dict:
     return out
 
 
-class MatchStore:
+class MatchStore(SettingsFile):
     """Raw matches of pairs in an HDF5 file (see the module doc). Use as a context manager.
 
     settings: the run's settings (a JSON-able dict); a file written with other settings is refused
@@ -69,41 +70,11 @@ class MatchStore:
     compressed (the default; False writes them contiguous, as files of earlier versions).
     """
 
+    what, kind, again = "matches", "raw-match", "match again"
+
     def __init__(self, path: str | Path, settings: dict, mode: str = "a", compress: bool = True):
-        self.path = Path(path)
         self.compress = compress  # COMPRESSED datasets of new pairs gzip-compressed (module doc)
-        self.settings = json.loads(json.dumps(settings))
-        if mode != "r":
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-        try:
-            self.file = h5py.File(self.path, mode)
-        except OSError as e:
-            raise SfmInputError(f"cannot open {self.path} ({e}); if a run was killed while writing it, "
-                                "delete it and match again") from None
-        old = self.file.attrs.get("settings")
-        if old is None:
-            if mode == "r":
-                self.file.close()
-                raise SfmInputError(f"{self.path} has no settings: not a raw-match file of this package")
-            self.file.attrs["settings"] = json.dumps(self.settings, sort_keys=True)
-        else:
-            old = json.loads(old)
-            if settings and old != self.settings:
-                self.file.close()
-                diff = sorted(k for k in set(old) | set(self.settings) if old.get(k) != self.settings.get(k))
-                raise SfmInputError(f"{self.path} holds matches made with other settings ({', '.join(diff)} "
-                                    "differ); use another output folder, or delete the file to match again")
-            self.settings = old
-
-    def __enter__(self) -> MatchStore:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
-    def close(self) -> None:
-        if self.file.id.valid:
-            self.file.close()
+        super().__init__(path, settings, mode)
 
     @staticmethod
     def key(name0: str, name1: str) -> str:

@@ -22,6 +22,7 @@ import h5py
 import numpy as np
 
 from topicfm_jax.sfm.errors import SfmInputError
+from topicfm_jax.sfm.io.settings_file import SettingsFile
 
 KINDS = ("mean", "topics", "mean+topics")
 DEFAULT_KIND = "mean+topics"
@@ -75,32 +76,15 @@ def global_descriptor(feats, seeds: np.ndarray | None = None, scaled: bool = Fal
     return _unit(np.concatenate(parts)).astype(np.float32)
 
 
-class DescriptorFile:
-    """Global descriptors in hloc's global-feats.h5 layout, opened for reading and adding (`with`). The file's
-    `kind` attribute must agree with the descriptors asked for (else SfmInputError: another file or delete it)."""
+class DescriptorFile(SettingsFile):
+    """Global descriptors in hloc's global-feats.h5 layout, opened for reading and adding (`with`). A file made
+    with other settings (the descriptor kind, the weights, the resize rule) is refused: give another file or
+    delete it."""
+
+    what, kind, again = "descriptors", "global-feature", "describe the images again"
 
     def __init__(self, path: str | Path, kind: str, settings: dict | None = None):
-        self.path, self.kind = Path(path), kind
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.file = h5py.File(self.path, "a")
-        want = {"kind": kind, **(settings or {})}
-        have = {k: self.file.attrs[k] for k in want if k in self.file.attrs}
-        if len(self.file) and have != {k: str(v) for k, v in want.items()}:
-            self.file.close()
-            raise SfmInputError(f"{self.path} holds descriptors made with other settings ({have}, not {want}); "
-                                "give another file or delete it")
-        for k, v in want.items():
-            self.file.attrs[k] = str(v)
-
-    def __enter__(self) -> DescriptorFile:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
-    def close(self) -> None:
-        if self.file.id.valid:
-            self.file.close()
+        super().__init__(path, {"descriptor": kind, **(settings or {})})
 
     def __contains__(self, name: str) -> bool:
         return name in self.file and DATASET in self.file[name]
