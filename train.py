@@ -18,8 +18,8 @@ folder's config.json records all three (its "run" key: the RunConfig of training
 
 Stopping: SIGINT (Ctrl-C) or SIGTERM only asks for a stop. The step in flight finishes, then the
 run saves a checkpoint at the step reached and exits 130; with several processes, all agree at the
-next step boundary on the step to stop at and save together. A second signal aborts at once,
-without saving.
+next check (every 10 steps) on the step to stop at and save together. A second signal aborts at
+once, without saving.
 
 Messages: the library's (`logging`, logger `topicfm_jax`) are shown as plain lines while main() runs,
 INFO on stdout and warnings and errors on stderr (`terminal_messages`).

@@ -67,6 +67,41 @@ def test_distributed_flags_are_checked(tmp_path, capsys):
     assert "must be in [0, --num-processes 2)" in capsys.readouterr().err
 
 
+def test_processes_agree_on_a_stop_every_n_steps(monkeypatch):
+    """Several processes: the all-gather runs at the multiples of `every` only, and is true on every process
+    when any was signalled (the other process's flag stands in for the all-gather here); one process stops
+    at the next step, with no all-gather."""
+    from topicfm_jax.training import stop as stop_mod
+
+    others = {"signalled": False}
+    calls = []
+
+    def any_process(flag):
+        calls.append(flag)
+        return flag or others["signalled"]
+
+    monkeypatch.setattr(stop_mod, "any_process", any_process)
+    with pytest.raises(ValueError, match="every: 0 is not a positive integer"):
+        stop_mod.StopRequest(2, 0)
+    req = stop_mod.StopRequest(2, 10)
+    try:
+        assert "up to the next multiple of 10" in req.what and req.what.startswith("the step in flight")
+        assert not any(req.agreed(s) for s in range(0, 25)) and len(calls) == 3  # steps 0, 10 and 20
+        req.requested = "SIGTERM"  # signalled at step 25: the processes stop together at step 30
+        assert [s for s in range(25, 31) if req.agreed(s)] == [30] and calls[-1] is True
+        req.requested, others["signalled"] = None, True  # another process was signalled
+        assert not req.agreed(31) and req.agreed(40) and req.requested == "a signal to another process"
+    finally:
+        req.restore()
+    one = stop_mod.StopRequest(1, 10)
+    try:
+        n = len(calls)
+        one.requested = "SIGINT"
+        assert one.agreed(3) and len(calls) == n and one.what == "the step in flight, then saving"
+    finally:
+        one.restore()
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -204,8 +239,12 @@ def test_two_processes_match_one_process_and_resume(tmp_path, cache):
 
 @pytest.mark.slow
 def test_a_stop_on_one_process_stops_all_at_the_same_step(tmp_path, cache):
-    """SIGTERM to process 1 alone, while its step 1 runs: both processes finish that step, agree at the
-    next step boundary, save one checkpoint together at step 2 and exit 130; it resumes on 2 processes."""
+    """SIGTERM to process 1 alone, while its step 1 runs: both processes go on to the next stop check (step
+    STOP_CHECK_EVERY), agree there, save one checkpoint together at that step and exit 130; it resumes on 2
+    processes."""
+    from topicfm_jax.training.loop import STOP_CHECK_EVERY
+
+    at = STOP_CHECK_EVERY
     run = tmp_path / "run"
     args = ["--steps", "1000", "--save-every", "1000", "--val-pairs", "0", "--ckpt-dir", str(run)]
     with processes() as procs:
@@ -213,9 +252,9 @@ def test_a_stop_on_one_process_stops_all_at_the_same_step(tmp_path, cache):
         wait(g, tmp_path, PHASE_TIMEOUT, rc=130)
         log = {p.tag: (tmp_path / f"{p.tag}.log").read_text() for p in procs}
         assert "stopping after the step in flight" in log["stop.1"], log["stop.1"][-2000:]
-        assert "stopped at step 2: saving" in log["stop.0"], log["stop.0"][-2000:]
-        assert TrainCheckpoints(run).last.all_steps() == [2]
-        r = start("resume", 2, 1, [*args, "--resume", "--steps", "3"], tmp_path, procs, cache=cache)
+        assert f"stopped at step {at}: saving" in log["stop.0"], log["stop.0"][-2000:]
+        assert TrainCheckpoints(run).last.all_steps() == [at]
+        r = start("resume", 2, 1, [*args, "--resume", "--steps", str(at + 1)], tmp_path, procs, cache=cache)
         wait(r, tmp_path, PHASE_TIMEOUT)
-    assert "resumed from step 2" in (tmp_path / "resume.0.log").read_text()
-    assert TrainCheckpoints(run).last.all_steps() == [2, 3]
+    assert f"resumed from step {at}" in (tmp_path / "resume.0.log").read_text()
+    assert TrainCheckpoints(run).last.all_steps() == [at, at + 1]

@@ -24,7 +24,8 @@ is tqdm's (`RunConfig.progress`), and the metrics go to metrics.jsonl whatever t
 Several processes (after `parallel.init_distributed`): process 0 logs, shows the progress bar and
 writes config.json / metrics.jsonl; every process validates its own copy of the weights (the same
 numbers everywhere, so all take the same checkpoint decisions) and takes part in every save,
-restore and export; a stop signalled to any process stops all at the same step.
+restore and export; a stop signalled to any process stops all at the same step (they agree every
+`STOP_CHECK_EVERY` steps, see `stop.StopRequest`).
 """
 
 from __future__ import annotations
@@ -55,6 +56,11 @@ PROG = "train.py"  # the name the run's messages go under
 METRICS_FILE = "metrics.jsonl"
 BEST_METRIC = "val_score"  # best/ keeps the checkpoint that scores highest: held-out AUC@5, else precision
 LOG_EVERY = 10  # training metrics are logged every LOG_EVERY steps, at the first step and at the last
+# Several processes agree on a stop every STOP_CHECK_EVERY steps (one all-gather each time, instead of one a
+# step): at the steps where the host already waits for the logged metrics, so the all-gather never holds back
+# a step that could have been dispatched; a stop then waits at most STOP_CHECK_EVERY - 1 steps. One process
+# stops at the next step whatever it is.
+STOP_CHECK_EVERY = LOG_EVERY
 
 
 @dataclasses.dataclass
@@ -242,13 +248,12 @@ def run_steps(progress: Progress, step_fn, loader, mesh, model_cfg, run: RunConf
               ckpts: TrainCheckpoints, log: RunLog) -> int:
     """Steps up to run.steps with logging, validation and saves. -> 0, or 130 when stopped or aborted,
     or 1 after an unexpected error (saved first where one process can)."""
-    n_proc = jax.process_count()
     t0, first = time.time(), progress.step
-    stop = StopRequest()
+    stop = StopRequest(jax.process_count(), STOP_CHECK_EVERY)
     signal_hook, fail_hook = test_signal_hook(), test_fail_hook()
     try:
         while progress.step < run.steps:
-            if stop.agreed(n_proc):
+            if stop.agreed(progress.step):
                 break
             m = one_step(progress, step_fn, loader, mesh, signal_hook)
             step = progress.step
