@@ -65,11 +65,13 @@ def test_an_api_user_routes_the_loop_messages_to_a_handler_of_their_own():
 
 @pytest.fixture
 def train_py():
-    sys.path.insert(0, str(REPO))
-    import train
+    """train.py as a module, loaded from its path (no sys.path edit)."""
+    import importlib.util
 
-    yield train
-    sys.path.remove(str(REPO))
+    spec = importlib.util.spec_from_file_location("train_py_under_test", REPO / "train.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
 def test_train_py_prints_the_messages_as_lines(train_py, capsys):
