@@ -22,51 +22,14 @@ next check (every 10 steps) on the step to stop at and save together. A second s
 once, without saving.
 
 Messages: the library's (`logging`, logger `topicfm_jax`) are shown as plain lines while main() runs,
-INFO on stdout and warnings and errors on stderr (`terminal_messages`).
+INFO on stdout and warnings and errors on stderr (`topicfm_jax.utils.log.terminal_messages`).
 """
 
 from __future__ import annotations
 
-import contextlib
-import logging
 import sys
 
-LOGGER = "topicfm_jax"  # the package's loggers: training.loop and whatever else the run calls
-
-
-class TerminalHandler(logging.Handler):
-    """Each record as its message alone: INFO and below on stdout, WARNING and above on stderr. Written with
-    `tqdm.write`, which takes the progress bar off the terminal for the line and puts it back. The streams
-    are looked up at each record (so a replaced sys.stdout, as pytest's, gets the lines)."""
-
-    def emit(self, record: logging.LogRecord) -> None:
-        try:
-            from tqdm import tqdm
-
-            stream = sys.stdout if record.levelno < logging.WARNING else sys.stderr
-            tqdm.write(self.format(record), file=stream)
-            stream.flush()
-        except Exception:  # noqa: BLE001 - logging's rule: a failing handler reports, never raises
-            self.handleError(record)
-
-
-@contextlib.contextmanager
-def terminal_messages(name: str = LOGGER, level: int = logging.INFO):
-    """While it runs, logger `name` shows its records from `level` up on the terminal (`TerminalHandler`),
-    and only there (not also through handlers above it, such as the root one that Orbax's import sets up).
-    The logger's level, handlers and propagation are put back on exit."""
-    logger = logging.getLogger(name)
-    saved = logger.level, logger.propagate
-    handler = TerminalHandler()
-    logger.addHandler(handler)
-    logger.setLevel(level)
-    logger.propagate = False
-    try:
-        yield logger
-    finally:
-        logger.removeHandler(handler)
-        logger.setLevel(saved[0])
-        logger.propagate = saved[1]
+from topicfm_jax.utils.log import terminal_messages
 
 
 def main(argv=None) -> int:

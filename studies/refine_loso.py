@@ -64,13 +64,17 @@ SETTINGS = [  # in the order they run
     Setting("wba:scale2", {"mode": "wba", "loss_scale_px": 2.0}),
     Setting("wba:floor10", {"mode": "wba", "sigma_floor_px": 10.0}),  # every observation weighs about the same
     Setting("wba:l2", {"mode": "wba", "loss": "l2"}),
-    Setting("rba", {"mode": "wba", "bound_px": 1e-3, "sigma_floor_px": 10.0}),  # the robust adjustment alone
+    Setting("rba", {"mode": "rba"}),  # the robust adjustment alone
+    Setting("rba:scale0.5", {"mode": "rba", "loss_scale_px": 0.5}),
+    Setting("rba:scale2", {"mode": "rba", "loss_scale_px": 2.0}),
+    Setting("rba:huber", {"mode": "rba", "loss": "huber"}),
     Setting("wba:floor1", {"mode": "wba", "sigma_floor_px": 1.0}),
     Setting("wba:floor10:scale2", {"mode": "wba", "sigma_floor_px": 10.0, "loss_scale_px": 2.0}),
     Setting("wba:floor10:scale0.5", {"mode": "wba", "sigma_floor_px": 10.0, "loss_scale_px": 0.5}),
     Setting("ka+wba:floor10", {"mode": "ka+wba", "sigma_floor_px": 10.0}),
     Setting("none:single", {"mode": "none"}, "single"),
     Setting("wba:single", {"mode": "wba"}, "single"),
+    Setting("rba:single", {"mode": "rba"}, "single"),
     Setting("ka+ba:single", {"mode": "ka+ba"}, "single"),
     Setting("ka", {"mode": "ka"}),
     Setting("ka+ba:sigma0.2", {"mode": "ka+ba", "max_sigma_px": 0.2}),

@@ -114,7 +114,8 @@ def make_scene(folder: Path, n: int = 5, hw: tuple[int, int] = (240, 320), focal
     return {"images": img_dir, "gt": gt, "names": names, "K": K, "poses": poses, "hw": hw}
 
 
-def scene_keypoints_of(scene, points: int = 400, seed: int = 0, jitter: float = JITTER):
+def scene_keypoints_of(scene, points: int = 400, seed: int = 0, jitter: float = JITTER, outliers: float = 0.0,
+                       outlier_px: tuple[float, float] = (2.0, 3.5)):
     """(SceneKeypoints, true positions {name: [M, 2]}, reference mask {name: [M] bool}).
 
     Every point seen by view_0 and another camera is a track; view_0's observation is its reference (the matches with
@@ -141,6 +142,11 @@ def scene_keypoints_of(scene, points: int = 400, seed: int = 0, jitter: float = 
         index[n] = {int(p): k for k, p in enumerate(ids)}
         true = np.concatenate([proj[n][0][ids], [[w / 2, h / 2]]]).astype(np.float32)  # + one unmatched
         noisy = (true + (0.0 if n == names[0] else rng.normal(0, jitter, true.shape))).astype(np.float32)
+        if n != names[0] and outliers:  # bad observations that a geometric check at 4 px still lets through
+            bad = rng.random(len(true)) < outliers
+            angle = rng.uniform(0, 2 * np.pi, bad.sum())
+            r = rng.uniform(*outlier_px, bad.sum())
+            noisy[bad] += np.stack([r * np.cos(angle), r * np.sin(angle)], 1).astype(np.float32)
         noisy[-1] = true[-1]
         keypoints[n], truth[n] = noisy, true
         ref = np.zeros(len(true), bool)

@@ -111,7 +111,7 @@ def test_a_jpeg_cut_short_is_skipped_with_one_line_naming_it(tmp_path, caplog):
         stats = match_pairs(matcher, folder, exhaustive_pairs(names), store, progress=False)
     assert "cut.jpg" not in matcher.extracted and stats.pairs_matched == 3 and stats.pairs_skipped == 3
     assert list(stats.skipped_images) == ["cut.jpg"] and "incomplete JPEG" in stats.skipped_images["cut.jpg"]
-    err = [r.getMessage() for r in caplog.records]  # the CLI prints these as lines (utils.log.log_to_console)
+    err = [r.getMessage() for r in caplog.records]  # the CLI prints these as lines (utils.log.terminal_messages)
     assert len(err) == 1 and err[0].startswith("skip image cut.jpg: cut.jpg: ") and str(folder / "cut.jpg") in err[0]
 
 

@@ -208,11 +208,11 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     from topicfm_jax.utils.host_memory import keep_freed_memory
-    from topicfm_jax.utils.log import log_to_console
+    from topicfm_jax.utils.log import terminal_messages
 
     keep_freed_memory()  # before the first JAX computation, see host_memory
-    log_to_console()  # the library's messages on stderr, as lines between the progress bars
-    return args.func(args)
+    with terminal_messages(info_stream="stderr"):  # the library's messages: lines on stderr (stdout: the results)
+        return args.func(args)
 
 
 if __name__ == "__main__":

@@ -363,12 +363,17 @@ def options_from_args(args) -> EvalOptions:
 
 
 def main(argv=None, extra_methods: dict | None = None) -> dict:
-    """CLI entry; extra_methods ({label: method}) lets tests add methods. Returns the JSON document."""
-    args = parse_args(argv)
-    from topicfm_jax.utils.log import log_to_console
+    """CLI entry; extra_methods ({label: method}) lets tests add methods. Returns the JSON document. The
+    library's messages (the multi-view kind's lines) show on stderr while it runs (`utils.log`)."""
+    from topicfm_jax.utils.log import terminal_messages
 
+    with terminal_messages(info_stream="stderr"):
+        return _main(argv, extra_methods)
+
+
+def _main(argv=None, extra_methods: dict | None = None) -> dict:
+    args = parse_args(argv)
     keep_freed_memory()  # before the first JAX computation, see topicfm_jax.utils.host_memory
-    log_to_console()  # the library's messages (the multi-view kind's lines) on stderr
     scenes, scene_problems = collect_scenes(args)
     pairs, problems = collect_pairs(args, allow_empty=bool(scenes))
     problems += scene_problems

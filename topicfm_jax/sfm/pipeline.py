@@ -112,25 +112,36 @@ def map_scene(image_dir: Path, names: list[str], sk: SceneKeypoints, work_dir: P
     files_s = time.perf_counter() - t
     mapping = builder(image_dir, names, sk, work_dir, opts.mapping, reference)
     mapping.files_s = files_s
-    if mapping.model is not None and opts.refine.after_mapping:
-        from topicfm_jax.sfm.refinement.model_adjustment import model_keypoints, refine_model
-
-        if mapping.blocks is not None:  # the model step adjusts the whole model's tracks
-            mapping.model, mapping.blocks = colmap.read_model(Path(work_dir) / "model"), None
-        for k, model in enumerate(mapping.models):  # the largest, then the mapper's other models
-            model, summary = refine_model(model, sk, maps, opts.refine, fixed_poses=reference is not None)
-            if k == 0:
-                mapping.model, refinement["model"] = model, summary
-            else:
-                mapping.others[k - 1] = model
-                refinement.setdefault("other_models", []).append(summary)
-            sk = model_keypoints(model, sk)
-            write_model(model, model_path(work_dir, k))
-        if files:
-            t = time.perf_counter()
-            write_hloc(Path(work_dir), sk)
-            mapping.files_s += time.perf_counter() - t
+    sk = refine_models(mapping, sk, maps, opts.refine, Path(work_dir), reference, refinement)
+    if files and opts.refine.adjusts_model_keypoints and mapping.model is not None:
+        t = time.perf_counter()
+        write_hloc(Path(work_dir), sk)
+        mapping.files_s += time.perf_counter() - t
     return SceneModel(mapping, refinement, sk)
+
+
+def refine_models(mapping: MappingResult, sk: SceneKeypoints | None, maps: DenseMaps | None, refine: RefineOptions,
+                  work_dir: Path, reference, record: dict) -> SceneKeypoints | None:
+    """The step after mapping (`refine.after_mapping`) on every model of `mapping`, the largest first, each
+    written again to work_dir; its summary under record["model"] (the others' under "other_models"). -> the
+    scene keypoints as the models hold them (`sk` when the step moves no keypoint)."""
+    if mapping.model is None or not refine.after_mapping:
+        return sk
+    from topicfm_jax.sfm.refinement.model_adjustment import model_keypoints, refine_model
+
+    if mapping.blocks is not None:  # the step adjusts the whole model
+        mapping.model, mapping.blocks = colmap.read_model(work_dir / "model"), None
+    for k, model in enumerate(mapping.models):  # the largest, then the mapper's other models
+        model, summary = refine_model(model, sk, maps, refine, fixed_poses=reference is not None)
+        if k == 0:
+            mapping.model, record["model"] = model, summary
+        else:
+            mapping.others[k - 1] = model
+            record.setdefault("other_models", []).append(summary)
+        if refine.adjusts_model_keypoints:
+            sk = model_keypoints(model, sk)
+        write_model(model, model_path(work_dir, k))
+    return sk
 
 
 def reconstruct(matcher, image_dir: str | Path, out_dir: str | Path, pairs: list[Pair], names: list[str], *,
@@ -149,7 +160,7 @@ def reconstruct(matcher, image_dir: str | Path, out_dir: str | Path, pairs: list
         merge = StreamedMerge(store, [p for p in pairs if store.has(*p)], opts.merge_radius, opts.merge_position,
                               opts.min_score, out_dir / PENDING_FILE)
         usable = [n for n in names if n not in matching.skipped_images]
-        if opts.refine.enabled:  # the refinement works on the whole scene's keypoints and matches in memory
+        if opts.refine.needs_scene:  # the keypoint adjustment works on the scene's keypoints and matches in memory
             log.info("merging the keypoints of %d pairs for the track refinement", len(merge.pairs))
             sk, merge_stats = merge.in_memory()
             t_merge = time.perf_counter() - t1
@@ -159,7 +170,8 @@ def reconstruct(matcher, image_dir: str | Path, out_dir: str | Path, pairs: list
             mapping.merge, mapping.keypoints_s = merge_stats, t_merge
         else:  # streamed: features.h5, matches.h5 and the database written as the merge gives them
             mapping = build_model(image_dir, usable, merge, out_dir, opts.mapping, reference, files=True)
-            refinement = {"mode": "none"}
+            refinement = {"mode": opts.refine.mode}
+            refine_models(mapping, None, None, opts.refine, out_dir, reference, refinement)  # rba: the model alone
     summary = build_summary(names, usable, pairs, matching, mapping, refinement, opts, out_dir,
                             reference is not None, matching_s=t1 - t0, total_s=time.perf_counter() - t0)
     if mapping.model is not None:
@@ -172,4 +184,4 @@ def reconstruct(matcher, image_dir: str | Path, out_dir: str | Path, pairs: list
 
 
 __all__ = ["DEFAULT_MERGE_RADIUS", "PENDING_FILE", "SfmOptions", "load_raw", "write_hloc", "SceneModel", "map_scene",
-           "reconstruct"]
+           "refine_models", "reconstruct"]

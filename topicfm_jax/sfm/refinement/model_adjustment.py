@@ -86,10 +86,35 @@ def weighted_bundle_adjustment(model, tracks: Tracks, ids: list[int], adj, opts:
     return {"bundle": summary.to_dict(), "median_weight": float(np.median(w)) if len(w) else 0.0}
 
 
-def refine_model(model, sk: SceneKeypoints, maps: DenseMaps, opts: RefineOptions,
+def robust_bundle_adjustment(model, opts: RefineOptions, fixed_poses: bool = False) -> tuple[object, dict]:
+    """`refine --refine rba`: the model bundle-adjusted again by `bundle` with the robust loss of `opts`, every
+    observation at weight 1 and where it was matched, then COLMAP's filter of observations beyond 4 px, in
+    place -> (model, summary). COLMAP's mapper ends with a least-squares adjustment, in which the few bad
+    observations that survive its filters pull the cameras; the robust loss lets them go."""
+    from topicfm_jax.sfm.refinement.bundle import BundleOptions, bundle_adjust, problem_from_model, write_to_model
+
+    pycolmap = require_pycolmap()
+    t0 = time.perf_counter()
+    problem, pids = problem_from_model(model)
+    problem, summary = bundle_adjust(problem, BundleOptions(loss=opts.loss, loss_scale=opts.loss_scale_px,
+                                                            fixed_poses=fixed_poses,
+                                                            refine_intrinsics=not fixed_poses))
+    write_to_model(model, problem, pids)
+    manager = pycolmap.ObservationManager(model)
+    filtered = manager.filter_all_points3D(FILTER_MAX_REPROJ_PX, 1.5)
+    filtered += manager.filter_observations_with_negative_depth()
+    model.update_point_3d_errors()
+    return model, {"observations": problem.num_observations, "filtered_observations": int(filtered),
+                   "bundle": summary.to_dict(), "bundle_adjustment_s": summary.seconds,
+                   "seconds": time.perf_counter() - t0}
+
+
+def refine_model(model, sk: SceneKeypoints | None, maps: DenseMaps | None, opts: RefineOptions,
                  fixed_poses: bool = False) -> tuple[object, dict]:
     """The second adjustment (dense maps `maps`) and the bundle adjustment (module doc), in place ->
-    (model, summary)."""
+    (model, summary). With mode "rba": `robust_bundle_adjustment` alone (no `sk` or `maps` needed)."""
+    if not opts.adjusts_model_keypoints:
+        return robust_bundle_adjustment(model, opts, fixed_poses)
     pycolmap = require_pycolmap()
     t0 = time.perf_counter()
     tracks, ids = model_tracks(model, sk.scores)
@@ -143,4 +168,4 @@ def model_keypoints(model, sk: SceneKeypoints) -> SceneKeypoints:
 
 
 __all__ = ["FILTER_MAX_REPROJ_PX", "model_tracks", "model_positions", "observation_weights",
-           "weighted_bundle_adjustment", "refine_model", "model_keypoints"]
+           "weighted_bundle_adjustment", "robust_bundle_adjustment", "refine_model", "model_keypoints"]

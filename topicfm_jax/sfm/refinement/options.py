@@ -10,7 +10,7 @@ import dataclasses
 
 from topicfm_jax.sfm.errors import SfmInputError
 
-MODES = ("none", "ka", "ka+ba", "ba", "ka+wba", "wba")
+MODES = ("none", "ka", "ka+ba", "ba", "ka+wba", "wba", "rba")
 FEATURES = ("fine", "image")
 UNCERTAIN = ("stay", "leave")  # what an observation with an uncertain aligned position does
 DEFAULT_MODE = "ka+ba"  # the best on both dev scenes (docs/sfm.md)
@@ -32,7 +32,9 @@ class RefineOptions:
 
     mode: "none" (nothing), "ka" (keypoint adjustment before mapping), "ka+ba" (and, after mapping, a
     second adjustment on the model's tracks with COLMAP's bundle adjustment: `model_adjustment`), "ba" (only
-    the step after mapping: the mapper sees the keypoints as merged);
+    the step after mapping: the mapper sees the keypoints as merged), "ka+wba" / "wba" (the same with the
+    weighted, robust bundle adjustment of `bundle`, every observation kept), "rba" (after mapping, that robust
+    bundle adjustment alone: no keypoint moves, no dense map);
     features: the dense map; bound_px: the largest move of an observation; max_sigma_px: an aligned
     position with a larger standard error is uncertain (None: no limit); uncertain: what such an
     observation does, "stay" (where it was matched, in its track) or "leave" (its track); max_cost:
@@ -66,15 +68,31 @@ class RefineOptions:
 
     @property
     def after_mapping(self) -> bool:
-        """Whether the model's tracks are adjusted and bundle-adjusted after the mapping ("ka+ba", "ba", "ka+wba",
-        "wba")."""
+        """Whether the model is bundle-adjusted again after the mapping ("ka+ba", "ba", "ka+wba", "wba", "rba")."""
         return self.mode.endswith("ba")
+
+    @property
+    def adjusts_model_keypoints(self) -> bool:
+        """Whether the step after mapping first moves the model's observations in the dense maps (not "rba")."""
+        return self.after_mapping and self.mode != "rba"
+
+    @property
+    def needs_scene(self) -> bool:
+        """Whether the scene's keypoints and matches are held in memory (a keypoint adjustment before or after
+        mapping); "none" and "rba" stream them."""
+        return self.before_mapping or self.adjusts_model_keypoints
 
     @property
     def keeps_uncertain(self) -> bool:
         """Whether an uncertain observation stays in its track, where it was matched: with uncertain "stay", and
         always in the weighted modes (its weight says how uncertain it is)."""
         return self.uncertain == "stay" or self.weighted
+
+    @property
+    def robust(self) -> bool:
+        """Whether the bundle adjustment after mapping is `bundle`'s robust one ("ka+wba", "wba", "rba"), not
+        COLMAP's on the observations that stay."""
+        return self.mode.endswith("wba") or self.mode == "rba"
 
     @property
     def weighted(self) -> bool:
