@@ -1,8 +1,8 @@
 """GPU benchmark: inference in both precision policies, training throughput at the largest batch that
 fits, and the `exact` policy's parity on one fixture, in one budgeted run that writes JSON.
 
-    PYTHONPATH=. python benchmarks/gpu.py --json $OUT/gpu.json            # on the GPU machine (< 8 min)
-    PYTHONPATH=. python benchmarks/gpu.py --quick --json /tmp/gpu.json    # CPU smoke test (small preset)
+    PYTHONPATH=. python -m benchmarks.gpu --json $OUT/gpu.json            # on the GPU machine (< 8 min)
+    PYTHONPATH=. python -m benchmarks.gpu --quick --json /tmp/gpu.json    # CPU smoke test (small preset)
 
 Sections (each item checks the time left against --budget before it starts, and the JSON is
 rewritten after every item, so a run cut short keeps what it measured); they run in priority order:
@@ -39,8 +39,6 @@ import traceback
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "benchmarks"))
-sys.path.insert(0, str(ROOT))
 
 from topicfm_jax.utils.host_memory import keep_freed_memory  # noqa: E402
 
@@ -51,8 +49,8 @@ os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", "/tmp/topicfm_jax_cache")
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
-from inference import images, parse_sizes, stats, timed, xla_bytes  # noqa: E402
 
+from benchmarks.common import images, parse_sizes, stats, timed, xla_bytes  # noqa: E402
 from topicfm_jax.config import preset  # noqa: E402
 from topicfm_jax.inference.network import compiled_network  # noqa: E402
 from topicfm_jax.inference.network import variable_avals as _avals_key  # noqa: E402
@@ -168,7 +166,7 @@ def _out_of_memory(e: Exception) -> bool:
 def train_search(name: str, size, start: int, steps: int, max_tries: int, budget: Budget, min_item_s: float) -> dict:
     """Largest batch (doubling from `start`, then one try between the last fit and the first failure)
     whose training step runs; pairs/s there. Every try is kept in `tries`."""
-    from train_throughput import measure
+    from benchmarks.train_throughput import measure
 
     paths = ("gemm",) if jax.default_backend() == "cpu" else ("xla",)
     tries, best, failed = [], None, None

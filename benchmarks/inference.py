@@ -1,9 +1,9 @@
 """Inference benchmark: compile time, steady-state latency per pair, memory, stage profile, FPN ratio.
 
-    python benchmarks/inference.py                                  # outdoor, 3 sizes, batch 1 and 4
-    python benchmarks/inference.py --sizes 640x480 --batches 1,4 --runs 5 --json bench.json
-    python benchmarks/inference.py --preset small --quick           # smoke test
-    python benchmarks/inference.py --sizes 640x480 --precision fast   # the 'fast' precision policy
+    python -m benchmarks.inference                                  # outdoor, 3 sizes, batch 1 and 4
+    python -m benchmarks.inference --sizes 640x480 --batches 1,4 --runs 5 --json bench.json
+    python -m benchmarks.inference --preset small --quick           # smoke test
+    python -m benchmarks.inference --sizes 640x480 --precision fast   # the 'fast' precision policy
 
 Sizes are network input sizes W x H (multiples of 16), both images of a pair the same size, no
 padding (masks all real). Random weights (timing does not depend on them). The match buffer has
@@ -26,7 +26,7 @@ slot (`match.fine_on_valid_only=False`: the cost of a full buffer, the worst cas
     and if it ran at this machine's large-GEMM rate (`gemm_rate`, measured at start).
 Runs unchanged on CPU and GPU. Prints tables and writes JSON (--json).
 
-    python benchmarks/inference.py --matchers --manifest ../shared/data/manifest.json --json cmp.json
+    python -m benchmarks.inference --matchers --manifest ../shared/data/manifest.json --json cmp.json
 
 --matchers times whole matchers instead, on the same real pairs resized to each of --sizes (default here
 640x480): TopicFM with the shipped `lite` weights, TopicFM `outdoor` (random weights: its time only, its
@@ -38,7 +38,7 @@ compiles there). Per matcher: median and p90 ms per pair, mean matches per pair 
 (mean matches / median time). The pairs: the two photos of topicfm_jax/assets and, with --manifest, its
 homography pairs whose id matches --select (default the five `1-2` pairs of Oxford and HPatches).
 
-    python benchmarks/inference.py --cpu-bf16 --json bf16.json        # the `fast` policy on a bf16 CPU
+    python -m benchmarks.inference --cpu-bf16 --json bf16.json        # the `fast` policy on a bf16 CPU
 
 --cpu-bf16 times the `fast` precision policy against `exact` where the CPU has bfloat16 units (issue 49):
 it prints the CPU's bf16 support (`utils.cpu_features`) and the machine load, then, alternated in every
@@ -55,7 +55,7 @@ whether each target holds: lite `fast` <= 0.5x `exact` and <= 0.6x the PyTorch f
 `fast` <= 0.6x `exact` (and the moonshot: the matcher no slower than PyTorch's bf16 FPN). Exit 0 either
 way (a benchmark, not a test); the results go to --json.
 
-    python benchmarks/inference.py --cpu-bf16 --accuracy ../shared/data/manifest.json --json acc.json
+    python -m benchmarks.inference --cpu-bf16 --accuracy ../shared/data/manifest.json --json acc.json
 
 --accuracy compares the matches instead, on the manifest's homography pairs at eval.py's protocol size:
 per pair the cell pairs both policies keep and the shift of their keypoints (protocol pixels), and the
@@ -82,7 +82,6 @@ import dataclasses
 import json
 import os
 import platform
-import resource
 import sys
 import time
 from pathlib import Path
@@ -91,8 +90,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
+from benchmarks.common import (
+    compile_timed,
+    device_peak_mb,
+    host_peak_mb,
+    images,
+    parse_sizes,
+    stats,
+    timed,
+    timed_alternately,
+    xla_bytes,
+)
 from topicfm_jax.config import preset  # noqa: E402
 from topicfm_jax.inference.network import compiled_network  # noqa: E402
 from topicfm_jax.inference.network import variable_avals as _avals_key  # noqa: E402
@@ -103,83 +111,6 @@ from topicfm_jax.models.topicfm import TopicFM  # noqa: E402
 from topicfm_jax.utils.host_memory import keep_freed_memory  # noqa: E402
 
 FPN_TARGET = 1.15
-
-
-def parse_sizes(s: str) -> list[tuple[int, int]]:
-    """'640x480,896x672' -> [(W, H), ...] (multiples of 16)."""
-    out = []
-    for tok in s.split(","):
-        w, h = (int(x) for x in tok.lower().split("x"))
-        if w % 16 or h % 16:
-            raise SystemExit(f"--sizes: {tok} is not a multiple of 16 on both sides (the FPN needs it)")
-        out.append((w, h))
-    return out
-
-
-def timed(fn, args, warmup: int, runs: int) -> list[float]:
-    """Seconds per call of fn(*args), after warmup calls, each blocked until ready."""
-    return timed_alternately([(fn, args)], warmup, runs)[0]
-
-
-def timed_alternately(calls, warmup: int, runs: int) -> list[list[float]]:
-    """`timed` for several (fn, args), taking turns in each run, so that all see the same machine
-    load (ratios between them are then steadier than from separate loops)."""
-    for _ in range(warmup):
-        for fn, args in calls:
-            jax.block_until_ready(fn(*args))
-    out = [[] for _ in calls]
-    for _ in range(runs):
-        for (fn, args), ts in zip(calls, out):
-            t = time.perf_counter()
-            jax.block_until_ready(fn(*args))
-            ts.append(time.perf_counter() - t)
-    return out
-
-
-def compile_timed(fn, *args):
-    """(compiled executable, compile seconds) of jax.jit(fn) for these arguments."""
-    t = time.perf_counter()
-    exe = jax.jit(fn).lower(*args).compile()
-    return exe, time.perf_counter() - t
-
-
-def xla_bytes(exe) -> int | None:
-    try:
-        m = exe.memory_analysis()
-        return int(m.argument_size_in_bytes + m.output_size_in_bytes + m.temp_size_in_bytes
-                   - m.alias_size_in_bytes)
-    except Exception:  # noqa: BLE001 - not every backend reports it
-        return None
-
-
-def host_peak_mb() -> float:
-    r = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    return r / 1024 if sys.platform != "darwin" else r / 2**20  # KiB on Linux, bytes on macOS
-
-
-def device_peak_mb() -> float | None:
-    d = jax.devices()[0]
-    if d.platform == "cpu":
-        return None
-    try:
-        return d.memory_stats()["peak_bytes_in_use"] / 2**20
-    except Exception:  # noqa: BLE001
-        return None
-
-
-def stats(ts: list[float], batch: int) -> dict:
-    a = np.asarray(ts) / batch
-    return dict(median_ms=float(np.median(a) * 1e3), p90_ms=float(np.percentile(a, 90) * 1e3))
-
-
-def images(batch: int, h: int, w: int, seed: int = 0) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
-    """Two textured [B, H, W] float32 batches (smooth noise) and all-real [B, H/8, W/8] masks."""
-    rng = np.random.default_rng(seed)
-    small = rng.uniform(size=(2 * batch, h // 8 + 1, w // 8 + 1)).astype(np.float32)
-    big = np.repeat(np.repeat(small, 8, axis=1), 8, axis=2)[:, :h, :w]
-    big = 0.7 * big + 0.3 * rng.uniform(size=big.shape).astype(np.float32)
-    mask = jnp.ones((batch, h // 8, w // 8), bool)
-    return jnp.asarray(big[:batch]), jnp.asarray(big[batch:]), mask, mask
 
 
 def bench_one(cfg, v, w: int, h: int, batch: int, warmup: int, runs: int, stages: bool) -> dict:

@@ -1,6 +1,6 @@
 """Where a matcher stops working: homography success over a grid of in-plane rotation x zoom.
 
-    python benchmarks/invariance.py --weights topicfm_jax/weights/lite --methods topicfm,sift
+    python -m benchmarks.invariance --weights topicfm_jax/weights/lite --methods topicfm,sift
 
 Each pair is made from one held-out photo (default: `../shared/data/natural/phototourism`, photos that
 no training run of this repo reads): image0 is a centre crop of the photo resized to --size, image1
@@ -34,8 +34,6 @@ import cv2
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
 
 from topicfm_jax import geometry as geo  # noqa: E402
 from topicfm_jax.data.synthetic import list_images, read_gray, render  # noqa: E402

@@ -1,6 +1,6 @@
 """The shipped model's learning curve: dev-set homography AUC@5 against synthetic pairs seen.
 
-    python benchmarks/learning_curve.py topicfm_jax/weights/lite/history.json \
+    python -m benchmarks.learning_curve topicfm_jax/weights/lite/history.json \
         --metrics docs/lite_v2/metrics.jsonl --offset 2000 --out topicfm_jax/weights/lite/learning_curve.png
 
 history.json (kept beside the weights, one entry per evaluated phase or checkpoint):

@@ -1,9 +1,9 @@
 """Exhaustive matching of an N-image scene: features once per image (`sfm.matching.pair_matching`) against matching the
 same pairs one by one (`Matcher(image0, image1)`, the backbone twice per pair), timed in the same run.
 
-    python benchmarks/sfm_matching.py                                    # fountain-P11, shipped weights
-    python benchmarks/sfm_matching.py --images DIR --limit 6 --resize 640 --json out.json
-    python benchmarks/sfm_matching.py --random-weights --preset small --images DIR --limit 3   # smoke test
+    python -m benchmarks.sfm_matching                                    # fountain-P11, shipped weights
+    python -m benchmarks.sfm_matching --images DIR --limit 6 --resize 640 --json out.json
+    python -m benchmarks.sfm_matching --random-weights --preset small --images DIR --limit 3   # smoke test
 
 Each route runs in a fresh subprocess (so that each has its own peak memory), on the same images, the
 same pairs and the same matcher settings; each first compiles its programs on one image pair (not

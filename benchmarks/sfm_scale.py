@@ -1,9 +1,9 @@
 """SfM and localization at Aachen Day-Night v1.1's scale, after the network: a synthetic street, raw matches
 in TopicFM's pattern written into the match stores as if matched, then the real pipeline (issue 42, item 6).
 
-    python benchmarks/sfm_scale.py                     # N = 500, 2,000 and 6,697 images, each in a fresh process
-    python benchmarks/sfm_scale.py --images 500        # one size, in this process
-    python benchmarks/sfm_scale.py --images 50 --queries 20 --json out.json --work DIR
+    python -m benchmarks.sfm_scale                     # N = 500, 2,000 and 6,697 images, each in a fresh process
+    python -m benchmarks.sfm_scale --images 500        # one size, in this process
+    python -m benchmarks.sfm_scale --images 50 --queries 20 --json out.json --work DIR
 
 The scene: N cameras along a street 16 m wide between two facades 15 m high with a relief (a smooth depth
 variation of up to 0.4 m, so that no pair is planar), 0.3 m apart along it, each at 1.4-1.8 m height and

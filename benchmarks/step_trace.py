@@ -1,6 +1,6 @@
 """Where the train step's time goes, op by op: a JAX profiler trace of a few steps, summed per XLA op.
 
-    python benchmarks/step_trace.py --preset lite --size 240x320 --batch 2 --steps 3 --top 25
+    python -m benchmarks.step_trace --preset lite --size 240x320 --batch 2 --steps 3 --top 25
 
 Runs `train_throughput.step_call` (the compiled, donated train step on a fixed synthetic batch), warms
 it up, records --steps steps with `jax.profiler` (a Perfetto trace, no TensorBoard needed) and sums
@@ -24,16 +24,13 @@ import glob
 import gzip
 import json
 import re
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import jax
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-import train_throughput as tt  # noqa: E402
-
+from benchmarks import train_throughput as tt
 from topicfm_jax.config import TrainConfig, preset  # noqa: E402
 from topicfm_jax.parallel import make_mesh, shard_batch  # noqa: E402
 from topicfm_jax.utils.host_memory import keep_freed_memory  # noqa: E402

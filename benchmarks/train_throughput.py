@@ -1,7 +1,7 @@
 """Training throughput (pairs/s) of the jitted train step, per preset, on whatever devices JAX sees.
 
-    python benchmarks/train_throughput.py --presets small,lite,outdoor --size 240x320 --batch 2 --steps 5
-    python benchmarks/train_throughput.py --presets lite --profile      # + the per-stage table
+    python -m benchmarks.train_throughput --presets small,lite,outdoor --size 240x320 --batch 2 --steps 5
+    python -m benchmarks.train_throughput --presets lite --profile      # + the per-stage table
 
 Each preset's step is built once per path of the backbone's convolutions (`topicfm_jax.models.conv`,
 `PATHS`: conv_library, conv_weight_grad): `auto` (the default: on CPU Eigen's convolutions and the
@@ -24,17 +24,13 @@ import argparse
 import contextlib
 import functools
 import json
-import sys
 import time
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from inference import timed_alternately  # noqa: E402
-
+from benchmarks.common import timed_alternately
 from topicfm_jax.config import ModelConfig, TrainConfig, preset  # noqa: E402
 from topicfm_jax.data.sources import make_source  # noqa: E402
 from topicfm_jax.data.synthetic import collate  # noqa: E402

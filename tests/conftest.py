@@ -49,6 +49,8 @@ if "--xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
     _align_with_xla_defaults()  # before any test module imports `align`
 
 
+import cv2  # noqa: E402
+import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
@@ -102,3 +104,15 @@ def assert_parity(rows, must_have) -> None:
     names = {r.quantity for r in rows}
     missing = set(must_have) - names
     assert not missing, f"stages not compared: {missing}\n{table}"
+
+
+def textured_scene(h: int, w: int, seed: int):
+    """Textured uint8 gray image: blurred noise at two scales plus a few filled shapes."""
+    rng = np.random.default_rng(seed)
+    a = cv2.GaussianBlur(rng.uniform(0, 255, (h, w)).astype(np.float32), (0, 0), 3)
+    a += cv2.resize(rng.uniform(0, 255, (h // 16 + 1, w // 16 + 1)).astype(np.float32), (w, h))
+    for _ in range(12):
+        c = (int(rng.integers(0, w)), int(rng.integers(0, h)))
+        cv2.circle(a, c, int(rng.integers(4, 20)), float(rng.uniform(0, 500)), -1)
+    a = (a - a.min()) / (a.max() - a.min()) * 255
+    return a.astype(np.uint8)

@@ -51,7 +51,7 @@ RUN_BUILDER_TESTS = """
 import sys
 sys.modules["tensorflow_datasets"] = None
 import pytest
-sys.exit(pytest.main(["-q", "-p", "no:cacheprovider", "tests/test_builders.py"]))
+sys.exit(pytest.main(["-q", "-p", "no:cacheprovider", "tests/data/test_builders.py"]))
 """
 
 

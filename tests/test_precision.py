@@ -91,7 +91,7 @@ def test_bfloat16_really_computes_in_bfloat16(rows):
 # hard topics 99.3-99.7% equal, same covisible topics. The two pairs below carry the same bounds
 # with margin. (XLA:CPU computes float32 products exactly at any precision, so on a CPU the only
 # difference is the bfloat16 products; on a GPU TF32 adds its own.) On a CPU with bf16 units `fast` also
-# makes the backbone's convolutions bf16 GEMMs (tests/test_cpu_bf16.py); measured with them on the dev
+# makes the backbone's convolutions bf16 GEMMs (tests/utils/test_cpu_bf16.py); measured with them on the dev
 # CPU (avx512_bf16): graf 1-2 / boat 1-2 Jaccard 0.993 / 0.995, top-half recall 1.0, shift median
 # 0.0034 / 0.0031 px, max 0.019 / 0.021 px, hard topics 99.7% equal: the same bounds hold.
 FAST_PAIRS = ("oxford/graf/1-2", "oxford/boat/1-2")

@@ -30,7 +30,7 @@ def balanced_mean(values: jax.Array, mask: jax.Array, balance: str = "match") ->
 
     'match': `safe_mean`, every masked-in entry of the batch weighs the same (the reference), so a pair
     weighs as much as it has entries (GT matches): a 3x zoom-in with ~230 GT matches counts about 1/7 of
-    a near-identity pair with ~1,600 (`benchmarks/warp_stats.py`).
+    a near-identity pair with ~1,600 (`studies/warp_stats.py`).
     'pair': the mean of each pair's own mean, over the pairs with at least one entry: every pair of the
     batch weighs the same, whatever its overlap. Both are 0, with finite gradients, when the mask is empty.
     """

@@ -9,7 +9,7 @@ and localize_sfm read what this package writes, unchanged.
   joined by '/'), with `matches0` [N0] int32 (for each keypoint of image0 the index of its match in
   image1, -1 for none) and `matching_scores0` [N0] float32 (0 where there is no match). Both are stored
   compressed (gzip level 1 after the byte shuffle; h5py and hloc read them as any dataset): a pair has as
-  many entries as image0 has keypoints, most of them -1 and 0 (measured: `benchmarks/sfm_store.py`).
+  many entries as image0 has keypoints, most of them -1 and 0 (measured: `studies/sfm_store.py`).
 """
 
 from __future__ import annotations

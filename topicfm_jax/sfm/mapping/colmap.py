@@ -224,7 +224,7 @@ def verify_matches(db_path: Path, pairs: list[Pair], work_dir: Path, max_error: 
     VERIFY_CHUNK pairs, they go to it VERIFY_CHUNK at a time, in their order (the merge's: neighbours
     together), each chunk on a database of its own holding only its images and matches
     (`chunk_database`), its geometries copied back: memory is a chunk's, not the scene's. Each pair is
-    verified on its own: the chunks give the same geometries as one call (`tests/test_sfm_blocks.py`)."""
+    verified on its own: the chunks give the same geometries as one call (`tests/sfm/test_sfm_blocks.py`)."""
     pycolmap = require_pycolmap()
     work_dir = Path(work_dir)
     pairs_file = write_pairs(work_dir / "verified_pairs.txt", pairs)

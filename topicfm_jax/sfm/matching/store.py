@@ -8,7 +8,7 @@ which the next run computes again. The file's `settings` attribute (JSON: model,
 ...) must equal the run's, so that matches made with other settings are never mixed in.
 
 `keypoints0` and `scores` are stored compressed (gzip level 1 after the byte shuffle, one chunk per
-dataset), `keypoints1` as they are: measured on the dev scenes' real matches (`benchmarks/sfm_store.py`),
+dataset), `keypoints1` as they are: measured on the dev scenes' real matches (`studies/sfm_store.py`),
 image0's keypoints (its coarse grid, AAAI-23 TopicFM) shrink 2.5x and the scores 1.5x, image1's refined
 keypoints by 8% only; the file is about 37% smaller, for 2-4 ms more a pair to write and 0.3-0.5 ms
 to read (a pair takes 0.4-6 s to match on the CPU). Files written without compression read the same.

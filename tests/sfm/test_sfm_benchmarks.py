@@ -1,0 +1,88 @@
+"""The SfM benchmarks and studies on a small synthetic scene (tests/sfm/sfm_scene.py), each in a subprocess:
+benchmarks.sfm_matching, studies.sfm_refine and studies.loo_refine run and report sane numbers."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+@pytest.mark.slow
+def test_sfm_matching_benchmark_runs(tmp_path):
+    """benchmarks/sfm_matching.py on 3 images of the synthetic scene with random small weights: both routes
+    run on the same pairs, the staged one with one backbone pass per image."""
+    from sfm_scene import make_scene
+
+    scene = make_scene(tmp_path / "scene", n=3)
+    out = tmp_path / "sfm.json"
+    cmd = [sys.executable, "-m", "benchmarks.sfm_matching", "--images", str(scene["images"]),
+           "--limit", "3", "--resize", "160", "--random-weights", "--preset", "small", "--json", str(out)]
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "staged / one by one" in proc.stdout
+    d = json.loads(out.read_text())
+    staged, pairs = d["routes"]
+    assert (staged["route"], pairs["route"]) == ("staged", "pairs")
+    assert staged["pairs"] == pairs["pairs"] == 3 and staged["backbone_passes"] == 3 and pairs["backbone_passes"] == 6
+    assert staged["matches"] == pairs["matches"] and staged["hw"] == [112, 160]
+    assert d["ratio"] == staged["seconds"] / pairs["seconds"] > 0 and staged["peak_rss_mb"] > 0
+    assert 0 < staged["peak_cache_mb"]
+
+
+@pytest.mark.slow  # ~25 s: a subprocess that loads the model, compiles, matches and maps
+def test_sfm_refine_benchmark_runs(tmp_path):
+    """studies/sfm_refine.py on 4 images of the synthetic scene with the shipped weights at their own size
+    (320 px): matching and refinement (ka+ba) timed on the same scene, a map per image."""
+    from sfm_scene import make_scene
+
+    scene = make_scene(tmp_path / "scene", n=4)
+    out = tmp_path / "refine.json"
+    cmd = [sys.executable, "-m", "studies.sfm_refine", "--images", str(scene["images"]),
+           "--json", str(out)]
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "refinement / matching" in proc.stdout
+    d = json.loads(out.read_text())
+    assert d["pairs"] == 6 and d["matching_s"] > 0 and d["refinement"]["maps_made"] == 4
+    assert d["ratio"] == d["refinement_s"] / d["matching_s"] and d["refinement_s"] >= d["refinement_maps_s"] > 0
+    assert d["mode"] == "ka+ba" and d["mapping_s"] > 0 and d["refinement_model_s"] > 0
+    assert d["refinement_s"] == d["refinement_ka_s"] + d["refinement_model_s"]
+
+
+@pytest.mark.slow  # ~1 min: a subprocess that matches 4 images, then 2 x 4 folds
+def test_loo_refine_benchmark_separates_the_model_and_the_query(tmp_path):
+    """studies/loo_refine.py on the synthetic scene: a cell per (model setting, query setting), each with
+    every image localized once; the query settings share their fold's model, so an unrefined query gives the
+    same 2D-3D matches for it whatever the others do, and a refined query that drops uncertain points has
+    fewer than one that keeps them."""
+    from sfm_scene import make_scene
+
+    scene = make_scene(tmp_path / "scene", n=4)
+    out = tmp_path / "loo.json"
+    cmd = [sys.executable, "-m", "studies.loo_refine", "--images", str(scene["images"]),
+           "--gt", str(scene["gt"]), "--models", "none,ka+ba", "--queries", "off,ka,ka:stay",
+           "--work", str(tmp_path / "work"), "--json", str(out)]
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "| model | query off | query ka | query ka, uncertain stay |" in proc.stdout
+    d = json.loads(out.read_text())
+    cells = {(c["model"], c["query"], c["query_uncertain"]): c for c in d["cells"]}
+    assert len(cells) == 6 and d["matching"]["pairs_matched"] == 6
+    for c in cells.values():
+        assert [r["name"] for r in c["queries"]] == scene["names"] and all(r["success"] for r in c["queries"])
+        assert c["median_mm"] == pytest.approx(1000 * np.median([r["error_m"] for r in c["queries"]]))
+    for model in ("none", "ka+ba"):
+        drop, keep = cells[(model, "ka", "leave")]["queries"], cells[(model, "ka", "stay")]["queries"]
+        assert all(a["num_2d3d"] <= b["num_2d3d"] for a, b in zip(drop, keep))
+        assert sum(a["num_2d3d"] for a in drop) < sum(b["num_2d3d"] for b in keep)
+    with_none = [r["points3D"] for r in cells[("none", "off", "leave")]["queries"]]
+    assert with_none == [r["points3D"] for r in cells[("none", "ka", "stay")]["queries"]]  # one model per fold
+    bad = subprocess.run([sys.executable, "-m", "studies.loo_refine", "--images",
+                          str(scene["images"]), "--gt", str(scene["gt"]), "--models", "sometimes"],
+                         cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert bad.returncode != 0 and "unknown setting 'sometimes'" in bad.stderr
