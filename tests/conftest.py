@@ -116,3 +116,14 @@ def textured_scene(h: int, w: int, seed: int):
         cv2.circle(a, c, int(rng.integers(4, 20)), float(rng.uniform(0, 500)), -1)
     a = (a - a.min()) / (a.max() - a.min()) * 255
     return a.astype(np.uint8)
+
+
+def load_train_py():
+    """train.py (the entry point at the checkout's root) as a module, loaded from its path (no sys.path edit)."""
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[1] / "train.py"
+    spec = importlib.util.spec_from_file_location("train_py_under_test", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module

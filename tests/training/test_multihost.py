@@ -20,7 +20,7 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
-from conftest import xla_flags
+from conftest import load_train_py, xla_flags
 
 from topicfm_jax.checkpoint import TrainCheckpoints, load_model
 from topicfm_jax.data.loader import Loader
@@ -57,8 +57,7 @@ def test_loader_position_remaps_to_other_process_counts():
 
 
 def test_distributed_flags_are_checked(tmp_path, capsys):
-    sys.path.insert(0, str(REPO))
-    import train
+    train = load_train_py()
 
     argv = ["--steps", "1", "--ckpt-dir", str(tmp_path / "a")]
     assert train.main([*argv, "--num-processes", "2", "--coordinator", "127.0.0.1:1234"]) == 2

@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import xla_flags
+from conftest import load_train_py, xla_flags
 
 from topicfm_jax.checkpoint import CheckpointError, TrainCheckpoints, load_model
 from topicfm_jax.config import TrainConfig, preset
@@ -206,8 +206,7 @@ def test_exact_resume_and_checkpoint_policy(setup, tmp_path):
 
 
 def test_train_py_errors(tmp_path, capsys):
-    sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
-    import train
+    train = load_train_py()
 
     assert train.main(["--steps", "1", "--ckpt-dir", str(tmp_path / "a"), "--data-dir", str(tmp_path / "nope")]) == 2
     assert "not a directory of photos" in capsys.readouterr().err
@@ -351,8 +350,7 @@ def test_train_py_init_starts_from_a_model_folder(tmp_path, jax_cache):
 ])
 def test_train_py_refuses_invalid_settings(tmp_path, capsys, args, message):
     """Every invalid setting ends in one line and exit 2, before any training or writing."""
-    sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
-    import train
+    train = load_train_py()
 
     base = {"--steps": "3", "--ckpt-dir": str(tmp_path / "run")}
     for k, v in zip(args[::2], args[1::2]):

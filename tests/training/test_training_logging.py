@@ -8,6 +8,7 @@ from pathlib import Path
 from types import SimpleNamespace
 
 import pytest
+from conftest import load_train_py
 
 from topicfm_jax.training import loop
 
@@ -66,12 +67,7 @@ def test_an_api_user_routes_the_loop_messages_to_a_handler_of_their_own():
 @pytest.fixture
 def train_py():
     """train.py as a module, loaded from its path (no sys.path edit)."""
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("train_py_under_test", REPO / "train.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_train_py()
 
 
 def test_train_py_prints_the_messages_as_lines(train_py, capsys):
