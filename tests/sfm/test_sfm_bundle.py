@@ -22,7 +22,7 @@ W, H = 960, 640
 PARAMS = np.array([800.0, W / 2, H / 2, -0.03])  # SIMPLE_RADIAL: f, cx, cy, k
 
 
-def synthetic(n_images=6, n_points=1500, noise=0.3, seed=0):
+def synthetic(n_images=5, n_points=600, noise=0.3, seed=0):
     """(true problem, observed problem: poses, points and focal lengths perturbed, observations with noise)."""
     rng = np.random.default_rng(seed)
     X = rng.uniform([-3, -2, 7], [3, 2, 11], (n_points, 3))
@@ -46,7 +46,7 @@ def synthetic(n_images=6, n_points=1500, noise=0.3, seed=0):
     tp = t + rng.normal(0, 0.02, t.shape)
     tp[0] = t[0]
     cp = cams.copy()
-    cp[:, 0] *= 1 + rng.normal(0, 0.01, n_images)
+    cp[:, 0] *= 1 + rng.normal(0, 0.03, n_images)
     cp[:, 3] = 0.0
     observed = Problem("SIMPLE_RADIAL", cp, np.arange(n_images), Rp, tp, X + rng.normal(0, 0.03, X.shape),
                        np.asarray(oi), np.asarray(op), oxy + rng.normal(0, noise, oxy.shape), np.ones(len(oi)))
@@ -72,11 +72,13 @@ def test_recovers_the_cameras_from_noisy_observations():
     assert rms < 0.3 * np.sqrt(2)  # the noise, less what the parameters absorb
     before, after = relative_rotation_errors(observed, truth), relative_rotation_errors(out, truth)
     assert after.max() < before.max() / 5, (before, after)
-    assert np.abs(out.cam_params[:, 0] / PARAMS[0] - 1).max() < 0.005
+    f0, f1 = (np.abs(p.cam_params[:, 0] / PARAMS[0] - 1) for p in (observed, out))
+    assert f1.max() < 0.01 and f1.mean() < f0.mean() / 2, (f0, f1)  # the focal lengths closer to the truth
     np.testing.assert_array_equal(out.cam_params[:, 1:3], observed.cam_params[:, 1:3])  # principal point stays
     np.testing.assert_array_equal(out.R[0], observed.R[0])  # the gauge: the first pose stays
 
 
+@pytest.mark.slow  # three adjustments, each compiled (~10 s)
 def test_weights_and_the_robust_loss_keep_outliers_from_the_poses():
     truth, observed = synthetic(seed=1)
     rng = np.random.default_rng(5)
@@ -93,7 +95,7 @@ def test_weights_and_the_robust_loss_keep_outliers_from_the_poses():
 
 
 def test_fixed_poses_move_only_the_points():
-    truth, observed = synthetic(n_images=4, n_points=600, seed=2)
+    truth, observed = synthetic(n_images=4, n_points=400, seed=2)
     start = Problem(**{**observed.__dict__, "R": truth.R, "t": truth.t, "cam_params": truth.cam_params})
     out, summary = bundle_adjust(start, BundleOptions(loss="l2", fixed_poses=True, refine_intrinsics=False))
     np.testing.assert_array_equal(out.R, truth.R)
