@@ -102,30 +102,46 @@ def mixed_folder(root: Path, distractors: int | None) -> tuple[list[str], dict[s
         sub.mkdir(parents=True, exist_ok=True)
         co = covisible(read_model(s.gt_model))
         for n in co:
-            (sub / n).symlink_to(Path(s.images).resolve() / n)
+            if not (sub / n).is_symlink():  # a rerun in the same --work
+                (sub / n).symlink_to(Path(s.images).resolve() / n)
         prefix = f"scene/{s.id.split('/')[-1]}/"
         truth.update({prefix + n: {prefix + m for m in others} for n, others in co.items()})
     photos = [n for n in list_images(DATA / "train_photos")][:distractors]
     for n in photos:
         (root / "distractors" / n).parent.mkdir(parents=True, exist_ok=True)
-        (root / "distractors" / n).symlink_to((DATA / "train_photos" / n).resolve())
+        if not (root / "distractors" / n).is_symlink():
+            (root / "distractors" / n).symlink_to((DATA / "train_photos" / n).resolve())
     return list_images(root), truth
 
 
-def precision_recall(names: list[str], desc: np.ndarray, truth: dict[str, set[str]], k: int) -> tuple[float, float]:
+def scene_of(name: str) -> str:
+    """'scene/herz_jesu_p8/0001.jpg' -> 'herz_jesu_p8'; a distractor -> 'distractors'."""
+    parts = name.split("/")
+    return parts[1] if parts[0] == "scene" else parts[0]
+
+
+def ranking_scores(names: list[str], desc: np.ndarray, truth: dict[str, set[str]], k: int) -> dict:
+    """Each scene image's K nearest (centred descriptors, itself excluded) scored against `truth`, averaged
+    over the scene images: precision (covisible among the K), recall (of its covisible images), same_scene
+    (of its scene, covisible or not), best_precision (min(K, covisible) / K: what a perfect ranking gets),
+    and the precision per scene."""
     from topicfm_jax.sfm.retrieval.ranking import centred, top_k
 
     x = centred(desc)
     idx, _ = top_k(x, x, k, exclude_self=True)
-    p, r = [], []
+    rows = []
     for i, n in enumerate(names):
         if n not in truth:  # a distractor: no covisible images to find
             continue
         got = {names[j] for j in idx[i]}
         hit = len(got & truth[n])
-        p.append(hit / k)
-        r.append(hit / max(1, len(truth[n])))
-    return float(np.mean(p)), float(np.mean(r))
+        rows.append((scene_of(n), hit / k, hit / max(1, len(truth[n])),
+                     sum(scene_of(m) == scene_of(n) for m in got) / k, min(k, len(truth[n])) / k))
+    scenes = sorted({r[0] for r in rows})
+    mean = np.mean([r[1:] for r in rows], axis=0)
+    return {"precision": float(mean[0]), "recall": float(mean[1]), "same_scene": float(mean[2]),
+            "best_precision": float(mean[3]),
+            "per_scene": {s: float(np.mean([r[1] for r in rows if r[0] == s])) for s in scenes}}
 
 
 def ranking_seconds(n: int, d: int, k: int = 20) -> float:
@@ -142,20 +158,25 @@ def retrieval_study(matcher, root: Path, distractors: int | None) -> dict:
     from topicfm_jax.sfm.retrieval.descriptors import KINDS, global_descriptor, topic_tokens
 
     names, truth = mixed_folder(root / "mixed", distractors)
-    seeds, scaled = topic_tokens(matcher)
-    desc = {k: [] for k in KINDS}
-    t = time.perf_counter()
-    for n in names:
-        feats = matcher.extract(read_gray(root / "mixed", n), n)
-        for k in KINDS:
-            desc[k].append(global_descriptor(feats, seeds, scaled, k))
-    extract_s = time.perf_counter() - t
+    saved = root / "descriptors.npz"  # a rerun in the same --work scores them again without the network
+    if saved.exists() and list(np.load(saved)["names"]) == names:
+        with np.load(saved) as f:
+            desc, extract_s = {k: list(f[k]) for k in KINDS}, float(f["extract_s"])
+    else:
+        seeds, scaled = topic_tokens(matcher)
+        desc = {k: [] for k in KINDS}
+        t = time.perf_counter()
+        for n in names:
+            feats = matcher.extract(read_gray(root / "mixed", n), n)
+            for k in KINDS:
+                desc[k].append(global_descriptor(feats, seeds, scaled, k))
+        extract_s = time.perf_counter() - t
+        np.savez(saved, names=np.asarray(names), extract_s=extract_s, **{k: np.stack(v) for k, v in desc.items()})
     rows = []
     for kind in KINDS:
         d = np.stack(desc[kind])
         for k in KS:
-            p, r = precision_recall(names, d, truth, k)
-            rows.append({"descriptor": kind, "k": k, "precision": p, "recall": r})
+            rows.append({"descriptor": kind, "k": k, **ranking_scores(names, d, truth, k)})
     dim = len(desc["mean+topics"][0])
     return {"images": len(names), "scene_images": len(truth), "covisible_pairs": sum(map(len, truth.values())) // 2,
             "descriptor_s_per_image": extract_s / len(names), "rows": rows,
@@ -181,9 +202,10 @@ def seed_store(raw: Path, out: Path, argv: list[str]) -> None:
         f.attrs["settings"] = json.dumps(want, sort_keys=True)
 
 
-def sfm_runs(root: Path, progress: bool, raw: Path | None = None) -> list[dict]:
+def sfm_runs(root: Path, progress: bool, raw: Path | None = None, resize: int | None = None) -> list[dict]:
     """reconstruct of P25 exhaustively, then with --retrieval 5/10/20 on its raw matches (module doc); `raw`: a
-    store of the exhaustive pairs to start from (its matching time is then the store's own, not measured)."""
+    store of the exhaustive pairs to start from (its matching time is then the store's own, not measured);
+    `resize`: reconstruct's --resize (the longer side matched; default the sfm protocol's, the images' own)."""
     import contextlib
     import io
 
@@ -201,7 +223,7 @@ def sfm_runs(root: Path, progress: bool, raw: Path | None = None) -> list[dict]:
             out.mkdir(parents=True, exist_ok=True)
             shutil.copy(base / "raw_matches.h5", out / "raw_matches.h5")
         argv = ["reconstruct", str(scene.images), str(out)] + (["--retrieval", str(k)] if k else [])
-        argv += [] if progress else ["--no-progress"]
+        argv += ([] if progress else ["--no-progress"]) + (["--resize", str(resize)] if resize else [])
         if k is None and raw is not None:
             seed_store(raw, out, argv)
         t = time.perf_counter()
@@ -235,6 +257,7 @@ def main(argv=None) -> int:
     ap.add_argument("--raw-matches", help="P25's exhaustive raw_matches.h5 made with the shipped lite weights "
                                           "(e.g. by eval.py's multiview kind): reused, its matching time not measured")
     ap.add_argument("--matching-s-per-pair", type=float, help="with --raw-matches: the seconds a pair took")
+    ap.add_argument("--resize", type=int, help="the SfM runs' longer side (default: the images' own, 1536)")
     args = ap.parse_args(argv)
     from topicfm_jax import Matcher
     from topicfm_jax.sfm.protocols import PROTOCOLS, apply_protocol
@@ -250,8 +273,17 @@ def main(argv=None) -> int:
     for kind in r["descriptor_dims"]:
         cells = [f"{row['precision']:.3f} / {row['recall']:.3f}" for row in r["rows"] if row["descriptor"] == kind]
         print(f"| {kind} ({r['descriptor_dims'][kind]}) | " + " | ".join(cells) + " |")
+    best = [f"{row['best_precision']:.3f}" for row in r["rows"] if row["descriptor"] == "mean"]
+    print("| a perfect ranking | " + " | ".join(f"{b} / 1" for b in best) + " |")
+    scenes = sorted(r["rows"][0]["per_scene"])
+    print("\n| descriptor, K | same scene | " + " | ".join(f"P ({s})" for s in scenes) + " |")
+    print("|---|---|" + "---|" * len(scenes))
+    for row in r["rows"]:
+        print(f"| {row['descriptor']}, {row['k']} | {row['same_scene']:.3f} | "
+              + " | ".join(f"{row['per_scene'][s]:.3f}" for s in scenes) + " |")
     if not (args.no_sfm or args.smoke):
-        out["sfm"] = sfm_runs(work, progress=False, raw=Path(args.raw_matches) if args.raw_matches else None)
+        out["sfm"] = sfm_runs(work, progress=False, raw=Path(args.raw_matches) if args.raw_matches else None,
+                              resize=args.resize)
         if args.matching_s_per_pair:
             for row in out["sfm"]:
                 row["matching_s"] = args.matching_s_per_pair * row["num_pairs"]

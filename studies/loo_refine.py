@@ -15,7 +15,7 @@ setting (`none`, `ka`, `ka+ba`, with `:stay` for `--refine-uncertain stay`) each
 once (`evaluation.multiview.loo_folds`: the other images triangulated from their ground-truth poses, refined
 as in SfM) and its query localized with every query setting (`off`: no refinement; `ka`, `ka:stay`: the
 query's keypoints adjusted to the model's tracks, uncertain ones dropped or kept where matched). Printed:
-median / mean position error (mm) and median rotation error per cell; --json: every query's record.
+median / mean position error (mm) and median / mean rotation error per cell; --json: every query's record.
 """
 
 from __future__ import annotations
@@ -85,7 +85,8 @@ def run(args) -> dict:
             mm = 1000 * np.array([r["error_m"] for r in recs])
             cells.append({"model": mode, "model_uncertain": uncertain, "query": qmode, "query_uncertain": quncertain,
                           "median_mm": float(np.median(mm)), "mean_mm": float(np.mean(mm)),
-                          "median_deg": float(np.median([r["error_deg"] for r in recs])), "queries": recs})
+                          "median_deg": float(np.median([r["error_deg"] for r in recs])),
+                          "mean_deg": float(np.mean([r["error_deg"] for r in recs])), "queries": recs})
         print(f"model {mode}{':stay' if uncertain == 'stay' else ''}: {time.perf_counter() - t0:.0f} s",
               file=sys.stderr, flush=True)
     return {"images": str(args.images), "gt": str(args.gt), "names": names, "matching": info, "cells": cells}
@@ -102,7 +103,8 @@ def table(d: dict) -> str:
     for model in dict.fromkeys((c["model"], c["model_uncertain"]) for c in d["cells"]):
         by = {(c["query"], c["query_uncertain"]): c for c in d["cells"]
               if (c["model"], c["model_uncertain"]) == model}
-        cell = [f"{by[q]['median_mm']:.2f} / {by[q]['mean_mm']:.2f} mm, {by[q]['median_deg']:.4f} deg" for q in queries]
+        cell = [f"{by[q]['median_mm']:.2f} / {by[q]['mean_mm']:.2f} mm, {by[q]['median_deg']:.4f} / "
+                f"{by[q]['mean_deg']:.4f} deg" for q in queries]
         lines.append(f"| {label(*model)} | " + " | ".join(cell) + " |")
     return "\n".join(lines)
 

@@ -13,7 +13,7 @@ In one process, on the images' exhaustive pairs, with the `sfm` protocol (or --r
 on one pair and on a dense map of one image (not timed); then the whole scene is matched into a fresh store
 (`sfm.matching.pair_matching.match_pairs`, timed), the keypoints merged (`sfm.keypoints.merge`, timed apart) and refined
 (`sfm.refinement.keypoint_adjustment.refine_scene` with fresh dense maps: the tracks, one backbone pass per image for
-its map, the alignment; timed, with the maps' share apart); with `--refine ka+ba` (the default) the refined keypoints
+its map, the alignment; timed, with the maps' share apart); with `--refine ka+ba` (the study's default) the refined keypoints
 are then mapped (COLMAP, timed apart, not refinement) and the model's tracks adjusted again and bundle-adjusted
 (`sfm.refinement.model_adjustment`, timed as refinement). Printed: both times, their ratio, and how far the keypoints
 moved (median, 95th percentile) with the observations that left their tracks. Run it with nothing else on the machine.
@@ -107,14 +107,10 @@ def main(argv=None) -> int:
     ap.add_argument("--resize", type=int, help="longer side for matching (default: the sfm protocol's)")
     ap.add_argument("--preset", help="preset of the shipped weights or of --random-weights")
     ap.add_argument("--random-weights", action="store_true", help="random weights (smoke test only)")
-    ap.add_argument("--refine", default=None, help="refinement mode: ka or ka+ba (default: reconstruct's)")
+    ap.add_argument("--refine", default="ka+ba", choices=["ka", "ka+ba"],
+                    help="the keypoint adjustment timed: ka, or ka+ba (default, and the model step after mapping)")
     ap.add_argument("--json", help="write the numbers here")
     args = ap.parse_args(argv)
-    from topicfm_jax.sfm.refinement.options import DEFAULT_MODE
-
-    args.refine = args.refine or DEFAULT_MODE
-    if args.refine not in ("ka", "ka+ba"):
-        ap.error(f"--refine must be ka or ka+ba, got {args.refine!r}")
     d = run(args)
     r = d["refinement"]
     print(f"{d['images']} images, {d['pairs']} pairs, {d['matches']} matches (compile {d['compile_s']:.1f} s, "

@@ -20,11 +20,13 @@ def test_covisibility_from_ground_truth_cameras():
 
 
 def test_precision_and_recall_of_a_ranking():
-    names = ["s/a", "s/b", "s/c", "d/x", "d/y"]
-    truth = {"s/a": {"s/b", "s/c"}, "s/b": {"s/a", "s/c"}, "s/c": {"s/a", "s/b"}}
+    names = ["scene/s/a", "scene/s/b", "scene/s/c", "distractors/x", "distractors/y"]
+    a, b, c = names[:3]
+    truth = {a: {b, c}, b: {a, c}, c: {a, b}}
     desc = np.array([[1.0, 0.0, 0.1], [0.9, 0.1, 0.0], [0.95, 0.0, 0.05], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
-    p, r = retrieval.precision_recall(names, desc, truth, 2)
-    assert (p, r) == (1.0, 1.0)  # each scene image finds the other two; the distractors are not scored
-    p, r = retrieval.precision_recall(names, desc, truth, 4)
-    assert p == 0.5 and r == 1.0
+    s = retrieval.ranking_scores(names, desc, truth, 2)
+    assert (s["precision"], s["recall"], s["same_scene"]) == (1.0, 1.0, 1.0)  # the distractors are not scored
+    s = retrieval.ranking_scores(names, desc, truth, 4)
+    assert s["precision"] == 0.5 and s["recall"] == 1.0 and s["best_precision"] == 0.5
+    assert s["per_scene"] == {"s": 0.5}
     assert retrieval.ranking_seconds(300, 16) > 0  # it runs (the benchmark prints the 10,000-image time)

@@ -55,15 +55,16 @@ def read_matches(path):
     return out
 
 
-@pytest.mark.slow  # ~16 s: three reconstructions
-def test_refine_none_writes_the_merge_unchanged_and_ka_moves_keypoints(scene, tmp_path, capsys):
-    none, ka, kaba = tmp_path / "none", tmp_path / "ka", tmp_path / "kaba"
+@pytest.mark.slow  # ~20 s: four reconstructions
+def test_refine_none_writes_the_merge_unchanged_ka_moves_keypoints_and_rba_only_the_model(scene, tmp_path, capsys):
+    none, ka, kaba, rba = tmp_path / "none", tmp_path / "ka", tmp_path / "kaba", tmp_path / "rba"
     raw = jittered_matches(scene, none, argv(scene, none, "--refine", "none"))
-    jittered_matches(scene, ka, argv(scene, ka))
-    jittered_matches(scene, kaba, argv(scene, kaba))
+    for out in (ka, kaba, rba):
+        jittered_matches(scene, out, argv(scene, out))
     assert cli(argv(scene, none, "--refine", "none")) == 0
     assert cli(argv(scene, ka, "--refine", "ka")) == 0
-    assert cli(argv(scene, kaba)) == 0  # the default: ka+ba
+    assert cli(argv(scene, kaba, "--refine", "ka+ba")) == 0
+    assert cli(argv(scene, rba)) == 0  # the default: rba
     capsys.readouterr()
     # none: features.h5 holds exactly the keypoint merge of the raw matches, matches.h5 its index matches
     from topicfm_jax.sfm.io.hloc_files import names_to_pair
@@ -102,6 +103,14 @@ def test_refine_none_writes_the_merge_unchanged_and_ka_moves_keypoints(scene, tm
     for im in model.images.values():
         np.testing.assert_allclose(np.array([p.xy for p in im.points2D]), final[im.name] + 0.5, atol=1e-4)
     assert s_kaba["registered"] == 4 and s_kaba["mean_reprojection_error"] <= s_ka["mean_reprojection_error"] + 0.02
+    # rba (the default): the model bundle-adjusted robustly, no keypoint moved, every observation kept
+    s_rba = json.loads((rba / "summary.json").read_text())
+    b = s_rba["refinement"]["model"]["bundle"]
+    assert s_rba["options"]["refine"]["mode"] == "rba" and b["final_cost"] < b["initial_cost"]
+    assert "maps_made" not in s_rba["refinement"]  # no dense map
+    for n, k in read_features(rba / "features.h5").items():
+        np.testing.assert_array_equal(k, feats[n])  # the merge as it is, as with none
+    assert s_rba["registered"] == 4 and s_rba["mean_reprojection_error"] <= s_none["mean_reprojection_error"] + 0.02
 
 
 @pytest.mark.parametrize("extra, flag", [(["--refine", "sometimes"], "--refine"),

@@ -47,3 +47,16 @@ def test_each_refinement_brings_the_poses_closer_to_the_truth(scene, noisy, tmp_
     assert np.mean(refined) < 0.8 * np.mean(base), (np.mean(base), np.mean(refined))
     auc0, auc1 = (error_auc(e, (1, 2))["auc@1"] for e in (base, refined))
     assert auc1 > auc0, (auc0, auc1)
+
+
+@pytest.mark.slow
+def test_the_robust_adjustment_keeps_outliers_from_the_poses(scene, tmp_path):
+    """The default (`rba`): keypoints with a known heavy-tailed noise (0.3 px Gaussian, and 10% of the observations
+    off by 2-3.5 px, which the mapper's 4 px filter lets through): the robust bundle adjustment after mapping must
+    bring the poses closer to the truth than the mapper's own least squares."""
+    sk, _, _ = scene_keypoints_of(scene, points=2000, seed=7, jitter=0.3, outliers=0.1)
+    base, reproj0 = sfm(scene, sk, tmp_path / "none", RefineOptions(mode="none"))
+    refined, reproj1 = sfm(scene, sk, tmp_path / "rba", RefineOptions(mode="rba"))
+    assert reproj1 < reproj0
+    assert np.mean(refined) < 0.8 * np.mean(base), (np.mean(base), np.mean(refined))
+    assert np.median(refined) < 0.8 * np.median(base), (np.median(base), np.median(refined))

@@ -353,10 +353,11 @@ def add_commands(sub) -> None:
     r.add_argument("--merge-radius", type=float, help="merge keypoints closer than this (px; default: protocol's)")
     r.add_argument("--camera-mode", default="auto", choices=["auto", "single", "per_image"],
                    help="COLMAP cameras for a reconstruction from scratch (default auto, as hloc)")
-    add_refine_options(r, "none, ka (keypoint adjustment along the tracks before mapping), ka+ba (and after "
-                       "mapping the model's tracks again with COLMAP's bundle adjustment), ba (only the step after "
-                       "mapping), ka+wba and wba (the same with a weighted, robust bundle adjustment that keeps "
-                       "every observation)", DEFAULT_MODE)
+    add_refine_options(r, "rba (after mapping, a robust bundle adjustment of the model: Cauchy loss, every "
+                       "observation kept), none, ka (keypoint adjustment along the tracks before mapping), ka+ba "
+                       "(and after mapping the model's tracks again with COLMAP's bundle adjustment), ba (only the "
+                       "step after mapping), ka+wba and wba (the same with the robust bundle adjustment, each "
+                       "observation weighted by its certainty); docs/sfm.md", DEFAULT_MODE)
     add_model_options(r)
     add_shard_options(r, None)
     r.set_defaults(func=cmd_reconstruct)

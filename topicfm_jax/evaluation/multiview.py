@@ -57,7 +57,7 @@ DESCRIPTION = (
     "  relative-pose AUC@1/2/5/10/20 deg over all pairs (an unregistered image fails its pairs). Leave-one-out\n"
     "  localization (the others triangulated from their GT poses): recall at (0.25 m, 2 deg), (0.5 m, 5 deg),\n"
     "  (5 m, 10 deg) and median errors. SIFT is COLMAP's, through the same mapper and localizer. --refine\n"
-    "  none,ka,ka+ba: TopicFM's track refinement (sfm.refinement), each mode a row from the same matches.")
+    "  none,rba,ka+ba: TopicFM's track refinement (sfm.refinement), each mode a row from the same matches.")
 
 
 def relative_pose_errors(est: dict, gt: dict) -> list[float]:

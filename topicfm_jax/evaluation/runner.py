@@ -322,7 +322,7 @@ def parse_args(argv=None):
                     help="multiview scenes: keypoint merge radius in px (default: the sfm protocol's)")
     ap.add_argument("--refine", default=None, metavar="MODES",
                     help="multiview scenes: comma list of TopicFM's track refinements, each a row from the same "
-                         "matches (none, ka, ka+ba; default: reconstruct's default, ka+ba)")
+                         "matches (none, rba, ka, ka+ba, ...; default: reconstruct's default, rba)")
     ap.add_argument("--no-progress", action="store_true")
     ap.add_argument("--strict", action="store_true",
                     help="refuse to run (exit 2) when any pair has a problem, instead of skipping it")

@@ -3,15 +3,16 @@
 1. matching (`matching.pair_matching.match_pairs` into `OUT/raw_matches.h5`; a rerun skips the pairs done);
 2. keypoints: the merge of `keypoints.merge.scene_keypoints` (merge radius `merge_radius`), read from the
    store image by image (`keypoints.stream`);
-3. refinement (optional, `opts.refine`): the scene's keypoints and matches held in memory for the track
-   refinement (`refinement.keypoint_adjustment.refine_scene`);
+3. refinement before mapping (the modes that start with "ka", `opts.refine`): the scene's keypoints and
+   matches held in memory for the track refinement (`refinement.keypoint_adjustment.refine_scene`);
 4. mapping (`mapping.build.build_model`): `OUT/database.db` (images, our keypoints and matches, COLMAP's
    two-view verification), then pycolmap's incremental mapper, or with a reference model (known poses and
-   intrinsics) triangulation only, as hloc's triangulation step -> `OUT/model/` (binary COLMAP model); with
-   `--refine ka+ba` (or `ba`) the model's tracks adjusted and bundle-adjusted (`refinement.model_adjustment`).
-   `OUT/features.h5` and `OUT/matches.h5` (hloc's layout) hold the keypoints the model uses. Without a
-   refinement, steps 2 and 4 are one stream: each image's keypoints and each pair's matches go to the files
-   and the database as the merge gives them, and nothing of the scene is held;
+   intrinsics) triangulation only, as hloc's triangulation step -> `OUT/model/` (binary COLMAP model); then
+   the step after mapping (`refinement.model_adjustment`): with `--refine rba` (the default) the robust
+   bundle adjustment of the model alone, with `ka+ba` / `ba` / `wba` the model's tracks adjusted first.
+   `OUT/features.h5` and `OUT/matches.h5` (hloc's layout) hold the keypoints the model uses. Unless a mode
+   moves keypoints (`none`, `rba`), steps 2 and 4 are one stream: each image's keypoints and each pair's
+   matches go to the files and the database as the merge gives them, and nothing of the scene is held;
 5. `OUT/summary.json` (`summary.build_summary`) and `OUT/model.png` (a top view).
 
 `map_scene` is steps 3-4 on scene keypoints in memory: what the evaluation's multi-view kind runs too.

@@ -13,7 +13,7 @@ from topicfm_jax.sfm.errors import SfmInputError
 MODES = ("none", "ka", "ka+ba", "ba", "ka+wba", "wba", "rba")
 FEATURES = ("fine", "image")
 UNCERTAIN = ("stay", "leave")  # what an observation with an uncertain aligned position does
-DEFAULT_MODE = "ka+ba"  # the best on both dev scenes (docs/sfm.md)
+DEFAULT_MODE = "rba"  # chosen leave-one-scene-out over the three dev scenes (docs/sfm-design.md)
 DEFAULT_QUERY_MODE = "ka"  # localize: each query keypoint adjusted to the model keypoint it matched
 DEFAULT_BOUND_PX = 4.0  # the fine window's reach: radius 2 fine pixels x stride 2
 DEFAULT_MAX_COST = None  # 2 - 2 cos between an aligned observation and its target: no limit
