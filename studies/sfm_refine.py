@@ -13,7 +13,7 @@ In one process, on the images' exhaustive pairs, with the `sfm` protocol (or --r
 on one pair and on a dense map of one image (not timed); then the whole scene is matched into a fresh store
 (`sfm.matching.pair_matching.match_pairs`, timed), the keypoints merged (`sfm.keypoints.merge`, timed apart) and refined
 (`sfm.refinement.keypoint_adjustment.refine_scene` with fresh dense maps: the tracks, one backbone pass per image for
-its map, the alignment; timed, with the maps' share apart); with `--refine ka+ba` (the study's default) the refined keypoints
+its map, the alignment; timed, with the maps' share apart); with `--refine ka+ba` (its default) the refined keypoints
 are then mapped (COLMAP, timed apart, not refinement) and the model's tracks adjusted again and bundle-adjusted
 (`sfm.refinement.model_adjustment`, timed as refinement). Printed: both times, their ratio, and how far the keypoints
 moved (median, 95th percentile) with the observations that left their tracks. Run it with nothing else on the machine.
