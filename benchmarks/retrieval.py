@@ -14,7 +14,8 @@ both. Per kind and K (5, 10, 20): precision (the share of a scene image's K retr
 recall (the share of its covisible images among them), averaged over the scene images. The ranking of 10,000
 random descriptors of the same size is timed. Then `reconstruct` of P25 alone with `--retrieval 5/10/20` and
 exhaustively (the default refinement; the raw matches of the exhaustive run are reused, each retrieval run's
-matching time is its pairs' share of the measured exhaustive matching): pose AUC@1/2/5 and seconds.
+matching time is its pairs' share of the measured exhaustive matching): pose AUC@1/2/5 and seconds (matching,
+the stages after it, and the rest of the run: the network's loading and the retrieval's backbone passes).
 """
 
 from __future__ import annotations
@@ -234,15 +235,16 @@ def sfm_runs(root: Path, progress: bool, raw: Path | None = None, resize: int | 
         model = read_model(out / "model") if (out / "model").exists() else None
         errs = relative_pose_errors(world_to_camera(model) if model is not None else {}, gt)
         auc = error_auc(errs, (1, 2, 5))
+        sec = summary["seconds"]
         row = {"pairs": "exhaustive" if k is None else f"retrieval {k}", "num_pairs": summary["pairs"],
                "registered": summary["registered"], **{a: 100 * v for a, v in auc.items()},
-               "mapping_s": wall - summary["seconds"]["matching"]}
+               "mapping_s": sec["total"] - sec["matching"],  # merge, refinement, database, verification, mapper
+               "other_s": wall - sec["total"]}  # loading the network, and the retrieval's backbone passes
         if base is None:
-            base, per_pair = out, summary["seconds"]["matching"] / max(1, summary["pairs"])
-            row["matching_s"] = summary["seconds"]["matching"]
+            base, per_pair = out, sec["matching"] / max(1, summary["pairs"])
+            row["matching_s"] = sec["matching"]
         else:
             row["matching_s"] = per_pair * summary["pairs"]  # its pairs at the exhaustive run's seconds a pair
-            row["descriptors_s"] = summary["seconds"]["matching"]  # the retrieval's own backbone passes
         runs.append(row)
         print(json.dumps(row), file=sys.stderr, flush=True)
     return runs
@@ -287,11 +289,12 @@ def main(argv=None) -> int:
         if args.matching_s_per_pair:
             for row in out["sfm"]:
                 row["matching_s"] = args.matching_s_per_pair * row["num_pairs"]
-        print("| P25 pairs | pairs | registered | AUC@1 / 2 / 5 | matching s | mapping s |")
-        print("|---|---|---|---|---|---|")
+        print("| P25 pairs | pairs | registered | AUC@1 / 2 / 5 | matching s | after matching s | other s |")
+        print("|---|---|---|---|---|---|---|")
         for row in out["sfm"]:
             print(f"| {row['pairs']} | {row['num_pairs']} | {row['registered']}/25 | {row['auc@1']:.2f} / "
-                  f"{row['auc@2']:.2f} / {row['auc@5']:.2f} | {row['matching_s']:.0f} | {row['mapping_s']:.0f} |")
+                  f"{row['auc@2']:.2f} / {row['auc@5']:.2f} | {row['matching_s']:.0f} | {row['mapping_s']:.0f} | "
+                  f"{row['other_s']:.0f} |")
     if args.json:
         Path(args.json).write_text(json.dumps(out, indent=1))
     return 0

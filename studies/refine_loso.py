@@ -66,6 +66,8 @@ SETTINGS = [  # in the order they run
     Setting("wba:l2", {"mode": "wba", "loss": "l2"}),
     Setting("rba", {"mode": "rba"}),  # the robust adjustment alone
     Setting("rba:scale0.5", {"mode": "rba", "loss_scale_px": 0.5}),
+    Setting("rba:scale0.25", {"mode": "rba", "loss_scale_px": 0.25}),
+    Setting("rba:scale1", {"mode": "rba", "loss_scale_px": 1.0}),
     Setting("rba:scale2", {"mode": "rba", "loss_scale_px": 2.0}),
     Setting("rba:huber", {"mode": "rba", "loss": "huber"}),
     Setting("wba:floor1", {"mode": "wba", "sigma_floor_px": 1.0}),
@@ -75,6 +77,7 @@ SETTINGS = [  # in the order they run
     Setting("none:single", {"mode": "none"}, "single"),
     Setting("wba:single", {"mode": "wba"}, "single"),
     Setting("rba:single", {"mode": "rba"}, "single"),
+    Setting("rba:scale1:single", {"mode": "rba", "loss_scale_px": 1.0}, "single"),
     Setting("ka+ba:single", {"mode": "ka+ba"}, "single"),
     Setting("ka", {"mode": "ka"}),
     Setting("ka+ba:sigma0.2", {"mode": "ka+ba", "max_sigma_px": 0.2}),

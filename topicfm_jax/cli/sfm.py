@@ -73,7 +73,8 @@ def add_refine_options(p: argparse.ArgumentParser, modes: str, default: str) -> 
                    help="the weighted bundle adjustment (ka+wba, wba): a keypoint whose adjusted position has this "
                         f"standard error weighs 1/2 of an exact one (default {DEFAULT_SIGMA_FLOOR_PX:g})")
     p.add_argument("--refine-loss", default=DEFAULT_LOSS, metavar="NAME",
-                   help=f"robust loss of the weighted bundle adjustment: l2, huber or cauchy (default {DEFAULT_LOSS})")
+                   help=f"robust loss of the bundle adjustment after mapping (rba, wba, ka+wba): l2, huber or cauchy "
+                        f"(default {DEFAULT_LOSS})")
     p.add_argument("--refine-loss-scale", type=float, default=DEFAULT_LOSS_SCALE_PX, metavar="PX",
                    help=f"scale of that loss, px (default {DEFAULT_LOSS_SCALE_PX:g})")
 

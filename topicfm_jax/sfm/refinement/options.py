@@ -23,7 +23,7 @@ DEFAULT_ITERATIONS = 15
 DEFAULT_CACHE_MB = 2048
 DEFAULT_SIGMA_FLOOR_PX = 0.2  # the weighted bundle adjustment: a position this certain weighs 1/2
 DEFAULT_LOSS = "cauchy"
-DEFAULT_LOSS_SCALE_PX = 1.0
+DEFAULT_LOSS_SCALE_PX = 0.5  # px where the robust loss starts to discount (leave-one-scene-out: docs/sfm-design.md)
 
 
 @dataclasses.dataclass(frozen=True)
