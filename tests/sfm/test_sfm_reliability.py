@@ -202,7 +202,9 @@ def test_a_run_killed_in_a_stage_leaves_no_half_file_and_the_rerun_redoes_it(sce
                             capture_output=True, text=True, timeout=300)
     assert killed.returncode == -signal.SIGKILL, killed.stderr[-2000:]
     # nothing half-written under a final name; nothing left of the older run downstream of the raw matches
-    after = {"features": [], "matches": ["features.h5"], "database": ["features.h5", "matches.h5"]}[stage]
+    # (the default refinement, rba, streams: features.h5 and matches.h5 are written side by side as the merge gives
+    # them, so a kill in either leaves neither under its final name)
+    after = {"features": [], "matches": [], "database": ["features.h5", "matches.h5"]}[stage]
     present = sorted(n for n in ("features.h5", "matches.h5", "database.db", "model", "summary.json", "model.png")
                      if (out / n).exists())
     assert present == after, present
