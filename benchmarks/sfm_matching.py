@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import resource
 import subprocess
 import sys
@@ -24,16 +25,10 @@ import tempfile
 import time
 from pathlib import Path
 
+from benchmarks.common import sfm_matcher
+
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_IMAGES = ROOT.parent / "shared" / "data" / "multiview" / "fountain_p11" / "images"
-
-
-def build_matcher(args):
-    from topicfm_jax import Matcher
-    from topicfm_jax.sfm.protocols import PROTOCOLS, apply_protocol
-
-    m = Matcher.random(args.preset or "small") if args.random_weights else Matcher.default(args.preset)
-    return apply_protocol(m, PROTOCOLS["sfm"], args.resize)
 
 
 def run_route(args) -> dict:
@@ -48,7 +43,7 @@ def run_route(args) -> dict:
     image_dir = Path(args.images)
     names = list_images(image_dir)[: args.limit]
     pairs = exhaustive_pairs(names)
-    m = build_matcher(args)
+    m = sfm_matcher(args)
     a, b = read_gray(image_dir, names[0]), read_gray(image_dir, names[1])
     t = time.perf_counter()
     if args.route == "staged":  # compile the backbone and the pair stage
@@ -91,8 +86,10 @@ def main(argv=None) -> dict:
         return {}
     rows = []
     for route in ("staged", "pairs"):
-        cmd = [sys.executable, __file__, "--route", route, *(argv if argv is not None else sys.argv[1:])]
-        proc = subprocess.run(cmd, capture_output=True, text=True)
+        cmd = [sys.executable, "-m", "benchmarks.sfm_matching", "--route", route,
+               *(argv if argv is not None else sys.argv[1:])]
+        env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]))
+        proc = subprocess.run(cmd, capture_output=True, text=True, env=env)  # relative paths stay the caller's
         if proc.returncode:
             sys.exit(f"{route} route failed:\n{proc.stderr[-3000:]}")
         rows.append(json.loads(proc.stdout.strip().splitlines()[-1]))

@@ -29,16 +29,10 @@ import tempfile
 import time
 from pathlib import Path
 
+from benchmarks.common import sfm_matcher
+
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_IMAGES = ROOT.parent / "shared" / "data" / "multiview" / "herz_jesu_p8" / "images"
-
-
-def build_matcher(args):
-    from topicfm_jax import Matcher
-    from topicfm_jax.sfm.protocols import PROTOCOLS, apply_protocol
-
-    m = Matcher.random(args.preset or "small") if args.random_weights else Matcher.default(args.preset)
-    return apply_protocol(m, PROTOCOLS["sfm"], args.resize)
 
 
 def run(args) -> dict:
@@ -59,7 +53,7 @@ def run(args) -> dict:
     image_dir = Path(args.images)
     names = list_images(image_dir)[: args.limit]
     pairs = exhaustive_pairs(names)
-    m = build_matcher(args)
+    m = sfm_matcher(args)
     opts = RefineOptions(mode=args.refine)
     t = time.perf_counter()  # compile: the backbone, the pair stage, the alignment's first bucket
     a, b = m.extract(read_gray(image_dir, names[0])), m.extract(read_gray(image_dir, names[1]))

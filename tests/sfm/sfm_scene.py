@@ -161,3 +161,8 @@ def scene_keypoints_of(scene, points: int = 400, seed: int = 0, jitter: float = 
             scores[(a, b)] = np.full(len(m), 0.9 if a == names[0] else 0.5, np.float32)
     sk = SceneKeypoints(keypoints, {n: np.ones(len(k), np.float32) for n, k in keypoints.items()}, matches, scores)
     return sk, truth, is_ref
+
+
+def reconstruct_argv(scene, out, *extra) -> list[str]:
+    """`topicfm-jax reconstruct` of a `make_scene` scene into `out` (one camera, no progress bars), then `extra`."""
+    return ["reconstruct", str(scene["images"]), str(out), "--no-progress", "--camera-mode", "single", *extra]

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from conftest import require_pycolmap
 from sfm_raw_matches import cli_settings, write_scene_matches
-from sfm_scene import make_scene
+from sfm_scene import make_scene, reconstruct_argv
 
 from topicfm_jax.cli.main import main as cli
 from topicfm_jax.sfm.keypoints.merge import scene_keypoints
@@ -22,10 +22,6 @@ from topicfm_jax.sfm.pipeline import load_raw
 def scene(tmp_path_factory):
     require_pycolmap()
     return make_scene(tmp_path_factory.mktemp("scene"), n=4)
-
-
-def argv(scene, out, *extra):
-    return ["reconstruct", str(scene["images"]), str(out), "--no-progress", "--camera-mode", "single", *extra]
 
 
 def jittered_matches(scene, out, args, sigma=0.7, seed=0):
@@ -58,13 +54,13 @@ def read_matches(path):
 @pytest.mark.slow  # ~20 s: four reconstructions
 def test_refine_none_writes_the_merge_unchanged_ka_moves_keypoints_and_rba_only_the_model(scene, tmp_path, capsys):
     none, ka, kaba, rba = tmp_path / "none", tmp_path / "ka", tmp_path / "kaba", tmp_path / "rba"
-    raw = jittered_matches(scene, none, argv(scene, none, "--refine", "none"))
+    raw = jittered_matches(scene, none, reconstruct_argv(scene, none, "--refine", "none"))
     for out in (ka, kaba, rba):
-        jittered_matches(scene, out, argv(scene, out))
-    assert cli(argv(scene, none, "--refine", "none")) == 0
-    assert cli(argv(scene, ka, "--refine", "ka")) == 0
-    assert cli(argv(scene, kaba, "--refine", "ka+ba")) == 0
-    assert cli(argv(scene, rba)) == 0  # the default: rba
+        jittered_matches(scene, out, reconstruct_argv(scene, out))
+    assert cli(reconstruct_argv(scene, none, "--refine", "none")) == 0
+    assert cli(reconstruct_argv(scene, ka, "--refine", "ka")) == 0
+    assert cli(reconstruct_argv(scene, kaba, "--refine", "ka+ba")) == 0
+    assert cli(reconstruct_argv(scene, rba)) == 0  # the default: rba
     capsys.readouterr()
     # none: features.h5 holds exactly the keypoint merge of the raw matches, matches.h5 its index matches
     from topicfm_jax.sfm.io.hloc_files import names_to_pair
@@ -120,7 +116,7 @@ def test_refine_none_writes_the_merge_unchanged_ka_moves_keypoints_and_rba_only_
                                          (["--refine-uncertain", "maybe"], "--refine-uncertain"),
                                          (["--refine-features", "sift"], "--refine-features")])
 def test_bad_refine_flags_get_one_line_naming_the_flag(scene, tmp_path, capsys, extra, flag):
-    code = cli(argv(scene, tmp_path / "o", *extra))
+    code = cli(reconstruct_argv(scene, tmp_path / "o", *extra))
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1 and flag in err[0], err
     assert not (tmp_path / "o" / MAIN_FILE).exists()  # refused before any matching
@@ -140,6 +136,6 @@ def test_settings_of_the_store_do_not_include_the_refinement(scene):
     from topicfm_jax.cli.main import build_parser
     from topicfm_jax.cli.sfm import build_sfm_matcher
 
-    a = build_sfm_matcher(build_parser().parse_args(argv(scene, "o", "--refine", "none")))
-    b = build_sfm_matcher(build_parser().parse_args(argv(scene, "o", "--refine", "ka+ba")))
+    a = build_sfm_matcher(build_parser().parse_args(reconstruct_argv(scene, "o", "--refine", "none")))
+    b = build_sfm_matcher(build_parser().parse_args(reconstruct_argv(scene, "o", "--refine", "ka+ba")))
     assert matcher_settings(a[0], a[1]) == matcher_settings(b[0], b[1])

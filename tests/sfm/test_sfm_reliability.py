@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 from conftest import require_pycolmap
 from sfm_raw_matches import cli_settings, write_scene_matches
-from sfm_scene import make_scene
+from sfm_scene import make_scene, reconstruct_argv
 from sfm_stand_in import StandIn, Store
 
 from topicfm_jax.cli.main import main as cli
@@ -41,10 +41,6 @@ def scene(tmp_path_factory):
     return make_scene(tmp_path_factory.mktemp("scene"), n=4)
 
 
-def argv(scene, out, *extra):
-    return ["reconstruct", str(scene["images"]), str(out), "--no-progress", "--camera-mode", "single", *extra]
-
-
 def strict_json(path: Path):
     def refuse(token):
         raise ValueError(f"{path} holds {token}, which is not JSON")
@@ -55,9 +51,9 @@ def strict_json(path: Path):
 def test_no_model_says_what_was_written_and_why(scene, tmp_path, capsys):
     """10 matches a pair: under COLMAP's 15 inliers, so no pair is verified and no model comes out."""
     out = tmp_path / "out"
-    write_scene_matches(scene, out, cli_settings(argv(scene, out)), per_pair=10)
+    write_scene_matches(scene, out, cli_settings(reconstruct_argv(scene, out)), per_pair=10)
     (out / "model").mkdir()  # an older run's model: it must not survive beside this run's files
-    assert cli(argv(scene, out)) == 1
+    assert cli(reconstruct_argv(scene, out)) == 1
     lines = capsys.readouterr().out.strip().splitlines()
     assert len(lines) == 1
     line = lines[0]
@@ -76,9 +72,9 @@ def finished_run(scene, tmp_path_factory):
     """A finished `reconstruct` of the scene's projected matches -> (OUT, exit status, stdout); tests that need
     such a run in their folder copy OUT."""
     out = tmp_path_factory.mktemp("finished") / "out"
-    write_scene_matches(scene, out, cli_settings(argv(scene, out)))
+    write_scene_matches(scene, out, cli_settings(reconstruct_argv(scene, out)))
     with contextlib.redirect_stdout(io.StringIO()) as stdout:
-        code = cli(argv(scene, out))
+        code = cli(reconstruct_argv(scene, out))
     return out, code, stdout.getvalue()
 
 
@@ -198,7 +194,7 @@ def test_a_run_killed_in_a_stage_leaves_no_half_file_and_the_rerun_redoes_it(sce
     out = tmp_path / "out"
     assert finished_run[1] == 0
     shutil.copytree(finished_run[0], out)  # a finished run first: its files must not mix with the killed run's
-    killed = subprocess.run([sys.executable, "-c", KILLER, stage, *argv(scene, out)], env=subprocess_env(),
+    killed = subprocess.run([sys.executable, "-c", KILLER, stage, *reconstruct_argv(scene, out)], env=subprocess_env(),
                             capture_output=True, text=True, timeout=300)
     assert killed.returncode == -signal.SIGKILL, killed.stderr[-2000:]
     # nothing half-written under a final name; nothing left of the older run downstream of the raw matches
@@ -214,7 +210,7 @@ def test_a_run_killed_in_a_stage_leaves_no_half_file_and_the_rerun_redoes_it(sce
                                                                                              "matches.h5": 6}[name]
     assert partial_path(out / ("database.db" if stage == "database" else f"{stage}.h5")).exists()
     # the rerun makes every stage again, whole, and the leftovers go
-    assert cli(argv(scene, out)) == 0
+    assert cli(reconstruct_argv(scene, out)) == 0
     assert capsys.readouterr().out.startswith("4/4 images registered")
     assert not list(out.glob(".*.partial"))
     with pycolmap.Database.open(out / "database.db") as db:
@@ -246,7 +242,7 @@ def start_watching(proc, seen: list[str], pattern: re.Pattern, reached: threadin
 @pytest.mark.slow
 def test_ctrl_c_during_matching_stops_with_one_line_and_the_rerun_continues(scene, tmp_path):
     out = tmp_path / "out"
-    cmd = [sys.executable, "-m", "topicfm_jax.cli", *argv(scene, out, "--resize", "192")[:3],
+    cmd = [sys.executable, "-m", "topicfm_jax.cli", *reconstruct_argv(scene, out, "--resize", "192")[:3],
            "--camera-mode", "single", "--resize", "192"]  # with progress bars: they say how far it is
     proc = subprocess.Popen(cmd, env=subprocess_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     seen, reached = [], threading.Event()
