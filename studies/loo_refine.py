@@ -75,7 +75,8 @@ def run(args) -> dict:
         refine = RefineOptions(mode=mode, uncertain=uncertain)
         refiner = (maps, refine) if refine.enabled else None
         rows = {q: [] for q in queries}
-        for q, model, matches in loo_folds(raw, Path(args.images), names, gt_model, work, opts, refiner):
+        for q, model, matches in loo_folds(raw, Path(args.images), names, gt_model, work, opts, refiner,
+                                           names[::args.every]):
             for qmode, quncertain in queries:
                 qref = None if qmode == "off" else QueryRefiner(
                     maps, dataclasses.replace(refine, mode="ka", uncertain=quncertain), q)
@@ -122,6 +123,8 @@ def main(argv=None) -> int:
     p.add_argument("--resize", type=int, help="longer side for matching (default: the sfm protocol's)")
     p.add_argument("--ransac-px", type=float, default=12.0, help="absolute-pose RANSAC threshold (default 12)")
     p.add_argument("--work", default="runs/loo_refine", help="matches (resumable) and the folds' files")
+    p.add_argument("--every", type=int, default=1, metavar="N",
+                   help="localize every N-th image only (a large scene's sample; default 1: every image)")
     p.add_argument("--json", help="write every cell and query here")
     args = p.parse_args(argv)
     args.images = Path(args.images or SCENES / args.scene / "images")

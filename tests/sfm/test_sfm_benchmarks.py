@@ -82,6 +82,19 @@ def test_loo_refine_benchmark_separates_the_model_and_the_query(tmp_path):
         assert sum(a["num_2d3d"] for a in drop) < sum(b["num_2d3d"] for b in keep)
     with_none = [r["points3D"] for r in cells[("none", "off", "leave")]["queries"]]
     assert with_none == [r["points3D"] for r in cells[("none", "ka", "stay")]["queries"]]  # one model per fold
+    assert cells[("none", "off", "leave")]["mean_deg"] == pytest.approx(
+        np.mean([r["error_deg"] for r in cells[("none", "off", "leave")]["queries"]]))
+    # --every 2: every other image localized, each as in the full run (the matches reused from --work)
+    half = tmp_path / "half.json"
+    proc = subprocess.run(cmd[:cmd.index("--models")] + ["--models", "none", "--queries", "off", "--every", "2",
+                                                        "--work", str(tmp_path / "work"), "--json", str(half)],
+                          cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    (c,) = json.loads(half.read_text())["cells"]
+    full = {r["name"]: r for r in cells[("none", "off", "leave")]["queries"]}
+    assert [r["name"] for r in c["queries"]] == scene["names"][::2]
+    for r in c["queries"]:
+        assert r["error_m"] == pytest.approx(full[r["name"]]["error_m"], rel=1e-6, abs=1e-9)
     bad = subprocess.run([sys.executable, "-m", "studies.loo_refine", "--images",
                           str(scene["images"]), "--gt", str(scene["gt"]), "--models", "sometimes"],
                          cwd=ROOT, capture_output=True, text=True, timeout=120)

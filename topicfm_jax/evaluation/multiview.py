@@ -234,12 +234,14 @@ def sfm_from_scratch(raw: dict, image_dir: Path, names: list[str], gt_model, wor
     return rec
 
 
-def loo_folds(raw: dict, image_dir: Path, names: list[str], gt_model, work: Path, opts, refiner=None):
-    """The folds of the leave-one-out localization: for each image q in turn, yield (q, the fold's model:
-    the other images triangulated from their GT poses with the matches among them, refined with `refiner`
-    ((DenseMaps, RefineOptions)) as in SfM, or None; q's matches {model image: (q's keypoints, the model
-    image's keypoints, where the refinement moved them)}). A fold's files are removed when the next is made."""
-    for q in names:
+def loo_folds(raw: dict, image_dir: Path, names: list[str], gt_model, work: Path, opts, refiner=None,
+              queries: list[str] | None = None):
+    """The folds of the leave-one-out localization: for each image q in turn (of `queries`, default every
+    name), yield (q, the fold's model: the other images triangulated from their GT poses with the matches
+    among them, refined with `refiner` ((DenseMaps, RefineOptions)) as in SfM, or None; q's matches {model
+    image: (q's keypoints, the model image's keypoints, where the refinement moved them)}). A fold's files are
+    removed when the next is made."""
+    for q in names if queries is None else queries:
         others = [n for n in names if n != q]
         fold = {p: v for p, v in raw.items() if q not in p}
         merged = scene_keypoints(fold, opts.merge_radius, opts.merge_position, opts.min_score)
