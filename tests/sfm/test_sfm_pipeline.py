@@ -207,7 +207,7 @@ def test_localize_queries_against_a_model(scene, from_scratch, tmp_path, capsys)
     queries = tmp_path / "queries.txt"
     queries.write_text(f"{names[2]} {cam}\nblank.png {cam}\n")
     poses = tmp_path / "poses.txt"
-    for extra in ([], ["--top-k", "2"]):
+    for extra in ([], ["--top-k", "2", "--refine", "ka"]):  # the default (no query refinement), then ka
         assert cli(["localize", str(out / "model"), str(images), str(queries), str(poses), "--no-progress",
                     "--work", str(tmp_path / f"work{len(extra)}"), *extra]) == 0
         assert "1/2 queries localized" in capsys.readouterr().out
@@ -220,7 +220,7 @@ def test_localize_queries_against_a_model(scene, from_scratch, tmp_path, capsys)
         log = json.loads((tmp_path / "poses_log.json").read_text())
         assert log["localized"] == 1 and [f["name"] for f in log["failed"]] == ["blank.png"]
         assert log["failed"][0]["reason"]
-        assert log["pairs"] == (8 if not extra else 4)
+        assert log["pairs"] == (8 if not extra else 4) and log["refine"] == ("ka" if extra else "none")
     pairs = tmp_path / "pairs.txt"
     pairs.write_text(f"{names[2]} {names[1]}\n{names[3]} {names[2]}\n")
     queries.write_text(f"{names[2]} {cam}\n")

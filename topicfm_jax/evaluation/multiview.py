@@ -44,6 +44,7 @@ from topicfm_jax.sfm.pairs.lists import exhaustive_pairs
 from topicfm_jax.sfm.pipeline import SfmOptions, load_raw, map_scene
 from topicfm_jax.sfm.protocols import PROTOCOLS, apply_protocol
 from topicfm_jax.sfm.refinement.keypoint_adjustment import follow_keypoints
+from topicfm_jax.sfm.refinement.options import DEFAULT_QUERY_MODE
 from topicfm_jax.utils.strict_json import write_json
 
 log = logging.getLogger(__name__)
@@ -290,15 +291,16 @@ def loo_summary(queries: list[dict]) -> dict:
 
 
 def leave_one_out(raw: dict, image_dir: Path, names: list[str], gt_model, work: Path, opts,
-                  ransac_px: float, refiner=None) -> dict:
+                  ransac_px: float, refiner=None, query_mode: str = DEFAULT_QUERY_MODE) -> dict:
     """Each image localized against the others triangulated from their GT poses (`loo_folds`) -> record. With
-    `refiner` ((DenseMaps, RefineOptions)) each fold's keypoints are refined as in SfM, and each query's
-    keypoints adjusted to the model's tracks."""
+    `refiner` ((DenseMaps, RefineOptions)) each fold's keypoints are refined as in SfM, and with `query_mode`
+    "ka" (default: `localize`'s) each query's keypoints adjusted to the model's tracks."""
     t0 = time.perf_counter()
     cams, gt = gt_cameras(gt_model)
     queries = []
     for q, model, matches in loo_folds(raw, image_dir, names, gt_model, work, opts, refiner):
-        query_refiner = None if refiner is None or not refiner[1].enabled else QueryRefiner(*refiner, q)
+        query_refiner = None if refiner is None or not refiner[1].enabled or query_mode == "none" \
+            else QueryRefiner(*refiner, q)
         queries.append(localize_query(model, cams[q], gt[q], q, matches, opts, ransac_px, query_refiner))
     return {**loo_summary(queries), "queries": queries, "loo_s": time.perf_counter() - t0}
 
