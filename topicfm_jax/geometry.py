@@ -214,9 +214,13 @@ def estimate_pose(
 
 
 def angle_error_rotation(R_est: np.ndarray, R_gt: np.ndarray) -> float:
-    """Geodesic angle (degrees) of R_est^T R_gt."""
-    cos = (np.trace(np.asarray(R_est).T @ np.asarray(R_gt)) - 1.0) / 2.0
-    return float(np.rad2deg(np.abs(np.arccos(np.clip(cos, -1.0, 1.0)))))
+    """Geodesic angle (degrees) of M = R_est^T R_gt, as atan2(|axis part|, cos part): the arccos of the trace alone
+    reads every angle below ~0.03 deg as 0 when a rotation is orthonormal only to 1e-6 (ground-truth models
+    written with a few digits, e.g. the Strecha scenes'), while the antisymmetric part keeps small angles."""
+    M = np.asarray(R_est, np.float64).T @ np.asarray(R_gt, np.float64)
+    sin = np.linalg.norm([M[2, 1] - M[1, 2], M[0, 2] - M[2, 0], M[1, 0] - M[0, 1]]) / 2.0
+    cos = (np.trace(M) - 1.0) / 2.0
+    return float(np.rad2deg(np.arctan2(sin, cos)))
 
 
 def similarity_transform(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:

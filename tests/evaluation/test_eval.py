@@ -523,3 +523,17 @@ def test_eval_scale_search_option(synthetic, tmp_path, capsys):
     saved = json.loads((tmp_path / "results.json").read_text())
     assert "scale search" in saved["meta"]["methods"][label]
     assert {r["method"] for r in saved["pairs"]} == {label}
+
+
+def test_rotation_angle_keeps_small_angles_of_nearly_orthonormal_rotations():
+    """A ground-truth rotation written with a few digits is orthonormal to ~1e-6; the angle to it must still
+    resolve hundredths of a degree (the arccos of the trace alone read them as 0), and large angles stay exact."""
+    from scipy.spatial.transform import Rotation
+
+    R_gt = Rotation.from_rotvec([0.3, -0.2, 0.5]).as_matrix()
+    noisy_gt = R_gt * (1 + 1e-6)  # what a rotation written to six digits can be off by
+    for deg in (0.005, 0.01, 0.05, 1.0, 90.0, 179.0):
+        R = Rotation.from_rotvec(np.deg2rad(deg) * np.array([0.6, 0.0, 0.8])).as_matrix() @ R_gt
+        assert geo.angle_error_rotation(R, noisy_gt) == pytest.approx(deg, rel=1e-3, abs=2e-4)
+        assert geo.angle_error_rotation(R, R_gt) == pytest.approx(deg, rel=1e-6, abs=1e-7)
+    assert geo.angle_error_rotation(R_gt, R_gt) == 0.0
