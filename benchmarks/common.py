@@ -44,10 +44,12 @@ def timed_alternately(calls, warmup: int, runs: int) -> list[list[float]]:
     return out
 
 
-def compile_timed(fn, *args):
-    """(compiled executable, compile seconds) of jax.jit(fn) for these arguments."""
+def compile_timed(fn, *args, compiler_options: dict | None = None):
+    """(compiled executable, compile seconds) of jax.jit(fn) for these arguments. `compiler_options`: XLA's,
+    e.g. `utils.conv_library.compiler_options(...)`, which every jit that runs the model passes (the library
+    that runs its convolutions on CPU)."""
     t = time.perf_counter()
-    exe = jax.jit(fn).lower(*args).compile()
+    exe = jax.jit(fn, compiler_options=compiler_options).lower(*args).compile()
     return exe, time.perf_counter() - t
 
 

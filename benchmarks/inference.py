@@ -108,6 +108,7 @@ from topicfm_jax.inference.variables import prepare_variables, random_variables 
 from topicfm_jax.models.backbone import FPN  # noqa: E402
 from topicfm_jax.models.coarse import coarse_matches  # noqa: E402
 from topicfm_jax.models.topicfm import TopicFM  # noqa: E402
+from topicfm_jax.utils.conv_library import compiler_options  # noqa: E402
 from topicfm_jax.utils.host_memory import keep_freed_memory  # noqa: E402
 
 FPN_TARGET = 1.15
@@ -132,7 +133,7 @@ def bench_one(cfg, v, w: int, h: int, batch: int, warmup: int, runs: int, stages
     bb = dict(params=v["params"]["backbone"], batch_stats=v["batch_stats"]["backbone"])
     fpn = FPN(cfg.backbone.initial_dim, tuple(cfg.backbone.block_dims), plus=cfg.plus)
     x = jnp.concatenate([im0, im1], axis=0)[..., None]
-    fexe, _ = compile_timed(lambda p, x: fpn.apply(p, x), bb, x)
+    fexe, _ = compile_timed(lambda p, x: fpn.apply(p, x), bb, x, compiler_options=_options(cfg))
     tm, tf = timed_alternately([(exe, (v, im0, im1, m0, m1)), (fexe, (bb, x))], warmup, runs)
     row.update(stats(tm, batch))
     f = stats(tf, batch)
@@ -155,7 +156,7 @@ def stage_profile(cfg, v, im0, im1, m0, m1, warmup, runs, batch) -> dict:
     exes: dict = {}
 
     def run(name, fn, *args):
-        exes[name], _ = compile_timed(fn, *args)
+        exes[name], _ = compile_timed(fn, *args, compiler_options=_options(cfg))
         res[name] = stats(timed(exes[name], args, warmup, runs), batch)["median_ms"]
         return exes[name](*args)
 
@@ -173,6 +174,12 @@ def stage_profile(cfg, v, im0, im1, m0, m1, warmup, runs, batch) -> dict:
     res["sum"] = res["backbone"] + res["topicformer"] + res["coarse_matching"] + res["fine"]
     res["work_gmac"] = stage_work(cfg, v, hw, exes["backbone"], c0, c1, m0, m1, co, f0, f1, cm)
     return res
+
+
+def _options(cfg):
+    """The compile options the matcher's own jit passes (the conv library on CPU), so that a stage timed alone
+    runs the convolutions as the matcher does."""
+    return compiler_options(cfg.backbone.conv_library)
 
 
 def gmac(exe) -> float:
@@ -196,7 +203,7 @@ def stage_work(cfg, v, hw, backbone_exe, c0, c1, m0, m1, co, f0, f1, cm) -> dict
     L = hw[0] * hw[1]
 
     def compiled(fn, *args):
-        return compile_timed(fn, *args)[0]
+        return compile_timed(fn, *args, compiler_options=_options(cfg))[0]
 
     work = dict(
         backbone=gmac(backbone_exe),
@@ -245,10 +252,16 @@ def fmt_stages(rows: list[dict]) -> str:
 
 def gemm_rate(dtype, warmup: int, runs: int, m: int = 4096, k: int = 512, n: int = 512) -> float:
     """G multiply-adds per second of one [m, k] x [k, n] GEMM (a shape at which this machine's large
-    GEMMs run at their best), from its fastest of at least 20 runs: the most any stage can hope for."""
+    GEMMs run at their best), from its fastest of at least 20 runs: the most any stage can hope for.
+    float32 at HIGHEST; bfloat16 operands accumulate in float32 (as the model's bf16 products do: XLA:CPU's
+    bf16 x bf16 -> bf16 dot is a slower kernel, at about half the rate on the dev CPU)."""
     a = jnp.ones((m, k), dtype)
     b = jnp.ones((k, n), dtype)
-    exe, _ = compile_timed(lambda a, b: a @ b, a, b)
+    if jnp.dtype(dtype) == jnp.bfloat16:
+        fn = lambda a, b: jnp.dot(a, b, preferred_element_type=jnp.float32)  # noqa: E731
+    else:
+        fn = lambda a, b: jnp.dot(a, b, precision=jax.lax.Precision.HIGHEST)  # noqa: E731
+    exe, _ = compile_timed(fn, a, b)
     return m * k * n / 1e9 / min(timed(exe, (a, b), max(warmup, 3), max(runs, 20)))
 
 
@@ -506,6 +519,33 @@ def fmt_turns(title: str, res: dict) -> str:
     return "\n".join(lines)
 
 
+def conv_gemm_floor(cfg, hw: tuple[int, int], images: int, warmup: int, runs: int) -> dict:
+    """The backbone's convolutions at input size hw (`models.conv.conv_shapes`, `images` images) as plain GEMMs of
+    their own shapes, [images * Ho * Wo, Cin] x [Cin, k * k * Cout] (each conv's multiply-adds, no epilogue, no
+    tap sums, no padding): ms per call summed over the convs, with bfloat16 operands (float32 accumulation) and in
+    float32 (HIGHEST), each GEMM's fastest of `runs`. The first is what the backbone costs under `fast` if every
+    convolution ran at this CPU's bf16 GEMM rate and all else were free; the 7x7 stem on the gray image is
+    counted at the float32 rate (it stays a float32 convolution: `models.conv.MIN_GEMM_CIN`)."""
+    from topicfm_jax.models.conv import MIN_GEMM_CIN, conv_shapes
+
+    out = dict(bf16_ms=0.0, f32_ms=0.0, gmac=0.0)
+    for _, (h, w, cin), k, stride, cout in conv_shapes(cfg.backbone.initial_dim, tuple(cfg.backbone.block_dims), hw):
+        m = images * (h // stride) * (w // stride)
+        a, b = jnp.ones((m, cin), jnp.float32), jnp.ones((cin, k * k * cout), jnp.float32)
+        t32 = min(timed(compile_timed(lambda a, b: jnp.dot(a, b, precision=jax.lax.Precision.HIGHEST), a, b)[0],
+                        (a, b), warmup, runs))
+        if cin >= MIN_GEMM_CIN:
+            a, b = a.astype(jnp.bfloat16), b.astype(jnp.bfloat16)
+            t16 = min(timed(compile_timed(lambda a, b: jnp.dot(a, b, preferred_element_type=jnp.float32), a, b)[0],
+                            (a, b), warmup, runs))
+        else:
+            t16 = t32
+        out["bf16_ms"] += 1e3 * t16
+        out["f32_ms"] += 1e3 * t32
+        out["gmac"] += m * cin * k * k * cout / 1e9
+    return out
+
+
 def verdict(name: str, ratio: float, target: float) -> str:
     return f"  {name}: {ratio:.2f} (target <= {target:g}): {'MET' if ratio <= target else 'NOT met'}"
 
@@ -557,6 +597,13 @@ def main_cpu_bf16(a, kept: bool) -> int:
     calls = {name: (lambda m=m: m(*ims)) for name, m in lite.items()}
     calls["PyTorch FPN alone, float32"] = torch_call(False)
     calls["PyTorch FPN alone, bf16 autocast"] = torch_call(True)
+    # our backbone alone (TopicFM.extract on both images, the matcher's compile options), under both policies
+    xj = jnp.asarray(x)[..., None]
+    for name in ("exact", "fast"):
+        cfg = lite[name].cfg
+        exe, _ = compile_timed(lambda v, a, b, cfg=cfg: TopicFM(cfg).apply(v, a, b, method=TopicFM.extract),
+                               lite[name].variables, xj[:1], xj[1:], compiler_options=_options(cfg))
+        calls[f"backbone alone, {name}"] = lambda exe=exe, v=lite[name].variables: exe(v, xj[:1], xj[1:])
     print(f"\nlite at {w}x{h}: the asset photos, {a.runs} runs after {a.warmup} warm-up, variants in turn", flush=True)
     res = time_turns(calls, a.warmup, a.runs)
     load_lite = _load()
@@ -567,6 +614,20 @@ def main_cpu_bf16(a, kept: bool) -> int:
     print(f"PyTorch FPN = ours within {env['torch_fpn_vs_ours']:.1e} (relative); fast vs exact: {agree}; "
           f"load average {load_lite}")
     rows = {"lite": dict(size=f"{w}x{h}", times=res, agreement=agree, load=load_lite)}
+    floor = conv_gemm_floor(base.cfg, (h, w), 2, max(a.warmup, 2), max(a.runs, 5))
+    t = {k: r["median_ms"] for k, r in res.items()}
+    rest_fast = t["fast"] - t["backbone alone, fast"]
+    bound = floor["bf16_ms"] + rest_fast
+    rows["lite"]["bound"] = dict(conv_gemms=floor, rest_of_fast_ms=rest_fast, fast_floor_ms=bound,
+                                 floor_vs_exact=bound / t["exact"],
+                                 floor_vs_torch_fp32=bound / t["PyTorch FPN alone, float32"])
+    print(f"What bounds `fast` here: the backbone's convolutions ({floor['gmac']:.1f} G multiply-adds for the two "
+          f"images) as bare GEMMs of their own shapes take {floor['bf16_ms']:.0f} ms with bf16 operands and "
+          f"{floor['f32_ms']:.0f} ms in float32 on this CPU (no epilogues, no tap sums); our backbone alone takes "
+          f"{t['backbone alone, exact']:.0f} ms under exact, {t['backbone alone, fast']:.0f} ms under fast; the rest "
+          f"of the fast matcher {rest_fast:.0f} ms. Even with every convolution at the bf16 GEMM rate and nothing "
+          f"else changed, fast >= {bound:.0f} ms = {bound / t['exact']:.2f}x exact and "
+          f"{bound / t['PyTorch FPN alone, float32']:.2f}x the PyTorch float32 FPN.", flush=True)
 
     if not a.no_sfm:
         scene = Path(a.sfm_images)
@@ -592,7 +653,6 @@ def main_cpu_bf16(a, kept: bool) -> int:
         print(fmt_turns("SfM pair, extract + match", res_sfm) + f"\nload average {load_sfm}")
         rows["sfm"] = dict(images=[str(f) for f in files], times=res_sfm, load=load_sfm)
 
-    t = {k: r["median_ms"] for k, r in res.items()}
     ratios = dict(lite_fast_vs_exact=t["fast"] / t["exact"],
                   lite_fast_vs_torch_fp32=t["fast"] / t["PyTorch FPN alone, float32"],
                   lite_fast_vs_torch_bf16=t["fast"] / t["PyTorch FPN alone, bf16 autocast"],

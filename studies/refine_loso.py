@@ -10,6 +10,8 @@ Date: 2026-12-25. Feeds: docs/sfm-design.md ("Leave one scene out", "Camera shar
     python -m studies.refine_loso --out ../runs/loso                      # every setting of SETTINGS
     python -m studies.refine_loso --out ../runs/loso --settings none,ka+ba --scenes herz_jesu_p25
     python -m studies.refine_loso --out ../runs/loso --report             # the tables from the records
+    python -m studies.refine_loso --out ../runs/loso_fast --precision fast --settings none,rba:scale0.5 --no-sift \
+        --compare ../runs/loso                                            # `fast` matches against `exact` (issue 49)
 
 Each scene's pairs are matched once (`sfm.matching`, resumable in OUT/<scene>/topicfm/raw_matches.h5) and every setting
 maps the same matches from scratch (`evaluation.multiview.sfm_from_scratch`: the refinement, COLMAP's verification and
@@ -148,8 +150,10 @@ def scene_files(short: str):
     return scene, names, gt
 
 
-def run_scene(short: str, settings: list[Setting], out: Path, weights: str, sift: bool) -> None:
-    """Every setting of `settings` not yet recorded for the scene `short` (and COLMAP SIFT with `sift`)."""
+def run_scene(short: str, settings: list[Setting], out: Path, weights: str, sift: bool,
+              precision: str | None = None) -> None:
+    """Every setting of `settings` not yet recorded for the scene `short` (and COLMAP SIFT with `sift`);
+    TopicFM under the precision policy `precision` (None: the model's own, exact)."""
     from topicfm_jax.evaluation.methods import load_topicfm
     from topicfm_jax.evaluation.multiview import sfm_from_scratch, sift_raw_matches, topicfm_raw_matches
     from topicfm_jax.sfm.pipeline import SfmOptions
@@ -170,7 +174,7 @@ def run_scene(short: str, settings: list[Setting], out: Path, weights: str, sift
     if not todo:
         return
     proto = PROTOCOLS["sfm"]
-    matcher = apply_protocol(load_topicfm(weights=weights), proto, resize=proto.longer_side)
+    matcher = apply_protocol(load_topicfm(weights=weights, precision=precision), proto, resize=proto.longer_side)
     work = out / short / "topicfm"
     work.mkdir(parents=True, exist_ok=True)
     raw, info = topicfm_raw_matches(matcher, scene.images, names, work, weights, progress=False)
@@ -183,6 +187,7 @@ def run_scene(short: str, settings: list[Setting], out: Path, weights: str, sift
         builder = CachedMapping(work / "mapped", mapping_key(s))
         rec = sfm_from_scratch(raw, scene.images, names, gt, work / "sfm" / s.name, opts, refiner, builder)
         write_json(out / short / f"{s.name}.json", {"scene": short, "setting": s.name, "refine": s.refine,
+                                                   "precision": matcher.cfg.precision,
                                                    "camera_mode": s.camera_mode, "matching": info, "sfm": rec,
                                                    "seconds": time.perf_counter() - t0})
         print(f"{short} {s.name}: {line(rec)} ({time.perf_counter() - t0:.0f} s)", file=sys.stderr, flush=True)
@@ -266,6 +271,25 @@ def report(out: Path, candidates: list[str] | None = None) -> str:
     return "\n".join(lines)
 
 
+def compare(out: Path, base: Path) -> str:
+    """Per scene and setting recorded in both folders: AUC@1 / 2 / 5 of `out` minus those of `base` (points),
+    e.g. `fast` matches against `exact` ones (issue 49: within 0.5)."""
+    a, b = load_records(out), load_records(base)
+    lines = [f"AUC@1 / 2 / 5 of {out} minus {base} (points):"]
+    worst = 0.0
+    for scene in sorted(set(a) & set(b)):
+        for setting in sorted(set(a[scene]) & set(b[scene])):
+            if setting == "sift":
+                continue
+            d = aucs(a[scene][setting]) - aucs(b[scene][setting])
+            worst = max(worst, float(np.abs(d).max()))
+            lines.append(f"  {scene:14s} {setting:14s} " + " / ".join(f"{x:+.2f}" for x in d)
+                         + "   (" + " / ".join(f"{x:.2f}" for x in aucs(a[scene][setting])) + " against "
+                         + " / ".join(f"{x:.2f}" for x in aucs(b[scene][setting])) + ")")
+    lines.append(f"largest difference: {worst:.2f} points")
+    return "\n".join(lines)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", required=True, help="records folder (one JSON per scene and setting)")
@@ -274,14 +298,21 @@ def main(argv=None) -> int:
     ap.add_argument("--settings", default=",".join(s.name for s in SETTINGS))
     ap.add_argument("--no-sift", action="store_true")
     ap.add_argument("--report", action="store_true", help="only print the tables of the records in --out")
+    ap.add_argument("--precision", choices=("exact", "fast"), default=None,
+                    help="TopicFM's precision policy (default: the model's, exact); give fast its own --out")
+    ap.add_argument("--compare", default=None, metavar="DIR",
+                    help="also print the AUC differences against the records in DIR (e.g. --precision fast "
+                         "against exact)")
     args = ap.parse_args(argv)
     out = Path(args.out)
     if not args.report:
         by_name = settings_by_name()
         chosen = [by_name[n] for n in args.settings.split(",")]
         for short in args.scenes.split(","):
-            run_scene(short, chosen, out, args.weights, not args.no_sift)
+            run_scene(short, chosen, out, args.weights, not args.no_sift, args.precision)
     print(report(out))
+    if args.compare:
+        print(compare(out, Path(args.compare)))
     return 0
 
 

@@ -213,3 +213,29 @@ def test_step_trace_sums_ops_by_stage(tmp_path):
         "TopicFormer + dual softmax bwd")
     assert step_trace.stage_of("jit(train_step)/jvp(TopicFM.forward_train)/TopicFM.extract/conv") == "backbone fwd"
     assert "small 64x96 batch 2" in step_trace.fmt(res)
+
+
+def test_conv_gemm_floor_counts_the_backbone():
+    """benchmarks/inference's bound for `fast` (--cpu-bf16): the backbone's convolutions as bare GEMMs of their
+    own shapes, timed with bf16 operands and in float32. Its multiply-adds are the convolutions' (counted here
+    from the layer shapes: per output pixel Cin * k * k * Cout), and the times are positive."""
+    from benchmarks.inference import conv_gemm_floor
+
+    cfg = preset("small")
+    d0, d1, d2, d3 = cfg.backbone.block_dims
+    i0, (h, w) = cfg.backbone.initial_dim, (64, 96)
+
+    def macs(s, cin, k, cout):
+        return (h // s) * (w // s) * cin * k * k * cout
+
+    count = macs(2, 1, 7, i0)  # the stem
+    cin, s = i0, 2
+    for dim, stride in ((d0, 1), (d1, 2), (d2, 2), (d3, 2)):
+        s *= stride
+        count += macs(s, cin, 3, dim) + macs(s, dim, 3, dim)
+        cin = dim
+    for s, c_in, c_mid, c_out in ((8, d2, d3, d2), (4, d1, d2, d1), (2, d0, d1, d0)):
+        count += macs(s, c_in, 1, c_mid) + macs(s, c_mid, 3, c_out) + macs(s, c_out, 3, c_out)
+    out = conv_gemm_floor(cfg, (h, w), 2, 1, 1)
+    assert out["gmac"] == pytest.approx(2 * count / 1e9, rel=1e-9)
+    assert out["bf16_ms"] > 0 and out["f32_ms"] > 0
