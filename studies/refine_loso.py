@@ -261,6 +261,8 @@ def report(out: Path, candidates: list[str] | None = None) -> str:
             cells.append("-" if r is None else " / ".join(f"{a:.2f}" for a in aucs(r))
                          + f", {r['sfm']['mean_reprojection_error']:.3f}")
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    if len(recs) < 2:  # nothing to hold out
+        return "\n".join(lines)
     lines += ["", "| held out | chosen on the other two | its AUC@1 / 2 / 5 | none | gain |", "|---|---|---|---|---|"]
     for row in loso_table(recs, [n for n in names if all(n in recs[s] for s in recs)]):
         lines.append(f"| {row['held_out']} | {row['chosen']} | " + " / ".join(f"{a:.2f}" for a in row["auc"])

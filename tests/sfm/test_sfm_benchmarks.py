@@ -105,26 +105,28 @@ def test_refine_loso_compare(tmp_path):
     """studies/refine_loso's --compare report: per scene and setting in both folders, AUC@1/2/5 of one folder's
     records minus the other's, in points, and the largest difference; settings or scenes that only one folder
     has and COLMAP SIFT are left out."""
-    from studies.refine_loso import compare
+    from studies.refine_loso import compare, report
 
     def record(folder, scene, setting, aucs):
         (folder / scene).mkdir(parents=True, exist_ok=True)
-        sfm = {f"pose_auc@{t}": a for t, a in zip((1, 2, 5), aucs)}
+        sfm = {f"pose_auc@{t}": a for t, a in zip((1, 2, 5), aucs)} | {"mean_reprojection_error": 0.5}
         (folder / scene / f"{setting}.json").write_text(json.dumps({"scene": scene, "setting": setting, "sfm": sfm}))
 
     fast, exact = tmp_path / "fast", tmp_path / "exact"
-    record(fast, "p8", "none", (0.80, 0.90, 0.96))
-    record(exact, "p8", "none", (0.81, 0.895, 0.96))
-    record(fast, "p8", "rba", (0.70, 0.80, 0.90))
-    record(exact, "p8", "rba", (0.70, 0.80, 0.90))
-    record(fast, "p8", "sift", (0.1, 0.2, 0.3))
-    record(exact, "p8", "sift", (0.5, 0.6, 0.7))
-    record(fast, "p8", "ka+ba", (0.1, 0.2, 0.3))  # only in one folder
-    record(exact, "fountain", "none", (0.5, 0.6, 0.7))
+    record(fast, "herz_jesu_p8", "none", (0.80, 0.90, 0.96))
+    record(exact, "herz_jesu_p8", "none", (0.81, 0.895, 0.96))
+    record(fast, "herz_jesu_p8", "rba", (0.70, 0.80, 0.90))
+    record(exact, "herz_jesu_p8", "rba", (0.70, 0.80, 0.90))
+    record(fast, "herz_jesu_p8", "sift", (0.1, 0.2, 0.3))
+    record(exact, "herz_jesu_p8", "sift", (0.5, 0.6, 0.7))
+    record(fast, "herz_jesu_p8", "ka+ba", (0.1, 0.2, 0.3))  # only in one folder
+    record(exact, "fountain_p11", "none", (0.5, 0.6, 0.7))
     text = compare(fast, exact)
     lines = text.splitlines()
     assert len(lines) == 4, text  # header, p8 none, p8 rba, largest
-    assert "p8" in lines[1] and "none" in lines[1] and "-1.00 / +0.50 / +0.00" in lines[1]
+    assert "herz_jesu_p8" in lines[1] and "none" in lines[1] and "-1.00 / +0.50 / +0.00" in lines[1]
     assert "(80.00 / 90.00 / 96.00 against 81.00 / 89.50 / 96.00)" in lines[1]
     assert "rba" in lines[2] and "+0.00 / +0.00 / +0.00" in lines[2]
     assert lines[3] == "largest difference: 1.00 points"
+    one = report(fast)  # one scene: its table, nothing held out
+    assert "| none | 80.00 / 90.00 / 96.00, 0.500 |" in one and "held out" not in one
