@@ -47,10 +47,14 @@ photos of topicfm_jax/assets resized to 640x480 (one whole call each: preparatio
 results; bucket 16, so the network sees 640x480) under `exact`, `fast` and `fast` without the bf16
 convolutions (cfg.cpu_bf16=False, what `fast` was before), and the anchor: a PyTorch FPN with the lite
 dims and the shipped backbone's weights (checked against ours), both images in one call, in float32 and
-under torch.autocast("cpu", dtype=torch.bfloat16) (oneDNN). Then SfM-size matching: two fountain-P11
-images of the dev data at 1536x1024 through Matcher.extract (each image) + match_features, `exact` and
+under torch.autocast("cpu", dtype=torch.bfloat16) (oneDNN), and our backbone alone (TopicFM.extract on both
+images) under `exact` and `fast`. Then SfM-size matching: two fountain-P11 images of the dev data at 1536x1024
+through Matcher.extract (each image), and match_features on their features, each part timed, `exact` and
 `fast` alternated. Per variant the median and the CPU seconds per call (all threads), the matches and,
-for `fast`, the agreement with `exact` (shared cell pairs, keypoint shift in original pixels). Prints
+for `fast`, the agreement with `exact` (shared cell pairs, keypoint shift in original pixels). Then the
+bound on `fast` at each size: the backbone's convolutions at the bf16 GEMM rate of their im2col shapes
+(`conv_gemm_floor`: compute only, no data movement, no epilogues; float32 beside it) plus the rest of `fast` as
+measured (at 640x480 the matcher minus its backbone, at SfM size match_features), against `exact`. Prints
 whether each target holds: lite `fast` <= 0.5x `exact` and <= 0.6x the PyTorch float32 FPN, SfM-size
 `fast` <= 0.6x `exact` (and the moonshot: the matcher no slower than PyTorch's bf16 FPN). Exit 0 either
 way (a benchmark, not a test); the results go to --json.
@@ -519,29 +523,39 @@ def fmt_turns(title: str, res: dict) -> str:
     return "\n".join(lines)
 
 
+FLOOR_ROWS = 16384  # `conv_gemm_floor` times each conv's GEMM over blocks of this many output pixels
+
+
 def conv_gemm_floor(cfg, hw: tuple[int, int], images: int, warmup: int, runs: int) -> dict:
-    """The backbone's convolutions at input size hw (`models.conv.conv_shapes`, `images` images) as plain GEMMs of
-    their own shapes, [images * Ho * Wo, Cin] x [Cin, k * k * Cout] (each conv's multiply-adds, no epilogue, no
-    tap sums, no padding): ms per call summed over the convs, with bfloat16 operands (float32 accumulation) and in
-    float32 (HIGHEST), each GEMM's fastest of `runs`. The first is what the backbone costs under `fast` if every
-    convolution ran at this CPU's bf16 GEMM rate and all else were free; the 7x7 stem on the gray image is
-    counted at the float32 rate (it stays a float32 convolution: `models.conv.MIN_GEMM_CIN`)."""
+    """The compute floor of the backbone's convolutions at input size hw (`models.conv.conv_shapes`, `images`
+    images): each conv's multiply-adds at the rate this CPU's GEMM reaches on the conv's own im2col shape,
+    [rows, k * k * Cin] x [k * k * Cin, Cout], timed on FLOOR_ROWS-row blocks (cache-sized, so the data
+    movement of an im2col or of a direct convolution costs nothing here) and scaled to the conv's
+    images * Ho * Wo rows; no epilogue. ms per call summed over the convs, with bfloat16 operands (float32
+    accumulation) and in float32 (HIGHEST), each GEMM's fastest of `runs`. The first is what the backbone
+    costs under `fast` if every convolution ran as fast as the CPU's bf16 GEMM and all else were free; the
+    7x7 stem on the gray image counts at the float32 rate (it stays a float32 convolution:
+    `models.conv.MIN_GEMM_CIN`)."""
     from topicfm_jax.models.conv import MIN_GEMM_CIN, conv_shapes
+
+    rates: dict = {}
+
+    def ms_per_row(dtype, k_dim: int, n: int) -> float:
+        if (dtype, k_dim, n) not in rates:
+            a, b = jnp.ones((FLOOR_ROWS, k_dim), dtype), jnp.ones((k_dim, n), dtype)
+            if dtype == jnp.bfloat16:
+                fn = lambda a, b: jnp.dot(a, b, preferred_element_type=jnp.float32)  # noqa: E731
+            else:
+                fn = lambda a, b: jnp.dot(a, b, precision=jax.lax.Precision.HIGHEST)  # noqa: E731
+            rates[(dtype, k_dim, n)] = 1e3 * min(timed(compile_timed(fn, a, b)[0], (a, b), warmup, runs)) / FLOOR_ROWS
+        return rates[(dtype, k_dim, n)]
 
     out = dict(bf16_ms=0.0, f32_ms=0.0, gmac=0.0)
     for _, (h, w, cin), k, stride, cout in conv_shapes(cfg.backbone.initial_dim, tuple(cfg.backbone.block_dims), hw):
         m = images * (h // stride) * (w // stride)
-        a, b = jnp.ones((m, cin), jnp.float32), jnp.ones((cin, k * k * cout), jnp.float32)
-        t32 = min(timed(compile_timed(lambda a, b: jnp.dot(a, b, precision=jax.lax.Precision.HIGHEST), a, b)[0],
-                        (a, b), warmup, runs))
-        if cin >= MIN_GEMM_CIN:
-            a, b = a.astype(jnp.bfloat16), b.astype(jnp.bfloat16)
-            t16 = min(timed(compile_timed(lambda a, b: jnp.dot(a, b, preferred_element_type=jnp.float32), a, b)[0],
-                            (a, b), warmup, runs))
-        else:
-            t16 = t32
-        out["bf16_ms"] += 1e3 * t16
-        out["f32_ms"] += 1e3 * t32
+        t32 = m * ms_per_row(jnp.float32, k * k * cin, cout)
+        out["f32_ms"] += t32
+        out["bf16_ms"] += m * ms_per_row(jnp.bfloat16, k * k * cin, cout) if cin >= MIN_GEMM_CIN else t32
         out["gmac"] += m * cin * k * k * cout / 1e9
     return out
 
@@ -622,10 +636,10 @@ def main_cpu_bf16(a, kept: bool) -> int:
                                  floor_vs_exact=bound / t["exact"],
                                  floor_vs_torch_fp32=bound / t["PyTorch FPN alone, float32"])
     print(f"What bounds `fast` here: the backbone's convolutions ({floor['gmac']:.1f} G multiply-adds for the two "
-          f"images) as bare GEMMs of their own shapes take {floor['bf16_ms']:.0f} ms with bf16 operands and "
-          f"{floor['f32_ms']:.0f} ms in float32 on this CPU (no epilogues, no tap sums); our backbone alone takes "
-          f"{t['backbone alone, exact']:.0f} ms under exact, {t['backbone alone, fast']:.0f} ms under fast; the rest "
-          f"of the fast matcher {rest_fast:.0f} ms. Even with every convolution at the bf16 GEMM rate and nothing "
+          f"images) at this CPU's GEMM rate for their shapes take {floor['bf16_ms']:.0f} ms with bf16 operands and "
+          f"{floor['f32_ms']:.0f} ms in float32 (compute only: no data movement, no epilogues); our backbone alone "
+          f"takes {t['backbone alone, exact']:.0f} ms under exact, {t['backbone alone, fast']:.0f} ms under fast; the "
+          f"rest of the fast matcher {rest_fast:.0f} ms. Even with every convolution at the bf16 GEMM rate and nothing "
           f"else changed, fast >= {bound:.0f} ms = {bound / t['exact']:.2f}x exact and "
           f"{bound / t['PyTorch FPN alone, float32']:.2f}x the PyTorch float32 FPN.", flush=True)
 
@@ -639,19 +653,39 @@ def main_cpu_bf16(a, kept: bool) -> int:
         sfm = {"exact": base.with_resize(ResizeConfig("longer", side)),
                "fast": base.with_precision("fast").with_resize(ResizeConfig("longer", side))}
 
-        def pair(m):
+        feats = {n: (m.extract(big[0]), m.extract(big[1])) for n, m in sfm.items()}
+
+        def extract_both(m):
             def run():
                 f0, f1 = m.extract(big[0]), m.extract(big[1])
-                return m.match_features(f0, f1).keypoints0
+                return f0.feat_f, f1.feat_f
             return run
 
+        def match(m, f):
+            return lambda: m.match_features(*f).keypoints0
+
         print(f"\nSfM-size matching: {files[0].name}, {files[1].name} of {scene} at "
-              f"{big[0].shape[1]}x{big[0].shape[0]} (extract both + match_features), {a.sfm_runs} runs after 1 warm-up",
-              flush=True)
-        res_sfm = time_turns({n: pair(m) for n, m in sfm.items()}, 1, a.sfm_runs)
+              f"{big[0].shape[1]}x{big[0].shape[0]} (extract both, then match_features on their features), "
+              f"{a.sfm_runs} runs after 1 warm-up", flush=True)
+        calls = {}
+        for n, m in sfm.items():
+            calls[f"{n}: extract both"] = extract_both(m)
+            calls[f"{n}: match_features"] = match(m, feats[n])
+        res_sfm = time_turns(calls, 1, a.sfm_runs)
+        for n in sfm:  # a pair's time: both parts (their medians)
+            res_sfm[n] = {k: res_sfm[f"{n}: extract both"][k] + res_sfm[f"{n}: match_features"][k]
+                          for k in ("median_ms", "p90_ms", "cpu_ms")}
         load_sfm = _load()
         print(fmt_turns("SfM pair, extract + match", res_sfm) + f"\nload average {load_sfm}")
-        rows["sfm"] = dict(images=[str(f) for f in files], times=res_sfm, load=load_sfm)
+        floor = conv_gemm_floor(base.cfg, big[0].shape[:2], 2, 1, max(a.sfm_runs, 3))
+        bound = floor["bf16_ms"] + res_sfm["fast: match_features"]["median_ms"]
+        exact_ms = res_sfm["exact"]["median_ms"]
+        rows["sfm"] = dict(images=[str(f) for f in files], times=res_sfm, load=load_sfm,
+                           bound=dict(conv_gemms=floor, fast_floor_ms=bound, floor_vs_exact=bound / exact_ms))
+        print(f"What bounds `fast` here: the convolutions of both images ({floor['gmac']:.0f} G multiply-adds) at the "
+              f"bf16 GEMM rate take {floor['bf16_ms']:.0f} ms ({floor['f32_ms']:.0f} ms in float32); with fast's "
+              f"match_features as measured, fast >= {bound:.0f} ms = {bound / exact_ms:.2f}x exact.",
+              flush=True)
 
     ratios = dict(lite_fast_vs_exact=t["fast"] / t["exact"],
                   lite_fast_vs_torch_fp32=t["fast"] / t["PyTorch FPN alone, float32"],

@@ -216,8 +216,8 @@ def test_step_trace_sums_ops_by_stage(tmp_path):
 
 
 def test_conv_gemm_floor_counts_the_backbone():
-    """benchmarks/inference's bound for `fast` (--cpu-bf16): the backbone's convolutions as bare GEMMs of their
-    own shapes, timed with bf16 operands and in float32. Its multiply-adds are the convolutions' (counted here
+    """benchmarks/inference's bound for `fast` (--cpu-bf16): the backbone's convolutions at the GEMM rate of their
+    im2col shapes, with bf16 operands and in float32. Its multiply-adds are the convolutions' (counted here
     from the layer shapes: per output pixel Cin * k * k * Cout), and the times are positive."""
     from benchmarks.inference import conv_gemm_floor
 
