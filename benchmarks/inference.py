@@ -529,8 +529,8 @@ FLOOR_ROWS = 16384  # `conv_gemm_floor` times each conv's GEMM over blocks of th
 def conv_gemm_floor(cfg, hw: tuple[int, int], images: int, warmup: int, runs: int) -> dict:
     """The compute floor of the backbone's convolutions at input size hw (`models.conv.conv_shapes`, `images`
     images): each conv's multiply-adds at the rate this CPU's GEMM reaches on the conv's own im2col shape,
-    [rows, k * k * Cin] x [k * k * Cin, Cout], timed on FLOOR_ROWS-row blocks (cache-sized, so the data
-    movement of an im2col or of a direct convolution costs nothing here) and scaled to the conv's
+    [rows, k * k * Cin] x [k * k * Cin, Cout], timed on FLOOR_ROWS-row blocks of a given im2col matrix (so
+    building it, or a direct convolution's data movement, costs nothing here) and scaled to the conv's
     images * Ho * Wo rows; no epilogue. ms per call summed over the convs, with bfloat16 operands (float32
     accumulation) and in float32 (HIGHEST), each GEMM's fastest of `runs`. The first is what the backbone
     costs under `fast` if every convolution ran as fast as the CPU's bf16 GEMM and all else were free; the
