@@ -43,8 +43,9 @@ homography pairs whose id matches --select (default the five `1-2` pairs of Oxfo
 --cpu-bf16 times the `fast` precision policy against `exact` where the CPU has bfloat16 units (issue 49):
 it prints the CPU's bf16 support (`utils.cpu_features`) and the machine load, then, alternated in every
 run (each variant once per run, medians over --runs after --warmup), the shipped `lite` matcher on the two
-photos of topicfm_jax/assets resized to 640x480 (one whole call each: preparation, the network, the
-results; bucket 16, so the network sees 640x480) under `exact`, `fast` and `fast` without the bf16
+photos of topicfm_jax/assets resized to 640x480 (--sizes; --quick: 320x240, one warm-up, one run), one
+whole call each (preparation, the network, the results; bucket 16, so the network sees that size),
+under `exact`, `fast` and `fast` without the bf16
 convolutions (cfg.cpu_bf16=False, what `fast` was before), and the anchor: a PyTorch FPN with the lite
 dims and the shipped backbone's weights (checked against ours), both images in one call, in float32 and
 under torch.autocast("cpu", dtype=torch.bfloat16) (oneDNN), and our backbone alone (TopicFM.extract on both
@@ -594,7 +595,7 @@ def main_cpu_bf16(a, kept: bool) -> int:
     lite = {"exact": variant(), "fast": variant(precision="fast"),
             "fast, no bf16 convs": variant(precision="fast", cpu_bf16=False)}
     assets = Path(__file__).resolve().parents[1] / "topicfm_jax" / "assets"
-    w, h = 640, 480
+    ((w, h),) = parse_sizes(a.sizes or ("320x240" if a.quick else "640x480"))[:1]
     ims = [cv2.resize(read_image(assets / f"san_marco_{k}.jpg", gray=True), (w, h), interpolation=cv2.INTER_AREA)
            for k in (0, 1)]
     x = np.stack(ims).astype(np.float32) / 255.0
@@ -798,7 +799,8 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--preset", default="outdoor")
     p.add_argument("--sizes", default=None,
-                   help="W x H network sizes, comma separated (default 640x480,896x672,1200x896; --matchers 640x480)")
+                   help="W x H network sizes, comma separated (default 640x480,896x672,1200x896; --matchers 640x480; "
+                        "--cpu-bf16: the first, default 640x480)")
     p.add_argument("--batches", default="1,4")
     p.add_argument("--runs", type=int, default=10)
     p.add_argument("--warmup", type=int, default=2)
@@ -833,7 +835,7 @@ def main(argv=None) -> int:
     if a.cpu_bf16:
         if "--runs" not in (argv if argv is not None else sys.argv[1:]):
             a.runs = 5
-        if a.quick:
+        if a.quick:  # the lite matcher at 320x240 unless --sizes says otherwise
             a.runs, a.warmup, a.sfm_runs = 1, 1, 1
         return main_bf16_accuracy(a) if a.accuracy else main_cpu_bf16(a, kept)
     if a.matchers:

@@ -239,3 +239,46 @@ def test_conv_gemm_floor_counts_the_backbone():
     out = conv_gemm_floor(cfg, (h, w), 2, 1, 1)
     assert out["gmac"] == pytest.approx(2 * count / 1e9, rel=1e-9)
     assert out["bf16_ms"] > 0 and out["f32_ms"] > 0
+
+
+@pytest.mark.slow  # ~1 min on 2 cores: the lite matcher's programs at 320x240 and 160x128
+def test_cpu_bf16_benchmark_quick(tmp_path):
+    """benchmarks/inference.py --cpu-bf16 --quick: every variant timed (exact, fast, fast without the bf16
+    convolutions, the PyTorch FPN in float32 and bf16, our backbone alone under both policies), the SfM-size
+    part's two steps per policy adding up to its pair time, and the bound on `fast` made of its parts: the
+    convolutions at the bf16 GEMM rate plus the rest of fast as measured, against exact. Runs on any CPU
+    (without bf16 units `fast` is the old one, and the benchmark says so)."""
+    pytest.importorskip("torch")
+    import cv2
+
+    images = tmp_path / "images"
+    images.mkdir()
+    for k in (0, 1):  # the SfM-size pair: the asset photos at 160x128
+        im = cv2.imread(str(ROOT / "topicfm_jax" / "assets" / f"san_marco_{k}.jpg"))
+        cv2.imwrite(str(images / f"{k:04d}.jpg"), cv2.resize(im, (160, 128), interpolation=cv2.INTER_AREA))
+    out = tmp_path / "bf16.json"
+    cmd = [sys.executable, "-m", "benchmarks.inference", "--cpu-bf16", "--quick", "--sfm-images", str(images),
+           "--json", str(out)]
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert proc.stdout.count("What bounds `fast` here") == 2 and "lite at 320x240" in proc.stdout
+    d = json.loads(out.read_text())
+    lite, sfm = d["results"]["lite"], d["results"]["sfm"]
+    t = {k: v["median_ms"] for k, v in lite["times"].items()}
+    assert set(t) == {"exact", "fast", "fast, no bf16 convs", "PyTorch FPN alone, float32",
+                      "PyTorch FPN alone, bf16 autocast", "backbone alone, exact", "backbone alone, fast"}
+    assert all(v > 0 for v in t.values())
+    b = lite["bound"]
+    assert b["rest_of_fast_ms"] == pytest.approx(t["fast"] - t["backbone alone, fast"])
+    assert b["fast_floor_ms"] == pytest.approx(b["conv_gemms"]["bf16_ms"] + b["rest_of_fast_ms"])
+    assert b["floor_vs_exact"] == pytest.approx(b["fast_floor_ms"] / t["exact"])
+    assert b["conv_gemms"]["gmac"] > 0 and b["conv_gemms"]["bf16_ms"] > 0 and b["conv_gemms"]["f32_ms"] > 0
+    st = sfm["times"]
+    for pol in ("exact", "fast"):
+        assert st[pol]["median_ms"] == pytest.approx(st[f"{pol}: extract both"]["median_ms"]
+                                                     + st[f"{pol}: match_features"]["median_ms"])
+    assert sfm["bound"]["fast_floor_ms"] == pytest.approx(sfm["bound"]["conv_gemms"]["bf16_ms"]
+                                                          + st["fast: match_features"]["median_ms"])
+    r = d["ratios"]
+    assert r["lite_fast_vs_exact"] == pytest.approx(t["fast"] / t["exact"])
+    assert r["sfm_fast_vs_exact"] == pytest.approx(st["fast"]["median_ms"] / st["exact"]["median_ms"])
