@@ -5,7 +5,10 @@ scenes we do not have. Every constant is chosen here leave-one-scene-out over th
 (fountain-P11, Herz-Jesu-P8, Herz-Jesus-P25): chosen on two, reported on the third; pose AUC@1 / 2 / 5
 decides, the reprojection error is reported, never optimised.
 Answer: docs/sfm-design.md, "Leave one scene out" (the table this study prints).
-Date: 2026-12-25. Feeds: docs/sfm-design.md ("Leave one scene out", "Camera sharing"), README's SfM table.
+Also (issue 49, --precision fast --compare): do `fast` matches map the scenes as well as `exact` ones? Answer:
+docs/matching.md, "Precision and dtype" (within 0.5 AUC points on every scene).
+Date: 2026-12-25. Feeds: docs/sfm-design.md ("Leave one scene out", "Camera sharing"), README's SfM table,
+docs/matching.md (fast against exact on the scenes).
 
     python -m studies.refine_loso --out ../runs/loso                      # every setting of SETTINGS
     python -m studies.refine_loso --out ../runs/loso --settings none,ka+ba --scenes herz_jesu_p25
