@@ -92,10 +92,6 @@ def images(batch: int, h: int, w: int, seed: int = 0) -> tuple[jax.Array, jax.Ar
     return jnp.asarray(big[:batch]), jnp.asarray(big[batch:]), mask, mask
 
 
-__all__ = ["parse_sizes", "timed", "timed_alternately", "compile_timed", "xla_bytes", "host_peak_mb",
-           "device_peak_mb", "stats", "images"]
-
-
 def sfm_matcher(args):
     """The matcher of an SfM benchmark's flags (--preset, --random-weights, --resize) under the `sfm` protocol."""
     from topicfm_jax import Matcher
@@ -103,3 +99,8 @@ def sfm_matcher(args):
 
     m = Matcher.random(args.preset or "small") if args.random_weights else Matcher.default(args.preset)
     return apply_protocol(m, PROTOCOLS["sfm"], args.resize)
+
+
+__all__ = ["parse_sizes", "timed", "timed_alternately", "compile_timed", "xla_bytes", "host_peak_mb",
+           "device_peak_mb", "stats", "images", "sfm_matcher"]
+

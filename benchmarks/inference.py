@@ -262,12 +262,15 @@ def gemm_rate(dtype, warmup: int, runs: int, m: int = 4096, k: int = 512, n: int
     bf16 x bf16 -> bf16 dot is a slower kernel, at about half the rate on the dev CPU)."""
     a = jnp.ones((m, k), dtype)
     b = jnp.ones((k, n), dtype)
-    if jnp.dtype(dtype) == jnp.bfloat16:
-        fn = lambda a, b: jnp.dot(a, b, preferred_element_type=jnp.float32)  # noqa: E731
-    else:
-        fn = lambda a, b: jnp.dot(a, b, precision=jax.lax.Precision.HIGHEST)  # noqa: E731
-    exe, _ = compile_timed(fn, a, b)
+    exe, _ = compile_timed(_gemm(dtype), a, b)
     return m * k * n / 1e9 / min(timed(exe, (a, b), max(warmup, 3), max(runs, 20)))
+
+
+def _gemm(dtype):
+    """a @ b as the model multiplies in `dtype`: bfloat16 operands accumulated in float32, float32 at HIGHEST."""
+    if jnp.dtype(dtype) == jnp.bfloat16:
+        return lambda a, b: jnp.dot(a, b, preferred_element_type=jnp.float32)
+    return lambda a, b: jnp.dot(a, b, precision=jax.lax.Precision.HIGHEST)
 
 
 def add_work_floors(row: dict, gemm_gmac_s: float) -> None:
@@ -544,11 +547,8 @@ def conv_gemm_floor(cfg, hw: tuple[int, int], images: int, warmup: int, runs: in
     def ms_per_row(dtype, k_dim: int, n: int) -> float:
         if (dtype, k_dim, n) not in rates:
             a, b = jnp.ones((FLOOR_ROWS, k_dim), dtype), jnp.ones((k_dim, n), dtype)
-            if dtype == jnp.bfloat16:
-                fn = lambda a, b: jnp.dot(a, b, preferred_element_type=jnp.float32)  # noqa: E731
-            else:
-                fn = lambda a, b: jnp.dot(a, b, precision=jax.lax.Precision.HIGHEST)  # noqa: E731
-            rates[(dtype, k_dim, n)] = 1e3 * min(timed(compile_timed(fn, a, b)[0], (a, b), warmup, runs)) / FLOOR_ROWS
+            exe = compile_timed(_gemm(dtype), a, b)[0]
+            rates[(dtype, k_dim, n)] = 1e3 * min(timed(exe, (a, b), warmup, runs)) / FLOOR_ROWS
         return rates[(dtype, k_dim, n)]
 
     out = dict(bf16_ms=0.0, f32_ms=0.0, gmac=0.0)
